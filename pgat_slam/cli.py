@@ -1,0 +1,152 @@
+"""``pgat-slam``: a thin typer CLI; every command parses its options and calls one library function."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="P-GAT loop closure for LiDAR SLAM: KISS-ICP odometry, GTSAM pose graph, Rerun views.")
+console = Console(stderr=True)
+
+DETECTORS = ("none", "descriptor", "pgat")
+
+
+def fail(message: str) -> None:
+    """One clear line on stderr and a non-zero exit."""
+    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code=2)
+
+
+def _guard(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
+        fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+
+
+def _fmt(v, spec=".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def print_summary(metrics: dict) -> None:
+    """The drift table: every trajectory side by side, with its loop statistics."""
+    table = Table(title=f"{metrics['sequence']}: {metrics['scans']} scans, {metrics['keynodes']} keynodes"
+                  + ("" if metrics.get("complete", True) else " (INTERRUPTED: partial results)"))
+    for col in ("trajectory", "ATE [m]", "RPE [%]", f"RPE@10m [m]", "loops kept", "true", "false", "recall"):
+        table.add_column(col, justify="right" if col != "trajectory" else "left")
+    names = list(metrics["trajectories"]) or ["odometry", *metrics["loops"]]
+    for name in names:
+        t = metrics["trajectories"].get(name, {})
+        loops = metrics["loops"].get(name, {})
+        table.add_row(name, _fmt(t.get("ate_m")), _fmt(t.get("rpe_trans_pct")), _fmt(t.get("rpe_trans_m")),
+                      _fmt(loops.get("kept"), "d"), _fmt(loops.get("true"), "d"), _fmt(loops.get("false"), "d"),
+                      _fmt(loops.get("recall"), ".0%"))
+    Console().print(table)
+    for ev in metrics.get("events", [])[:10]:
+        console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False)
+    if len(metrics.get("events", [])) > 10:
+        console.print(f"[yellow]... {len(metrics['events']) - 10} more events in metrics.json[/]")
+    console.print(f"outputs: {metrics['out_dir']}", highlight=False)
+
+
+@app.command()
+def run(
+    sequence: Path = typer.Argument(..., help="a sequence folder or file (any kiss-icp format, or `pgat-slam simulate` output)"),
+    out: Path = typer.Option(Path("results/run"), "--out", "-o", help="output folder"),
+    gt: Optional[Path] = typer.Option(None, help="reference poses (KITTI 3x4 or TUM)"),
+    gt_align: str = typer.Option("auto", help="align the reference by 'index', 'timestamp' or 'auto'"),
+    dataloader: str = typer.Option("auto", help="kiss-icp dataloader (generic, kitti, mulran, rosbag, mcap, ouster, ...)"),
+    seq: Optional[str] = typer.Option(None, "--sequence", help="sequence id for multi-sequence datasets (kitti, ...)"),
+    topic: Optional[str] = typer.Option(None, help="point-cloud topic for rosbag/mcap"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML configuration (see dump-config)"),
+    detector: Optional[str] = typer.Option(None, help="loop detector: pgat, descriptor or none (default: the config's)"),
+    compare: bool = typer.Option(False, "--compare", help="odometry only, descriptor and P-GAT side by side in one run"),
+    keynode_spacing: Optional[float] = typer.Option(None, help="metres between keynodes (overrides the config)"),
+    rrd: Optional[Path] = typer.Option(None, help="write a Rerun recording to this file"),
+    viewer: bool = typer.Option(False, "--viewer", help="stream to a spawned Rerun viewer"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output folder"),
+    max_scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+) -> None:
+    """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots."""
+    from pgat_slam.config import load_config
+    from pgat_slam.datasets import open_sequence
+    from pipelines.run import run_sequence
+
+    cfg = _guard(load_config, config)
+    if detector is not None:
+        if detector not in DETECTORS:
+            fail(f"unknown detector '{detector}'; choose one of {', '.join(DETECTORS)}")
+        cfg.detector.name = detector
+    if keynode_spacing is not None:
+        if keynode_spacing <= 0:
+            fail("--keynode-spacing must be positive")
+        cfg.keynodes.spacing_m = keynode_spacing
+    detectors = ["none", "descriptor", "pgat"] if compare else ["none", cfg.detector.name] if cfg.detector.name != "none" else ["none"]
+    data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
+    metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
+                     progress=progress, max_scans=max_scans)
+    print_summary(metrics)
+    if not metrics.get("complete", True):
+        raise typer.Exit(code=130)
+
+
+@app.command()
+def simulate(
+    out_dir: Path = typer.Argument(..., help="folder to write the synthetic sequence into"),
+    seed: int = typer.Option(0, help="world seed"),
+    session: int = typer.Option(0, help="session over the same world (moves parked cars)"),
+    variant: Optional[int] = typer.Option(None, help="route variant (default: the config's)"),
+    length: Optional[float] = typer.Option(None, help="route length in metres (default: the config's)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML simulation configuration"),
+    tiny: bool = typer.Option(False, "--tiny", help="a small, fast world and route (for tests)"),
+    overwrite: bool = typer.Option(False, "--overwrite"),
+) -> None:
+    """Build a procedural world and raycast a spinning LiDAR along a route that revisits places."""
+    from pgat_slam.config import load_simulation_config
+    from pgat_slam.simulation import simulate as run_simulation
+
+    cfg = _guard(load_simulation_config, config, tiny=tiny, seed=seed, session=session, variant=variant, length=length)
+    path = _guard(run_simulation, out_dir, cfg, overwrite=overwrite)
+    console.print(f"wrote {path}", highlight=False)
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("results/demo"), "--out", "-o", help="output folder (replaced)"),
+    cache: Optional[Path] = typer.Option(None, help="where the simulated demo sequence is cached"),
+    tiny: bool = typer.Option(False, "--tiny", help="the tiny world (seconds instead of minutes)"),
+    viewer: bool = typer.Option(False, "--viewer", help="also stream to a spawned Rerun viewer"),
+) -> None:
+    """Simulate the default world (cached), run it with and without loop closure, print the comparison."""
+    from pipelines.demo import run_demo
+
+    metrics = _guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer)
+    print_summary(metrics)
+    console.print(f"recording: {out / 'recording.rrd'}  (open it with: rerun {out / 'recording.rrd'})", highlight=False)
+
+
+@app.command("dump-config")
+def dump_config_cmd(
+    out: Optional[Path] = typer.Argument(None, help="file to write (default: stdout)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="start from this YAML instead of the defaults"),
+) -> None:
+    """Print (or write) the full configuration with every default."""
+    from pgat_slam.config import dump_config, load_config
+    from pgat_slam.poses_io import write_text_atomic
+
+    text = dump_config(_guard(load_config, config))
+    if out is None:
+        sys.stdout.write(text)
+    else:
+        write_text_atomic(out, text)
+
+
+if __name__ == "__main__":
+    app()

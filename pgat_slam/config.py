@@ -1,0 +1,136 @@
+"""One typed configuration for every stage, read from YAML and written next to every run.
+
+Sections follow the data flow: odometry -> keynodes -> descriptor -> detector -> verification ->
+graph -> output. Unknown keys are rejected by name at every level.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pgat_slam.descriptors import DescriptorConfig
+from pgat_slam.graph import GraphConfig
+from pgat_slam.keynodes import KeynodeConfig
+from pgat_slam.odometry import OdometryConfig
+from pgat_slam.simulation.config import LidarConfig, RouteConfig, SimulationConfig, WorldConfig
+from pgat_slam.verification import VerificationConfig
+
+
+class PGATDetectorConfig(BaseModel):
+    """The live P-GAT detector (causal subgraphs, shortlist, averaged scores)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    checkpoint: Optional[Path] = Field(None, description="P-GAT checkpoint; None = the shipped default")
+    window_m: float = Field(100.0, gt=0, description="m of travel spanned by the query and database subgraphs")
+    shortlist_k: int = Field(8, ge=1, description="base-descriptor nearest keynodes whose subgraphs P-GAT scores")
+    min_probability: float = Field(0.8, gt=0, lt=1, description="averaged P-GAT probability needed to become a candidate")
+    device: str = Field("cpu", description="torch device for P-GAT")
+
+
+class DetectorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Literal["pgat", "descriptor", "none"] = Field("descriptor", description="loop detector")
+    exclude_recent_m: float = Field(60.0, ge=0, description="m of most recent travel that is never a loop candidate")
+    top_k: int = Field(10, ge=1, description="nearest neighbours retrieved from the descriptor index")
+    max_candidates: int = Field(3, ge=1, description="candidates verified per keynode, best first")
+    max_descriptor_distance: float = Field(0.4, gt=0, le=1, description="Scan Context distance above which a neighbour is dropped")
+    max_closures_per_keynode: int = Field(1, ge=1, description="verified closures kept per keynode")
+    pgat: PGATDetectorConfig = Field(default_factory=PGATDetectorConfig)
+
+
+class OutputConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kitti: bool = Field(True, description="write poses in KITTI 3x4 format")
+    tum: bool = Field(True, description="write poses in TUM format")
+    plot: bool = Field(True, description="write a trajectory plot PNG")
+    rerun_scan_every: int = Field(5, ge=1, description="log every n-th scan to the Rerun recording")
+    rerun_scan_points: int = Field(20000, ge=100, description="points per logged scan (random subsample)")
+    true_closure_radius: float = Field(5.0, gt=0, description="m; a closure is true if the reference puts its keynodes this close")
+
+
+class Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    keynodes: KeynodeConfig = Field(default_factory=KeynodeConfig)
+    descriptor: DescriptorConfig = Field(default_factory=DescriptorConfig)
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    verification: VerificationConfig = Field(default_factory=VerificationConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message names the key."""
+
+
+def _describe(error: ValidationError) -> str:
+    first = error.errors()[0]
+    key = ".".join(str(p) for p in first["loc"])
+    if first["type"] == "extra_forbidden":
+        return f"unknown configuration key '{key}'"
+    return f"bad value for '{key}': {first['msg']}"
+
+
+def load_config(path: Path | str | None = None, **overrides) -> Config:
+    """Defaults, updated by a YAML file, then by keyword overrides of whole sections."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file does not exist: {path}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path} must hold a mapping of sections")
+    data.update(overrides)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_describe(e)) from None
+
+
+def dump_config(config: Config) -> str:
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+
+
+def load_simulation_config(
+    path: Path | str | None = None,
+    tiny: bool = False,
+    seed: int | None = None,
+    session: int | None = None,
+    variant: int | None = None,
+    length: float | None = None,
+) -> SimulationConfig:
+    """The simulator's configuration: defaults (or the tiny preset), a YAML file, then CLI overrides."""
+    base = SimulationConfig.tiny() if tiny else SimulationConfig()
+    data = base.model_dump()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file does not exist: {path}")
+        loaded = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {path} must hold a mapping of sections")
+        for key, value in loaded.items():
+            data[key] = {**data[key], **value} if isinstance(value, dict) and isinstance(data.get(key), dict) else value
+    for key, value in (("seed", seed), ("session", session)):
+        if value is not None:
+            data[key] = value
+    if variant is not None:
+        data["route"]["variant"] = variant
+    if length is not None:
+        data["route"]["length"] = length
+    try:
+        return SimulationConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_describe(e)) from None

@@ -1,0 +1,162 @@
+"""Loop detectors: the seam where place recognition plugs in.
+
+A detector sees the keynode database (everything added so far, nothing newer) and, for the newest
+keynode, returns scored candidates. It never sees global ground truth, and it must not propose
+keynodes from the robot's own recent path (``exclude_recent_m`` of travel).
+
+Built in: ``DescriptorDetector`` (nearest neighbours of the global descriptor through FAISS, re-ranked
+by Scan Context's shift-searched distance, which also gives the yaw for verification). The P-GAT
+detector lives in ``pgat_slam.pgat_detector`` and implements the same interface.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import faiss
+import numpy as np
+
+from pgat_slam.descriptors import yaw_search
+from pgat_slam.types import LoopCandidate
+
+
+@dataclass
+class KeynodeDatabase:
+    """Everything the loop closer keeps per keynode, in insertion (time) order."""
+
+    ids: list[int] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)  # (4, 4) caller-frame poses, updated after optimisation
+    travel: list[float] = field(default_factory=list)  # m, path length from the first keynode (odometry)
+    timestamps: list[float] = field(default_factory=list)
+    descriptors: list[np.ndarray] = field(default_factory=list)  # (E,) float32, L2-normalised
+    contexts: list[np.ndarray] = field(default_factory=list)  # (rings, sectors) Scan Context matrices
+    clouds: list[np.ndarray] = field(default_factory=list)  # (N, 3) float32, keynode frame
+    _index: dict[int, int] = field(default_factory=dict, repr=False)  # keynode id -> position
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def index_of(self, keynode_id: int) -> int:
+        return self._index[keynode_id]
+
+    def add(self, keynode_id, pose, timestamp, descriptor, context, cloud) -> int:
+        if keynode_id in self._index:
+            raise ValueError(f"keynode id {keynode_id} was already added")
+        step = 0.0 if not self.poses else float(np.linalg.norm(pose[:3, 3] - self.poses[-1][:3, 3]))
+        self.travel.append((self.travel[-1] if self.travel else 0.0) + step)
+        self._index[keynode_id] = len(self.ids)
+        self.ids.append(int(keynode_id))
+        self.poses.append(np.asarray(pose, dtype=np.float64).copy())
+        self.timestamps.append(float(timestamp))
+        self.descriptors.append(np.asarray(descriptor, dtype=np.float32))
+        self.contexts.append(np.asarray(context, dtype=np.float32))
+        self.clouds.append(np.asarray(cloud, dtype=np.float32))
+        return len(self.ids) - 1
+
+    def eligible(self, query: int, exclude_recent_m: float) -> int:
+        """Number of keynodes (a prefix) that lie more than ``exclude_recent_m`` of travel before ``query``."""
+        return int(np.searchsorted(np.asarray(self.travel[: query + 1]), self.travel[query] - exclude_recent_m, side="right"))
+
+    # -- persistence ------------------------------------------------------------------------------------
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        sizes = np.array([len(c) for c in self.clouds], dtype=np.int64)
+        return {
+            "ids": np.asarray(self.ids, dtype=np.int64),
+            "poses": np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4),
+            "travel": np.asarray(self.travel, dtype=np.float64),
+            "timestamps": np.asarray(self.timestamps, dtype=np.float64),
+            "descriptors": np.asarray(self.descriptors, dtype=np.float32),
+            "contexts": np.asarray(self.contexts, dtype=np.float32),
+            "cloud_sizes": sizes,
+            "clouds": np.concatenate(self.clouds).astype(np.float32) if self.clouds else np.zeros((0, 3), np.float32),
+        }
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> "KeynodeDatabase":
+        db = cls()
+        offsets = np.concatenate([[0], np.cumsum(a["cloud_sizes"])])
+        db._index = {int(i): k for k, i in enumerate(a["ids"])}
+        db.ids = [int(i) for i in a["ids"]]
+        db.poses = list(a["poses"])
+        db.travel = [float(t) for t in a["travel"]]
+        db.timestamps = [float(t) for t in a["timestamps"]]
+        db.descriptors = list(a["descriptors"])
+        db.contexts = list(a["contexts"])
+        db.clouds = [a["clouds"][offsets[k] : offsets[k + 1]] for k in range(len(db.ids))]
+        return db
+
+
+class LoopDetector(ABC):
+    """Proposes loop candidates for the newest keynode of the database."""
+
+    name: str = "base"
+
+    @abstractmethod
+    def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        """Candidates for keynode ``db.ids[query]``, best first; only keynodes before ``query`` may appear."""
+
+    def reset(self) -> None:
+        """Forget cached state (called after a database is loaded)."""
+
+
+class NoDetector(LoopDetector):
+    """Odometry only."""
+
+    name = "none"
+
+    def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        return []
+
+
+class DescriptorDetector(LoopDetector):
+    """Global-descriptor retrieval (FAISS inner product) re-ranked by Scan Context distance."""
+
+    name = "descriptor"
+
+    def __init__(self, exclude_recent_m: float, top_k: int, max_candidates: int, max_distance: float):
+        self.exclude_recent_m = exclude_recent_m
+        self.top_k = top_k
+        self.max_candidates = max_candidates
+        self.max_distance = max_distance
+        self.reset()
+
+    def reset(self) -> None:
+        self._index: faiss.IndexFlatIP | None = None
+
+    def _searchable(self, db: KeynodeDatabase, query: int) -> int:
+        """Grow the FAISS index to the keynodes outside the recent band; returns how many it holds."""
+        n = db.eligible(query, self.exclude_recent_m)
+        if self._index is None:
+            self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
+        if self._index.ntotal > n:  # database rewound (should not happen in a causal run): rebuild
+            self._index.reset()
+        if self._index.ntotal < n:
+            self._index.add(np.stack(db.descriptors[self._index.ntotal : n]).astype(np.float32))
+        return n
+
+    def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        n = self._searchable(db, query)
+        if n == 0:
+            return []
+        k = min(self.top_k, n)
+        sims, idx = self._index.search(db.descriptors[query][None, :].astype(np.float32), k)
+        ranked = []
+        for sim, j in zip(sims[0], idx[0]):
+            if j < 0:
+                continue
+            dist, yaw = yaw_search(db.contexts[query], db.contexts[j])
+            if dist <= self.max_distance:
+                ranked.append((dist, int(j), float(sim), yaw))
+        ranked.sort()
+        return [
+            LoopCandidate(
+                query_id=db.ids[query],
+                match_id=db.ids[j],
+                score=1.0 - dist,
+                detector=self.name,
+                yaw_guess=yaw,
+                extras={"descriptor_similarity": sim, "scan_context_distance": dist},
+            )
+            for dist, j, sim, yaw in ranked[: self.max_candidates]
+        ]

@@ -1,0 +1,165 @@
+"""The public loop-closure API: feed keynodes, get verified closures (and GTSAM factors) back.
+
+    closer = LoopCloser(Config())
+    for each keynode of your SLAM system:
+        closures = closer.add_keynode(k, T_world_sensor, points_sensor_frame, timestamp)
+        graph.push_back(closer.factors(closures))      # your own GTSAM graph
+        ... optimise ...
+        closer.update_poses({k: optimised T_world_sensor for every keynode})
+    closer.save("map.npz");  closer = LoopCloser.load("map.npz")
+
+Frames: ``pose`` is T_world_sensor in the caller's frame (odometry or optimised). Detectors only use
+positions relative to other keynodes in a local window (P-GAT normalises every subgraph), never an
+absolute frame. A closure's ``T_match_query`` is the query keynode's pose in the match keynode's frame,
+measured by registration of the two keynode clouds; the factor is BetweenFactorPose3(match, query).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from pgat_slam.config import Config
+from pgat_slam.descriptors import Encoder, ScanContextEncoder, make_encoder
+from pgat_slam.detectors import DescriptorDetector, KeynodeDatabase, LoopDetector, NoDetector
+from pgat_slam.graph import X, loop_factor
+from pgat_slam.keynodes import voxel_downsample
+from pgat_slam.poses_io import save_npz_atomic
+from pgat_slam.types import LoopCandidate, LoopClosure
+from pgat_slam.verification import verify
+
+MAP_FORMAT = "pgat-slam-map/1"
+
+
+def make_detector(config: Config) -> LoopDetector:
+    d = config.detector
+    if d.name == "none":
+        return NoDetector()
+    if d.name == "descriptor":
+        return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance)
+    from pgat_slam.pgat_detector import PGATDetector  # torch is only imported when P-GAT is used
+
+    return PGATDetector.from_config(config)
+
+
+class LoopCloser:
+    """Finds, verifies and hands over loop closures for a stream of keynodes."""
+
+    def __init__(self, config: Config | None = None, encoder: Encoder | None = None, detector: LoopDetector | None = None):
+        self.config = config or Config()
+        self.encoder = encoder or make_encoder(self.config.descriptor)
+        self.detector = detector or make_detector(self.config)
+        self._contexts = ScanContextEncoder(self.config.descriptor)  # yaw guesses for every detector
+        self.db = KeynodeDatabase()
+        self.decisions: list[dict] = []  # every verified candidate: scores, verification figures, decision
+        self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
+
+    # -- the stream -------------------------------------------------------------------------------------
+    def add_keynode(
+        self,
+        keynode_id: int,
+        pose: np.ndarray,
+        points: np.ndarray,
+        timestamp: float = 0.0,
+        descriptor: np.ndarray | None = None,
+    ) -> list[LoopClosure]:
+        """Add a keynode (pose T_world_sensor, points (N, 3) in its sensor frame); returns accepted closures."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"keynode {keynode_id}: pose must be a finite 4x4 matrix, got shape {pose.shape}")
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = points[np.all(np.isfinite(points), axis=1)]
+
+        t0 = time.perf_counter()
+        if descriptor is None:
+            descriptor = self.encoder.encode(points)
+        elif len(descriptor) != self.encoder.dim:
+            raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
+        context = self._contexts.scan_context(points)
+        cloud = voxel_downsample(points, self.config.verification.voxel_size)
+        query = self.db.add(keynode_id, pose, timestamp, descriptor, context, cloud)
+        self.timings["descriptor"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        candidates = self.detector.detect(self.db, query)
+        self.timings["detection"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        closures = self._verify(query, candidates)
+        self.timings["verification"] += time.perf_counter() - t0
+        return closures
+
+    def _verify(self, query: int, candidates: list[LoopCandidate]) -> list[LoopClosure]:
+        closures: list[LoopClosure] = []
+        for cand in candidates:
+            if len(closures) >= self.config.detector.max_closures_per_keynode:
+                break
+            match = self.db.index_of(cand.match_id)
+            v = verify(self.db.clouds[query], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
+            self.decisions.append(
+                {
+                    "query_id": cand.query_id,
+                    "match_id": cand.match_id,
+                    "detector": cand.detector,
+                    "score": float(cand.score),
+                    **{k: float(v) for k, v in cand.extras.items() if np.isscalar(v)},
+                    "yaw_init_deg": float(np.degrees(v.yaw_init)),
+                    "fitness": float(v.fitness),
+                    "inlier_rmse": float(v.inlier_rmse),
+                    "overlap": float(v.overlap),
+                    "accepted": bool(v.accepted),
+                    "reason": v.reason,
+                    "T_match_query": np.asarray(v.T_match_query).round(6).tolist(),
+                }
+            )
+            if v.accepted:
+                closures.append(
+                    LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(), cand.score, cand.detector, v)
+                )
+        return closures
+
+    def _information(self) -> np.ndarray:
+        g = self.config.graph
+        return np.diag([g.loop_rot_sigma**-2] * 3 + [g.loop_trans_sigma**-2] * 3)
+
+    def update_poses(self, poses: dict[int, np.ndarray]) -> None:
+        """Take the caller's optimised keynode poses (id -> T_world_sensor)."""
+        for keynode_id, pose in poses.items():
+            self.db.poses[self.db.index_of(keynode_id)] = np.asarray(pose, dtype=np.float64).copy()
+
+    def factors(self, closures: list[LoopClosure], key: Callable[[int], int] = X) -> list[gtsam.BetweenFactorPose3]:
+        """Ready GTSAM factors with the configured robust noise model; ``key`` maps keynode ids to your keys."""
+        return [loop_factor(self.config.graph, c, robust=True, key=key) for c in closures]
+
+    # -- persistence ------------------------------------------------------------------------------------
+    def save(self, path: Path | str) -> None:
+        """Save the keynode database, the configuration and the decisions to one .npz file (atomically)."""
+        arrays = self.db.to_arrays()
+        arrays["format"] = np.array(MAP_FORMAT)
+        arrays["config_json"] = np.array(self.config.model_dump_json())
+        arrays["decisions_json"] = np.array(json.dumps(self.decisions))
+        arrays["encoder"] = np.array(self.encoder.name)
+        save_npz_atomic(Path(path), **arrays)
+
+    @classmethod
+    def load(cls, path: Path | str, encoder: Encoder | None = None, detector: LoopDetector | None = None) -> "LoopCloser":
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"map file does not exist: {path}")
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        if str(arrays.get("format", "")) != MAP_FORMAT:
+            raise ValueError(f"{path} is not a pgat-slam map ({MAP_FORMAT})")
+        closer = cls(Config.model_validate_json(str(arrays["config_json"])), encoder, detector)
+        if str(arrays["encoder"]) != closer.encoder.name:
+            raise ValueError(f"{path} was built with encoder '{arrays['encoder']}', not '{closer.encoder.name}'")
+        closer.db = KeynodeDatabase.from_arrays(arrays)
+        closer.decisions = json.loads(str(arrays["decisions_json"]))
+        closer.detector.reset()
+        return closer

@@ -1,0 +1,53 @@
+"""``pgat-slam demo``: simulate the default world once (cached), then run it with and without loop closure."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from pgat_slam.config import Config, SimulationConfig
+from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.simulation import simulate
+from pipelines.run import run_sequence
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("PGAT_SLAM_CACHE", Path.home() / ".cache" / "pgat-slam"))
+
+
+def simulated_sequence(config: SimulationConfig, cache: Path | None = None, progress: bool = True) -> Path:
+    """The cached folder of a simulated sequence, simulating it first if needed (keyed by its config)."""
+    key = hashlib.sha1(config.model_dump_json().encode()).hexdigest()[:10]
+    path = (cache or default_cache()) / f"sim-seed{config.seed}-s{config.session}-{key}"
+    if not (path / SIM_MARKER).is_file():
+        simulate(path, config, progress=progress, overwrite=True)
+    return path
+
+
+def demo_config(sim: SimulationConfig) -> Config:
+    """The pipeline configuration for simulated scans: no deskewing (scans are taken at one pose)."""
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.odometry.data.max_range = sim.lidar.max_range
+    return cfg
+
+
+def demo_detectors() -> list[str]:
+    """Odometry only and the descriptor detector; P-GAT too when a checkpoint ships with the package."""
+    try:
+        from pgat_slam.pgat_detector import default_checkpoint
+
+        if default_checkpoint() is not None:
+            return ["none", "descriptor", "pgat"]
+    except ImportError:
+        pass
+    return ["none", "descriptor"]
+
+
+def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: bool = False, progress: bool = True) -> dict:
+    sim = SimulationConfig.tiny() if tiny else SimulationConfig()
+    path = simulated_sequence(sim, cache, progress=progress)
+    cfg = demo_config(sim)
+    return run_sequence(open_sequence(path), Path(out), cfg, demo_detectors(), overwrite=True,
+                        rrd=Path(out) / "recording.rrd", spawn_viewer=viewer, progress=progress)

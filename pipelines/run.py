@@ -1,0 +1,172 @@
+"""``pgat-slam run``: one sequence through the pipeline, outputs written atomically to one folder.
+
+Outputs in OUT_DIR (built in a hidden sibling folder and renamed into place when complete):
+    config.yaml                          the full configuration used
+    <seq>_<backend>_poses_kitti.txt      one pose per scan, KITTI 3x4 (T_world_sensor); backend = odometry,
+    <seq>_<backend>_poses_tum.txt        descriptor or pgat; same in TUM format (t x y z qx qy qz qw)
+    loop_candidates.json                 every verified candidate: scores, verification figures, decision
+    metrics.json                         drift per trajectory, closures accepted/true/false, recall, timings
+    trajectories.png                     top-down plot, accepted (green) and rejected (red) loop edges
+    recording.rrd                        with --rrd (or the path given)
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from pgat_slam.config import Config, dump_config
+from pgat_slam.metrics import detection_stats, trajectory_metrics
+from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
+from pipelines.slam import OutputExistsError, SlamPipeline
+
+
+def prepare_output(out_dir: Path, overwrite: bool) -> Path:
+    """Check OUT_DIR and return the hidden staging folder to write into."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise OutputExistsError(f"output folder exists: {out_dir} (pass --overwrite to replace it)")
+    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    return staging
+
+
+def publish_output(staging: Path, out_dir: Path) -> None:
+    """Move the finished staging folder into place (replacing an old OUT_DIR only now)."""
+    if out_dir.exists():
+        shutil.rmtree(out_dir) if out_dir.is_dir() else out_dir.unlink()
+    os.replace(staging, out_dir)
+
+
+def _trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
+    if gt is None:
+        return {}
+    valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
+    if valid.sum() < 3:
+        return {}
+    return {name: trajectory_metrics(gt[valid], est[valid]) for name, est in trajectories.items()}
+
+
+def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dict:
+    """metrics.json's content: drift per trajectory and loop statistics per back end."""
+    seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
+    n = len(front.odom_poses)
+    gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[:n]
+    result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
+              "complete": not front.interrupted, "events": front.events,
+              "trajectories": _trajectory_rows(gt, trajectories), "loops": {}}
+    keynode_gt = None
+    if gt is not None:
+        keynode_gt = gt[front.keynode_scans][:, :3, 3]
+        if not np.all(np.isfinite(keynode_gt)):
+            keynode_gt = None
+    for b in pipeline.backends:
+        if b.name == "none":
+            continue
+        kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
+        row = {"candidates_verified": len(b.closer.decisions),
+               "accepted_by_verification": len(b.closures),
+               "rejected_by_gnc": len(b.rejected_by_gnc),
+               "kept": len(kept)}
+        if keynode_gt is not None:
+            stats = detection_stats(kept, keynode_gt, radius=cfg.output.true_closure_radius,
+                                    min_gap_m=cfg.detector.exclude_recent_m)
+            row.update({"true": stats["true"], "false": stats["false"], "revisits": stats["revisits"],
+                        "recall": stats["recall"]})
+            verified = detection_stats([(c.query_id, c.match_id) for c in b.closures], keynode_gt,
+                                       radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m)
+            row["false_before_gnc"] = verified["false"]
+        result["loops"][b.name] = row
+    return result
+
+
+def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
+    seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
+    write_text_atomic(staging / "config.yaml", dump_config(cfg))
+    odom = np.asarray(front.odom_poses)
+    trajectories = {"odometry": odom}
+    for b in pipeline.backends:
+        if b.name != "none":
+            trajectories[b.name] = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
+    times = None if seq.times is None else np.asarray(seq.times)[: len(odom)]
+    for name, poses in trajectories.items():
+        if cfg.output.kitti:
+            write_kitti(staging / f"{seq.name}_{name}_poses_kitti.txt", poses)
+        if cfg.output.tum:
+            write_tum(staging / f"{seq.name}_{name}_poses_tum.txt", poses, times)
+    decisions = {b.name: b.closer.decisions for b in pipeline.backends if b.name != "none"}
+    write_json_atomic(staging / "loop_candidates.json", decisions)
+
+    metrics = evaluate(pipeline, trajectories)
+    timings = dict(front.timings)
+    for b in pipeline.backends:
+        for stage, t in b.timings.items():
+            timings[f"{b.name}.{stage}"] = t
+    metrics["timing_s"] = {"wall": wall_s, **timings}
+    metrics["fps"] = len(odom) / wall_s if wall_s > 0 else None
+    metrics["peak_rss_mb"] = psutil.Process().memory_info().rss / 2**20  # current RSS at the end
+    write_json_atomic(staging / "metrics.json", metrics)
+
+    if cfg.output.plot:
+        from pgat_slam.plots import plot_trajectories
+
+        loops = []
+        for b in pipeline.backends[-1:]:
+            if b.name == "none":
+                continue
+            kp = trajectories[b.name][front.keynode_scans][:, :3, 3]
+            rejected = {(c.query_id, c.match_id) for c in b.rejected_by_gnc}
+            loops += [(kp[d["query_id"]], kp[d["match_id"]], d["accepted"] and (d["query_id"], d["match_id"]) not in rejected)
+                      for d in b.closer.decisions]
+        gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[: len(odom)]
+        plot_trajectories(staging / "trajectories.png", trajectories, reference=gt, loops=loops,
+                          title=f"{seq.name}: {len(front.keynode_scans)} keynodes")
+    return metrics
+
+
+def _staged(path: Path | None, out_dir: Path, staging: Path) -> Path | None:
+    """A file meant to land inside OUT_DIR is written into the staging folder instead."""
+    if path is None:
+        return None
+    try:
+        return staging / Path(path).resolve().relative_to(out_dir.resolve())
+    except ValueError:
+        return Path(path)
+
+
+def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], overwrite: bool = False,
+                 rrd: Path | None = None, spawn_viewer: bool = False, progress: bool = True,
+                 max_scans: int | None = None) -> dict:
+    """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json)."""
+    out_dir = Path(out_dir)
+    staging = prepare_output(out_dir, overwrite)
+    logger = None
+    try:
+        if rrd is not None or spawn_viewer:
+            from pipelines.rerun_log import PipelineRerunLogger
+
+            logger = PipelineRerunLogger(_staged(rrd, out_dir, staging), spawn=spawn_viewer, config=config)
+        pipeline = SlamPipeline(sequence, config, detectors, logger=logger, progress=progress)
+        t0 = time.perf_counter()
+        pipeline.run(max_scans=max_scans)
+        wall = time.perf_counter() - t0
+        metrics = write_outputs(pipeline, staging, wall)
+        if logger is not None:
+            logger.finish(pipeline)
+            logger.close()
+            logger = None
+        publish_output(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        if logger is not None:
+            logger.close()
+    metrics["out_dir"] = str(out_dir)
+    return metrics

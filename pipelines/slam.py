@@ -1,0 +1,184 @@
+"""The end-to-end pipeline: scans -> KISS-ICP -> keynodes -> LoopCloser -> iSAM2 pose graph -> outputs.
+
+One pass over the scans drives one or more back ends (odometry only, the descriptor detector, P-GAT)
+on the same keynode stream, each live and causal: a keynode is handed to every back end the moment it
+is declared, and loop decisions use only what came before it. ``--compare`` is therefore one run.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from pgat_slam.config import Config, dump_config
+from pgat_slam.graph import PoseGraph
+from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
+from pgat_slam.loop_closer import LoopCloser
+from pgat_slam.odometry import Odometry
+from pgat_slam.types import LoopClosure
+
+MIN_SCAN_POINTS = 100
+
+
+class OutputExistsError(ValueError):
+    """The output folder exists and --overwrite was not given."""
+
+
+@dataclass
+class BackEnd:
+    """One loop-closure configuration: a LoopCloser feeding its closures to its own pose graph."""
+
+    name: str
+    closer: LoopCloser
+    graph: PoseGraph
+    closures: list[LoopClosure] = field(default_factory=list)
+    rejected_by_gnc: list[LoopClosure] = field(default_factory=list)
+    graph_time: float = 0.0
+
+    @classmethod
+    def create(cls, name: str, config: Config) -> "BackEnd":
+        cfg = config.model_copy(deep=True)
+        cfg.detector.name = name
+        return cls(name, LoopCloser(cfg), PoseGraph(cfg.graph))
+
+    def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float) -> list[LoopClosure]:
+        t0 = time.perf_counter()
+        self.graph.add_keynode(keynode_id, pose)
+        self.graph_time += time.perf_counter() - t0
+        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp)
+        if closures:
+            t0 = time.perf_counter()
+            self.graph.add_loop_closures(closures)
+            self.closer.update_poses(self.graph.poses())
+            self.graph_time += time.perf_counter() - t0
+            self.closures += closures
+        return closures
+
+    def finish(self) -> None:
+        t0 = time.perf_counter()
+        self.rejected_by_gnc = self.graph.finalize()
+        self.graph_time += time.perf_counter() - t0
+        rejected = {(c.query_id, c.match_id) for c in self.rejected_by_gnc}
+        for d in self.closer.decisions:
+            if d["accepted"] and (d["query_id"], d["match_id"]) in rejected:
+                d["rejected_by_gnc"] = True
+
+    @property
+    def timings(self) -> dict[str, float]:
+        return {**self.closer.timings, "graph": self.graph_time}
+
+
+@dataclass
+class FrontEnd:
+    """What the odometry pass leaves behind, per scan and per keynode."""
+
+    odom_poses: list[np.ndarray] = field(default_factory=list)  # per scan (held pose for skipped scans)
+    scan_keynode: list[int] = field(default_factory=list)  # per scan: index of its governing keynode
+    keynode_scans: list[int] = field(default_factory=list)  # per keynode: the scan it was taken at
+    events: list[dict] = field(default_factory=list)  # skipped scans and data faults, logged
+    timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    interrupted: bool = False
+
+    def scan_poses(self, keynode_poses: list[np.ndarray]) -> np.ndarray:
+        """Every scan's pose from its keynode's (optimised) pose and the odometry offset to it."""
+        out = np.empty((len(self.odom_poses), 4, 4))
+        for i, (pose, k) in enumerate(zip(self.odom_poses, self.scan_keynode)):
+            T_k_i = np.linalg.inv(self.odom_poses[self.keynode_scans[k]]) @ pose
+            out[i] = keynode_poses[k] @ T_k_i
+        return out
+
+
+def clean_scan(points: np.ndarray) -> tuple[np.ndarray, str | None]:
+    """Drop non-finite points; returns the points and a note about what was wrong (None if nothing)."""
+    finite = np.all(np.isfinite(points), axis=1)
+    note = None if finite.all() else f"{int((~finite).sum())} non-finite points dropped"
+    return points[finite], note
+
+
+class SlamPipeline:
+    """Runs a sequence through odometry and the requested back ends, and writes the outputs."""
+
+    def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
+        self.sequence = sequence
+        self.config = config
+        self.backends = [BackEnd.create(name, config) for name in detectors]
+        self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
+        self.progress = progress
+        self.front = FrontEnd()
+
+    # -- the scan loop ----------------------------------------------------------------------------------
+    def run(self, max_scans: int | None = None) -> FrontEnd:
+        cfg, front = self.config, self.front
+        odometry = Odometry(cfg.odometry)
+        selector = KeynodeSelector(cfg.keynodes)
+        n = len(self.sequence) if max_scans is None else min(max_scans, len(self.sequence))
+        times = self.sequence.times
+        columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                   TextColumn("{task.fields[info]}")]
+        with Progress(*columns, disable=not self.progress, transient=False) as bar:
+            task = bar.add_task(f"{self.sequence.name}", total=n, info="")
+            try:
+                for i in range(n):
+                    self._scan(i, odometry, selector, times)
+                    bar.update(task, advance=1, info=f"{len(front.keynode_scans)} keynodes, "
+                               + ", ".join(f"{b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none"))
+            except KeyboardInterrupt:
+                front.interrupted = True
+                front.events.append({"scan": len(front.odom_poses), "event": "interrupted by the user"})
+        if not front.keynode_scans:
+            raise ValueError(f"{self.sequence.name}: no scan could be registered, so there is no keynode")
+        for b in self.backends:
+            b.finish()
+        return front
+
+    def _scan(self, i: int, odometry: Odometry, selector: KeynodeSelector, times) -> None:
+        front, cfg = self.front, self.config
+        t0 = time.perf_counter()
+        try:
+            points, stamps = self.sequence[i]
+        except Exception as e:  # an unreadable file: log it, hold the pose, go on
+            points, stamps = np.zeros((0, 3)), np.array([])
+            front.events.append({"scan": i, "event": f"unreadable scan: {type(e).__name__}: {e}"})
+        points, note = clean_scan(points)
+        if note:
+            front.events.append({"scan": i, "event": note})
+        if times is not None and i > 0 and times[i] <= times[i - 1]:
+            front.events.append({"scan": i, "event": f"timestamp does not increase ({times[i]:.6f} after {times[i - 1]:.6f})"})
+        front.timings["reading"] += time.perf_counter() - t0
+
+        if len(points) < MIN_SCAN_POINTS:
+            front.events.append({"scan": i, "event": f"skipped: {len(points)} valid points (< {MIN_SCAN_POINTS})"})
+            # hold the last pose (the identity, where the odometry frame will start, before the first scan)
+            front.odom_poses.append(front.odom_poses[-1] if front.odom_poses else np.eye(4))
+            front.scan_keynode.append(max(len(front.keynode_scans) - 1, 0))
+            return
+
+        t0 = time.perf_counter()
+        pose = odometry.register(points, stamps)
+        front.timings["odometry"] += time.perf_counter() - t0
+        front.odom_poses.append(pose)
+        is_keynode = selector.update(pose)
+        if is_keynode:
+            t0 = time.perf_counter()
+            k = len(front.keynode_scans)
+            front.keynode_scans.append(i)
+            local_map = odometry.local_map() if cfg.keynodes.cloud == "local_map" else None
+            cloud = keynode_cloud(cfg.keynodes, pose, points, local_map)
+            front.timings["keynode"] += time.perf_counter() - t0
+            stamp = float(times[i]) if times is not None else float(i)
+            for b in self.backends:
+                closures = b.add_keynode(k, pose, cloud, stamp)
+                if self.logger is not None:
+                    self.logger.log_closures(b, closures)
+        front.scan_keynode.append(len(front.keynode_scans) - 1)
+        if self.logger is not None:
+            t0 = time.perf_counter()
+            self.logger.log_scan_step(self, i, pose, points, is_keynode)
+            front.timings["logging"] += time.perf_counter() - t0
