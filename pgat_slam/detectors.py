@@ -109,6 +109,29 @@ class NoDetector(LoopDetector):
         return []
 
 
+class DescriptorIndex:
+    """FAISS inner-product index over the keynodes outside the recent band, grown as they leave it."""
+
+    def __init__(self, exclude_recent_m: float):
+        self.exclude_recent_m = exclude_recent_m
+        self._index: faiss.IndexFlatIP | None = None
+
+    def sync(self, db: KeynodeDatabase, query: int) -> int:
+        """Index every keynode more than ``exclude_recent_m`` of travel before ``query``; returns how many."""
+        n = db.eligible(query, self.exclude_recent_m)
+        if self._index is None:
+            self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
+        if self._index.ntotal > n:  # the database was rewound: rebuild
+            self._index.reset()
+        if self._index.ntotal < n:
+            self._index.add(np.stack(db.descriptors[self._index.ntotal : n]).astype(np.float32))
+        return n
+
+    def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, E) -> similarities (Q, k), database positions (Q, k) (-1 where fewer exist)."""
+        return self._index.search(np.ascontiguousarray(descriptors, dtype=np.float32), k)
+
+
 class DescriptorDetector(LoopDetector):
     """Global-descriptor retrieval (FAISS inner product) re-ranked by Scan Context distance."""
 
@@ -122,25 +145,13 @@ class DescriptorDetector(LoopDetector):
         self.reset()
 
     def reset(self) -> None:
-        self._index: faiss.IndexFlatIP | None = None
-
-    def _searchable(self, db: KeynodeDatabase, query: int) -> int:
-        """Grow the FAISS index to the keynodes outside the recent band; returns how many it holds."""
-        n = db.eligible(query, self.exclude_recent_m)
-        if self._index is None:
-            self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
-        if self._index.ntotal > n:  # database rewound (should not happen in a causal run): rebuild
-            self._index.reset()
-        if self._index.ntotal < n:
-            self._index.add(np.stack(db.descriptors[self._index.ntotal : n]).astype(np.float32))
-        return n
+        self._index = DescriptorIndex(self.exclude_recent_m)
 
     def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
-        n = self._searchable(db, query)
+        n = self._index.sync(db, query)
         if n == 0:
             return []
-        k = min(self.top_k, n)
-        sims, idx = self._index.search(db.descriptors[query][None, :].astype(np.float32), k)
+        sims, idx = self._index.search(db.descriptors[query][None, :], min(self.top_k, n))
         ranked = []
         for sim, j in zip(sims[0], idx[0]):
             if j < 0:

@@ -91,17 +91,19 @@ class LoopCloser:
         self.timings["detection"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        closures = self._verify(query, candidates)
+        closures = self._verify(candidates)
         self.timings["verification"] += time.perf_counter() - t0
         return closures
 
-    def _verify(self, query: int, candidates: list[LoopCandidate]) -> list[LoopClosure]:
+    def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
         for cand in candidates:
             if len(closures) >= self.config.detector.max_closures_per_keynode:
                 break
-            match = self.db.index_of(cand.match_id)
-            v = verify(self.db.clouds[query], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
+            q, match = self.db.index_of(cand.query_id), self.db.index_of(cand.match_id)
+            if match >= q:
+                raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
+            v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
             self.decisions.append(
                 {
                     "query_id": cand.query_id,

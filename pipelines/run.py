@@ -163,10 +163,9 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
             logger = None
         publish_output(staging, out_dir)
     except BaseException:
+        if logger is not None:
+            logger.close(complete=False)
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    finally:
-        if logger is not None:
-            logger.close()
     metrics["out_dir"] = str(out_dir)
     return metrics

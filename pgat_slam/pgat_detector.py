@@ -1,0 +1,170 @@
+"""The live P-GAT loop detector: causal subgraphs, a bounded shortlist, the average scheme online.
+
+When keynode q arrives:
+1. Query subgraph: the keynodes whose travel lies within ``window_m`` before q (q is its newest node).
+2. Shortlist: every query node's nearest base descriptors among the keynodes more than
+   ``exclude_recent_m`` of travel old (FAISS), best ``shortlist_k`` database nodes overall; the database
+   subgraphs are the travel windows centred on them, clipped to that old prefix (nothing newer than
+   the band is ever used).
+3. One batched P-GAT forward pass: the query subgraph against each database subgraph. Positions are
+   the keynodes' current poses (odometry or optimised), which P-GAT normalises per subgraph.
+4. The paper's average scheme, restricted to what was computed: every (query node, database node)
+   probability is summed and counted across all the query windows that contained the query node
+   (windows ending at q, q-1, ...: all causal). Entries are dropped once their query node leaves the
+   query window, so memory stays bounded.
+5. Candidates: for each query-window node, its best database node by averaged probability, if at least
+   ``min_probability`` and not yet verified; the best ``max_candidates`` of those, highest first.
+Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pgat_slam.config import Config
+from pgat_slam.descriptors import yaw_search
+from pgat_slam.detectors import DescriptorIndex, KeynodeDatabase, LoopDetector
+from pgat_slam.model import PGAT
+from pgat_slam.types import LoopCandidate
+
+CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small.pt"
+
+
+def default_checkpoint() -> Path | None:
+    """The checkpoint shipped with the package (trained on simulated sessions), if present."""
+    return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
+
+
+class PGATDetector(LoopDetector):
+    name = "pgat"
+
+    def __init__(self, model: PGAT, window_m: float, exclude_recent_m: float, shortlist_k: int,
+                 min_probability: float, max_candidates: int, device: str = "cpu", keep_attention: bool = True):
+        self.model = model.to(device).eval()
+        self.window_m = window_m
+        self.exclude_recent_m = exclude_recent_m
+        self.shortlist_k = shortlist_k
+        self.min_probability = min_probability
+        self.max_candidates = max_candidates
+        self.device = torch.device(device)
+        self.keep_attention = keep_attention
+        self.reset()
+
+    @classmethod
+    def from_config(cls, config: Config) -> "PGATDetector":
+        from pgat_slam.training import load_checkpoint
+
+        d = config.detector
+        path = d.pgat.checkpoint or default_checkpoint()
+        if path is None:
+            raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "
+                             "train one with `pgat-slam train` and pass detector.pgat.checkpoint")
+        model, _ = load_checkpoint(path, map_location=d.pgat.device, descriptor_dim=config.descriptor.dim,
+                                   encoder=config.descriptor.encoder)
+        return cls(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, d.pgat.min_probability,
+                   d.max_candidates, d.pgat.device)
+
+    def reset(self) -> None:
+        self._index = DescriptorIndex(self.exclude_recent_m)
+        self._sums: dict[tuple[int, int], list[float]] = {}  # (query pos, db pos) -> [sum, count]
+        self._verified: set[tuple[int, int]] = set()
+        self.last: dict | None = None  # what the last forward pass saw, for visualisation
+        self.used_positions: list[tuple[int, int]] = []  # (query, newest db position used): causality audit
+
+    # -- windows ---------------------------------------------------------------------------------------
+    def _query_window(self, db: KeynodeDatabase, q: int) -> np.ndarray:
+        travel = np.asarray(db.travel[: q + 1])
+        start = int(np.searchsorted(travel, travel[q] - self.window_m, side="left"))
+        return np.arange(start, q + 1)
+
+    def _database_window(self, travel: np.ndarray, centre: int, n: int) -> tuple[int, int]:
+        lo = int(np.searchsorted(travel[:n], travel[centre] - self.window_m / 2, side="left"))
+        hi = int(np.searchsorted(travel[:n], travel[centre] + self.window_m / 2, side="right"))
+        return lo, max(hi, centre + 1)
+
+    # -- detection -------------------------------------------------------------------------------------
+    def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        window = self._query_window(db, query)
+        alive = set(window.tolist())
+        self._sums = {k: v for k, v in self._sums.items() if k[0] in alive}
+        n = self._index.sync(db, query)
+        if n == 0:
+            return []
+
+        # Shortlist: nearest old keynodes of every query-window node, best shortlist_k overall.
+        k = min(self.shortlist_k, n)
+        sims, idx = self._index.search(np.stack([db.descriptors[i] for i in window]), k)
+        best: dict[int, float] = {}
+        for s, j in zip(sims.ravel(), idx.ravel()):
+            if j >= 0 and s > best.get(int(j), -np.inf):
+                best[int(j)] = float(s)
+        centres = sorted(best, key=lambda j: (-best[j], j))[:k]
+        travel = np.asarray(db.travel)
+        windows = sorted({self._database_window(travel, c, n) for c in centres})
+        self.used_positions.append((query, max(hi for _, hi in windows) - 1))
+
+        probs, attention = self._score(db, window, windows)
+        for (lo, hi), p in zip(windows, probs):
+            for a, i in enumerate(window):
+                for b, j in enumerate(range(lo, hi)):
+                    acc = self._sums.setdefault((int(i), j), [0.0, 0])
+                    acc[0] += float(p[a, b])
+                    acc[1] += 1
+        self._remember(db, query, window, windows, probs, attention)
+        return self._candidates(db, window)
+
+    @torch.no_grad()
+    def _score(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
+        """One batched forward pass: the query window against every database window -> list of (N, M_l)."""
+        def stack(rows: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            size = max(len(r) for r in rows)
+            pos = np.zeros((len(rows), size, 3))
+            desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
+            mask = np.zeros((len(rows), size), bool)
+            for b, r in enumerate(rows):
+                pos[b, : len(r)] = [db.poses[i][:3, 3] for i in r]
+                desc[b, : len(r)] = [db.descriptors[i] for i in r]
+                mask[b, : len(r)] = True
+            return (torch.from_numpy(pos).to(self.device), torch.from_numpy(desc).to(self.device),
+                    torch.from_numpy(mask).to(self.device))
+
+        pa, da, ma = stack([window] * len(windows))
+        pb, dbd, mb = stack([np.arange(lo, hi) for lo, hi in windows])
+        out = self.model(pa, da, ma, pb, dbd, mb, return_attention=self.keep_attention)
+        prob = out["prob"].cpu().numpy()
+        probs = [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
+        attention = {k: v.cpu().numpy() for k, v in out.items() if k.startswith(("intra", "inter"))}
+        return probs, attention
+
+    def _candidates(self, db: KeynodeDatabase, window: np.ndarray) -> list[LoopCandidate]:
+        best: dict[int, tuple[float, int]] = {}
+        for (i, j), (total, count) in self._sums.items():
+            mean = total / count
+            if (i, j) not in self._verified and mean >= self.min_probability and mean > best.get(i, (-1.0, -1))[0]:
+                best[i] = (mean, j)
+        ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))
+        out = []
+        for mean, i, j in ranked[: self.max_candidates]:
+            self._verified.add((i, j))
+            dist, yaw = yaw_search(db.contexts[i], db.contexts[j])
+            out.append(LoopCandidate(query_id=db.ids[i], match_id=db.ids[j], score=mean, detector=self.name,
+                                     yaw_guess=yaw, extras={"pgat_probability": mean, "scan_context_distance": dist,
+                                                            "pgat_count": float(self._sums[(i, j)][1])}))
+        return out
+
+    def _remember(self, db, query, window, windows, probs, attention) -> None:
+        """Keep the best-scoring database window of this pass (positions, similarity, attention)."""
+        b = int(np.argmax([p.max() for p in probs]))
+        lo, hi = windows[b]
+        self.last = {
+            "query": query,
+            "query_nodes": window.copy(),
+            "match_nodes": np.arange(lo, hi),
+            "similarity": probs[b],
+            "best_probability": float(probs[b].max()),
+            "attention": {k: v[b] for k, v in attention.items()},  # (H, N, N), (H, N, M), ...
+        }

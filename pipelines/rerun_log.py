@@ -1,0 +1,80 @@
+"""What the pipeline shows in Rerun: scans, trajectories, keynodes, loop edges, P-GAT decisions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pgat_slam.config import Config
+from pgat_slam.visualization import RerunConfig, RerunLogger, dense_to_edges
+
+COLORS = {"reference": (160, 160, 160), "odometry": (230, 120, 40), "descriptor": (70, 140, 230), "pgat": (60, 200, 90)}
+
+
+class PipelineRerunLogger:
+    """Adapts the pipeline's events to ``RerunLogger`` calls (loop edges of the last back end are drawn)."""
+
+    def __init__(self, rrd_path: Path | None, spawn: bool, config: Config):
+        self.cfg = config
+        self.rr = RerunLogger(rrd_path, spawn=spawn, config=RerunConfig(max_scan_points=config.output.rerun_scan_points))
+        self._logged_decision_for = -1
+
+    def log_scan_step(self, pipeline, i: int, pose: np.ndarray, points: np.ndarray, is_keynode: bool) -> None:
+        self.rr.set_frame(i)
+        if i % self.cfg.output.rerun_scan_every == 0 or is_keynode:
+            self.rr.log_scan(pose, points)
+            self.rr.log_pose(pose)
+        if is_keynode:
+            front = pipeline.front
+            odom = np.asarray([front.odom_poses[s] for s in front.keynode_scans])
+            self.rr.log_keynodes(odom[:, :3, 3])
+            if len(front.keynode_scans) % 5 == 0:  # growing lines are re-logged whole: not every keynode
+                self.rr.log_trajectory("odometry", odom, COLORS["odometry"])
+                for b in pipeline.backends:
+                    if b.name != "none":
+                        self.rr.log_trajectory(b.name, np.asarray(list(b.graph.poses().values())), COLORS.get(b.name, (255, 255, 255)))
+
+    def log_closures(self, backend, closures) -> None:
+        """After a back end handled a keynode: its loop edges and, for P-GAT, the decision it made."""
+        if backend.name == "none":
+            return
+        db = backend.closer.db
+        pos = {i: p[:3, 3] for i, p in zip(db.ids, db.poses)}
+        accepted = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if d["accepted"]]
+        rejected = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if not d["accepted"]]
+        self.rr.log_loop_edges(accepted, rejected)
+        last = getattr(backend.closer.detector, "last", None)
+        if last is None or last["query"] == self._logged_decision_for:
+            return
+        self._logged_decision_for = last["query"]
+        att = {k: v.mean(axis=0) for k, v in last["attention"].items()}  # heads averaged: (N, N), (N, M), ...
+        self.rr.log_pgat_decision(
+            np.asarray([db.poses[i][:3, 3] for i in last["query_nodes"]]),
+            np.asarray([db.poses[j][:3, 3] for j in last["match_nodes"]]),
+            dense_to_edges(att["intra_a"]) if "intra_a" in att else (np.zeros((0, 2), int), np.zeros(0)),
+            dense_to_edges(att["intra_b"]) if "intra_b" in att else (np.zeros((0, 2), int), np.zeros(0)),
+            dense_to_edges(att["inter_ab"]) if "inter_ab" in att else (np.zeros((0, 2), int), np.zeros(0)),
+            last["similarity"],
+            last["best_probability"],
+        )
+
+    def finish(self, pipeline) -> None:
+        """Final trajectories (reference, odometry, every optimised one) at the last frame."""
+        front, seq = pipeline.front, pipeline.sequence
+        if seq.gt_poses is not None:
+            gt = np.asarray(seq.gt_poses)[: len(front.odom_poses)]
+            gt = gt[np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)]
+            if len(gt):
+                # shown in the odometry frame: the reference's first pose moved onto the first scan's
+                gt = np.linalg.inv(gt[0]) @ gt
+                self.rr.log_trajectory("reference", gt, COLORS["reference"])
+        self.rr.log_trajectory("odometry", np.asarray(front.odom_poses), COLORS["odometry"])
+        for b in pipeline.backends:
+            if b.name != "none":
+                poses = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
+                self.rr.log_trajectory(b.name, poses, COLORS.get(b.name, (255, 255, 255)))
+                self.log_closures(b, [])
+
+    def close(self, complete: bool = True) -> None:
+        self.rr.close(complete=complete)
