@@ -1,0 +1,92 @@
+"""The plugin API: keynodes in, verified closures and GTSAM factors out; save, reload, continue."""
+
+import subprocess
+import sys
+
+import gtsam
+import numpy as np
+import pytest
+
+from pgat_slam import Config, LoopCloser, open_sequence
+
+STEP = 7  # every 7th scan is a keynode, at its reference pose
+
+
+def _config() -> Config:
+    cfg = Config()
+    cfg.detector.name = "descriptor"
+    cfg.detector.exclude_recent_m = 40.0
+    return cfg
+
+
+def _feed(closer, seq, keynodes):
+    out = []
+    for k in keynodes:
+        i = k * STEP
+        out += [(c.query_id, c.match_id) for c in closer.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))]
+    return out
+
+
+def test_closures_factors_and_decisions(tiny_sequence):
+    seq = open_sequence(tiny_sequence)
+    closer = LoopCloser(_config())
+    n = len(seq) // STEP
+    closures = []
+    for k in range(n):
+        closures += closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k))
+    assert closures, "the tiny world's revisit must be closed"
+    for c in closures:
+        assert c.match_id < c.query_id and c.verification.accepted
+    factors = closer.factors(closures, key=lambda i: gtsam.symbol("y", i))
+    assert len(factors) == len(closures)
+    assert factors[0].keys() == [gtsam.symbol("y", closures[0].match_id), gtsam.symbol("y", closures[0].query_id)]
+    assert {d["accepted"] for d in closer.decisions} >= {True}
+    assert all("reason" in d and "fitness" in d for d in closer.decisions)
+
+
+def test_recent_keynodes_are_never_candidates(tiny_sequence):
+    seq = open_sequence(tiny_sequence)
+    closer = LoopCloser(_config())
+    for k in range(len(seq) // STEP):
+        closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0])
+    travel = np.asarray(closer.db.travel)
+    for d in closer.decisions:
+        assert travel[d["query_id"]] - travel[d["match_id"]] > closer.config.detector.exclude_recent_m
+
+
+def test_save_reload_in_a_new_process_continues_identically(tiny_sequence, tmp_path):
+    seq = open_sequence(tiny_sequence)
+    n = len(seq) // STEP
+    whole = _feed(LoopCloser(_config()), seq, range(n))
+
+    first = LoopCloser(_config())
+    before = _feed(first, seq, range(n // 2))
+    first.save(tmp_path / "map.npz")
+    script = (
+        "import json, sys; from pgat_slam import LoopCloser, open_sequence\n"
+        f"seq = open_sequence({str(tiny_sequence)!r}); closer = LoopCloser.load({str(tmp_path / 'map.npz')!r})\n"
+        f"out = []\nfor k in range({n // 2}, {n}):\n"
+        f"    i = k * {STEP}\n"
+        "    out += [[c.query_id, c.match_id] for c in closer.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))]\n"
+        "print(json.dumps(out))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    after = [tuple(p) for p in __import__("json").loads(result.stdout.strip().splitlines()[-1])]
+    assert before + after == whole
+
+
+def test_bad_keynodes_and_maps(tmp_path):
+    closer = LoopCloser(_config())
+    with pytest.raises(ValueError, match="finite 4x4"):
+        closer.add_keynode(0, np.eye(3), np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="descriptor has 3 dims"):
+        closer.add_keynode(0, np.eye(4), np.random.rand(500, 3), descriptor=np.ones(3))
+    closer.add_keynode(0, np.eye(4), np.random.rand(500, 3))
+    with pytest.raises(ValueError, match="already added"):
+        closer.add_keynode(0, np.eye(4), np.random.rand(500, 3))
+    (tmp_path / "x.npz").write_bytes(b"not a map")
+    with pytest.raises(ValueError):
+        LoopCloser.load(tmp_path / "x.npz")
+    with pytest.raises(ValueError, match="does not exist"):
+        LoopCloser.load(tmp_path / "missing.npz")
