@@ -1,0 +1,265 @@
+"""Global descriptors of keynode clouds: an encoder interface, a registry, and Scan Context.
+
+An :class:`Encoder` maps one cloud, (N, 3) float64 in its sensor frame, to one L2-normalised
+float32 vector of ``dim`` entries, the descriptor that retrieval and P-GAT compare by cosine
+similarity. Encoders are made by name with :func:`make_encoder`; :func:`register_encoder` plugs in
+others, and :class:`TorchEncoder` wraps any ``torch.nn.Module`` ("bring your own encoder").
+
+The built-in training-free encoder ``"scancontext"``:
+
+1. The Scan Context matrix of Kim & Kim, "Scan Context: Egocentric Spatial Descriptor for Place
+   Recognition within 3D Point Cloud Map", IROS 2018 (written here from the paper's description):
+   a polar grid of ``num_rings`` rings x ``num_sectors`` sectors out to ``max_range`` around the
+   sensor; each bin holds the maximum point height ``z + sensor_height`` (clipped at 0), empty
+   bins 0. Ring ``i`` covers ranges [i, i+1) * max_range / num_rings; sector ``j`` covers azimuths
+   [-pi + j*d, -pi + (j+1)*d), d = 2 pi / num_sectors. A yaw rotation of the sensor is a circular
+   shift of the columns. :func:`yaw_search` is the paper's distance (1 - mean cosine similarity
+   of the non-empty column pairs, minimised over column shifts) and returns the best shift as yaw.
+2. The global vector: the Fourier magnitudes of every ring along the sector axis. A circular
+   shift only changes the phases of a DFT, so the magnitudes do not change with yaw (the
+   DFT shift theorem, the idea behind Fourier descriptors of closed contours, Zahn & Roskies 1972).
+   A ring's spectrum is ``|rfft(row)| / num_sectors``, with the non-DC, non-Nyquist terms scaled
+   by sqrt(2) so that its squared norm equals the ring's mean squared bin value (Parseval); its DC
+   term is the paper's ring key (the ring mean). The coefficients are taken in frequency-major
+   order (every ring's DC, then every ring's first harmonic, ...) and the first ``dim`` kept: the
+   lowest frequencies, the coarse layout that changes least when the sensor moves a little. With
+   the defaults (20 x 60, dim 256) that is harmonics 0-11 of all 20 rings and harmonic 12 of
+   rings 0-15. Then L2-normalised. The price of invariance: the phases between rings are lost too,
+   so two scenes whose rings are turned independently look alike; :func:`yaw_search` on the full
+   matrices does not have that blind spot and is the natural re-ranking step.
+
+   A cloud with no point in range gives the all-zero vector (cosine similarity 0 with anything).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+if TYPE_CHECKING:
+    import torch
+
+
+class DescriptorConfig(BaseModel):
+    """Which global descriptor to compute for each keynode, and its parameters."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    encoder: str = Field("scancontext", description="registered encoder name (see available_encoders())")
+    dim: int = Field(256, gt=0, description="descriptor length E; the encoder must produce exactly this")
+    num_rings: int = Field(20, gt=0, description="Scan Context rings (radial bins)")
+    num_sectors: int = Field(60, ge=4, description="Scan Context sectors (azimuth bins, 360/num_sectors deg each)")
+    max_range: float = Field(80.0, gt=0, description="metres; points farther from the sensor axis are ignored")
+    sensor_height: float | None = Field(
+        2.0,
+        description="metres added to z so bin heights are >= 0 (the sensor's height above the ground); "
+        "None: measure heights from the lowest point of each cloud",
+    )
+    checkpoint: str | None = Field(None, description="weights file for a learned encoder (unused by scancontext)")
+    device: str = Field("cpu", description="torch device for a learned encoder (unused by scancontext)")
+
+    @model_validator(mode="after")
+    def _dim_fits_spectrum(self) -> DescriptorConfig:
+        available = self.num_rings * (self.num_sectors // 2 + 1)
+        if self.encoder == "scancontext" and self.dim > available:
+            raise ValueError(
+                f"scancontext dim {self.dim} > num_rings * (num_sectors // 2 + 1) = {available} Fourier magnitudes"
+            )
+        return self
+
+
+def check_points(points: np.ndarray, what: str = "points") -> np.ndarray:
+    """Return ``points`` as (N, 3) float64, or raise ValueError (wrong shape, NaN or inf).
+
+    Non-finite points are the caller's to drop (e.g. ``points[np.isfinite(points).all(1)]``):
+    silently dropping them here would hide a broken loader.
+    """
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{what} must have shape (N, 3), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr).all(axis=1)).sum())
+        raise ValueError(f"{what} has {bad} non-finite (NaN/inf) rows; drop them before this call")
+    return arr
+
+
+class Encoder(ABC):
+    """A global descriptor: one cloud (N, 3) float64 in its sensor frame -> (dim,) float32, L2-normalised."""
+
+    name: str
+    dim: int
+
+    @abstractmethod
+    def encode(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float64 -> (dim,) float32 with unit norm (all zeros if the cloud carries no information)."""
+
+    def encode_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
+        """A list of B clouds -> (B, dim) float32. Override when batching is faster (e.g. on a GPU)."""
+        out = np.zeros((len(clouds), self.dim), dtype=np.float32)
+        for i, points in enumerate(clouds):
+            out[i] = self.encode(points)
+        return out
+
+
+def _l2_normalise(x: np.ndarray) -> np.ndarray:
+    """Rows of x scaled to unit norm; zero rows stay zero. (..., D) -> (..., D) float32."""
+    norm = np.linalg.norm(x, axis=-1, keepdims=True)
+    return (x / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def scan_context(
+    points: np.ndarray,
+    num_rings: int = 20,
+    num_sectors: int = 60,
+    max_range: float = 80.0,
+    sensor_height: float | None = 2.0,
+) -> np.ndarray:
+    """The Scan Context matrix of a cloud: (num_rings, num_sectors) float32, bin = max height >= 0, empty 0.
+
+    Heights are ``z + sensor_height`` (or ``z - min z`` of the in-range points when sensor_height is
+    None), clipped at 0; a bin whose points all lie below that ground level reads as empty.
+    """
+    pts = check_points(points)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    keep = r < max_range
+    pts, r = pts[keep], r[keep]
+    sc = np.zeros(num_rings * num_sectors, dtype=np.float64)
+    if len(pts) == 0:
+        return sc.reshape(num_rings, num_sectors).astype(np.float32)
+    ring = np.minimum((r * (num_rings / max_range)).astype(np.int64), num_rings - 1)
+    azimuth = np.arctan2(pts[:, 1], pts[:, 0]) + np.pi  # [0, 2 pi]
+    sector = (azimuth * (num_sectors / (2 * np.pi))).astype(np.int64) % num_sectors
+    height = pts[:, 2] + sensor_height if sensor_height is not None else pts[:, 2] - pts[:, 2].min()
+    np.maximum.at(sc, ring * num_sectors + sector, height)  # sc starts at 0, so heights < 0 stay 0
+    return sc.reshape(num_rings, num_sectors).astype(np.float32)
+
+
+def shift_distances(sc_query: np.ndarray, sc_match: np.ndarray) -> np.ndarray:
+    """Scan Context distance for every circular column shift s: (S,) float64 in [0, 1].
+
+    ``d[s]`` compares ``np.roll(sc_query, s, axis=1)`` with ``sc_match``: 1 - the mean cosine similarity
+    of the column pairs where both columns are non-empty; 1.0 where no pair is.
+    """
+    if sc_query.shape != sc_match.shape or sc_query.ndim != 2:
+        raise ValueError(
+            f"scan contexts must have the same (rings, sectors) shape, got {sc_query.shape} and {sc_match.shape}"
+        )
+    q = sc_query.astype(np.float64)
+    m = sc_match.astype(np.float64)
+    nq, nm = np.linalg.norm(q, axis=0), np.linalg.norm(m, axis=0)  # (S,)
+    cos = (q / np.where(nq > 0, nq, 1.0)).T @ (m / np.where(nm > 0, nm, 1.0))  # (S, S): query col a vs match col b
+    num_sectors = q.shape[1]
+    cols = np.arange(num_sectors)
+    src = (cols[None, :] - cols[:, None]) % num_sectors  # (S shifts, S match cols): query col rolled onto match col
+    sims = cos[src, cols[None, :]].sum(axis=1)
+    pairs = ((nq > 0)[src] & (nm > 0)[None, :]).sum(axis=1)
+    return np.where(pairs > 0, 1.0 - sims / np.maximum(pairs, 1), 1.0).clip(0.0, 1.0)
+
+
+def shift_to_yaw(shift: float, num_sectors: int) -> float:
+    """Column shift -> yaw in rad, wrapped to [-pi, pi)."""
+    yaw = 2 * np.pi * shift / num_sectors
+    return float((yaw + np.pi) % (2 * np.pi) - np.pi)
+
+
+def yaw_search(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, float]:
+    """Scan Context distance in [0, 1] and the yaw (rad, [-pi, pi)) of the query relative to the match.
+
+    Sign: rotating the query points by ``yaw`` about z (``Rz(yaw) @ p``) aligns them with the match
+    frame, i.e. ``yaw`` is the query sensor's heading in the match sensor frame (the yaw part of
+    T_match_query). Resolution: one sector (360 / num_sectors deg). Two empty contexts give (1.0, 0.0).
+    """
+    d = shift_distances(sc_query, sc_match)
+    best = int(np.argmin(d))
+    return float(d[best]), shift_to_yaw(best, sc_query.shape[1])
+
+
+class ScanContextEncoder(Encoder):
+    """Scan Context with a yaw-invariant Fourier-magnitude global vector (see the module docstring)."""
+
+    name = "scancontext"
+
+    def __init__(self, cfg: DescriptorConfig) -> None:
+        self.cfg = cfg
+        self.dim = cfg.dim
+
+    def scan_context(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) -> (num_rings, num_sectors) float32 Scan Context with this encoder's parameters."""
+        c = self.cfg
+        return scan_context(points, c.num_rings, c.num_sectors, c.max_range, c.sensor_height)
+
+    def encode(self, points: np.ndarray) -> np.ndarray:
+        sc = self.scan_context(points).astype(np.float64)  # (R, S)
+        num_sectors = sc.shape[1]
+        spectrum = np.abs(np.fft.rfft(sc, axis=1)) / num_sectors  # (R, S//2 + 1)
+        last = num_sectors // 2 + 1 if num_sectors % 2 else num_sectors // 2  # first index not doubled
+        spectrum[:, 1:last] *= np.sqrt(2.0)  # conjugate pairs: squared norm = mean squared bin (Parseval)
+        return _l2_normalise(spectrum.T.reshape(-1)[: self.dim])  # frequency-major, lowest `dim` terms
+
+
+class TorchEncoder(Encoder):
+    """Wrap a torch module as an Encoder: ``module(stack([preprocess(points), ...])) -> (B, dim)``.
+
+    ``preprocess`` turns one (N, 3) float64 cloud into one fixed-shape tensor (e.g. a BEV image
+    (C, H, W)); the outputs are L2-normalised here, so the module need not do it.
+    """
+
+    def __init__(
+        self,
+        module: torch.nn.Module,
+        preprocess: Callable[[np.ndarray], torch.Tensor],
+        dim: int,
+        name: str = "torch",
+        device: str = "cpu",
+    ) -> None:
+        self.module = module.to(device).eval()
+        self.preprocess = preprocess
+        self.dim = dim
+        self.name = name
+        self.device = device
+
+    def encode(self, points: np.ndarray) -> np.ndarray:
+        return self.encode_batch([points])[0]
+
+    def encode_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
+        import torch
+
+        if len(clouds) == 0:
+            return np.zeros((0, self.dim), dtype=np.float32)
+        batch = torch.stack([self.preprocess(check_points(p)) for p in clouds]).to(self.device)
+        with torch.inference_mode():
+            out = self.module(batch)
+        out = out.detach().float().cpu().numpy().reshape(len(clouds), -1)  # (B, dim)
+        if out.shape[1] != self.dim:
+            raise ValueError(f"encoder {self.name!r} produced {out.shape[1]} values per cloud, expected dim {self.dim}")
+        return _l2_normalise(out)
+
+
+EncoderFactory = Callable[[DescriptorConfig], Encoder]
+_REGISTRY: dict[str, EncoderFactory] = {"scancontext": ScanContextEncoder}
+
+
+def register_encoder(name: str, factory: EncoderFactory, overwrite: bool = False) -> None:
+    """Make ``make_encoder`` build ``factory(cfg)`` when ``cfg.encoder == name``."""
+    if name in _REGISTRY and not overwrite:
+        raise ValueError(f"encoder {name!r} is already registered (pass overwrite=True to replace it)")
+    _REGISTRY[name] = factory
+
+
+def available_encoders() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_encoder(cfg: DescriptorConfig | None = None) -> Encoder:
+    """Build the encoder named by ``cfg.encoder`` (default: Scan Context) and check its dim."""
+    cfg = cfg or DescriptorConfig()
+    if cfg.encoder not in _REGISTRY:
+        raise ValueError(f"unknown encoder {cfg.encoder!r}; available: {', '.join(available_encoders())}")
+    encoder = _REGISTRY[cfg.encoder](cfg)
+    if encoder.dim != cfg.dim:
+        raise ValueError(f"encoder {cfg.encoder!r} has dim {encoder.dim}, config asks for dim {cfg.dim}")
+    return encoder

@@ -1,0 +1,370 @@
+"""Geometric verification of a loop candidate: register the query keynode cloud to the match's.
+
+Both clouds are (N, 3) float64 in their own sensor frames; the drifted odometry poses are not
+used. Steps:
+
+1. Voxel-downsample both clouds (``voxel_size``); estimate the match cloud's normals.
+2. Initial alignment hypotheses. Yaw: the candidate's ``yaw_guess`` if given, else the
+   ``num_yaw_hypotheses`` best local minima of the Scan Context distance over column shifts
+   (:func:`pgat_slam.descriptors.shift_distances`), optionally the first turned by 180 deg. For
+   each yaw the xy translation is the peak of the cross-correlation of bird's-eye-view structure
+   images (:func:`bev_translation`). Optionally (or instead) an FPFH + RANSAC global registration
+   (open3d).
+3. Point-to-plane ICP (open3d, Tukey kernel) over the ``icp_distances`` schedule (max
+   correspondence distances, coarse to fine): every hypothesis gets ``hypothesis_iterations`` of
+   the first stage on ``coarse_voxel_size`` clouds; the one with the highest fitness there runs
+   all but the last stage on the coarse clouds (rejected if its coarse fitness, which is measured
+   at the wider coarse_voxel_size distance, is already below min_fitness) and the last stage on
+   the ``voxel_size`` clouds.
+4. One more ICP iteration from the result must barely move it ("icp did not converge" otherwise);
+   fitness and inlier RMSE are measured there, at the last distance of the schedule.
+5. Acceptance: |translation| <= max_translation, fitness >= min_fitness, inlier RMSE <=
+   max_inlier_rmse, voxel overlap >= min_overlap; the first failed test is the rejection reason.
+
+:func:`information_from_icp` gives the 6x6 information matrix of an accepted registration in
+GTSAM's tangent order.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from pgat_slam.descriptors import (
+    check_points,
+    scan_context,
+    shift_distances,
+    shift_to_yaw,
+)
+from pgat_slam.types import Verification
+
+reg = o3d.pipelines.registration
+
+
+class VerificationConfig(BaseModel):
+    """ICP verification of loop candidates and the acceptance tests."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_size: float = Field(0.5, gt=0, description="metres; both clouds are voxel-downsampled to this first")
+    coarse_voxel_size: float = Field(
+        1.0, gt=0, description="metres; clouds of the first ICP stage, where all initial hypotheses compete"
+    )
+    min_points: int = Field(100, ge=3, description="reject when either downsampled cloud has fewer points")
+    ground_cell: float = Field(2.0, gt=0, description="metres; column size of the ground filter (see structure_mask)")
+    ground_height: float = Field(0.3, ge=0, description="metres above a column's lowest point that count as structure")
+    min_structure_points: int = Field(50, ge=1, description="reject when either cloud has fewer structure points")
+    initial_alignment: Literal["scancontext_yaw", "fpfh_ransac", "both"] = Field(
+        "scancontext_yaw",
+        description="coarse alignment: yaw hypotheses from the yaw guess / Scan Context column shifts, "
+        "an FPFH + RANSAC global registration, or both (all hypotheses compete on ICP fitness)",
+    )
+    num_yaw_hypotheses: int = Field(2, ge=1, description="Scan Context shifts tried when no yaw guess is given")
+    try_opposite_yaw: bool = Field(False, description="also try the first yaw hypothesis turned by 180 deg")
+    yaw_num_sectors: int = Field(
+        120, ge=4, description="Scan Context sectors for the yaw search (360/n deg resolution)"
+    )
+    yaw_num_rings: int = Field(20, gt=0, description="Scan Context rings for the yaw search")
+    yaw_max_range: float = Field(80.0, gt=0, description="metres; Scan Context range for the yaw search")
+    bev_radius: float = Field(
+        50.0,
+        gt=0,
+        description="metres; extent of the bird's-eye-view images whose correlation gives the initial translation",
+    )
+    fpfh_max_iterations: int = Field(100_000, gt=0, description="RANSAC iterations of the FPFH registration")
+    fpfh_seed: int = Field(0, ge=0, description="seed of open3d's random generator for the FPFH RANSAC")
+    icp_distances: list[float] = Field(
+        [2.0, 1.0, 0.5], description="metres; ICP max correspondence distance per stage, coarse to fine"
+    )
+    icp_max_iterations: int = Field(30, gt=0, description="ICP iterations per stage")
+    hypothesis_iterations: int = Field(
+        10, gt=0, description="first-stage ICP iterations each initial hypothesis gets before the best is chosen"
+    )
+    converged_translation: float = Field(0.05, gt=0, description="metres; max move of one extra ICP iteration")
+    converged_rotation_deg: float = Field(0.5, gt=0, description="deg; max turn of one extra ICP iteration")
+    min_fitness: float = Field(
+        0.5, ge=0, le=1,
+        description="min fraction of downsampled query points with a match point within the last icp_distances entry",
+    )
+    max_inlier_rmse: float = Field(0.3, gt=0, description="metres; max RMSE over the inlier correspondences")
+    overlap_voxel_size: float = Field(1.0, gt=0, description="metres; voxel size of the overlap test")
+    min_overlap: float = Field(
+        0.4,
+        ge=0,
+        le=1,
+        description="min shared occupied voxels / occupied voxels of the smaller cloud, after alignment",
+    )
+    max_translation: float = Field(30.0, gt=0, description="metres; reject alignments that move the query farther")
+    sigma_translation: float = Field(
+        0.1,
+        gt=0,
+        description="metres; information_from_icp's translation sigma for a scene constrained equally in x, y, z",
+    )
+
+    @field_validator("icp_distances")
+    @classmethod
+    def _non_empty_positive(cls, v: list[float]) -> list[float]:
+        if not v or min(v) <= 0:
+            raise ValueError(f"icp_distances must be a non-empty list of positive distances, got {v}")
+        return v
+
+
+def _rz(yaw: float) -> np.ndarray:
+    """(4, 4) rotation about z by yaw (rad)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def _downsample(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+
+
+def _with_normals(pcd: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.PointCloud:
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=10))
+    return pcd
+
+
+def yaw_hypotheses(query_points: np.ndarray, match_points: np.ndarray, config: VerificationConfig) -> list[float]:
+    """The yaws (rad) of the ``num_yaw_hypotheses`` lowest local minima of the Scan Context shift distance.
+
+    Heights are measured from each cloud's lowest point (no sensor height needed); best first.
+    """
+    def context(points: np.ndarray) -> np.ndarray:
+        return scan_context(points, config.yaw_num_rings, config.yaw_num_sectors, config.yaw_max_range, None)
+
+    d = shift_distances(context(query_points), context(match_points))  # (S,)
+    is_min = (d <= np.roll(d, 1)) & (d <= np.roll(d, -1))
+    minima = np.flatnonzero(is_min)
+    minima = minima[np.argsort(d[minima], kind="stable")][: config.num_yaw_hypotheses]
+    return [shift_to_yaw(int(s), config.yaw_num_sectors) for s in minima]
+
+
+def _structure_image(xy: np.ndarray, cell: float, radius: float) -> np.ndarray:
+    """(n, n) bird's-eye view of a ``cell``-voxelised cloud: occupied voxels per column minus 1 (the ground)."""
+    n = int(np.ceil(2 * radius / cell))
+    ij = np.floor((xy + radius) / cell).astype(np.int64)  # (N, 2)
+    ij = ij[((ij >= 0) & (ij < n)).all(axis=1)]
+    img = np.bincount(ij[:, 0] * n + ij[:, 1], minlength=n * n).reshape(n, n).astype(np.float64)
+    return np.maximum(img - 1.0, 0.0)
+
+
+def bev_translation(query_xy: np.ndarray, match_xy: np.ndarray, cell: float, radius: float,
+                    max_shift: float) -> np.ndarray:
+    """(2,) shift t with |t| <= max_shift maximising the overlap of ``query_xy + t`` with ``match_xy``.
+
+    Both (N, 2) are xy of voxel centroids (voxel size ``cell``) within ``radius``, the query already
+    turned into the match's orientation; the score is the FFT cross-correlation of their structure
+    images, so the search is global over shifts (ICP alone gets stuck on long, self-similar roads).
+    """
+    a = _structure_image(query_xy, cell, radius)
+    b = _structure_image(match_xy, cell, radius)
+    size = 2 * a.shape[0]  # zero padding: no wrap-around
+    corr = np.fft.irfft2(np.fft.rfft2(b, (size, size)) * np.conj(np.fft.rfft2(a, (size, size))), (size, size))
+    shifts = np.fft.fftfreq(size, 1.0 / size)  # signed cell shifts of corr's rows / columns
+    corr[shifts[:, None] ** 2 + shifts[None, :] ** 2 > (max_shift / cell) ** 2] = -np.inf
+    i, j = np.unravel_index(np.argmax(corr), corr.shape)
+    return np.array([shifts[i], shifts[j]]) * cell
+
+
+def _fpfh_ransac(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, voxel: float,
+                 max_iterations: int, seed: int) -> np.ndarray:
+    """(4, 4) T_match_query from FPFH feature matching + RANSAC on ``voxel``-downsampled clouds."""
+    o3d.utility.random.seed(seed)  # open3d's global generator: reproducible RANSAC
+    feats = [
+        reg.compute_fpfh_feature(
+            _with_normals(pcd, voxel), o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+        )
+        for pcd in (query, match)
+    ]
+    result = reg.registration_ransac_based_on_feature_matching(
+        query, match, feats[0], feats[1], True, 1.5 * voxel,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(max_iterations, 0.999),
+    )
+    return np.asarray(result.transformation)
+
+
+def _icp(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, init: np.ndarray,
+         distance: float, iterations: int) -> reg.RegistrationResult:
+    """Point-to-plane ICP (Tukey kernel of width ``distance``); fitness and RMSE are at ``distance``."""
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=distance))
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-4, relative_rmse=1e-4, max_iteration=iterations)
+    return reg.registration_icp(query, match, distance, init, est, criteria)
+
+
+def voxel_overlap(a: np.ndarray, b: np.ndarray, voxel: float) -> float:
+    """Shared occupied voxels / occupied voxels of the smaller set, for two (N, 3) clouds in one frame."""
+    keys = []
+    for p in (a, b):
+        ijk = np.floor(p / voxel).astype(np.int64) + (1 << 20)  # non-negative for |coordinates| < 2^20 voxels
+        keys.append(np.unique((ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]))
+    if min(len(k) for k in keys) == 0:
+        return 0.0
+    return len(np.intersect1d(keys[0], keys[1], assume_unique=True)) / min(len(k) for k in keys)
+
+
+def structure_mask(points: np.ndarray, cell: float, height: float) -> np.ndarray:
+    """(N,) bool: points more than ``height`` above the lowest point of their ``cell`` x ``cell`` column.
+
+    A ground filter that needs no plane model (slopes and kerbs are fine): what it removes is the
+    road surface, which every two nearby scans share and which would make any pair "overlap".
+    """
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    ij = np.floor(points[:, :2] / cell).astype(np.int64)
+    _, column = np.unique(ij, axis=0, return_inverse=True)
+    column = column.ravel()
+    lowest = np.full(column.max() + 1, np.inf)
+    np.minimum.at(lowest, column, points[:, 2])
+    return points[:, 2] - lowest[column] > height
+
+
+def _rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **metrics: float) -> Verification:
+    return Verification(False, reason, np.eye(4) if T is None else T, yaw_init=yaw_init, **metrics)
+
+
+def verify(
+    query_points: np.ndarray,
+    match_points: np.ndarray,
+    config: VerificationConfig | None = None,
+    yaw_guess: float | None = None,
+) -> Verification:
+    """Register the query cloud to the match cloud and decide whether they show the same place.
+
+    ``yaw_guess`` (rad) is the query's heading in the match frame, e.g. from a Scan Context candidate.
+    Raises ValueError on malformed or non-finite points (drop NaN rows first); empty or tiny
+    clouds are rejected with a reason. ``T_match_query`` of the result maps query points into the
+    match frame (identity when no registration was attempted).
+    """
+    config = config or VerificationConfig()
+    q_pts = check_points(query_points, "query_points")
+    m_pts = check_points(match_points, "match_points")
+    query = _downsample(q_pts, config.voxel_size)
+    match = _downsample(m_pts, config.voxel_size)
+    nq, nm = len(query.points), len(match.points)
+    if min(nq, nm) < config.min_points:
+        return _rejected(f"too few points (query {nq}, match {nm} < {config.min_points} after downsampling)")
+    _with_normals(match, config.voxel_size)
+    query_coarse = query.voxel_down_sample(config.coarse_voxel_size)
+    match_coarse = _with_normals(match.voxel_down_sample(config.coarse_voxel_size), config.coarse_voxel_size)
+
+    inits: list[tuple[float, np.ndarray]] = []  # (yaw, T_match_query)
+    if config.initial_alignment in ("scancontext_yaw", "both"):
+        if yaw_guess is not None:
+            yaws = [yaw_guess]
+        else:
+            yaws = yaw_hypotheses(np.asarray(query.points), np.asarray(match.points), config)
+        if config.try_opposite_yaw:
+            yaws.append(yaws[0] + np.pi)
+        xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
+        for yaw in yaws:
+            init = _rz(yaw)
+            init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
+                                          config.bev_radius, config.max_translation)
+            inits.append((float(yaw), init))
+    if config.initial_alignment in ("fpfh_ransac", "both"):
+        T = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config.fpfh_max_iterations,
+                         config.fpfh_seed)
+        inits.append((float(np.arctan2(T[1, 0], T[0, 0])), T))
+
+    # Every hypothesis gets a few iterations of the first (widest) ICP stage on the coarse clouds;
+    # the best by coarse fitness runs all but the last stage there, and the last on the fine clouds.
+    coarse_stages = config.icp_distances[:-1] or config.icp_distances
+    coarse_fitness, T, yaw_init = -1.0, np.eye(4), 0.0
+    for yaw, init in inits:
+        result = _icp(query_coarse, match_coarse, init, coarse_stages[0], config.hypothesis_iterations)
+        T_i = np.asarray(result.transformation)
+        fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
+        if fitness > coarse_fitness:
+            coarse_fitness, T, yaw_init = fitness, T_i, yaw
+    for distance in coarse_stages:
+        T = np.asarray(_icp(query_coarse, match_coarse, T, distance, config.icp_max_iterations).transformation)
+    coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
+    if coarse_fitness < config.min_fitness:  # the coarse fitness (at a wider distance) is the larger one
+        return _rejected(f"fitness {coarse_fitness:.2f} < {config.min_fitness:.2f} (coarse)", T, yaw_init,
+                         fitness=coarse_fitness)
+    T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
+    if not np.isfinite(T).all():
+        return _rejected("icp did not converge (non-finite transform)", yaw_init=yaw_init)
+
+    # One more iteration: a converged ICP barely moves; its result also gives fitness and RMSE.
+    final = _icp(query, match, T, config.icp_distances[-1], 1)
+    step = np.linalg.inv(T) @ final.transformation
+    T = np.asarray(final.transformation)
+    step_m = float(np.linalg.norm(step[:3, 3]))
+    step_deg = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))))
+    # Fitness and overlap are measured on structure (non-ground) points only: the road surface alone
+    # lines up for any two places and would pass any threshold.
+    aligned = np.asarray(query.points) @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame
+    match_xyz = np.asarray(match.points)
+    sq = aligned[structure_mask(np.asarray(query.points), config.ground_cell, config.ground_height)]
+    sm = match_xyz[structure_mask(match_xyz, config.ground_cell, config.ground_height)]
+    if min(len(sq), len(sm)) < config.min_structure_points:
+        return _rejected(f"too little structure above the ground (query {len(sq)}, match {len(sm)} < "
+                         f"{config.min_structure_points} points)", T, yaw_init)
+    near, _ = cKDTree(sm).query(sq, distance_upper_bound=config.icp_distances[-1])
+    inliers = np.isfinite(near)
+    metrics = {
+        "fitness": float(inliers.mean()),
+        "inlier_rmse": float(np.sqrt(np.mean(near[inliers] ** 2))) if inliers.any() else float("inf"),
+        "overlap": voxel_overlap(sq, sm, config.overlap_voxel_size),
+    }
+    translation = float(np.linalg.norm(T[:3, 3]))
+    checks = [
+        (step_m <= config.converged_translation and step_deg <= config.converged_rotation_deg,
+         f"icp did not converge (last step {step_m:.3f} m, {step_deg:.2f} deg)"),
+        (translation <= config.max_translation, f"translation {translation:.1f} > {config.max_translation:.1f} m"),
+        (metrics["fitness"] >= config.min_fitness, f"fitness {metrics['fitness']:.2f} < {config.min_fitness:.2f}"),
+        (metrics["inlier_rmse"] <= config.max_inlier_rmse,
+         f"rmse {metrics['inlier_rmse']:.2f} > {config.max_inlier_rmse:.2f} m"),
+        (metrics["overlap"] >= config.min_overlap, f"overlap {metrics['overlap']:.2f} < {config.min_overlap:.2f}"),
+    ]
+    for ok, reason in checks:
+        if not ok:
+            return _rejected(reason, T, yaw_init, **metrics)
+    return Verification(True, "accepted", T, yaw_init=yaw_init, **metrics)
+
+
+def information_from_icp(
+    query_points: np.ndarray,
+    match_points: np.ndarray,
+    T_match_query: np.ndarray,
+    config: VerificationConfig | None = None,
+) -> np.ndarray:
+    """6x6 information of T_match_query in GTSAM's Pose3 tangent order [rx ry rz tx ty tz].
+
+    The point-to-plane Gauss-Newton Hessian at the solution, for GTSAM's right perturbation
+    ``T_match_query * Exp(xi)`` (xi in the query frame): per inlier query point q with match
+    normal n (rotated into the query frame, n_q = R^T n) the residual Jacobian is
+    J = [q x n_q, n_q]. The mean of J^T J over the inliers keeps the geometry (a corridor
+    constrains little along its axis; far points constrain rotation more) but not the point count,
+    which would make ICP absurdly confident; it is scaled by 3 / sigma_translation^2, so a scene
+    constraining x, y, z equally gets a translation sigma of ``sigma_translation``, and by the
+    fitness. A floor of 1e-6 on the eigenvalues (sigma <= 1000 m / rad) keeps it positive definite.
+
+    (open3d's ``get_information_matrix_from_point_clouds`` uses the same [rx ry rz tx ty tz] order
+    but is point-to-point, about the match-frame (left) perturbation, and sums over points.)
+    """
+    config = config or VerificationConfig()
+    query = _downsample(check_points(query_points, "query_points"), config.voxel_size)
+    match = _with_normals(_downsample(check_points(match_points, "match_points"), config.voxel_size), config.voxel_size)
+    T = np.asarray(T_match_query, dtype=np.float64)
+    result = reg.evaluate_registration(query, match, config.icp_distances[-1], T)
+    corr = np.asarray(result.correspondence_set)  # (K, 2) query index, match index
+    info = np.eye(6) * 1e-6
+    if len(corr) == 0:
+        return info
+    q = np.asarray(query.points)[corr[:, 0]]  # (K, 3) query frame
+    n_q = np.asarray(match.normals)[corr[:, 1]] @ T[:3, :3]  # (K, 3) match normals in the query frame
+    J = np.hstack([np.cross(q, n_q), n_q])  # (K, 6) d residual / d [omega, v]
+    H = J.T @ J / len(J) * (3.0 / config.sigma_translation**2) * result.fitness
+    w, V = np.linalg.eigh(H)
+    info = (V * np.maximum(w, 1e-6)) @ V.T
+    return (info + info.T) / 2

@@ -1,0 +1,232 @@
+"""ICP verification of loop candidates and the information matrix, on raycast street scans."""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+import pytest
+from test_descriptors import raycast, sensor_pose, street_scene
+
+from pgat_slam.types import Verification
+from pgat_slam.verification import (
+    VerificationConfig,
+    bev_translation,
+    information_from_icp,
+    verify,
+    voxel_overlap,
+)
+
+
+@pytest.fixture(scope="module")
+def street():
+    return street_scene(0)
+
+
+@pytest.fixture(scope="module")
+def match_cloud(street) -> np.ndarray:
+    return raycast(street, 0, 0, 0)
+
+
+def relative_pose(query: tuple[float, float, float], match: tuple[float, float, float] = (0, 0, 0)) -> np.ndarray:
+    return np.linalg.inv(sensor_pose(*match)) @ sensor_pose(*query)
+
+
+def pose_error(T_true: np.ndarray, T_est: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two poses."""
+    E = np.linalg.inv(T_true) @ T_est
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("query", [(4.0, 1.0, np.radians(170)), (6.0, -1.0, np.radians(30)), (12.0, 1.0, np.pi)])
+def test_accepts_true_pair_and_recovers_pose(street, match_cloud, query):
+    v = verify(raycast(street, *query), match_cloud)
+    assert isinstance(v, Verification)
+    assert v.accepted, v.reason
+    assert v.reason == "accepted"
+    t_err, r_err = pose_error(relative_pose(query), v.T_match_query)
+    assert t_err < 0.2 and r_err < 1.0, (t_err, r_err)
+    assert v.fitness >= 0.5 and v.inlier_rmse <= 0.3 and v.overlap >= 0.4
+    assert abs(np.angle(np.exp(1j * (v.yaw_init - query[2])))) < np.radians(10)
+
+
+def test_yaw_guess_is_used(street, match_cloud):
+    query = (5.0, 0.5, np.radians(-100))
+    v = verify(raycast(street, *query), match_cloud, yaw_guess=np.radians(-97))
+    assert v.accepted, v.reason
+    assert v.yaw_init == pytest.approx(np.radians(-97))
+    assert pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
+    # A yaw guess 90 deg off is the only hypothesis, so ICP cannot recover and the pair is rejected.
+    assert not verify(raycast(street, *query), match_cloud, yaw_guess=np.radians(-10)).accepted
+
+
+def test_opposite_yaw_hypothesis(street, match_cloud):
+    query = (4.0, 1.0, np.radians(170))
+    wrong_way = np.radians(-10)  # a guess pointing the other way
+    assert not verify(raycast(street, *query), match_cloud, yaw_guess=wrong_way).accepted
+    v = verify(raycast(street, *query), match_cloud, VerificationConfig(try_opposite_yaw=True), yaw_guess=wrong_way)
+    assert v.accepted, v.reason
+    assert pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_rejects_different_places(match_cloud, seed):
+    v = verify(raycast(street_scene(seed), 0, 0, 0.3), match_cloud)
+    assert not v.accepted
+    assert v.reason.startswith("fitness"), v.reason
+
+
+def test_reason_names_the_failed_test(street, match_cloud):
+    q = raycast(street, 4.0, 1.0, np.radians(170))
+    assert verify(q, match_cloud, VerificationConfig(min_fitness=0.99)).reason.startswith("fitness")
+    assert verify(q, match_cloud, VerificationConfig(max_inlier_rmse=0.05)).reason.startswith("rmse 0.2")
+    assert verify(q, match_cloud, VerificationConfig(min_overlap=0.95)).reason.startswith("overlap")
+    assert verify(q, match_cloud, VerificationConfig(max_translation=3.0)).reason.startswith(("translation", "fitness"))
+    one_step = VerificationConfig(icp_max_iterations=1, hypothesis_iterations=1, converged_translation=1e-4)
+    assert verify(q, match_cloud, one_step).reason.startswith("icp did not converge")
+
+
+def test_empty_tiny_and_bad_clouds(match_cloud):
+    for tiny in (np.zeros((0, 3)), match_cloud[:50]):
+        v = verify(tiny, match_cloud)
+        assert not v.accepted and v.reason.startswith("too few points")
+        np.testing.assert_array_equal(v.T_match_query, np.eye(4))
+    assert verify(match_cloud, np.zeros((0, 3))).reason.startswith("too few points")
+    with_nan = match_cloud.copy()
+    with_nan[10, 1] = np.nan
+    with pytest.raises(ValueError, match="query_points has 1 non-finite"):
+        verify(with_nan, match_cloud)
+    with pytest.raises(ValueError, match=r"match_points must have shape \(N, 3\)"):
+        verify(match_cloud, match_cloud[:, :2])
+
+
+def test_fpfh_ransac_alignment(street, match_cloud):
+    query = (5.0, 1.0, np.radians(120))
+    cfg = VerificationConfig(initial_alignment="fpfh_ransac", fpfh_max_iterations=50_000)
+    v = verify(raycast(street, *query), match_cloud, cfg)
+    assert v.accepted, v.reason
+    assert pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
+
+
+@pytest.mark.realdata
+def test_real_ouster_keyframes():
+    """MulRan Riverside02 keyframes: 7.3 m apart along a road (accepted), and 40+ m apart (rejected)."""
+    import open3d as o3d
+    from conftest import shared_data
+
+    root = shared_data("real/mulran_riverside02_ouster")
+    clouds = {i: np.asarray(o3d.io.read_point_cloud(str(root / f"Scans/{i:06d}.pcd")).points) for i in (76, 78, 150)}
+    poses = np.loadtxt(root / "optimized_poses.txt").reshape(-1, 3, 4)
+    T_world = {i: np.vstack([poses[i], [0, 0, 0, 1]]) for i in (76, 78)}
+    v = verify(clouds[78], clouds[76])
+    assert v.accepted, v.reason
+    t_err, r_err = pose_error(np.linalg.inv(T_world[76]) @ T_world[78], v.T_match_query)
+    assert t_err < 0.2 and r_err < 1.0, (t_err, r_err)  # against the reference (another SLAM system's) poses
+    assert not verify(clouds[150], clouds[76]).accepted
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        VerificationConfig(icp_distances=[])
+    with pytest.raises(ValueError):
+        VerificationConfig(icp_distance=[1.0])  # unknown field
+
+
+def test_bev_translation_finds_shift():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-30, 30, (2000, 2))
+    assert bev_translation(xy, xy + [7.0, -3.0], cell=1.0, radius=50, max_shift=30) == pytest.approx([7.0, -3.0])
+    assert np.linalg.norm(bev_translation(xy, xy + [25.0, 25.0], cell=1.0, radius=50, max_shift=10)) <= 10
+
+
+def test_voxel_overlap():
+    a = np.array([[0.1, 0.1, 0.1], [1.5, 0.2, 0.2], [-0.5, -0.5, 0.5]])
+    assert voxel_overlap(a, a + 0.2, 1.0) == 1.0  # the same voxels
+    assert voxel_overlap(a, a + 0.6, 1.0) == pytest.approx(1 / 3)  # only (0, 0, 0) shared
+    assert voxel_overlap(a, np.zeros((0, 3)), 1.0) == 0.0
+
+
+def test_verify_speed(street, match_cloud):
+    q = raycast(street, 4.0, 1.0, np.radians(170))
+    verify(q, match_cloud)
+    start = time.perf_counter()
+    verify(q, match_cloud)
+    elapsed = time.perf_counter() - start
+    assert elapsed < 1.0, f"{elapsed * 1e3:.0f} ms"  # about 60-100 ms on 2 idle cores; loose for shared CI
+
+
+def corridor(ceiling: bool = False) -> np.ndarray:
+    """Ground, two long walls along x (and a ceiling), in the match frame: x is unconstrained.
+
+    Points on a 0.8 m grid, planes over 0.9 m apart: with voxel_size 0.45 every point keeps its own
+    voxel in any frame (0.8 > 0.45 * sqrt(3)) and its normal comes from its own plane (radius 0.9).
+    """
+    g = 0.8
+    x, lateral, height = np.arange(-40, 40, g), np.arange(-4.0, 4.0, g), np.arange(-1.0, 3.0, g)
+    planes = [np.stack(np.meshgrid(x, lateral, [-2.0]), -1)]  # ground
+    planes += [np.stack(np.meshgrid(x, [side], height), -1) for side in (-5.0, 5.0)]  # walls
+    if ceiling:
+        planes.append(np.stack(np.meshgrid(x[::4], lateral, [4.0]), -1))
+    return np.vstack([p.reshape(-1, 3) for p in planes])
+
+
+def plane_normals(points: np.ndarray) -> np.ndarray:
+    """(N, 3) exact normals of corridor() points."""
+    on_wall = np.isin(points[:, 1], (-5.0, 5.0))
+    return np.where(on_wall[:, None], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+
+
+CORRIDOR_CONFIG = VerificationConfig(voxel_size=0.45)
+
+
+def test_information_is_spd_and_in_gtsam_order():
+    match = corridor()
+    T = sensor_pose(1.0, 0.5, np.pi / 2)  # T_match_query: the query frame is turned by 90 deg
+    query = (match - T[:3, 3]) @ T[:3, :3]  # the same points in the query frame
+    info = information_from_icp(query, match, T, CORRIDOR_CONFIG)
+    assert info.shape == (6, 6)
+    np.testing.assert_allclose(info, info.T)
+    assert np.linalg.eigvalsh(info).min() > 0
+    # GTSAM order [rx ry rz tx ty tz], perturbation in the query frame: the corridor axis (match x)
+    # is the query's y axis, so ty (index 4) is the unconstrained direction.
+    diag = np.diag(info)
+    assert diag[4] < 1e-6 * min(diag[3], diag[5])
+    assert diag[3] > 0.5 * diag[5]  # the walls constrain query x (match y) about as much as the ground z
+    # Rotations: the ground and walls constrain all three (the long walls give the largest lever arms
+    # about z and about the query x = match y ... both rz and rx here), none is degenerate.
+    assert diag[:3].min() > 10 * diag[4]
+
+
+def test_information_scale_is_sigma_translation():
+    """For a scene constraining x, y, z equally, the translation sigma is sigma_translation."""
+    g = np.arange(-10, 10, 0.8) + 0.4
+    faces = [np.stack(np.meshgrid(*(g if k != axis else [side] for k in range(3))), -1).reshape(-1, 3)
+             for axis in range(3) for side in (-10.0, 10.0)]  # a cube's six faces, equal point counts
+    box = np.vstack(faces)
+    info = information_from_icp(box, box, np.eye(4), CORRIDOR_CONFIG)
+    np.testing.assert_allclose(1 / np.sqrt(np.diag(info)[3:]), 0.1, rtol=0.05)
+    half = information_from_icp(box, box, np.eye(4), CORRIDOR_CONFIG.model_copy(update={"sigma_translation": 0.2}))
+    np.testing.assert_allclose(half, info / 4, rtol=1e-6)
+
+
+def test_information_matches_gtsam_perturbation():
+    """xi^T info xi predicts the point-to-plane cost of T * Pose3.Expmap(xi), up to one scale."""
+    rng = np.random.default_rng(1)
+    match = corridor(ceiling=True)
+    T = sensor_pose(2.0, -1.0, 0.7)
+    T[:3, :3] = T[:3, :3] @ gtsam.Rot3.RzRyRx(0.05, -0.03, 0.0).matrix()
+    query = (match - T[:3, 3]) @ T[:3, :3]
+    info = information_from_icp(query, match, T, CORRIDOR_CONFIG)
+    normals = plane_normals(match)
+
+    def cost(xi: np.ndarray) -> float:
+        Tp = T @ gtsam.Pose3.Expmap(xi).matrix()
+        return float(np.mean(np.sum(normals * (query @ Tp[:3, :3].T + Tp[:3, 3] - match), axis=1) ** 2))
+
+    ratios = [cost(xi) / (xi @ info @ xi) for xi in rng.normal(0, 1e-3, (10, 6))]
+    assert max(ratios) / min(ratios) < 1.02, ratios
+    # The same check with the translation-first (g2o) order or the match-frame perturbation fails.
+    swapped = info[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])]
+    ratios = [cost(xi) / (xi @ swapped @ xi) for xi in rng.normal(0, 1e-3, (10, 6))]
+    assert max(ratios) / min(ratios) > 1.5
