@@ -30,6 +30,7 @@ class PGATDetectorConfig(BaseModel):
     shortlist_k: int = Field(8, ge=1, description="base-descriptor nearest keynodes whose subgraphs P-GAT scores")
     min_probability: float = Field(0.8, gt=0, lt=1, description="averaged P-GAT probability needed to become a candidate")
     device: str = Field("cpu", description="torch device for P-GAT")
+    threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); 1 is fastest for small batches")
 
 
 class DetectorConfig(BaseModel):

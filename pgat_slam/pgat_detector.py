@@ -59,6 +59,8 @@ class PGATDetector(LoopDetector):
         from pgat_slam.training import load_checkpoint
 
         d = config.detector
+        if d.pgat.threads > 0:
+            torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
         path = d.pgat.checkpoint or default_checkpoint()
         if path is None:
             raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "

@@ -1,0 +1,269 @@
+"""P-GAT: the pose-graph attentional graph network (Ramezani et al., 2023), in one file.
+
+The modules follow the paper's figure: position normalisation -> positional MLP added to the descriptor ->
+L layers of (intra-subgraph self-attention, inter-subgraph cross-attention), each an update
+``x <- x + MLP([x || m])`` -> final projection -> cosine similarity ``s_ij`` -> ``p_ij = 0.5 s_ij + 0.5``.
+
+Differences from the reference code, on purpose:
+- the normalisation inside the update MLP uses only valid (non-padding) nodes, so padding never changes a
+  valid output;
+- the inter block updates both subgraphs from the same state (LightGlue-style), so swapping the two inputs
+  transposes the score matrix;
+- centroid, spread and attention are masked and guarded: one-node or coincident subgraphs give no NaN;
+- optional yaw canonicalisation (``yaw_invariant``): each subgraph's centred xy positions are rotated into
+  their principal-axis frame, the sign of the major axis chosen so that the third moment along it is
+  positive. Outputs are then invariant to rotating a subgraph about the vertical (z) axis. The frame is
+  ill-defined for near-isotropic xy spreads (eigenvalues almost equal) and the sign for near point-symmetric
+  ones (e.g. evenly spaced nodes on a straight road): there a small change of input can flip the frame by
+  90 or 180 degrees. Train with yaw augmentation so the model copes with either frame.
+Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
+runs in the positions' dtype before the cast to the feature dtype.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+
+class PGATConfig(BaseModel):
+    """Architecture of the P-GAT model."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    descriptor_dim: int = Field(256, ge=1, description="E, dimension of the input global descriptors")
+    hidden_dim: int | None = Field(
+        None, ge=1, description="width of the attention layers; None = descriptor_dim (no input projection)"
+    )
+    output_dim: int | None = Field(None, ge=1, description="width of the final projection; None = hidden width")
+    num_layers: int = Field(9, ge=0, description="L, number of (intra, inter) layers")
+    num_heads: int = Field(4, ge=1, description="attention heads; must divide the hidden width")
+    pos_dim: int = Field(3, ge=1, le=3, description="position coordinates used (2 = xy only, 3 = xyz)")
+    pos_mlp_hidden: list[int] = Field([32, 64, 128], description="hidden widths of the positional MLP")
+    ffn_hidden: int | None = Field(None, ge=1, description="hidden width of the update MLP; None = 2 x hidden")
+    use_positional_encoding: bool = Field(True, description="add the positional MLP output to the descriptors")
+    use_intra: bool = Field(True, description="intra-subgraph (self) attention blocks")
+    use_inter: bool = Field(True, description="inter-subgraph (cross) attention blocks")
+    yaw_invariant: bool = Field(True, description="rotate each subgraph into its principal-axis frame (xy)")
+    min_spread: float = Field(1e-3, gt=0, description="metres; floor of the spread sigma (one-node subgraphs)")
+    norm_eps: float = Field(1e-5, gt=0, description="epsilon of the masked normalisation")
+    prob_eps: float = Field(1e-6, gt=0, lt=0.5, description="probabilities are clamped to (eps, 1 - eps)")
+
+    @property
+    def width(self) -> int:
+        return self.hidden_dim or self.descriptor_dim
+
+    @classmethod
+    def paper(cls, **overrides) -> PGATConfig:
+        """The paper's configuration: E = 256, 9 layers, 4 heads (about 12 M parameters)."""
+        return cls(**overrides)
+
+    @classmethod
+    def small(cls, **overrides) -> PGATConfig:
+        """A CPU-sized model: 256-d input projected to width 128, 4 layers (about 1.4 M parameters)."""
+        return cls(**{"hidden_dim": 128, "num_layers": 4, **overrides})
+
+
+def normalise_positions(
+    pos: torch.Tensor, mask: torch.Tensor, yaw_invariant: bool, min_spread: float
+) -> torch.Tensor:
+    """p = R (t - c) / sigma per subgraph, over valid nodes only; padded rows are 0.
+
+    pos (B,N,3), mask (B,N) bool -> (B,N,3). c is the masked centroid, sigma the RMS distance to it
+    (floored at min_spread), R the optional yaw canonicalisation described in the module docstring.
+    """
+    m = mask[..., None].to(pos.dtype)  # (B,N,1)
+    count = m.sum(1, keepdim=True).clamp_min(1.0)  # (B,1,1)
+    t = (pos - (pos * m).sum(1, keepdim=True) / count) * m  # (B,N,3) centred, padding zeroed
+    sigma = ((t**2).sum((1, 2), keepdim=True) / count).sqrt().clamp_min(min_spread)  # (B,1,1)
+    if yaw_invariant:
+        x, y = t[..., 0], t[..., 1]  # (B,N)
+        n = count[:, 0]  # (B,1)
+        cxx, cyy, cxy = ((u * w).sum(1, keepdim=True) / n for u, w in ((x, x), (y, y), (x, y)))
+        theta = 0.5 * torch.atan2(2 * cxy, cxx - cyy)  # (B,1) angle of the major axis
+        c, s = torch.cos(theta), torch.sin(theta)
+        u, v = c * x + s * y, -s * x + c * y
+        flip = torch.where((u**3).sum(1, keepdim=True) < 0, -1.0, 1.0).to(pos.dtype)  # proper rotation by pi
+        t = torch.stack([flip * u, flip * v, t[..., 2]], dim=-1)
+    return t / sigma
+
+
+class MLP(nn.Sequential):
+    """Linear layers with ReLU in between (none after the last)."""
+
+    def __init__(self, widths: list[int]):
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(itertools.pairwise(widths)):
+            layers.append(nn.Linear(a, b))
+            if i < len(widths) - 2:
+                layers.append(nn.ReLU())
+        super().__init__(*layers)
+
+
+class MaskedNorm(nn.Module):
+    """Normalise each subgraph's features by one mean and std over its valid nodes and all channels.
+
+    The paper's customised layer norm, with padding excluded from both statistics (the reference included
+    padded entries in the mean), followed by a per-channel affine.
+    """
+
+    def __init__(self, channels: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:  # x (B,N,C), mask (B,N)
+        m = mask[..., None].to(x.dtype)
+        count = m.sum(1, keepdim=True).clamp_min(1.0) * x.shape[-1]  # (B,1,1) valid entries
+        mean = (x * m).sum((1, 2), keepdim=True) / count
+        var = (((x - mean) * m) ** 2).sum((1, 2), keepdim=True) / count
+        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+
+
+class Attention(nn.Module):
+    """Multi-head scaled dot-product attention of receiver nodes over sender nodes (paper Eq. 3-4)."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"hidden width {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(
+        self, x: torch.Tensor, s: torch.Tensor, mask_s: torch.Tensor, return_weights: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """x (B,N,D) receivers, s (B,M,D) senders, mask_s (B,M) -> messages (B,N,D), weights (B,H,N,M)."""
+        B, N, D = x.shape
+        M, H = s.shape[1], self.num_heads
+        q = self.q(x).view(B, N, H, D // H).transpose(1, 2)  # (B,H,N,d)
+        k, v = self.kv(s).view(B, M, 2, H, D // H).permute(2, 0, 3, 1, 4)  # 2 x (B,H,M,d)
+        keep = mask_s[:, None, None, :]  # (B,1,1,M), True = attend
+        weights = None
+        if return_weights:
+            logits = (q @ k.transpose(-1, -2)) / math.sqrt(D // H)
+            weights = logits.masked_fill(~keep, float("-inf")).softmax(-1)  # (B,H,N,M)
+            m = weights @ v
+        else:
+            m = F.scaled_dot_product_attention(q, k, v, attn_mask=keep)
+        return self.out(m.transpose(1, 2).reshape(B, N, D)), weights
+
+
+class AttentionalBlock(nn.Module):
+    """One message-passing step: x <- x + MLP([x || m]) with m = Attention(x, senders)."""
+
+    def __init__(self, dim: int, num_heads: int, ffn_hidden: int, eps: float):
+        super().__init__()
+        self.attn = Attention(dim, num_heads)
+        self.fc1 = nn.Linear(2 * dim, ffn_hidden)
+        self.norm = MaskedNorm(ffn_hidden, eps)
+        self.fc2 = nn.Linear(ffn_hidden, dim)
+
+    def forward(self, x, s, mask_x, mask_s, return_weights=False):  # x (B,N,D), s (B,M,D)
+        m, w = self.attn(x, s, mask_s, return_weights)
+        h = torch.relu(self.norm(self.fc1(torch.cat([x, m], -1)), mask_x))
+        return x + self.fc2(h), w
+
+
+class PGATLayer(nn.Module):
+    """Intra block (self-attention within each subgraph), then inter block (cross-attention).
+
+    Both blocks are shared by the two subgraphs, and the inter block computes both sides' messages from the
+    same state before updating either, so the layer is symmetric in (A, B).
+    """
+
+    def __init__(self, cfg: PGATConfig):
+        super().__init__()
+        args = (cfg.width, cfg.num_heads, cfg.ffn_hidden or 2 * cfg.width, cfg.norm_eps)
+        self.intra = AttentionalBlock(*args) if cfg.use_intra else None
+        self.inter = AttentionalBlock(*args) if cfg.use_inter else None
+
+    def forward(self, xa, xb, ma, mb, return_weights=False):
+        att = {}
+        if self.intra is not None:
+            xa, att["intra_a"] = self.intra(xa, xa, ma, ma, return_weights)
+            xb, att["intra_b"] = self.intra(xb, xb, mb, mb, return_weights)
+        if self.inter is not None:
+            xa_new, att["inter_ab"] = self.inter(xa, xb, ma, mb, return_weights)
+            xb, att["inter_ba"] = self.inter(xb, xa, mb, ma, return_weights)
+            xa = xa_new
+        return xa, xb, att
+
+
+class PGAT(nn.Module):
+    """Scores every keynode pair of two subgraphs: p_ij = probability that A_i and B_j are the same place."""
+
+    def __init__(self, cfg: PGATConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or PGATConfig.paper()
+        w = cfg.width
+        self.input_proj = nn.Linear(cfg.descriptor_dim, w) if w != cfg.descriptor_dim else nn.Identity()
+        self.pos_mlp = MLP([cfg.pos_dim, *cfg.pos_mlp_hidden, w]) if cfg.use_positional_encoding else None
+        self.layers = nn.ModuleList(PGATLayer(cfg) for _ in range(cfg.num_layers))
+        self.final_proj = nn.Linear(w, cfg.output_dim or w)
+
+    def encode(self, pos: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Positional-aware descriptors X = proj(D) + MLP(p): (B,N,3), (B,N,E), (B,N) -> (B,N,W)."""
+        desc = torch.where(mask[..., None], desc, 0.0)  # padding may hold anything, even NaN
+        x = self.input_proj(desc)
+        if self.pos_mlp is not None:
+            pos = torch.where(mask[..., None], pos, 0.0)
+            p = normalise_positions(pos, mask, self.cfg.yaw_invariant, self.cfg.min_spread)
+            x = x + self.pos_mlp(p[..., : self.cfg.pos_dim].to(x.dtype))
+        return x
+
+    def forward(
+        self,
+        pos_a: torch.Tensor,
+        desc_a: torch.Tensor,
+        mask_a: torch.Tensor,
+        pos_b: torch.Tensor,
+        desc_b: torch.Tensor,
+        mask_b: torch.Tensor,
+        return_attention: bool = False,
+        all_layers: bool = False,
+    ) -> dict[str, torch.Tensor]:
+        """Score subgraph pairs.
+
+        pos_* (B,N,3) / (B,M,3) metres, desc_* (B,N,E) / (B,M,E), mask_* (B,N) / (B,M) bool, True = valid.
+        Returns prob (B,N,M) in (eps, 1-eps) and sim (B,N,M) in [-1, 1], both 0 where either node is
+        padding, and desc_a (B,N,O), desc_b (B,M,O), the final node features. With return_attention, also
+        intra_a (B,H,N,N), intra_b (B,H,M,M), inter_ab (B,H,N,M), inter_ba (B,H,M,N) of the last layer,
+        or of every layer stacked on a leading axis (L,B,H,...) when all_layers is set.
+        """
+        for name, mask in (("mask_a", mask_a), ("mask_b", mask_b)):
+            if mask.dtype != torch.bool:
+                raise ValueError(f"{name} must be a bool tensor, got {mask.dtype}")
+            if not bool(mask.any(1).all()):
+                raise ValueError(f"{name} has a subgraph with no valid node")
+        xa, xb = self.encode(pos_a, desc_a, mask_a), self.encode(pos_b, desc_b, mask_b)
+        per_layer: list[dict[str, torch.Tensor]] = []
+        for layer in self.layers:
+            xa, xb, att = layer(xa, xb, mask_a, mask_b, return_attention)
+            per_layer.append(att)
+        fa = F.normalize(self.final_proj(xa), dim=-1)  # (B,N,O)
+        fb = F.normalize(self.final_proj(xb), dim=-1)  # (B,M,O)
+        valid = mask_a[:, :, None] & mask_b[:, None, :]  # (B,N,M)
+        sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
+        eps = self.cfg.prob_eps
+        prob = torch.where(valid, (0.5 * sim + 0.5).clamp(eps, 1 - eps), 0.0)
+        out = {"prob": prob, "sim": sim, "desc_a": fa, "desc_b": fb}
+        if return_attention and per_layer:
+            if all_layers:
+                out |= {k: torch.stack([a[k] for a in per_layer]) for k in per_layer[0]}
+            else:
+                out |= per_layer[-1]
+        return out
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,294 @@
+"""Training P-GAT on keynode sequences: pair sampling, weighted BCE, validation, checkpoints, DDP.
+
+Pairs come from different runs (multi-session) and from revisits within a run (the SLAM case: the two
+subgraphs share no keynode and are ``same_run_gap_m`` of travel apart). The loss is the paper's BCE
+weighted by w_ij (1 for positives < pos_radius and negatives >= neg_radius, 0 otherwise and on padding),
+divided by the number of weighted entries rather than the padded size.
+
+Validation holds out keynodes by time (the last ``val_fraction`` of each run's travel) or whole runs;
+training and validation subgraphs never share a keynode, and windows crossing the boundary are dropped.
+
+Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
+equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pgat_slam.keynode_data import KeynodeSequence, check_descriptor_dims
+from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
+
+CHECKPOINT_FORMAT = "pgat-slam-checkpoint/1"
+
+
+class TrainConfig(BaseModel):
+    """How to train P-GAT (defaults follow the paper where it says)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(0, description="seed of pair sampling, augmentation and initialisation")
+    epochs: int = Field(100, ge=1, description="number of epochs")
+    pairs_per_epoch: int = Field(4096, ge=1, description="subgraph pairs sampled per epoch")
+    batch_size: int = Field(256, ge=1, description="subgraph pairs per step (paper: 256)")
+    lr: float = Field(1e-4, gt=0, description="Adam learning rate, no decay (paper: 1e-4)")
+    pos_radius: float = Field(10.0, gt=0, description="metres; keynode pairs closer are positives (paper: 10)")
+    neg_radius: float = Field(50.0, gt=0, description="metres; pairs at least this far are negatives (paper: 50)")
+    max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (paper: 200)")
+    max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
+    positive_rate: float = Field(0.3, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
+    same_run_gap_m: float = Field(100.0, ge=0, description="metres of travel between two subgraphs of one run")
+    cross_run: bool = Field(True, description="pair subgraphs of different runs")
+    same_run: bool = Field(True, description="pair subgraphs of one run (revisits)")
+    yaw_augmentation: bool = Field(True, description="rotate each subgraph by a random yaw about z")
+    val_fraction: float = Field(0.2, ge=0, lt=1, description="share held out for validation (0 = none)")
+    val_split: Literal["time", "run"] = Field("time", description="hold out each run's tail, or whole runs")
+    val_pairs: int = Field(512, ge=1, description="fixed validation pairs evaluated after each epoch")
+    device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
+    checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")
+    resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
+
+
+def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum(w * BCE(prob, y)) / number of weighted entries; all (B,N,M)."""
+    prob = torch.where(w > 0, prob, 0.5)  # padded entries hold 0: keep the log finite
+    return F.binary_cross_entropy(prob, y, weight=w, reduction="sum") / w.sum().clamp_min(1.0)
+
+
+def split_windows(index: SubgraphIndex, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(W,) bool masks of training and validation windows (no shared keynodes)."""
+    num_runs = int(index.run.max()) + 1
+    if cfg.val_fraction == 0:
+        val_node = np.zeros(len(index.run), bool)
+    elif cfg.val_split == "run":
+        if num_runs < 2:
+            raise ValueError("val_split='run' needs at least 2 runs; use val_split='time'")
+        num_val = min(num_runs - 1, max(1, round(cfg.val_fraction * num_runs)))
+        val_node = index.run >= num_runs - num_val
+    else:
+        total = np.array([index.travel[index.run == r].max() for r in range(num_runs)])
+        val_node = index.travel >= (1 - cfg.val_fraction) * total[index.run]
+    first, last = val_node[index.starts], val_node[index.ends - 1]
+    return ~first & ~last, first & last
+
+
+def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
+    """'auto' -> cuda:<local_rank> if CUDA is available, else cpu; anything else as torch.device(spec)."""
+    if spec == "auto":
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    return torch.device(spec)
+
+
+def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[torch.Tensor, float]:
+    """Weighted BCE of window pairs (wa, wb) and the number of weighted entries."""
+    yaw = rng.uniform(0, 2 * np.pi, (2, len(wa))) if cfg.yaw_augmentation else (None, None)
+    a, b = collate(index, wa, yaw[0]), collate(index, wb, yaw[1])
+    y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
+    a, b = a.to(device), b.to(device)
+    out = model(a.pos, a.desc, a.mask, b.pos, b.desc, b.mask)
+    return weighted_bce(out["prob"], y.to(device), w.to(device)), float(w.sum())
+
+
+def save_checkpoint(
+    path: Path, model: PGAT, train_cfg: TrainConfig, optimizer, epoch: int, history: dict, encoder: str
+) -> None:
+    """Write model + training state and the metadata ``load_checkpoint`` checks."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "model_config": model.cfg.model_dump(mode="json"),
+        "train_config": train_cfg.model_dump(mode="json"),
+        "state_dict": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "epoch": epoch,
+        "history": history,
+        "descriptor_dim": model.cfg.descriptor_dim,
+        "encoder": encoder,
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(
+    path: str | Path,
+    map_location: str | torch.device = "cpu",
+    descriptor_dim: int | None = None,
+    encoder: str | None = None,
+) -> tuple[PGAT, dict]:
+    """Load a P-GAT checkpoint -> (model in eval mode, metadata dict without the state_dict).
+
+    ``descriptor_dim`` / ``encoder``, when given, must match what the model was trained with.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError) as e:  # corrupt or foreign files
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a pgat-slam checkpoint (format {CHECKPOINT_FORMAT} expected)")
+    try:
+        cfg = PGATConfig(**ckpt["model_config"])
+    except (ValidationError, TypeError) as e:
+        raise ValueError(f"{path}: invalid model_config ({str(e).splitlines()[0]})") from None
+    if descriptor_dim is not None and descriptor_dim != ckpt["descriptor_dim"]:
+        raise ValueError(
+            f"{path}: trained on {ckpt['descriptor_dim']}-d descriptors, got {descriptor_dim}-d"
+        )
+    if encoder is not None and encoder != ckpt["encoder"]:
+        raise ValueError(f"{path}: trained with encoder '{ckpt['encoder']}', not '{encoder}'")
+    model = PGAT(cfg)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path}: weights do not fit the model config ({str(e).splitlines()[0]})") from None
+    model.to(map_location).eval()
+    return model, {k: v for k, v in ckpt.items() if k != "state_dict"}
+
+
+def plot_history(history: dict, path: Path) -> None:
+    """Loss curves (train and validation) per epoch as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(history["epoch"], history["train_loss"], label="train")
+    if any(v is not None for v in history["val_loss"]):
+        ax.plot(history["epoch"], [np.nan if v is None else v for v in history["val_loss"]], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("weighted BCE")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(
+    sequences: list[KeynodeSequence],
+    model_cfg: PGATConfig,
+    train_cfg: TrainConfig,
+    progress: bool = True,
+    encoder: str = "unknown",
+) -> dict:
+    """Train P-GAT; writes ``train_cfg.checkpoint`` (and ``<checkpoint>.png``, the loss curve) every epoch.
+
+    Returns the history: epoch, train_loss, val_loss (None without validation), seconds (per epoch).
+    """
+    dim = check_descriptor_dims(sequences)
+    if dim != model_cfg.descriptor_dim:
+        raise ValueError(f"sequences have {dim}-d descriptors, model_cfg.descriptor_dim is {model_cfg.descriptor_dim}")
+    if train_cfg.neg_radius < train_cfg.pos_radius:
+        raise ValueError(f"neg_radius {train_cfg.neg_radius} must be >= pos_radius {train_cfg.pos_radius}")
+    world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(train_cfg.device, local_rank)
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    try:
+        return _train(sequences, model_cfg, train_cfg, progress and rank == 0, encoder, device, world, rank)
+    finally:
+        if world > 1:
+            torch.distributed.destroy_process_group()
+
+
+def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, world, rank) -> dict:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    index = SubgraphIndex.build(sequences, cfg.max_travel, cfg.max_nodes)
+    train_win, val_win = split_windows(index, cfg)
+    args = (cfg.pos_radius, cfg.positive_rate, cfg.same_run_gap_m)
+    kw = {"cross_run": cfg.cross_run, "same_run": cfg.same_run}
+    sampler = PairSampler(index, *args, allowed=train_win, **kw)
+    val = None
+    if cfg.val_fraction > 0:
+        val_sampler = PairSampler(index, *args, allowed=val_win, **kw)
+        val = val_sampler.sample(cfg.val_pairs, np.random.default_rng([cfg.seed, 1]))
+
+    torch.manual_seed(cfg.seed)
+    model = PGAT(model_cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history = {"epoch": [], "train_loss": [], "val_loss": [], "seconds": []}
+    start = 0
+    if cfg.resume is not None:
+        old, meta = load_checkpoint(cfg.resume, device, descriptor_dim=model_cfg.descriptor_dim, encoder=encoder)
+        if old.cfg != model_cfg:
+            raise ValueError(f"{cfg.resume}: model config differs from the one given, cannot resume")
+        model.load_state_dict(old.state_dict())
+        optimizer.load_state_dict(meta["optimizer"])
+        start, history = meta["epoch"], meta["history"]
+    net = model
+    if world > 1:
+        ids = [device.index] if device.type == "cuda" else None
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+
+    share = cfg.pairs_per_epoch // world
+    steps = math.ceil(share / cfg.batch_size)
+    bar = Progress(
+        TextColumn("[bold]P-GAT[/] epoch {task.fields[epoch]}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]:.4f} val {task.fields[val]}"),
+        TimeRemainingColumn(),
+        disable=not progress,
+    )
+    with bar:
+        task = bar.add_task("train", total=(cfg.epochs - start) * steps, epoch=start + 1, loss=float("nan"), val="-")
+        for epoch in range(start, cfg.epochs):
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([cfg.seed, 0, epoch])
+            wa, wb = sampler.sample(share * world, rng)
+            wa, wb = wa[rank * share : (rank + 1) * share], wb[rank * share : (rank + 1) * share]
+            aug = np.random.default_rng([cfg.seed, 2, epoch, rank])
+            net.train()
+            total = 0.0
+            for s in range(steps):
+                sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
+                loss, _ = _pair_loss(net, index, wa[sl], wb[sl], cfg, aug, device)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                total += loss.item()
+                bar.update(task, advance=1, epoch=epoch + 1, loss=total / (s + 1))
+            val_loss = None
+            if val is not None:
+                val_loss = _validate(model, index, val, cfg, device)
+                bar.update(task, val=f"{val_loss:.4f}")
+            history["epoch"].append(epoch + 1)
+            history["train_loss"].append(total / steps)
+            history["val_loss"].append(val_loss)
+            history["seconds"].append(time.perf_counter() - t0)
+            if rank == 0:
+                save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder)
+                plot_history(history, cfg.checkpoint.with_suffix(".png"))
+    return history
+
+
+@torch.no_grad()
+def _validate(model, index, pairs, cfg: TrainConfig, device) -> float:
+    """Weighted BCE over the fixed validation pairs, without augmentation (entry-weighted mean)."""
+    model.eval()
+    num = den = 0.0
+    no_aug = cfg.model_copy(update={"yaw_augmentation": False})
+    for s in range(0, len(pairs[0]), cfg.batch_size):
+        wa, wb = pairs[0][s : s + cfg.batch_size], pairs[1][s : s + cfg.batch_size]
+        loss, weight = _pair_loss(model, index, wa, wb, no_aug, None, device)
+        num += loss.item() * weight
+        den += weight
+    return num / max(den, 1.0)

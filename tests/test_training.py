@@ -1,0 +1,193 @@
+"""Keynode data loaders, training (loss, splits, checkpoints, resume) and end-to-end evaluation on toy data."""
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from pgat_slam.evaluation import EvalConfig, evaluate_multi_session, evaluate_single_session, plot_recall
+from pgat_slam.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
+from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.subgraphs import SubgraphIndex
+from pgat_slam.training import TrainConfig, load_checkpoint, split_windows, train, weighted_bce
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+DIM = 16
+
+
+def tiny_model() -> PGATConfig:
+    return PGATConfig(descriptor_dim=DIM, hidden_dim=16, num_layers=1, num_heads=2, pos_mlp_hidden=[8, 16])
+
+
+def tiny_train(tmp_path, **kw) -> TrainConfig:
+    args = {"epochs": 3, "pairs_per_epoch": 64, "batch_size": 32, "lr": 3e-3, "val_pairs": 32,
+            "checkpoint": tmp_path / "pgat.pt", "device": "cpu"}
+    return TrainConfig(**{**args, **kw})
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return make_synthetic_runs(num_runs=3, length_m=800.0, descriptor_dim=DIM, seed=0)
+
+
+# -- keynode data -------------------------------------------------------------------------------------
+
+
+def test_sequence_validation():
+    pos2 = np.zeros((3, 2))
+    seq = KeynodeSequence("a", pos2, np.ones((3, 4)))
+    assert seq.positions.shape == (3, 3) and np.allclose(np.linalg.norm(seq.descriptors, axis=1), 1)
+    with pytest.raises(ValueError, match="3 positions but 2 descriptors"):
+        KeynodeSequence("a", pos2, np.ones((2, 4)))
+    with pytest.raises(ValueError, match="positions must be"):
+        KeynodeSequence("a", np.zeros((3, 4)), np.ones((3, 4)))
+    bad = np.ones((3, 4))
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        KeynodeSequence("a", pos2, bad)
+    with pytest.raises(ValueError, match="all zeros"):
+        KeynodeSequence("a", pos2, np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="timestamps"):
+        KeynodeSequence("a", pos2, np.ones((3, 4)), timestamps=np.zeros(2))
+
+
+def test_npz_round_trip_multi_run_and_per_run(tmp_path, runs):
+    save_npz(tmp_path / "all.npz", runs)
+    back = load_npz(tmp_path / "all.npz")
+    assert [s.name for s in back] == [s.name for s in runs]
+    for a, b in zip(back, runs):
+        np.testing.assert_allclose(a.positions, b.positions)
+        np.testing.assert_allclose(a.descriptors, b.descriptors, rtol=1e-6)
+        np.testing.assert_allclose(a.timestamps, b.timestamps)
+    np.savez(tmp_path / "one.npz", positions=runs[0].positions[:, :2], descriptors=runs[0].descriptors)
+    (one,) = load_npz([tmp_path / "one.npz"])
+    assert one.name == "one" and one.positions.shape[1] == 3 and (one.positions[:, 2] == 0).all()
+    np.savez(tmp_path / "bad.npz", positions=runs[0].positions)
+    with pytest.raises(ValueError, match="missing array 'descriptors'"):
+        load_npz(tmp_path / "bad.npz")
+    with pytest.raises(FileNotFoundError):
+        load_npz(tmp_path / "nope.npz")
+
+
+def test_reference_pickle(tmp_path):
+    rng = np.random.default_rng(0)
+    data = [[rng.normal(size=(5, 8)), rng.normal(size=(5, 2))], [rng.normal(size=(4, 8)), rng.normal(size=(4, 2))]]
+    with open(tmp_path / "ref.pickle", "wb") as f:
+        pickle.dump(data, f)
+    seqs = load_reference_pickle(tmp_path / "ref.pickle")
+    assert [len(s) for s in seqs] == [5, 4] and seqs[1].positions.shape == (4, 3)
+    with open(tmp_path / "bad.pickle", "wb") as f:
+        pickle.dump([[1, 2, 3]], f)
+    with pytest.raises(ValueError, match="run 0"):
+        load_reference_pickle(tmp_path / "bad.pickle")
+
+
+# -- loss and splits ----------------------------------------------------------------------------------
+
+
+def test_weighted_bce_is_normalised_by_weighted_entries():
+    prob = torch.tensor([[[0.9, 0.2, 0.5]]])
+    y = torch.tensor([[[1.0, 0.0, 1.0]]])
+    w = torch.tensor([[[1.0, 1.0, 0.0]]])
+    expected = -(np.log(0.9) + np.log(0.8)) / 2
+    assert float(weighted_bce(prob, y, w)) == pytest.approx(expected, rel=1e-6)
+    padded = weighted_bce(torch.cat([prob, torch.zeros(1, 1, 5)], -1), torch.cat([y, torch.zeros(1, 1, 5)], -1),
+                          torch.cat([w, torch.zeros(1, 1, 5)], -1))
+    assert float(padded) == pytest.approx(expected, rel=1e-6)  # padding does not dilute the loss
+
+
+@pytest.mark.parametrize("split", ["time", "run"])
+def test_splits_share_no_keynode(runs, split):
+    index = SubgraphIndex.build(runs, 200.0)
+    tr, va = split_windows(index, TrainConfig(val_split=split, val_fraction=0.3))
+    assert tr.any() and va.any() and not (tr & va).any()
+    cover = lambda m: {n for w in np.flatnonzero(m) for n in range(index.starts[w], index.ends[w])}
+    assert not cover(tr) & cover(va)
+    if split == "run":
+        assert set(index.window_run[va]) == {2}
+
+
+# -- training, checkpoints, resume ----------------------------------------------------------------------
+
+
+def test_tiny_training_lowers_the_loss_and_writes_checkpoint(tmp_path, runs):
+    hist = train(runs, tiny_model(), tiny_train(tmp_path, epochs=5), progress=False, encoder="toy")
+    assert hist["epoch"] == [1, 2, 3, 4, 5]
+    assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
+    assert all(v is not None and np.isfinite(v) for v in hist["val_loss"])
+    assert (tmp_path / "pgat.pt").is_file() and (tmp_path / "pgat.png").stat().st_size > 1000
+    model, meta = load_checkpoint(tmp_path / "pgat.pt", descriptor_dim=DIM, encoder="toy")
+    assert isinstance(model, PGAT) and not model.training
+    assert meta["epoch"] == 5 and meta["encoder"] == "toy" and meta["history"] == hist
+    assert meta["train_config"]["epochs"] == 5 and meta["model_config"] == tiny_model().model_dump(mode="json")
+
+
+def test_checkpoint_validation_errors(tmp_path, runs):
+    train(runs, tiny_model(), tiny_train(tmp_path, epochs=1, val_fraction=0.0), progress=False, encoder="toy")
+    path = tmp_path / "pgat.pt"
+    with pytest.raises(ValueError, match="16-d descriptors, got 32-d"):
+        load_checkpoint(path, descriptor_dim=32)
+    with pytest.raises(ValueError, match="encoder 'toy', not 'sc'"):
+        load_checkpoint(path, encoder="sc")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"format": "other"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a pgat-slam checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="descriptors, model_cfg.descriptor_dim"):
+        train(runs, tiny_model().model_copy(update={"descriptor_dim": 8}), tiny_train(tmp_path), progress=False)
+
+
+def test_resume_continues_exactly(tmp_path, runs):
+    straight = tiny_train(tmp_path / "a", epochs=3)
+    train(runs, tiny_model(), straight, progress=False)
+    first = tiny_train(tmp_path / "b", epochs=2)
+    train(runs, tiny_model(), first, progress=False)
+    resumed = tiny_train(tmp_path / "b", epochs=3, resume=first.checkpoint)
+    hist = train(runs, tiny_model(), resumed, progress=False)
+    assert hist["epoch"] == [1, 2, 3]
+    a, _ = load_checkpoint(straight.checkpoint)
+    b, _ = load_checkpoint(resumed.checkpoint)
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(pa, pb, msg=name)
+    other = tiny_model().model_copy(update={"num_layers": 2})
+    with pytest.raises(ValueError, match="model config differs"):
+        train(runs, other, tiny_train(tmp_path / "c", epochs=3, resume=first.checkpoint), progress=False)
+
+
+# -- end-to-end evaluation ----------------------------------------------------------------------------
+
+
+def test_end_to_end_eval_base_vs_pgat(tmp_path, runs):
+    train(runs[:2], tiny_model(), tiny_train(tmp_path, epochs=3, val_fraction=0.0), progress=False)
+    model, _ = load_checkpoint(tmp_path / "pgat.pt")
+    short = evaluate_multi_session(model, runs[1:], EvalConfig(shortlist_windows=8))
+    full = evaluate_multi_session(model, runs[1:], EvalConfig(candidates="all"))
+    print("\n" + short.summary() + "\n" + full.summary())
+    for rep in (short, full):
+        for r in (rep.base, rep.pgat):
+            assert r.num_queries > 100 and 0 <= r.ar1 <= r.ar1_percent <= 1
+            assert (np.diff(r.recall_at_n) >= 0).all()
+    np.testing.assert_array_equal(short.base.recall_at_n, full.base.recall_at_n)  # same queries, same base
+    assert short.num_pairs < full.num_pairs / 4
+    plot_recall(short, tmp_path / "recall.png")
+    assert (tmp_path / "recall.png").stat().st_size > 1000
+    loop = KeynodeSequence("loop", np.concatenate([r.positions for r in runs[1:]]),
+                           np.concatenate([r.descriptors for r in runs[1:]]))
+    single = evaluate_single_session(model, loop, EvalConfig())
+    print(single.summary())
+    assert single.base.num_queries > 50 and single.num_pairs > 0
+    with pytest.raises(ValueError, match="at least 2 runs"):
+        evaluate_multi_session(model, runs[:1])
