@@ -132,6 +132,70 @@ def demo(
     console.print(f"recording: {out / 'recording.rrd'}  (open it with: rerun {out / 'recording.rrd'})", highlight=False)
 
 
+def _ints(text: str, what: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        fail(f"{what} must be comma-separated integers, got '{text}'")
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(Path("runs/pgat/pgat.pt"), "--out", "-o", help="checkpoint to write (.pt)"),
+    data: Optional[List[Path]] = typer.Option(None, help="keynode files (npz or the reference pickle); default: simulated"),
+    worlds: str = typer.Option("1,2,3,4,5,6", help="simulated world seeds to train on (comma-separated)"),
+    sessions: int = typer.Option(3, help="simulated sessions per world"),
+    variants: int = typer.Option(2, help="route variants per world"),
+    epochs: int = typer.Option(30, help="epochs"),
+    preset: str = typer.Option("small", help="model size: small (CPU) or paper (~12 M parameters)"),
+    max_travel: float = typer.Option(100.0, help="metres of travel per subgraph"),
+    device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:1, ..."),
+    resume: Optional[Path] = typer.Option(None, help="continue from this checkpoint"),
+    seed: int = typer.Option(0),
+    threads: Optional[int] = typer.Option(1, help="torch CPU threads"),
+) -> None:
+    """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
+    from pipelines.train import train_command
+
+    if preset not in ("small", "paper"):
+        fail(f"unknown preset '{preset}'; choose small or paper")
+    history = _guard(train_command, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"), sim_sessions=sessions,
+                     sim_variants=variants, epochs=epochs, preset=preset, device=device, resume=resume, seed=seed,
+                     max_travel=max_travel, threads=threads)
+    console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
+                  f"{history['train_loss'][-1]:.4f}", highlight=False)
+
+
+@app.command("eval")
+def evaluate(
+    checkpoint: Optional[Path] = typer.Argument(None, help="P-GAT checkpoint (default: the shipped one)"),
+    out: Path = typer.Option(Path("results/eval"), "--out", "-o", help="folder for the report and recall plot"),
+    data: Optional[List[Path]] = typer.Option(None, help="keynode files (npz / reference pickle); default: held-out simulated worlds"),
+    worlds: str = typer.Option("7,8", help="simulated world seeds to evaluate on"),
+    protocol: str = typer.Option("multi-session", help="multi-session or single-session"),
+) -> None:
+    """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
+    from pgat_slam.pgat_detector import default_checkpoint
+    from pipelines.evaluate import eval_command
+
+    if protocol not in ("multi-session", "single-session"):
+        fail(f"unknown protocol '{protocol}'; choose multi-session or single-session")
+    checkpoint = checkpoint or default_checkpoint()
+    if checkpoint is None:
+        fail("no checkpoint given and none ships with this install (train one with `pgat-slam train`)")
+    report = _guard(eval_command, checkpoint, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"),
+                    protocol=protocol)
+    table = Table(title=f"place recognition ({protocol})")
+    for col in ("method", "AR@1 [%]", "AR@1% [%]"):
+        table.add_column(col)
+    for name in ("base", "pgat"):
+        r = report.get(name, {})
+        table.add_row(name, _fmt(100 * r["ar1"] if r.get("ar1") is not None else None, ".1f"),
+                      _fmt(100 * r["ar1pct"] if r.get("ar1pct") is not None else None, ".1f"))
+    Console().print(table)
+    console.print(f"report: {out}", highlight=False)
+
+
 @app.command("dump-config")
 def dump_config_cmd(
     out: Optional[Path] = typer.Argument(None, help="file to write (default: stdout)"),
