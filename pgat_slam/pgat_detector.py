@@ -162,11 +162,13 @@ class PGATDetector(LoopDetector):
         """Keep the best-scoring database window of this pass (positions, similarity, attention)."""
         b = int(np.argmax([p.max() for p in probs]))
         lo, hi = windows[b]
+        n, m = len(window), hi - lo  # crop the padding of this batch entry
+        crop = {"intra_a": (n, n), "intra_b": (m, m), "inter_ab": (n, m), "inter_ba": (m, n)}
         self.last = {
             "query": query,
             "query_nodes": window.copy(),
             "match_nodes": np.arange(lo, hi),
             "similarity": probs[b],
             "best_probability": float(probs[b].max()),
-            "attention": {k: v[b] for k, v in attention.items()},  # (H, N, N), (H, N, M), ...
+            "attention": {k: v[b][:, : crop[k][0], : crop[k][1]] for k, v in attention.items()},  # (H, N, M) ...
         }

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -24,3 +28,37 @@ def tiny_sequence(tmp_path_factory) -> Path:
     from pgat_slam.simulation import SimulationConfig, simulate
 
     return simulate(tmp_path_factory.mktemp("sim") / "tiny", SimulationConfig.tiny(), progress=False)
+
+
+CLI_TIMEOUT_S = 60
+
+
+@pytest.fixture(scope="session")
+def rerun_cli(tmp_path_factory):
+    """Run the rerun CLI with its own config folder and analytics disabled (the first call may otherwise
+    stop on an analytics notice)."""
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path_factory.mktemp("rerun-config")))
+    cmd = [sys.executable, "-m", "rerun"]
+    try:
+        subprocess.run(cmd + ["analytics", "disable"], env=env, capture_output=True, timeout=CLI_TIMEOUT_S)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        pytest.skip(f"rerun CLI not usable: {e}")
+
+    def run(*args: str) -> str:
+        out = subprocess.run(cmd + list(args), env=env, capture_output=True, text=True, timeout=CLI_TIMEOUT_S)
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    return run
+
+
+def chunks(printout: str) -> dict[str, list[str]]:
+    """`rerun rrd print` output -> {entity path: [chunk texts]}."""
+    found: dict[str, list[str]] = {}
+    for part in printout.split("Chunk(")[1:]:
+        m = re.search(r"with (\d+) rows .*? - (/\S+)", part)
+        if m:
+            found.setdefault(m.group(2), []).append(part)
+    return found
+
+

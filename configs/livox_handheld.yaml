@@ -1,0 +1,25 @@
+# Handheld Livox Avia keyframes (e.g. ../shared/data/real/hku1_livox_loop): ~3-5k points per scan,
+# 70-80 deg field of view, ~0.2 m between keyframes, a campus loop of ~60 m.
+odometry:
+  data:
+    max_range: 40.0
+    deskew: false
+  mapping:
+    voxel_size: 0.25
+keynodes:
+  spacing_m: 1.0          # short: handheld
+  cloud: local_map        # a single Livox scan is too sparse and narrow for place recognition
+  cloud_range: 30.0
+descriptor:
+  max_range: 30.0
+  sensor_height: null     # heights above the lowest point (the sensor height is not fixed)
+detector:
+  exclude_recent_m: 15.0
+verification:
+  voxel_size: 0.25
+  coarse_voxel_size: 0.5
+  min_fitness: 0.4
+  yaw_max_range: 30.0
+  bev_radius: 30.0
+graph:
+  odom_trans_sigma_floor: 0.01

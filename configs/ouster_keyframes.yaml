@@ -1,0 +1,15 @@
+# Ouster OS1-64 keyframes of a car (e.g. ../shared/data/real/mulran_riverside02_ouster): ~13k points,
+# keyframes ~6 m apart with gaps up to 63 m, which break KISS-ICP's constant-velocity guess.
+odometry:
+  data:
+    max_range: 80.0
+    deskew: false
+  adaptive_threshold:
+    initial_threshold: 6.0
+keynodes:
+  spacing_m: 10.0
+  cloud: local_map
+descriptor:
+  sensor_height: 1.8
+detector:
+  exclude_recent_m: 100.0

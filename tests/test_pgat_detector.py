@@ -1,0 +1,100 @@
+"""The live P-GAT detector: causal, bounded, deterministic; its decisions reach the Rerun recording."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import chunks
+from pgat_slam.config import Config
+from pgat_slam.detectors import KeynodeDatabase
+from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.pgat_detector import PGATDetector
+from pgat_slam.training import TrainConfig, save_checkpoint
+
+TINY = PGATConfig(descriptor_dim=256, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16])
+
+
+def _database(n: int, seed: int = 0) -> KeynodeDatabase:
+    """A loop: keynodes 10 m apart on a circle, descriptors a smooth function of position (+ noise)."""
+    rng = np.random.default_rng(seed)
+    basis = rng.normal(size=(4, 256))
+    db = KeynodeDatabase()
+    for k in range(n):
+        a = 2 * np.pi * k / 60
+        pose = np.eye(4)
+        pose[:2, 3] = 95 * np.cos(a), 95 * np.sin(a)
+        d = np.cos(a) * basis[0] + np.sin(a) * basis[1] + 0.3 * rng.normal(size=256)
+        db.add(k, pose, float(k), d / np.linalg.norm(d), rng.random((20, 60)), np.zeros((1, 3)))
+    return db
+
+
+def _detector(min_probability=0.0) -> PGATDetector:
+    torch.manual_seed(0)
+    return PGATDetector(PGAT(TINY), window_m=60.0, exclude_recent_m=80.0, shortlist_k=4,
+                        min_probability=min_probability, max_candidates=3)
+
+
+def test_only_the_past_outside_the_recent_band_is_used():
+    full = _database(100)
+    det = _detector()
+    db = KeynodeDatabase()
+    for q in range(len(full)):  # grow the database one keynode at a time, as in SLAM
+        db.add(q, full.poses[q], q, full.descriptors[q], full.contexts[q], full.clouds[q])
+        for cand in det.detect(db, q):
+            assert cand.match_id < cand.query_id <= q
+            assert db.travel[q] - db.travel[cand.match_id] > det.exclude_recent_m
+        if det.last is not None and det.last["query"] == q:
+            assert det.last["query_nodes"].max() == q
+            assert db.travel[q] - db.travel[det.last["match_nodes"].max()] > det.exclude_recent_m
+    assert det.used_positions, "the detector never ran a forward pass"
+    for q, newest in det.used_positions:
+        assert db.travel[q] - db.travel[newest] > det.exclude_recent_m
+
+
+def test_future_keynodes_do_not_change_past_decisions():
+    """Decisions at keynode q are the same whether or not later keynodes exist (nothing looks ahead)."""
+    full = _database(80)
+    a, b = _detector(), _detector()
+    db_a, db_b = KeynodeDatabase(), KeynodeDatabase()
+    decisions_a, decisions_b = [], []
+    for q in range(80):
+        for db in (db_a, db_b):
+            db.add(q, full.poses[q], q, full.descriptors[q], full.contexts[q], full.clouds[q])
+        decisions_a.append([(c.query_id, c.match_id, round(c.score, 6)) for c in a.detect(db_a, q)])
+        if q < 60:
+            decisions_b.append([(c.query_id, c.match_id, round(c.score, 6)) for c in b.detect(db_b, q)])
+    assert decisions_a[:60] == decisions_b
+
+
+def test_cost_is_bounded_by_window_and_shortlist():
+    db = _database(200)
+    det = _detector()
+    for q in range(len(db)):
+        det.detect(db, q)
+    window = len(det._query_window(db, len(db) - 1))
+    max_db_window = int(det.window_m / 10) + 2
+    assert len(det._sums) <= window * det.shortlist_k * max_db_window  # the accumulator is pruned
+
+
+def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
+    from pgat_slam.datasets import open_sequence
+    from pipelines.run import run_sequence
+
+    ckpt = tmp_path / "tiny.pt"
+    model = PGAT(TINY)
+    save_checkpoint(ckpt, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.keynodes.spacing_m = 5.0
+    cfg.detector.exclude_recent_m = 40.0
+    cfg.detector.pgat.checkpoint = ckpt
+    cfg.detector.pgat.window_m = 40.0
+    cfg.detector.pgat.min_probability = 0.01  # an untrained model: let every shortlisted pair through
+    out = tmp_path / "run"
+    metrics = run_sequence(open_sequence(tiny_sequence), out, cfg, ["none", "pgat"], rrd=out / "rec.rrd", progress=False)
+    assert metrics["loops"]["pgat"]["candidates_verified"] > 0
+    found = chunks(rerun_cli("rrd", "print", "-vvv", str(out / "rec.rrd")))
+    for path in ("/world/pgat/attention/intra_a", "/world/pgat/attention/inter", "/pgat/similarity",
+                 "/scores/best_prob", "/world/trajectory/pgat", "/world/trajectory/odometry"):
+        assert path in found, f"{path} missing from the recording"
+    assert "/world/loops/accepted" in found or "/world/loops/rejected" in found
