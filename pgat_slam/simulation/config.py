@@ -1,0 +1,142 @@
+"""Configuration of the synthetic world, the LiDAR and the driven route."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class LidarConfig(BaseModel):
+    """A spinning multi-beam LiDAR (defaults: HDL-64E-like, fewer columns to keep sequences small)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    beams: int = Field(64, ge=1, le=512, description="Number of laser beams (rings), evenly spaced in elevation.")
+    fov_min_deg: float = Field(-24.9, ge=-90.0, le=90.0, description="Elevation of the lowest beam, degrees.")
+    fov_max_deg: float = Field(2.0, ge=-90.0, le=90.0, description="Elevation of the highest beam, degrees.")
+    columns: int = Field(
+        768, ge=8, le=8192, description="Rays per beam and revolution (768 = 0.47 deg): about 40-50k points per scan."
+    )
+    min_range: float = Field(1.0, ge=0.0, description="Returns closer than this (m) are discarded.")
+    max_range: float = Field(100.0, gt=0.0, description="Returns farther than this (m) are discarded.")
+    range_noise_sigma: float = Field(0.03, ge=0.0, description="Std of the Gaussian range noise along each ray, m.")
+    dropout: float = Field(0.05, ge=0.0, lt=1.0, description="Fraction of returns randomly dropped.")
+    mount_height: float = Field(1.73, gt=0.0, le=10.0, description="Sensor height above the ground, m.")
+
+    @model_validator(mode="after")
+    def _check_ranges(self) -> LidarConfig:
+        if self.fov_max_deg <= self.fov_min_deg:
+            raise ValueError(f"fov_max_deg ({self.fov_max_deg}) must exceed fov_min_deg ({self.fov_min_deg})")
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
+        return self
+
+
+class WorldConfig(BaseModel):
+    """A procedural town: a street grid, buildings, walled compounds, open fields, trees, poles, parked cars."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    blocks_x: int = Field(3, ge=2, le=20, description="Blocks along x (the route needs at least 2x2).")
+    blocks_y: int = Field(3, ge=2, le=20, description="Blocks along y.")
+    block_min: float = Field(110.0, gt=0.0, description="Smallest street spacing (centre line to centre line), m.")
+    block_max: float = Field(160.0, gt=0.0, description="Largest street spacing, m.")
+    margin: float = Field(80.0, ge=0.0, description="Open land around the outer streets, m.")
+    lanes_per_direction: int = Field(2, ge=1, le=4, description="Driving lanes per direction.")
+    lane_width: float = Field(3.5, gt=0.0, description="Lane width, m.")
+    parking_width: float = Field(2.5, ge=0.0, description="Parking strip between lanes and sidewalk, m.")
+    sidewalk_width: float = Field(3.0, ge=0.0, description="Sidewalk between parking strip and frontage, m.")
+    open_band: bool = Field(True, description="Make one whole row or column of blocks open fields (feature-poor).")
+    walled_fraction: float = Field(
+        0.3, ge=0.0, le=1.0, description="Probability that a non-field block is a compound behind a long uniform wall."
+    )
+    building_height_min: float = Field(6.0, gt=0.0, description="Lowest building, m.")
+    building_height_max: float = Field(30.0, gt=0.0, description="Tallest building, m.")
+    open_tree_density: float = Field(1e-3, ge=0.0, description="Trees per m^2 in fields and the margin.")
+    street_tree_probability: float = Field(0.5, ge=0.0, le=1.0, description="Chance an urban street side has trees.")
+    parking_probability: float = Field(0.6, ge=0.0, le=1.0, description="Occupancy of parking slots on urban streets.")
+    session_change_rate: float = Field(
+        0.35, ge=0.0, le=1.0, description="Share of parking slots re-drawn in a session other than 0."
+    )
+    ground_grade: float = Field(0.015, ge=0.0, le=0.1, description="Largest mean slope of the ground per axis.")
+    ground_amplitude: float = Field(1.5, ge=0.0, description="Amplitude of the ground undulation, m.")
+    ground_wavelength: float = Field(260.0, gt=1.0, description="Main wavelength of the ground undulation, m.")
+    roughness: float = Field(0.08, ge=0.0, le=1.0, description="RMS of the short-wave ground roughness, m.")
+    roughness_wavelength: float = Field(2.5, gt=0.1, description="Shortest roughness wavelength (longest: 4x), m.")
+    ground_resolution: float = Field(
+        1.0, gt=0.1, description="Ground mesh spacing, m (at most half the shortest roughness wavelength)."
+    )
+
+    @model_validator(mode="after")
+    def _check_sizes(self) -> WorldConfig:
+        if self.block_max < self.block_min:
+            raise ValueError(f"block_max ({self.block_max}) must be >= block_min ({self.block_min})")
+        if self.building_height_max < self.building_height_min:
+            raise ValueError("building_height_max must be >= building_height_min")
+        if self.roughness > 0 and self.ground_resolution > self.roughness_wavelength / 2:
+            raise ValueError(
+                f"ground_resolution ({self.ground_resolution} m) must be at most half of roughness_wavelength "
+                f"({self.roughness_wavelength} m)"
+            )
+        if self.block_min <= 2 * self.half_street_width + 4.0:
+            raise ValueError(
+                f"block_min ({self.block_min} m) leaves no room for buildings between streets "
+                f"{2 * self.half_street_width:.1f} m wide"
+            )
+        return self
+
+    @property
+    def half_street_width(self) -> float:
+        """Centre line to the building frontage line, m."""
+        return self.lanes_per_direction * self.lane_width + self.parking_width + self.sidewalk_width
+
+
+class RouteConfig(BaseModel):
+    """A drive on the street grid that revisits streets in both directions and in the other lane."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    variant: int = Field(0, ge=0, description="Route seed: picks where on the grid and in which orientation to drive.")
+    length: float = Field(2000.0, gt=10.0, description="Total driven length, m.")
+    rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="Scan rate, Hz.")
+    cruise_speed: float = Field(15.0, gt=0.0, le=40.0, description="Speed on straights, m/s.")
+    speed_variation: float = Field(
+        0.2, ge=0.0, lt=1.0, description="Largest fractional slow-down on straights (smooth, random along the road)."
+    )
+    turn_radius: float = Field(10.0, gt=1.0, description="Radius of the arcs driven at corners, m.")
+    lateral_accel: float = Field(
+        3.0, gt=0.0, description="Largest lateral acceleration, m/s^2 (slows the car at corners)."
+    )
+    accel: float = Field(1.5, gt=0.0, description="Largest longitudinal acceleration and braking, m/s^2.")
+
+
+class SimulationConfig(BaseModel):
+    """Everything that determines a simulated sequence: same config -> identical bytes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(0, ge=0, description="World seed: street grid, buildings, trees, ground, default parked cars.")
+    session: int = Field(0, ge=0, description="Session: re-draws some parked cars, and the sensor noise.")
+    world: WorldConfig = Field(default_factory=WorldConfig)
+    lidar: LidarConfig = Field(default_factory=LidarConfig)
+    route: RouteConfig = Field(default_factory=RouteConfig)
+
+    @classmethod
+    def tiny(cls, seed: int = 0, session: int = 0) -> SimulationConfig:
+        """A ~300 m drive around a small town with one revisit and a sparse LiDAR, for tests (a few seconds)."""
+        return cls(
+            seed=seed,
+            session=session,
+            world=WorldConfig(
+                blocks_x=2,
+                blocks_y=2,
+                block_min=34.0,
+                block_max=38.0,
+                margin=30.0,
+                lanes_per_direction=1,
+                parking_width=2.0,
+                sidewalk_width=2.0,
+                building_height_max=15.0,
+            ),
+            lidar=LidarConfig(beams=16, columns=256, max_range=60.0),
+            route=RouteConfig(length=300.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
+        )

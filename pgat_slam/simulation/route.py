@@ -1,0 +1,151 @@
+"""The driven route: a fixed figure on a 2x2-block part of the street grid, placed and oriented by a route seed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pgat_slam.simulation.config import SimulationConfig
+from pgat_slam.simulation.world import URBAN, Ground, StreetGrid, street_grid
+
+# One cycle of the route over the nodes (i, j) of 2x2 blocks, with the lane of each edge (0 = kerb side).
+# Right-hand traffic, no U-turns. Edges 0-7 are a lap around the outside; then it drives (0,0)->(1,0) again
+# (same direction, same lane), the middle streets (new), (1,2)->(2,2)->(2,1) (opposite direction) and
+# (0,1)->(0,0) again in the inner lane (same direction, lateral offset). The cycle repeats if the length asks.
+_NODES = [(0, 0), (1, 0), (2, 0), (2, 1), (2, 2), (1, 2), (0, 2), (0, 1),
+          (0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (2, 1), (1, 1), (0, 1), (0, 0)]  # fmt: skip
+_LANES = [0] * 15 + [1]  # lane of the edge _NODES[k] -> _NODES[k + 1]
+_ROUTE_STREAM = 77
+
+
+def _urban_sides(grid: StreetGrid, a: np.ndarray, b: np.ndarray) -> int:
+    """How many of the two blocks beside the street a -> b (node indices) are URBAN."""
+    lo = np.minimum(a, b)
+    beside = [lo - [0, 1], lo] if a[1] == b[1] else [lo - [1, 0], lo]  # (i, j) of the blocks on either side
+    nx, ny = grid.kind.shape
+    return sum(0 <= i < nx and 0 <= j < ny and grid.kind[i, j] == URBAN for i, j in beside)
+
+
+def _placed_nodes(grid: StreetGrid, variant: int, seed: int) -> np.ndarray:
+    """The cycle's nodes as world xy (K, 2): one of 8 symmetries of the figure at some place on the grid, drawn
+    by the route seed among those whose first street is most built-up (odometry starts from rest there)."""
+    rng = np.random.default_rng([seed, _ROUTE_STREAM, variant])
+    shifts = [(ox, oy) for ox in range(len(grid.xs) - 2) for oy in range(len(grid.ys) - 2)]
+    places = [(turns, mirror, *shift) for turns in range(4) for mirror in (False, True) for shift in shifts]
+    best, best_score = None, -1
+    for k in rng.permutation(len(places)):
+        turns, mirror, ox, oy = places[k]
+        c = np.array(_NODES, float) - 1.0  # (K, 2) centred on the middle node
+        if mirror:
+            c[:, 1] *= -1
+        for _ in range(turns):
+            c = np.stack([-c[:, 1], c[:, 0]], 1)
+        ij = np.rint(c + 1.0).astype(int) + [ox, oy]
+        if (score := _urban_sides(grid, ij[0], ij[1])) > best_score:
+            best, best_score = ij, score
+    return np.stack([grid.xs[best[:, 0]], grid.ys[best[:, 1]]], 1)
+
+
+def _lane_polyline(nodes: np.ndarray, lanes: list[int], offsets: list[float]) -> np.ndarray:
+    """Vertices (M, 2) of the lane centre line: starts mid first edge, one vertex per turn."""
+    u = np.diff(nodes, axis=0)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)  # (E, 2) edge directions
+    right = np.stack([u[:, 1], -u[:, 0]], 1)
+    d = np.array([offsets[lane] for lane in lanes])  # (E,) offset of each edge to the right of its direction
+    vertices = [0.5 * (nodes[0] + nodes[1]) + d[0] * right[0]]
+    for e in range(len(u) - 1):
+        if np.dot(u[e], u[e + 1]) > 0.5:  # straight on (the figure changes lanes only at turns)
+            continue
+        vertices.append(nodes[e + 1] + d[e] * right[e] + d[e + 1] * right[e + 1])
+    vertices.append(nodes[-1] + d[-1] * right[-1])
+    return np.array(vertices)
+
+
+def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fillet each vertex with a circular arc -> dense (xy (P, 2), heading (P,), curvature (P,))."""
+    seg = np.diff(vertices, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / length[:, None]
+    xy, heading, curv = [], [], []
+    start = vertices[0]
+    for k in range(len(u)):
+        end, trim, arc = vertices[k + 1], 0.0, None
+        if k + 1 < len(u):
+            a, b = u[k], u[k + 1]
+            turn = np.arctan2(a[0] * b[1] - a[1] * b[0], np.dot(a, b))  # signed, left positive
+            r = min(radius, 0.45 * min(length[k], length[k + 1]) / np.tan(abs(turn) / 2))
+            trim = r * np.tan(abs(turn) / 2)
+            end = vertices[k + 1] - trim * a
+            arc = (r, turn)
+        n = max(int(np.linalg.norm(end - start) / step), 1)
+        t = np.arange(n)[:, None] / n
+        xy.append(start + t * (end - start))
+        heading.append(np.full(n, np.arctan2(u[k, 1], u[k, 0])))
+        curv.append(np.zeros(n))
+        if arc is not None:
+            r, turn = arc
+            h0 = np.arctan2(u[k, 1], u[k, 0])
+            left = np.array([-u[k, 1], u[k, 0]])
+            centre = end + np.sign(turn) * r * left
+            m = max(int(r * abs(turn) / step), 2)
+            h = h0 + turn * np.arange(m) / m
+            xy.append(centre + np.sign(turn) * r * np.stack([np.sin(h), -np.cos(h)], 1))
+            heading.append(h)
+            curv.append(np.full(m, np.sign(turn) / r))
+            start = vertices[k + 1] + trim * u[k + 1]
+    xy.append(vertices[-1][None])
+    heading.append(np.array([np.arctan2(u[-1, 1], u[-1, 0])]))
+    curv.append(np.zeros(1))
+    return np.concatenate(xy), np.unwrap(np.concatenate(heading)), np.concatenate(curv)
+
+
+def _speed_profile(s: np.ndarray, curvature: np.ndarray, config: SimulationConfig) -> np.ndarray:
+    """Speed (P,) along the dense path: from 1 m/s up to cruise with smooth random slow-downs, slower in turns."""
+    rc = config.route
+    rng = np.random.default_rng([config.seed, _ROUTE_STREAM, rc.variant, 1])
+    lam, phase = rng.uniform([150.0, 50.0], [300.0, 110.0]), rng.uniform(0, 2 * np.pi, 2)
+    slow = np.clip(
+        0.5 + 0.35 * np.sin(2 * np.pi * s / lam[0] + phase[0]) + 0.25 * np.sin(2 * np.pi * s / lam[1] + phase[1]), 0, 1
+    )
+    v = rc.cruise_speed * (1.0 - rc.speed_variation * slow)
+    v = np.minimum(v, np.sqrt(rc.lateral_accel / np.maximum(np.abs(curvature), 1e-9)))
+    v[0] = min(v[0], 1.0)  # the car drives off from (almost) standstill
+    ds = np.diff(s)
+    for i in range(1, len(v)):  # accelerate at most rc.accel
+        v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * rc.accel * ds[i - 1]))
+    for i in range(len(v) - 2, -1, -1):  # brake at most rc.accel
+        v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * rc.accel * ds[i]))
+    return v
+
+
+def poses_on_ground(xy: np.ndarray, heading: np.ndarray, ground: Ground, height: float) -> np.ndarray:
+    """Sensor poses (N, 4, 4) T_world_sensor of a car at xy (N, 2) with heading (N,), tilted with the ground."""
+    z_axis = ground.normal(xy)  # (N, 3)
+    forward = np.stack([np.cos(heading), np.sin(heading), np.zeros_like(heading)], 1)
+    x_axis = forward - np.sum(forward * z_axis, 1, keepdims=True) * z_axis
+    x_axis /= np.linalg.norm(x_axis, axis=1, keepdims=True)
+    poses = np.tile(np.eye(4), (len(xy), 1, 1))
+    poses[:, :3, :3] = np.stack([x_axis, np.cross(z_axis, x_axis), z_axis], 2)
+    poses[:, :3, 3] = np.concatenate([xy, ground.smooth_height(xy)[:, None]], 1) + height * z_axis
+    return poses
+
+
+def route_poses(config: SimulationConfig) -> np.ndarray:
+    """Ground-truth sensor poses (N, 4, 4) of the route, one per scan at config.route.rate_hz (no meshes built)."""
+    wc, rc = config.world, config.route
+    grid = street_grid(config.seed, wc)
+    cycle = _placed_nodes(grid, rc.variant, config.seed)
+    cycle_length = np.sum(np.linalg.norm(np.diff(cycle, axis=0), axis=1))
+    repeats = int(np.ceil(rc.length / cycle_length)) + 1
+    nodes = np.concatenate([cycle[:-1]] * repeats + [cycle[-1:]])
+    offsets = [(wc.lanes_per_direction - 0.5 - min(k, wc.lanes_per_direction - 1)) * wc.lane_width for k in range(2)]
+    vertices = _lane_polyline(nodes, _LANES * repeats, offsets)
+    xy, heading, curvature = _smooth_path(vertices, rc.turn_radius)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    v = _speed_profile(s, curvature, config)
+
+    dt, s_scan = 1.0 / rc.rate_hz, [0.0]  # arc length at each scan: midpoint integration of ds/dt = v(s)
+    while (nxt := s_scan[-1] + dt * np.interp(s_scan[-1] + 0.5 * dt * np.interp(s_scan[-1], s, v), s, v)) <= rc.length:
+        s_scan.append(nxt)
+    s_scan = np.array(s_scan)
+    xy_scan = np.stack([np.interp(s_scan, s, xy[:, 0]), np.interp(s_scan, s, xy[:, 1])], 1)
+    return poses_on_ground(xy_scan, np.interp(s_scan, s, heading), Ground(config.seed, wc), config.lidar.mount_height)

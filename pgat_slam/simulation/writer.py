@@ -1,0 +1,128 @@
+"""Writing and reading simulated sequences (KITTI-style folders with a pgat_sim.json marker).
+
+Layout::
+
+    OUT_DIR/
+      pgat_sim.json        marker + metadata: format, version, seeds, session, config, scan count, world bounds
+      velodyne/000000.bin  KITTI float32 x y z intensity in the sensor frame, one file per scan
+      poses.txt            ground truth T_world_sensor, KITTI 3x4 row-major per line, one line per scan
+      times.txt            seconds, one per scan
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from rich.progress import Progress
+
+from pgat_slam.simulation.config import SimulationConfig
+from pgat_slam.simulation.route import route_poses
+from pgat_slam.simulation.world import World
+
+MARKER = "pgat_sim.json"
+FORMAT, VERSION = "pgat-sim", 1
+_NOISE_STREAM = 2000
+
+
+def scan_rng(config: SimulationConfig, index: int) -> np.random.Generator:
+    """The sensor-noise generator of scan ``index``: scans are reproducible one by one, in any order."""
+    return np.random.default_rng([config.seed, _NOISE_STREAM + config.session, config.route.variant, index])
+
+
+def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
+    """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
+
+    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir} exists and is not a directory")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out_dir} is not empty (pass overwrite=True to replace it)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    poses = route_poses(config)  # (N, 4, 4)
+    world = World.from_config(config)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        (tmp / "velodyne").mkdir()
+        n_points = np.zeros(len(poses), int)
+        with Progress(disable=not progress) as bar:
+            task = bar.add_task(f"simulating {out_dir.name}", total=len(poses))
+            for i, pose in enumerate(poses):
+                points = world.scan(pose, scan_rng(config, i))
+                points.tofile(tmp / "velodyne" / f"{i:06d}.bin")
+                n_points[i] = len(points)
+                bar.advance(task)
+        np.savetxt(tmp / "poses.txt", poses[:, :3, :].reshape(-1, 12), fmt="%.9e")
+        np.savetxt(tmp / "times.txt", np.arange(len(poses)) / config.route.rate_hz, fmt="%.6f")
+        meta = {
+            "format": FORMAT,
+            "version": VERSION,
+            "seed": config.seed,
+            "session": config.session,
+            "route_variant": config.route.variant,
+            "num_scans": len(poses),
+            "points_per_scan_mean": float(n_points.mean()),
+            "route_length_m": float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))),
+            "world_bounds": world.bounds,
+            "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed",
+            "config": config.model_dump(),
+        }
+        (tmp / MARKER).write_text(json.dumps(meta, indent=2))
+        if out_dir.exists():  # empty, or replaced with overwrite=True
+            shutil.rmtree(out_dir)
+        os.rename(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def is_simulated(seq_dir: Path) -> bool:
+    """Whether ``seq_dir`` is a complete sequence written by :func:`simulate`."""
+    try:
+        return read_metadata(seq_dir)["format"] == FORMAT
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def read_metadata(seq_dir: Path) -> dict:
+    """The contents of ``seq_dir/pgat_sim.json``."""
+    path = Path(seq_dir) / MARKER
+    if not path.is_file():
+        raise ValueError(f"{seq_dir} is not a simulated sequence (no {MARKER})")
+    return json.loads(path.read_text())
+
+
+def load_poses_kitti(path: Path) -> np.ndarray:
+    """KITTI pose file (3x4 row-major per line) -> (N, 4, 4)."""
+    rows = np.loadtxt(path, ndmin=2)
+    if rows.shape[1] != 12:
+        raise ValueError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    return poses
+
+
+def read_scan(path: Path) -> np.ndarray:
+    """A KITTI .bin scan -> (N, 4) float32 x y z intensity."""
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+
+
+def load_simulated(seq_dir: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
+    """-> (scan paths (N,), ground-truth poses (N, 4, 4) T_world_sensor, times (N,) s) of a simulated sequence."""
+    seq_dir = Path(seq_dir)
+    meta = read_metadata(seq_dir)
+    scans = sorted((seq_dir / "velodyne").glob("*.bin"))
+    poses = load_poses_kitti(seq_dir / "poses.txt")
+    times = np.loadtxt(seq_dir / "times.txt", ndmin=1)
+    if not len(scans) == len(poses) == len(times) == meta["num_scans"]:
+        raise ValueError(
+            f"{seq_dir}: {len(scans)} scans, {len(poses)} poses, {len(times)} times, metadata says {meta['num_scans']}"
+        )
+    return scans, poses, times

@@ -1,0 +1,221 @@
+"""Tests of the synthetic town, the LiDAR simulator, the route and the sequence writer (tiny configs)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pgat_slam.simulation import (
+    LidarConfig,
+    RouteConfig,
+    SimulationConfig,
+    World,
+    WorldConfig,
+    is_simulated,
+    load_simulated,
+    read_metadata,
+    read_scan,
+    route_poses,
+    simulate,
+    writer,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_seq(tmp_path_factory):
+    return simulate(tmp_path_factory.mktemp("sim") / "seq", SimulationConfig.tiny(seed=3), progress=False)
+
+
+def _files(seq_dir):
+    return {p.relative_to(seq_dir).as_posix(): p.read_bytes() for p in sorted(seq_dir.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_identical_bytes(tiny_seq, tmp_path):
+    again = simulate(tmp_path / "again", SimulationConfig.tiny(seed=3), progress=False)
+    assert _files(tiny_seq) == _files(again)
+
+
+def test_different_seed_gives_a_different_world():
+    a, b = SimulationConfig.tiny(seed=3), SimulationConfig.tiny(seed=4)
+    pose = route_poses(a)[10]
+    scan_a = World(a.world, a.seed, lidar=a.lidar).scan(pose, np.random.default_rng(0))
+    scan_b = World(b.world, b.seed, lidar=b.lidar).scan(pose, np.random.default_rng(0))
+    assert scan_a.shape != scan_b.shape or not np.array_equal(scan_a, scan_b)
+    assert not np.allclose(route_poses(a)[-1], route_poses(b)[-1])
+
+
+def _height_map(world: World, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Top-down raycast: (M, 2) cell centres and (M,) height of the first surface hit."""
+    xmin, ymin, _, xmax, ymax, zmax = world.bounds
+    xy = np.stack(np.meshgrid(np.arange(xmin + step, xmax - step, step), np.arange(ymin + step, ymax - step, step)), -1)
+    xy = xy.reshape(-1, 2)
+    rays = np.concatenate([xy, np.full((len(xy), 1), zmax + 10), np.tile([0.0, 0.0, -1.0], (len(xy), 1))], 1)
+    t = world.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    return xy, zmax + 10 - t
+
+
+def test_session_moves_cars_but_not_buildings():
+    cfg = SimulationConfig.tiny(seed=3)
+    w0, w1 = World(cfg.world, cfg.seed, 0, cfg.lidar), World(cfg.world, cfg.seed, 1, cfg.lidar)
+    assert not np.array_equal(w0.cars, w1.cars)
+    xy, h0 = _height_map(w0)
+    _, h1 = _height_map(w1)
+    changed = np.abs(h0 - h1) > 1e-3
+    assert changed.any()
+    cars = np.concatenate([w0.cars, w1.cars])[:, :2]
+    near_car = np.min(np.linalg.norm(xy[changed, None] - cars[None], axis=2), axis=1)
+    assert near_car.max() < 3.5  # every change lies at a parked car
+    assert np.array_equal(World(cfg.world, cfg.seed, 0, cfg.lidar).cars, w0.cars)
+
+
+def test_layout_is_readable_by_kiss_icp_generic_loader(tiny_seq):
+    from kiss_icp.datasets import dataset_factory
+
+    meta = read_metadata(tiny_seq)
+    assert is_simulated(tiny_seq) and meta["format"] == "pgat-sim" and meta["seed"] == 3
+    assert SimulationConfig.model_validate(meta["config"]) == SimulationConfig.tiny(seed=3)
+    scans, poses, times = load_simulated(tiny_seq)
+    assert len(scans) == len(poses) == len(times) == meta["num_scans"] > 100
+    assert poses.shape == (len(scans), 4, 4) and np.allclose(poses[:, 3], [0, 0, 0, 1])
+    np.testing.assert_allclose(np.diff(times), 0.1, atol=1e-6)
+    dataset = dataset_factory("generic", tiny_seq / "velodyne")
+    assert len(dataset) == len(scans)
+    points, stamps = dataset[5]
+    assert points.shape == (len(read_scan(scans[5])), 3) and points.shape[0] > 1000 and len(stamps) == 0
+    np.testing.assert_array_equal(points, read_scan(scans[5])[:, :3].astype(np.float64))
+    np.testing.assert_allclose(poses, route_poses(SimulationConfig.tiny(seed=3)), atol=1e-6)
+
+
+def test_is_simulated_rejects_other_folders(tmp_path):
+    assert not is_simulated(tmp_path)
+    (tmp_path / "pgat_sim.json").write_text(json.dumps({"format": "something-else"}))
+    assert not is_simulated(tmp_path)
+    with pytest.raises(ValueError, match="not a simulated sequence"):
+        load_simulated(tmp_path / "missing")
+
+
+def test_tiny_route_revisits_a_place():
+    p = route_poses(SimulationConfig.tiny())[:, :3, 3]
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    i, j = np.nonzero(d < 3.0)
+    assert np.any(j - i > 50)
+
+
+def _heading(poses):
+    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+
+
+def test_default_route_revisits_in_both_directions_and_in_the_other_lane():
+    cfg = SimulationConfig()
+    poses = route_poses(cfg)
+    p, yaw = poses[:, :2, 3], _heading(poses)
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert abs(steps.sum() - cfg.route.length) < 0.01 * cfg.route.length
+    assert 1.0 <= np.median(steps) <= 1.5 and steps.max() < 1.6  # 10 Hz at 10-15 m/s
+    assert np.abs(np.diff(np.unwrap(yaw))).max() < np.deg2rad(15)  # turns are arcs, not jumps
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    dyaw = np.abs(np.angle(np.exp(1j * (yaw[:, None] - yaw[None]))))
+    later = np.arange(len(p))[None] - np.arange(len(p))[:, None] > 200
+    same = later & (dyaw < np.deg2rad(10))
+    assert np.any(same & (d < 0.5))  # same lane, same direction
+    assert np.any(same & (np.abs(d - cfg.world.lane_width) < 0.3))  # other lane, same direction
+    assert np.any(later & (dyaw > np.deg2rad(170)) & (d < 12.0))  # opposite direction
+
+
+def test_route_follows_the_ground():
+    cfg = SimulationConfig.tiny(seed=5)
+    poses = route_poses(cfg)
+    world = World(cfg.world, cfg.seed, lidar=cfg.lidar)
+    foot = poses[:, :3, 3] - cfg.lidar.mount_height * poses[:, :3, 2]
+    np.testing.assert_allclose(foot[:, 2], world.ground.smooth_height(foot[:, :2]), atol=1e-6)
+    np.testing.assert_allclose(
+        poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (len(poses), 1, 1)), atol=1e-9
+    )
+    assert np.ptp(poses[:, 2, 3]) > 0.2  # the ground is not flat
+
+
+def test_scan_points_are_in_range_and_in_the_sensor_frame():
+    cfg = SimulationConfig.tiny(seed=3)
+    world = World(cfg.world, cfg.seed, lidar=cfg.lidar)
+    pose = route_poses(cfg)[40]
+    points = world.scan(pose)
+    assert points.dtype == np.float32 and points.shape[1] == 4 and len(points) > 0.5 * 16 * 256
+    r = np.linalg.norm(points[:, :3], axis=1)
+    assert r.max() <= cfg.lidar.max_range and r.min() >= cfg.lidar.min_range
+    assert 0.0 <= points[:, 3].min() and points[:, 3].max() <= 1.0
+    elevation = np.rad2deg(np.arcsin(points[:, 2] / r))
+    assert elevation.min() > cfg.lidar.fov_min_deg - 1 and elevation.max() < cfg.lidar.fov_max_deg + 1
+    in_world = points[:, :3].astype(float) @ pose[:3, :3].T + pose[:3, 3]
+    below = in_world[points[:, 2] < -1.0]  # the lower returns hit the ground around the car
+    assert np.median(np.abs(below[:, 2] - world.ground.height(below[:, :2]))) < 0.1
+
+
+def test_scan_without_noise_lies_on_the_scene():
+    cfg = SimulationConfig.tiny(seed=3)
+    cfg.lidar = LidarConfig(beams=16, columns=256, max_range=60.0, range_noise_sigma=0.0, dropout=0.0)
+    world = World(cfg.world, cfg.seed, lidar=cfg.lidar)
+    pose = route_poses(cfg)[40]
+    points = world.scan(pose)[:, :3].astype(float) @ pose[:3, :3].T + pose[:3, 3]
+    distance = world.scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    assert np.percentile(distance, 99) < 0.02
+    with pytest.raises(ValueError, match="4x4"):
+        world.scan(np.eye(3))
+
+
+def test_refuses_a_non_empty_folder_unless_overwrite(tiny_seq, tmp_path):
+    out = tmp_path / "seq"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    cfg = SimulationConfig.tiny(seed=3)
+    cfg.route.length = 30.0
+    with pytest.raises(FileExistsError, match="not empty"):
+        simulate(out, cfg, progress=False)
+    assert (out / "keep.txt").exists()
+    simulate(out, cfg, progress=False, overwrite=True)
+    assert not (out / "keep.txt").exists() and is_simulated(out)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert is_simulated(simulate(empty, cfg, progress=False))
+
+
+def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
+    calls = []
+
+    def failing_scan(self, pose, rng=None):
+        calls.append(1)
+        if len(calls) > 5:
+            raise RuntimeError("interrupted")
+        return np.zeros((10, 4), np.float32)
+
+    monkeypatch.setattr(World, "scan", failing_scan)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        simulate(tmp_path / "seq", SimulationConfig.tiny(), progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: LidarConfig(fov_min_deg=5.0, fov_max_deg=2.0),
+        lambda: LidarConfig(min_range=50.0, max_range=10.0),
+        lambda: LidarConfig(dropout=1.0),
+        lambda: LidarConfig(range_noise_sigma=-0.1),
+        lambda: LidarConfig(beams=0),
+        lambda: WorldConfig(block_min=15.0),
+        lambda: WorldConfig(block_min=150.0, block_max=120.0),
+        lambda: WorldConfig(ground_resolution=3.0),
+        lambda: RouteConfig(speed=3.0),
+        lambda: SimulationConfig(seed=-1),
+    ],
+)
+def test_bad_config_is_rejected(make):
+    with pytest.raises(ValueError):
+        make()
+
+
+def test_writer_marker_constant_matches_layout(tiny_seq):
+    assert (tiny_seq / writer.MARKER).is_file() and (tiny_seq / "velodyne" / "000000.bin").is_file()
+    assert not any(p.name.startswith(".") for p in tiny_seq.parent.iterdir())  # no temporary folder left
