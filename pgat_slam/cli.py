@@ -49,7 +49,7 @@ def print_summary(metrics: dict) -> None:
                       _fmt(loops.get("recall"), ".0%"))
     Console().print(table)
     for ev in metrics.get("events", [])[:10]:
-        console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False)
+        console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False, soft_wrap=True)
     if len(metrics.get("events", [])) > 10:
         console.print(f"[yellow]... {len(metrics['events']) - 10} more events in metrics.json[/]")
     console.print(f"outputs: {metrics['out_dir']}", highlight=False)

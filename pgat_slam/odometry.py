@@ -24,7 +24,14 @@ class OdometryMapping(_Strict, MappingConfig):
 
 
 class OdometryRegistration(_Strict, RegistrationConfig):
-    """kiss-icp's ``registration`` section."""
+    """kiss-icp's ``registration`` section.
+
+    ``max_num_threads`` defaults to 1 here (kiss-icp: 0 = all cores): with several threads KISS-ICP's
+    sums are added in a varying order and runs differ in the last bits, so the same input would not
+    give the same trajectory. The setting is process-wide: the first KissICP created fixes it.
+    """
+
+    max_num_threads: int = Field(1, ge=0, description="KISS-ICP threads; 1 = bit-for-bit reproducible, 0 = all cores")
 
 
 class OdometryThreshold(_Strict, AdaptiveThresholdConfig):

@@ -112,7 +112,12 @@ class PGATDetector(LoopDetector):
         probs, attention = self._score(db, window, windows)
         for (lo, hi), p in zip(windows, probs):
             for a, i in enumerate(window):
+                # an older query-window node may sit close to the database: keep only pairs that are
+                # themselves more than exclude_recent_m of travel apart
+                limit = travel[i] - self.exclude_recent_m
                 for b, j in enumerate(range(lo, hi)):
+                    if travel[j] >= limit:
+                        break
                     acc = self._sums.setdefault((int(i), j), [0.0, 0])
                     acc[0] += float(p[a, b])
                     acc[1] += 1

@@ -38,10 +38,14 @@ def prepare_output(out_dir: Path, overwrite: bool) -> Path:
 
 
 def publish_output(staging: Path, out_dir: Path) -> None:
-    """Move the finished staging folder into place (replacing an old OUT_DIR only now)."""
+    """Move the finished staging folder into place. An old OUT_DIR is renamed aside first and deleted last,
+    so a crash at any moment leaves a complete folder: the old one (maybe under its hidden name) or the new."""
+    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
     if out_dir.exists():
-        shutil.rmtree(out_dir) if out_dir.is_dir() else out_dir.unlink()
+        os.replace(out_dir, old)
     os.replace(staging, out_dir)
+    if old.exists():
+        shutil.rmtree(old) if old.is_dir() else old.unlink()
 
 
 def _trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:

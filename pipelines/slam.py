@@ -7,24 +7,27 @@ is declared, and loop decisions use only what came before it. ``--compare`` is t
 
 from __future__ import annotations
 
-import os
-import shutil
+import signal
+import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from pgat_slam.config import Config, dump_config
+from pgat_slam.config import Config
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.odometry import Odometry
 from pgat_slam.types import LoopClosure
 
-MIN_SCAN_POINTS = 100
+MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
+TIME_GAP_FACTOR = 3.0  # a time step above this many median scan periods is reported as a gap
+RANGE_SPIKE_FACTOR = 5.0  # a scan whose median range jumps by this factor against the recent ones is skipped
+RANGE_WINDOW = 20  # recent scans whose median ranges are the reference for range spikes
 
 
 class OutputExistsError(ValueError):
@@ -103,7 +106,13 @@ def clean_scan(points: np.ndarray) -> tuple[np.ndarray, str | None]:
 
 
 class SlamPipeline:
-    """Runs a sequence through odometry and the requested back ends, and writes the outputs."""
+    """Runs a sequence through odometry and the requested back ends, and writes the outputs.
+
+    Data faults never stop a run: unreadable, empty or implausible scans are skipped (the pose is held)
+    and, like time gaps and non-increasing timestamps, logged in ``front.events``. Ctrl-C during the scan
+    loop stops it after the current scan (the results so far are kept, ``front.interrupted``); a second
+    Ctrl-C aborts at once (KeyboardInterrupt).
+    """
 
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
         self.sequence = sequence
@@ -112,6 +121,9 @@ class SlamPipeline:
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()
+        self._stop_requested = False
+        self._recent_ranges: deque[float] = deque(maxlen=RANGE_WINDOW)  # median range of recent scans, m
+        self._period: float | None = None  # median scan period, s
 
     # -- the scan loop ----------------------------------------------------------------------------------
     def run(self, max_scans: int | None = None) -> FrontEnd:
@@ -120,23 +132,82 @@ class SlamPipeline:
         selector = KeynodeSelector(cfg.keynodes)
         n = len(self.sequence) if max_scans is None else min(max_scans, len(self.sequence))
         times = self.sequence.times
+        if times is not None and len(times) > 1:
+            steps = np.diff(np.asarray(times, dtype=np.float64))
+            self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
         columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                    TextColumn("{task.fields[info]}")]
-        with Progress(*columns, disable=not self.progress, transient=False) as bar:
+        with Progress(*columns, disable=not self.progress, transient=False) as bar, self._deferred_sigint():
             task = bar.add_task(f"{self.sequence.name}", total=n, info="")
-            try:
-                for i in range(n):
+            for i in range(n):
+                try:
+                    if self._stop_requested:
+                        raise KeyboardInterrupt
                     self._scan(i, odometry, selector, times)
-                    bar.update(task, advance=1, info=f"{len(front.keynode_scans)} keynodes, "
-                               + ", ".join(f"{b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none"))
-            except KeyboardInterrupt:
-                front.interrupted = True
-                front.events.append({"scan": len(front.odom_poses), "event": "interrupted by the user"})
+                except KeyboardInterrupt:
+                    if not self._consistent(i):  # raised half-way through a scan: nothing safe to keep
+                        raise
+                    front.interrupted = True
+                    front.events.append({"scan": i, "kind": "interrupted", "event": "interrupted by the user"})
+                    break
+                bar.update(task, advance=1, info=f"{len(front.keynode_scans)} keynodes, "
+                           + ", ".join(f"{b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none"))
         if not front.keynode_scans:
-            raise ValueError(f"{self.sequence.name}: no scan could be registered, so there is no keynode")
+            why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
+            raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")
         for b in self.backends:
             b.finish()
         return front
+
+    def _consistent(self, i: int) -> bool:
+        """True when exactly scans 0..i-1 are processed and every back end holds every keynode."""
+        front = self.front
+        k = len(front.keynode_scans)
+        return (len(front.odom_poses) == len(front.scan_keynode) == i
+                and all(len(b.graph.keynode_ids) == len(b.closer.db.ids) == k for b in self.backends))
+
+    @contextmanager
+    def _deferred_sigint(self):
+        """While the scan loop runs, the first SIGINT only asks it to stop after the current scan."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def request_stop(signum, frame):
+            if self._stop_requested:
+                raise KeyboardInterrupt
+            self._stop_requested = True
+
+        previous = signal.signal(signal.SIGINT, request_stop)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    def _event(self, i: int, kind: str, text: str) -> None:
+        self.front.events.append({"scan": i, "kind": kind, "event": text})
+
+    def _check_scan(self, i: int, points: np.ndarray, times) -> tuple[str, str] | None:
+        """Log timing faults; returns (kind, why) when the scan must be skipped, else None."""
+        if times is not None and i > 0:
+            dt = float(times[i] - times[i - 1])
+            if dt <= 0:
+                self._event(i, "timestamp", f"timestamp does not increase ({times[i]:.6f} after {times[i - 1]:.6f})")
+            elif self._period and dt > TIME_GAP_FACTOR * self._period:
+                self._event(i, "time_gap", f"time gap of {dt:.3f} s ({dt / self._period:.0f}x the median scan "
+                            f"period {self._period:.3f} s): scans missing?")
+        if len(points) < MIN_SCAN_POINTS:
+            return "too_few_points", f"{len(points)} valid points (< {MIN_SCAN_POINTS})"
+        ranges = np.linalg.norm(points, axis=1)
+        median = float(np.median(ranges))
+        recent = float(np.median(self._recent_ranges)) if len(self._recent_ranges) >= 5 else None
+        self._recent_ranges.append(median)  # skipped scans count too: a lasting change is accepted soon
+        if recent and not recent / RANGE_SPIKE_FACTOR <= median <= recent * RANGE_SPIKE_FACTOR:
+            max_range = self.config.odometry.data.max_range
+            return "range_spike", (f"range spike: median range {median:.1f} m against {recent:.1f} m in the recent "
+                                   f"scans, {np.mean(ranges > max_range):.0%} of points beyond the odometry "
+                                   f"max_range ({max_range:g} m)")
+        return None
 
     def _scan(self, i: int, odometry: Odometry, selector: KeynodeSelector, times) -> None:
         front, cfg = self.front, self.config
@@ -145,16 +216,15 @@ class SlamPipeline:
             points, stamps = self.sequence[i]
         except Exception as e:  # an unreadable file: log it, hold the pose, go on
             points, stamps = np.zeros((0, 3)), np.array([])
-            front.events.append({"scan": i, "event": f"unreadable scan: {type(e).__name__}: {e}"})
+            self._event(i, "unreadable", f"unreadable scan: {type(e).__name__}: {e}")
         points, note = clean_scan(points)
         if note:
-            front.events.append({"scan": i, "event": note})
-        if times is not None and i > 0 and times[i] <= times[i - 1]:
-            front.events.append({"scan": i, "event": f"timestamp does not increase ({times[i]:.6f} after {times[i - 1]:.6f})"})
+            self._event(i, "non_finite", note)
+        skip = self._check_scan(i, points, times)
         front.timings["reading"] += time.perf_counter() - t0
 
-        if len(points) < MIN_SCAN_POINTS:
-            front.events.append({"scan": i, "event": f"skipped: {len(points)} valid points (< {MIN_SCAN_POINTS})"})
+        if skip is not None:
+            self._event(i, skip[0], f"skipped: {skip[1]}")
             # hold the last pose (the identity, where the odometry frame will start, before the first scan)
             front.odom_poses.append(front.odom_poses[-1] if front.odom_poses else np.eye(4))
             front.scan_keynode.append(max(len(front.keynode_scans) - 1, 0))

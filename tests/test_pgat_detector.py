@@ -34,6 +34,17 @@ def _detector(min_probability=0.0) -> PGATDetector:
                         min_probability=min_probability, max_candidates=3)
 
 
+def test_candidates_of_older_query_nodes_respect_the_band_too():
+    """Query-window nodes older than q must not be paired with database nodes in *their* recent band."""
+    db = _database(150)
+    det = _detector()
+    det.window_m = 200.0  # a window longer than the band: its oldest nodes are near the database's newest
+    for q in range(len(db)):
+        for cand in det.detect(db, q):
+            assert db.travel[cand.query_id] - db.travel[cand.match_id] > det.exclude_recent_m
+    assert all(db.travel[i] - db.travel[j] > det.exclude_recent_m for i, j in det._sums)
+
+
 def test_only_the_past_outside_the_recent_band_is_used():
     full = _database(100)
     det = _detector()

@@ -1,0 +1,216 @@
+"""Shared pieces of the benchmarks: machine facts, memory probes, and one measured run per fresh interpreter.
+
+Every measured run happens in its own process (``python -m benchmarks.common SPEC.json RESULT.json``) so that
+peak RSS of one variant never mixes with another's. A worker is named in the spec ("kiss_icp", "pgat_slam",
+"kiss_slam", "pgat_memory") and returns a JSON-able dict; poses go to a .npy file named in the spec.
+
+The KISS-SLAM worker runs under whatever interpreter has ``kiss_slam`` installed (its pins, numpy<2.3 and
+typer<0.26, clash with this project's environment, so it usually lives in its own virtual environment);
+it only imports kiss_slam, kiss_icp and pgat_slam.datasets, never torch or gtsam.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import importlib
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+WORKERS = {  # spec["worker"] -> "module:function"
+    "kiss_icp": "benchmarks.common:bare_kiss_icp",
+    "pgat_slam": "benchmarks.run:pgat_slam_worker",
+    "kiss_slam": "benchmarks.common:kiss_slam_worker",
+    "pgat_memory": "benchmarks.pgat_latency:memory_worker",
+}
+
+
+class WorkerError(RuntimeError):
+    """A benchmark subprocess failed; the message holds the tail of its stderr."""
+
+
+# -- machine and memory --------------------------------------------------------------------------------
+def cpu_model() -> str:
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    """What the numbers were measured on: CPU, cores, load average at the start, versions, date."""
+    import psutil
+
+    def version(module: str) -> str | None:
+        from importlib.metadata import PackageNotFoundError, version as v
+
+        try:
+            return v(module)
+        except PackageNotFoundError:
+            return None
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+    return {
+        "date": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "cpu": cpu_model(),
+        "logical_cores": os.cpu_count(),
+        "physical_cores": psutil.cpu_count(logical=False),
+        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
+        "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
+        "python": platform.python_version(),
+        "versions": {m: version(m) for m in ("numpy", "torch", "kiss-icp", "gtsam", "open3d", "faiss-cpu")},
+        "git_commit": commit or None,
+    }
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set size so far (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def rss_mb() -> float:
+    """This process's current resident set size."""
+    with contextlib.suppress(OSError, ValueError):
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    return peak_rss_mb()
+
+
+def sensor_rate_hz(times: np.ndarray | None, default: float = 10.0) -> float:
+    """Scan rate from per-scan times (median interval); ``default`` without usable times."""
+    if times is None or len(times) < 2:
+        return default
+    dt_s = np.diff(np.asarray(times, dtype=np.float64))
+    dt_s = dt_s[dt_s > 0]
+    return float(1.0 / np.median(dt_s)) if len(dt_s) else default
+
+
+def percentile_ms(seconds: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(seconds) * 1e3, q))
+
+
+# -- subprocess plumbing -------------------------------------------------------------------------------
+def run_worker(spec: dict, python: str | None = None, timeout_s: float | None = None) -> dict:
+    """Run one worker in a fresh interpreter and return its result dict."""
+    with tempfile.TemporaryDirectory(prefix="pgat-bench-") as tmp:
+        spec_path, result_path = Path(tmp) / "spec.json", Path(tmp) / "result.json"
+        spec_path.write_text(json.dumps(spec))
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+        proc = subprocess.run([python or sys.executable, "-m", "benchmarks.common", str(spec_path), str(result_path)],
+                              cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
+        if proc.returncode != 0 or not result_path.is_file():
+            tail = "\n".join(proc.stderr.strip().splitlines()[-8:])
+            raise WorkerError(f"worker '{spec['worker']}' exited with {proc.returncode}:\n{tail}")
+        return json.loads(result_path.read_text())
+
+
+def can_import(python: str, module: str) -> bool:
+    """Whether ``python`` can import ``module`` (without importing it here)."""
+    try:
+        return subprocess.run([python, "-c", f"import {module}"], capture_output=True, timeout=120).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+# -- workers that need no project pipeline -------------------------------------------------------------
+def _finite(points: np.ndarray) -> np.ndarray:
+    return points[np.all(np.isfinite(points), axis=1)]
+
+
+def open_spec_sequence(spec: dict):
+    """The spec's sequence (with its reference) and the number of scans to run."""
+    from pgat_slam.datasets import open_sequence
+
+    seq = open_sequence(spec["sequence"], gt=spec.get("gt"))
+    n = len(seq) if spec.get("max_scans") is None else min(spec["max_scans"], len(seq))
+    return seq, n
+
+
+def bare_kiss_icp(spec: dict) -> dict:
+    """KISS-ICP alone: ``KissICP.register_frame`` over the scans, read and cleaned as the pipeline does."""
+    from kiss_icp.config.parser import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    seq, n = open_spec_sequence(spec)
+    odom = KissICP(KISSConfig.model_validate(spec["kiss_config"]))
+    rss0 = rss_mb()
+    poses = np.empty((n, 4, 4))
+    pose = np.eye(4)
+    t0 = time.perf_counter()
+    for i in range(n):
+        points, stamps = seq[i]
+        points = _finite(points)
+        if len(points) >= spec["min_scan_points"]:  # the pipeline skips near-empty scans and holds the pose
+            odom.register_frame(points, stamps if stamps.size == len(points) else np.array([]))
+            pose = odom.last_pose
+        poses[i] = pose
+    wall = time.perf_counter() - t0
+    np.save(spec["poses_out"], poses)
+    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb()}
+
+
+def kiss_slam_worker(spec: dict) -> dict:
+    """KISS-SLAM's own scan loop (``kiss_slam.pipeline.SlamPipeline._run_pipeline``), without its file outputs.
+
+    Also returns its accepted loop closures (between local maps): the scans the two local maps start at and
+    the measured T_query_ref, so the caller can check them against the reference.
+    """
+    from kiss_slam.config.config import KissSLAMConfig
+    from kiss_slam.slam import KissSLAM
+
+    seq, n = open_spec_sequence(spec)
+    cfg = KissSLAMConfig.model_validate(spec["kiss_slam_config"])
+    with contextlib.redirect_stdout(sys.stderr):  # it prints every closure attempt
+        slam = KissSLAM(cfg)
+        accepted: list[tuple[int, int, np.ndarray]] = []  # (ref id, query id, T_query_ref)
+        compute = slam.closer.compute
+
+        def recording_compute(*args):
+            is_good, ref_id, query_id, constraint = out = compute(*args)
+            if is_good:
+                accepted.append((int(ref_id), int(query_id), np.asarray(constraint)))
+            return out
+
+        slam.closer.compute = recording_compute
+        rss0 = rss_mb()
+        t0 = time.perf_counter()
+        for i in range(n):
+            points, stamps = seq[i]
+            slam.process_scan(_finite(points), stamps if stamps.size == len(points) else np.array([]))
+        slam.generate_new_node()
+        slam.local_map_graph.erase_last_local_map()
+        poses, _ = slam.fine_grained_optimization()
+        wall = time.perf_counter() - t0
+    poses = np.asarray(poses)
+    np.save(spec["poses_out"], poses)
+    # scan index of each local map's key pose: poses = [I] + traj_0[1:] + traj_1[1:] + ...
+    starts, s = {}, 0
+    for local_map in slam.local_map_graph.local_maps():
+        starts[int(local_map.id)] = s
+        s += len(local_map.local_trajectory) - 1
+    closures = [{"ref_scan": starts[a], "query_scan": starts[b], "T_query_ref": T.tolist()} for a, b, T in accepted]
+    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb(),
+            "local_maps": len(starts), "closures": closures}
+
+
+def main(spec_path: str, result_path: str) -> None:
+    spec = json.loads(Path(spec_path).read_text())
+    module, func = WORKERS[spec["worker"]].split(":")
+    result = getattr(importlib.import_module(module), func)(spec)
+    Path(result_path).write_text(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:3])

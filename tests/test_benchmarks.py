@@ -1,0 +1,58 @@
+"""Smoke tests of the benchmark code paths on the tiny simulated world: outputs and keys, never timings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks.pgat_latency import make_model, query_latency, synthetic_database
+from benchmarks.run import kiss_slam_closure_truth, run_benchmark, to_markdown
+
+
+def test_run_benchmark_writes_every_output(tiny_sequence, tmp_path):
+    report = run_benchmark(tmp_path, sequence=tiny_sequence, quick=True, max_scans=40,
+                           variants=("kiss-icp", "pgat"), pgat_random=True)
+    stem = tmp_path / f"bench_{tiny_sequence.name}"
+    for suffix in (".json", ".md"):
+        assert stem.with_suffix(suffix).is_file()
+    assert (tmp_path / f"{stem.name}_stages.png").stat().st_size > 0
+    saved = json.loads(stem.with_suffix(".json").read_text())
+    assert set(saved["variants"]) == {"kiss-icp", "pgat-slam/pgat (untrained)"}
+    assert saved["scans"] == 40 and saved["repeats"] == 1
+    for row in saved["variants"].values():
+        assert {"fps_median", "fps_ratio_to_kiss_icp", "realtime_factor", "peak_rss_mb", "rss_growth_mb"} <= set(row)
+        assert row["trajectory"]["n_poses"] == 40
+    assert saved["variants"]["kiss-icp"]["fps_ratio_to_kiss_icp"] == pytest.approx(1.0)
+    assert {"kept", "true", "false"} <= set(saved["variants"]["pgat-slam/pgat (untrained)"]["loops"])
+    stages = saved["stages"]["pgat-slam/pgat (untrained)"]
+    assert {"reading", "odometry", "detection", "pgat_forward", "other", "total"} <= set(stages)
+    assert {"cpu", "logical_cores", "load_average_1_5_15", "date"} <= set(saved["machine"])
+    assert "kiss-icp" in to_markdown(report)
+
+
+def test_bad_arguments_are_value_errors(tiny_sequence, tmp_path):
+    with pytest.raises(ValueError, match="unknown variant"):
+        run_benchmark(tmp_path, sequence=tiny_sequence, variants=("orb-slam",))
+    with pytest.raises(ValueError, match="repeats"):
+        run_benchmark(tmp_path, sequence=tiny_sequence, repeats=0)
+
+
+def test_kiss_slam_closure_truth_checks_the_relative_pose():
+    gt = np.repeat(np.eye(4)[None], 3, axis=0)
+    gt[2, :3, 3] = [20.0, 0.0, 0.0]  # scan 2 is 20 m ahead of scan 0
+    T_query_ref = np.eye(4)
+    T_query_ref[:3, 3] = [-20.0, 0.0, 0.0]  # the reference start seen from the query's frame
+    good = {"ref_scan": 0, "query_scan": 2, "T_query_ref": T_query_ref.tolist()}
+    bad = {"ref_scan": 0, "query_scan": 2, "T_query_ref": np.eye(4).tolist()}
+    assert kiss_slam_closure_truth([good, bad], gt, radius=5.0) == {"kept": 2, "true": 1, "false": 1, "unknown": 0}
+
+
+def test_query_latency_reports_every_part():
+    db = synthetic_database(60)
+    assert np.allclose(np.diff(db.travel), 10.0)
+    out = query_latency(db, make_model("small"), "cpu", queries=3, warmup=2)
+    assert len(out["wall_s"]) == 3 and len(out["cpu_s"]) == 3
+    assert set(out["parts_ms"]) == {"forward", "score_other", "faiss_search", "candidates", "detect_other"}
+    assert out["mean_forward_shape"][0] >= 1

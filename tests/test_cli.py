@@ -1,0 +1,184 @@
+"""``pgat-slam run`` on bad input: a non-zero exit, one clear line, no traceback, and nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgat_slam.cli import app
+from pgat_slam.config import Config, dump_config
+from pgat_slam.datasets import SIM_MARKER
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def seq(tiny_sequence, tmp_path_factory) -> Path:
+    """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
+    dst = tmp_path_factory.mktemp("cli") / "seq"
+    (dst / "velodyne").mkdir(parents=True)
+    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
+    for name in ("poses.txt", "times.txt"):
+        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:30]))
+    for f in sorted((tiny_sequence / "velodyne").iterdir())[:30]:
+        shutil.copy(f, dst / "velodyne" / f.name)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory) -> Path:
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.odometry.data.max_range = 60.0
+    cfg.odometry.registration.max_num_threads = 1
+    cfg.output.plot = False
+    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
+    path.write_text(dump_config(cfg))
+    return path
+
+
+def invoke(*args) -> tuple[int, str]:
+    result = CliRunner().invoke(app, ["run", *map(str, args), "--no-progress"])
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result.exit_code, " ".join(result.output.split())  # rich wraps long lines
+
+
+def assert_nothing_written(out: Path) -> None:
+    assert not out.exists()
+    assert [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")] == []
+
+
+def test_missing_sequence_in_a_real_process(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "pgat_slam.cli", "run", str(tmp_path / "nowhere"), "-o", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "300"})
+    assert proc.returncode == 2
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert len(lines) == 1 and "error:" in lines[0] and "does not exist" in lines[0], lines
+    assert_nothing_written(out)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def _folder(path: Path, files: dict[str, bytes]) -> Path:
+    path.mkdir()
+    for name, data in files.items():
+        (path / name).write_bytes(data)
+    return path
+
+
+def _gt_rows(seq: Path, n: int) -> str:
+    return "".join((seq / "poses.txt").read_text().splitlines(keepends=True)[:n])
+
+
+def _checkpoint(path: Path, dim: int) -> Path:
+    """A tiny P-GAT checkpoint trained (well, initialised) for ``dim``-d descriptors."""
+    import torch
+
+    from pgat_slam.model import PGAT, PGATConfig
+    from pgat_slam.training import TrainConfig, save_checkpoint
+
+    model = PGAT(PGATConfig(descriptor_dim=dim, num_layers=1, num_heads=1, pos_mlp_hidden=[8]))
+    save_checkpoint(path, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
+    return path
+
+
+def _with_checkpoint(t: Path, config_file: Path) -> Path:
+    ckpt = _checkpoint(t / "pgat.pt", 8)
+    return _write(t / "c.yaml", config_file.read_text().replace("checkpoint: null", f"checkpoint: {ckpt}"))
+
+
+# each case: (tmp_path, seq, config_file) -> (CLI arguments, words the error line must hold)
+BAD_INPUT = {
+    "missing folder": lambda t, s, c: ([t / "nowhere"], "sequence path does not exist"),
+    "no scan files": lambda t, s, c: ([_folder(t / "scans", {"a.txt": b"1"})], "no readable scans"),
+    "only empty scans": lambda t, s, c: ([_folder(t / "scans", {f"{i}.bin": b"" for i in range(3)}), "-c", c],
+                                         "no scan could be registered"),
+    "gt row count": lambda t, s, c: ([s, "--gt", _write(t / "gt.txt", _gt_rows(s, 10))],
+                                     "ground truth has 10 poses but the sequence has 30 scans"),
+    "gt 11 columns": lambda t, s, c: ([s, "--gt", _write(t / "gt.txt", "1 " * 11 + "\n")], "11 columns, expected 12"),
+    "gt non-numeric": lambda t, s, c: ([s, "--gt", _write(t / "gt.txt", "1 0 0 x 0 1 0 0 0 0 1 0\n")],
+                                       "non-numeric value 'x'"),
+    "config unknown key": lambda t, s, c: ([s, "-c", _write(t / "c.yaml", "odometry:\n  data:\n    max_rang: 50\n")],
+                                           "unknown configuration key 'odometry.data.max_rang'"),
+    "config ill-typed": lambda t, s, c: ([s, "-c", _write(t / "c.yaml", "keynodes:\n  spacing_m: far\n")],
+                                         "bad value for 'keynodes.spacing_m'"),
+    "unknown detector": lambda t, s, c: ([s, "--detector", "magic"], "unknown detector 'magic'"),
+    "checkpoint dims": lambda t, s, c: ([s, "--detector", "pgat", "-c", _with_checkpoint(t, c)],
+                                        "trained on 8-d descriptors, got 256-d"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUT))
+def test_bad_input_fails_cleanly(tmp_path, seq, config_file, case):
+    args, words = BAD_INPUT[case](tmp_path, seq, config_file)
+    out = tmp_path / "out"
+    code, output = invoke(*args, "-o", out)
+    assert code == 2, output
+    assert output.startswith("error:") and output.count("error:") == 1 and words in output, output
+    assert "Traceback" not in output
+    assert_nothing_written(out)
+
+
+def test_existing_output_is_refused_then_replaced(tmp_path, seq, config_file):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("keep me")
+    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5")
+    assert code == 2 and "output folder exists" in output and "--overwrite" in output
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5", "--overwrite")
+    assert code == 0, output
+    assert not (out / "old.txt").exists() and json.loads((out / "metrics.json").read_text())["scans"] == 5
+
+
+def test_corrupt_scan_file_is_reported(tmp_path, seq, config_file):
+    broken = tmp_path / "broken"
+    shutil.copytree(seq, broken)
+    (broken / "velodyne" / "000012.bin").write_bytes(b"\x00" * 10)  # not a whole number of float32 x4 points
+    code, output = invoke(broken, "-o", tmp_path / "out", "-c", config_file)
+    assert code == 0, output
+    assert "scan 12: unreadable scan: ValueError" in output
+    events = json.loads((tmp_path / "out" / "metrics.json").read_text())["events"]
+    assert [(e["scan"], e["kind"]) for e in events] == [(12, "unreadable"), (12, "too_few_points")]
+
+
+def test_interrupted_run_exits_130(tmp_path, seq, config_file, monkeypatch):
+    import pgat_slam.datasets
+
+    opened = pgat_slam.datasets.open_sequence
+
+    def interrupting(*args, **kwargs):
+        sequence = opened(*args, **kwargs)
+        inner = sequence.dataset
+
+        class Dataset:  # the kiss-icp dataset, with Ctrl-C at scan 10
+            def __len__(self):
+                return len(inner)
+
+            def __getitem__(self, i):
+                if i == 10:
+                    raise KeyboardInterrupt
+                return inner[i]
+
+        sequence.dataset = Dataset()
+        return sequence
+
+    monkeypatch.setattr(pgat_slam.datasets, "open_sequence", interrupting)
+    code, output = invoke(seq, "-o", tmp_path / "out", "-c", config_file)
+    assert code == 130, output
+    assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["complete"] is False and metrics["scans"] == 10
+    assert len(np.loadtxt(tmp_path / "out" / "seq_odometry_poses_kitti.txt")) == 10
