@@ -63,20 +63,6 @@ def _random_pgat_backend(cfg, min_probability: float):
     return BackEnd("pgat", LoopCloser(cfg, detector=detector), PoseGraph(cfg.graph))
 
 
-def _drop_recent_pairs(detector, exclude_recent_m: float) -> None:
-    """Workaround, until pgat_detector.py is fixed: PGATDetector proposes pairs (query-window node i, database
-    node j) where j is not ``exclude_recent_m`` of travel older than i (even i itself), which LoopCloser refuses
-    with a RuntimeError. Drop those so the P-GAT path can be timed end to end."""
-    detect = detector.detect
-
-    def filtered(db, query):
-        travel = db.travel
-        return [c for c in detect(db, query)
-                if travel[db.index_of(c.query_id)] - travel[db.index_of(c.match_id)] > exclude_recent_m]
-
-    detector.detect = filtered
-
-
 def _time_forward(model) -> list[float]:
     """Accumulate the wall time of every forward pass of ``model`` into the returned one-element list."""
     total, start = [0.0], [0.0]
@@ -102,7 +88,6 @@ def pgat_slam_worker(spec: dict) -> dict:
     forward = None
     if name == "pgat":
         forward = _time_forward(backend.closer.detector.model)
-        _drop_recent_pairs(backend.closer.detector, cfg.detector.exclude_recent_m)
     tmp = None
     if spec.get("rerun"):
         from pipelines.rerun_log import PipelineRerunLogger
