@@ -221,9 +221,6 @@ def run_benchmark(
                 notes.append("pgat-slam/pgat skipped: no P-GAT checkpoint ships with this install and the config "
                              "names none (pass --pgat-random to time an untrained model)")
                 continue
-        if name == "pgat":
-            notes.append("pgat-slam/pgat: candidates whose two keynodes are not exclude_recent_m of travel apart are "
-                         "dropped before verification (a workaround for a PGATDetector bug that otherwise stops the run)")
         specs[f"pgat-slam/{name}" + (" (untrained)" if name == "pgat" and pgat_random else "")] = spec
     if "kiss-slam" in variants:
         python = kiss_slam_python or sys.executable
