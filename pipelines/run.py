@@ -57,6 +57,26 @@ def _trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]
     return {name: trajectory_metrics(gt[valid], est[valid]) for name, est in trajectories.items()}
 
 
+POSE_CONSISTENT_M, POSE_CONSISTENT_DEG = 1.0, 3.0
+
+
+def annotate_decisions(decisions: list[dict], keynode_gt: np.ndarray) -> None:
+    """Add the reference's view to every candidate: keynode distance and the error of the measured pose.
+
+    A closure is *true* when the reference puts its keynodes within ``true_closure_radius`` (the usual
+    place-recognition criterion); ``gt_pose_consistent`` says whether the registration's relative pose
+    agrees with the reference (within 1 m and 3 deg), which is what matters to the pose graph.
+    """
+    for d in decisions:
+        T_gt = np.linalg.inv(keynode_gt[d["match_id"]]) @ keynode_gt[d["query_id"]]
+        E = np.linalg.inv(T_gt) @ np.asarray(d["T_match_query"])
+        err_m = float(np.linalg.norm(E[:3, 3]))
+        err_deg = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        d["gt_distance_m"] = float(np.linalg.norm(T_gt[:3, 3]))
+        d["gt_pose_error_m"], d["gt_pose_error_deg"] = err_m, err_deg
+        d["gt_pose_consistent"] = err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG
+
+
 def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dict:
     """metrics.json's content: drift per trajectory and loop statistics per back end."""
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
@@ -70,9 +90,12 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
         keynode_gt = gt[front.keynode_scans][:, :3, 3]
         if not np.all(np.isfinite(keynode_gt)):
             keynode_gt = None
+    keynode_gt_poses = None if keynode_gt is None else gt[front.keynode_scans]
     for b in pipeline.backends:
         if b.name == "none":
             continue
+        if keynode_gt_poses is not None:
+            annotate_decisions(b.closer.decisions, keynode_gt_poses)
         kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
         row = {"candidates_verified": len(b.closer.decisions),
                "accepted_by_verification": len(b.closures),
@@ -86,6 +109,9 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
             verified = detection_stats([(c.query_id, c.match_id) for c in b.closures], keynode_gt,
                                        radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m)
             row["false_before_gnc"] = verified["false"]
+            kept_set = set(kept)
+            row["wrong_relative_pose"] = sum(1 for d in b.closer.decisions
+                                             if (d["query_id"], d["match_id"]) in kept_set and not d["gt_pose_consistent"])
         result["loops"][b.name] = row
     return result
 
@@ -104,10 +130,9 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
             write_kitti(staging / f"{seq.name}_{name}_poses_kitti.txt", poses)
         if cfg.output.tum:
             write_tum(staging / f"{seq.name}_{name}_poses_tum.txt", poses, times)
+    metrics = evaluate(pipeline, trajectories)  # also annotates the decisions with the reference's view
     decisions = {b.name: b.closer.decisions for b in pipeline.backends if b.name != "none"}
     write_json_atomic(staging / "loop_candidates.json", decisions)
-
-    metrics = evaluate(pipeline, trajectories)
     timings = dict(front.timings)
     for b in pipeline.backends:
         for stage, t in b.timings.items():
