@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -31,7 +32,7 @@ from pgat_slam.detectors import DescriptorDetector, KeynodeDatabase, LoopDetecto
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.poses_io import save_npz_atomic
-from pgat_slam.types import LoopCandidate, LoopClosure
+from pgat_slam.types import LoopCandidate, LoopClosure, Verification
 from pgat_slam.verification import verify
 
 MAP_FORMAT = "pgat-slam-map/1"
@@ -104,6 +105,8 @@ class LoopCloser:
             if match >= q:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
             v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
+            if v.accepted:
+                v = self._check_consistency(q, match, v)
             self.decisions.append(
                 {
                     "query_id": cand.query_id,
@@ -125,6 +128,24 @@ class LoopCloser:
                     LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(), cand.score, cand.detector, v)
                 )
         return closures
+
+    def _check_consistency(self, q: int, match: int, v: Verification) -> Verification:
+        """Reject a registration that would move the graph by more than drift can explain.
+
+        The coarse alignment never uses the poses; this is only a plausibility bound: the correction
+        ``|t(inv(T_graph) T_icp)|`` must stay within ``max_correction_rate`` x travel between the two
+        keynodes (or ``min_correction_m``). Perceptual aliasing (a similar street elsewhere) implies
+        corrections of tens of percent of the travel; real drift a few percent.
+        """
+        cfg = self.config.verification
+        T_graph = np.linalg.inv(self.db.poses[match]) @ self.db.poses[q]
+        correction = float(np.linalg.norm((np.linalg.inv(T_graph) @ v.T_match_query)[:3, 3]))
+        travel = self.db.travel[q] - self.db.travel[match]
+        limit = max(cfg.min_correction_m, cfg.max_correction_rate * travel)
+        if correction <= limit:
+            return v
+        return replace(v, accepted=False, reason=f"inconsistent with the graph: a {correction:.1f} m correction "
+                       f"over {travel:.0f} m of travel (> {limit:.1f} m)")
 
     def _information(self) -> np.ndarray:
         g = self.config.graph

@@ -55,6 +55,10 @@ class VerificationConfig(BaseModel):
         1.0, gt=0, description="metres; clouds of the first ICP stage, where all initial hypotheses compete"
     )
     min_points: int = Field(100, ge=3, description="reject when either downsampled cloud has fewer points")
+    max_correction_rate: float = Field(
+        0.1, gt=0, description="reject a closure whose implied correction of the current graph estimate exceeds "
+        "this fraction of the travel between its keynodes (odometry drifts by a few %, aliasing by far more)")
+    min_correction_m: float = Field(10.0, ge=0, description="metres; the correction always allowed, whatever the travel")
     ground_cell: float = Field(2.0, gt=0, description="metres; column size of the ground filter (see structure_mask)")
     ground_height: float = Field(0.3, ge=0, description="metres above a column's lowest point that count as structure")
     min_structure_points: int = Field(50, ge=1, description="reject when either cloud has fewer structure points")

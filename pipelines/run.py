@@ -146,14 +146,15 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
         from pgat_slam.plots import plot_trajectories
 
         loops = []
-        for b in pipeline.backends[-1:]:
+        for b in pipeline.backends[-1:]:  # the last back end's loop edges: kept green, rejected by GNC red
             if b.name == "none":
                 continue
             kp = trajectories[b.name][front.keynode_scans][:, :3, 3]
-            rejected = {(c.query_id, c.match_id) for c in b.rejected_by_gnc}
-            loops += [(kp[d["query_id"]], kp[d["match_id"]], d["accepted"] and (d["query_id"], d["match_id"]) not in rejected)
-                      for d in b.closer.decisions]
+            loops += [(kp[c.query_id], kp[c.match_id], True) for c in b.graph.loop_closures]
+            loops += [(kp[c.query_id], kp[c.match_id], False) for c in b.rejected_by_gnc]
         gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[: len(odom)]
+        if gt is not None and np.all(np.isfinite(gt[0])):
+            gt = np.linalg.inv(gt[0]) @ gt  # the reference in the odometry frame (both start at the first scan)
         plot_trajectories(staging / "trajectories.png", trajectories, reference=gt, loops=loops,
                           title=f"{seq.name}: {len(front.keynode_scans)} keynodes")
     return metrics
