@@ -1,0 +1,128 @@
+"""BEV images: the README's format and orientation, the polar and CNN encoders, the KITTI loader."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pgat_slam.bev import (
+    BEVCNNEncoder,
+    BEVTrainConfig,
+    PolarBEVNet,
+    kitti_keynodes,
+    load_kitti_bev,
+    rasterise,
+    train_bev_cnn,
+)
+from pgat_slam.descriptors import DescriptorConfig, available_encoders, make_encoder
+
+KITTI = Path(__file__).resolve().parents[1] / "../shared/data/real/kitti_bev"
+
+
+def pole(x: float, y: float, height: float, step: float = 0.1) -> np.ndarray:
+    z = np.arange(0.0, height, step)
+    return np.stack([np.full_like(z, x), np.full_like(z, y), z], 1)
+
+
+def scene(rng: np.random.Generator, n: int = 40) -> np.ndarray:
+    """Random poles and a wall at a random distance, sensor at the origin."""
+    parts = [pole(*rng.uniform(-25, 25, 2), rng.uniform(1, 6)) for _ in range(n)]
+    x, y = np.arange(-20.0, 20.0, 0.2), rng.uniform(5, 25)
+    parts += [np.stack([x, np.full_like(x, y), np.full_like(x, z)], 1) for z in np.arange(0, 3, 0.3)]
+    return np.concatenate(parts)
+
+
+def rotate(points: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+
+
+def test_rasterise_format_orientation_cap_and_ground_removal():
+    cloud = np.concatenate([
+        pole(10.0, 4.0, 12.0),  # 30 voxels tall: capped at 10 -> 255
+        pole(-6.0, -2.0, 1.8),  # z 0..1.7: 5 voxels -> 5 / 10 * 255 = 127.5 -> 128
+        np.array([[3.0, 3.0, 0.0]]),  # one voxel (flat ground): set to 0
+        np.array([[100.0, 0.0, 0.0]]),  # outside the +-30 m image
+    ])  # fmt: skip
+    img = rasterise(cloud)
+    assert img.shape == (151, 151) and img.dtype == np.uint8
+    assert img[75 - 25, 75 - 10] == 255  # row grows with -x (forward is up), column with -y (left is left)
+    assert img[75 + 15, 75 + 5] == 128
+    assert img[75 - 8 + 1, 75 - 8 + 1] == 0 and img[75 - 8, 75 - 8] == 0
+    assert np.count_nonzero(img) == 2
+    assert not rasterise(np.zeros((0, 3))).any()
+    assert rasterise(np.c_[cloud, np.ones(len(cloud))]).tolist() == img.tolist()  # x y z intensity works too
+    with pytest.raises(ValueError, match="shape"):
+        rasterise(np.zeros((4, 2)))
+
+
+def test_encoders_are_registered_and_bev_polar_is_yaw_invariant():
+    assert {"bev-polar", "bev-cnn"} <= set(available_encoders())
+    enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
+    rng = np.random.default_rng(0)
+    a, b = scene(rng), scene(rng)
+    da = enc.encode(a)
+    assert da.shape == (256,) and da.dtype == np.float32 and np.isclose(np.linalg.norm(da), 1.0)
+    other = float(da @ enc.encode(b))
+    for yaw in (0.3, 1.7, -2.5):
+        same = float(da @ enc.encode(rotate(a, yaw)))
+        assert same > 0.8 and same > other + 0.3, (yaw, same, other)
+    np.testing.assert_allclose(enc.encode_image(rasterise(a)), da)
+    with pytest.raises(ValueError, match="151"):
+        enc.encode_image(np.zeros((10, 10), np.uint8))
+
+
+def test_bev_cnn_forward_one_training_step_and_encoder():
+    torch.manual_seed(0)
+    net = PolarBEVNet(dim=256)
+    rng = np.random.default_rng(0)
+    images = np.stack([rasterise(rotate(scene(np.random.default_rng(i // 2)), rng.uniform(-3, 3))) for i in range(8)])
+    out = net(torch.from_numpy(images))
+    assert out.shape == (8, 256) and torch.allclose(out.norm(dim=1), torch.ones(8), atol=1e-5)
+    positions = np.repeat(np.arange(4) * 50.0, 2)[:, None] * [1.0, 0.0, 0.0]  # pairs of images at one place
+    before = [p.detach().clone() for p in net.parameters()]
+    net, losses = train_bev_cnn(images, positions, BEVTrainConfig(steps=1, batch_size=2), net=net, log_every=0)
+    assert len(losses) == 1 and np.isfinite(losses[0])
+    assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
+    enc = BEVCNNEncoder(DescriptorConfig(encoder="bev-cnn"), net=net)
+    d = enc.encode(scene(rng))
+    assert d.shape == (256,) and np.isclose(np.linalg.norm(d), 1.0, atol=1e-5)
+    assert enc.encode_images(images).shape == (8, 256)
+
+
+def kitti(seq: str) -> Path:
+    path = KITTI / seq
+    if not path.is_dir():
+        pytest.skip(f"needs {path} (the shared real-data folder is absent)")
+    return path
+
+
+def test_kitti_loader_shapes_and_orientation_against_the_poses():
+    images, poses = load_kitti_bev(kitti("06"))
+    assert images.shape == (1101, 151, 151) and images.dtype == np.uint8 and poses.shape == (1101, 4, 4)
+    assert set(np.unique(images[0])) <= {0, 26, 51, 76, 102, 128, 153, 178, 204, 230, 255}  # k/10 * 255
+
+    def overlap(i: int, j: int, sx: int, sy: int) -> float:
+        """Share of occupied pixels of image j that land on occupied pixels of image i under a convention."""
+        r, c = np.nonzero(images[j])
+        p = np.stack([sx * (75 - r) * 0.4, sy * (75 - c) * 0.4, np.zeros(len(r)), np.ones(len(r))])
+        q = np.linalg.inv(poses[i]) @ poses[j] @ p
+        ri, ci = np.rint(75 - q[0] / 0.4 / sx).astype(int), np.rint(75 - q[1] / 0.4 / sy).astype(int)
+        ok = (ri >= 0) & (ri < 151) & (ci >= 0) & (ci < 151)
+        return float((images[i][ri[ok], ci[ok]] > 0).mean())
+
+    yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    turn = int(np.argmax(np.abs(yaw[10:] - yaw[:-10]))) + 5  # a frame in the middle of a turn
+    readme = overlap(100, 110, 1, 1)  # a straight: tells the x direction apart
+    assert readme > overlap(100, 110, -1, 1) + 0.1 and readme > overlap(100, 110, -1, -1) + 0.1
+    readme = overlap(turn - 5, turn + 5, 1, 1)  # a turn: tells the y direction apart too
+    assert all(readme > overlap(turn - 5, turn + 5, sx, sy) + 0.1 for sx, sy in ((1, -1), (-1, 1), (-1, -1)))
+
+
+def test_kitti_keynodes_every_five_metres():
+    enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
+    seq = kitti_keynodes(kitti("06"), enc, spacing_m=5.0)
+    steps = np.linalg.norm(np.diff(seq.positions, axis=0), axis=1)
+    assert 200 < len(seq) < 300 and np.median(steps) == pytest.approx(5.0, abs=0.7)
+    assert seq.descriptor_dim == 256 and seq.name == "kitti-06"
