@@ -45,16 +45,9 @@ def demo_detectors() -> list[str]:
     return ["none", "descriptor"]
 
 
-DEMO_LENGTH_M = 1550.0  # the default world's route, cut before its open-field band (see the README)
-
-
 def demo_simulation(tiny: bool = False) -> SimulationConfig:
-    """The demo's world: the default town, its route cut at DEMO_LENGTH_M (or the tiny preset)."""
-    if tiny:
-        return SimulationConfig.tiny()
-    sim = SimulationConfig()
-    sim.route.length = DEMO_LENGTH_M
-    return sim
+    """The demo's world: the simulator's default town and 2 km route (or the tiny preset)."""
+    return SimulationConfig.tiny() if tiny else SimulationConfig()
 
 
 def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: bool = False, progress: bool = True) -> dict:

@@ -24,9 +24,15 @@ from pgat_slam.simulation import (
 )
 
 
+def _short(seed: int = 3) -> SimulationConfig:
+    cfg = SimulationConfig.tiny(seed=seed)
+    cfg.route.length = 120.0
+    return cfg
+
+
 @pytest.fixture(scope="module")
 def tiny_seq(tmp_path_factory):
-    return simulate(tmp_path_factory.mktemp("sim") / "seq", SimulationConfig.tiny(seed=3), progress=False)
+    return simulate(tmp_path_factory.mktemp("sim") / "seq", _short(), progress=False)
 
 
 def _files(seq_dir):
@@ -34,7 +40,7 @@ def _files(seq_dir):
 
 
 def test_same_seed_gives_identical_bytes(tiny_seq, tmp_path):
-    again = simulate(tmp_path / "again", SimulationConfig.tiny(seed=3), progress=False)
+    again = simulate(tmp_path / "again", _short(), progress=False)
     assert _files(tiny_seq) == _files(again)
 
 
@@ -76,7 +82,7 @@ def test_layout_is_readable_by_kiss_icp_generic_loader(tiny_seq):
 
     meta = read_metadata(tiny_seq)
     assert is_simulated(tiny_seq) and meta["format"] == "pgat-sim" and meta["seed"] == 3
-    assert SimulationConfig.model_validate(meta["config"]) == SimulationConfig.tiny(seed=3)
+    assert SimulationConfig.model_validate(meta["config"]) == _short()
     scans, poses, times = load_simulated(tiny_seq)
     assert len(scans) == len(poses) == len(times) == meta["num_scans"] > 100
     assert poses.shape == (len(scans), 4, 4) and np.allclose(poses[:, 3], [0, 0, 0, 1])
@@ -86,7 +92,7 @@ def test_layout_is_readable_by_kiss_icp_generic_loader(tiny_seq):
     points, stamps = dataset[5]
     assert points.shape == (len(read_scan(scans[5])), 3) and points.shape[0] > 1000 and len(stamps) == 0
     np.testing.assert_array_equal(points, read_scan(scans[5])[:, :3].astype(np.float64))
-    np.testing.assert_allclose(poses, route_poses(SimulationConfig.tiny(seed=3)), atol=1e-6)
+    np.testing.assert_allclose(poses, route_poses(_short()), atol=1e-6)
 
 
 def test_is_simulated_rejects_other_folders(tmp_path):
@@ -169,7 +175,7 @@ def test_refuses_a_non_empty_folder_unless_overwrite(tiny_seq, tmp_path):
     out = tmp_path / "seq"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    cfg = SimulationConfig.tiny(seed=3)
+    cfg = _short()
     cfg.route.length = 30.0
     with pytest.raises(FileExistsError, match="not empty"):
         simulate(out, cfg, progress=False)

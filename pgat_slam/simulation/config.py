@@ -18,7 +18,7 @@ class LidarConfig(BaseModel):
     )
     min_range: float = Field(1.0, ge=0.0, description="Returns closer than this (m) are discarded.")
     max_range: float = Field(100.0, gt=0.0, description="Returns farther than this (m) are discarded.")
-    range_noise_sigma: float = Field(0.03, ge=0.0, description="Std of the Gaussian range noise along each ray, m.")
+    range_noise_sigma: float = Field(0.04, ge=0.0, description="Std of the Gaussian range noise along each ray, m.")
     dropout: float = Field(0.05, ge=0.0, lt=1.0, description="Fraction of returns randomly dropped.")
     mount_height: float = Field(1.73, gt=0.0, le=10.0, description="Sensor height above the ground, m.")
 
@@ -47,11 +47,11 @@ class WorldConfig(BaseModel):
     sidewalk_width: float = Field(3.0, ge=0.0, description="Sidewalk between parking strip and frontage, m.")
     open_band: bool = Field(True, description="Make one whole row or column of blocks open fields (feature-poor).")
     walled_fraction: float = Field(
-        0.3, ge=0.0, le=1.0, description="Probability that a non-field block is a compound behind a long uniform wall."
+        0.4, ge=0.0, le=1.0, description="Probability that a non-field block is a compound behind a long uniform wall."
     )
     building_height_min: float = Field(6.0, gt=0.0, description="Lowest building, m.")
     building_height_max: float = Field(30.0, gt=0.0, description="Tallest building, m.")
-    open_tree_density: float = Field(1e-3, ge=0.0, description="Trees per m^2 in fields and the margin.")
+    open_tree_density: float = Field(5e-4, ge=0.0, description="Trees per m^2 in fields and the margin.")
     street_tree_probability: float = Field(0.5, ge=0.0, le=1.0, description="Chance an urban street side has trees.")
     parking_probability: float = Field(0.6, ge=0.0, le=1.0, description="Occupancy of parking slots on urban streets.")
     session_change_rate: float = Field(
