@@ -190,8 +190,7 @@ def evaluate(
         table.add_column(col)
     for name in ("base", "pgat"):
         r = report.get(name, {})
-        table.add_row(name, _fmt(100 * r["ar1"] if r.get("ar1") is not None else None, ".1f"),
-                      _fmt(100 * r["ar1pct"] if r.get("ar1pct") is not None else None, ".1f"))
+        table.add_row(name, _fmt(r.get("ar1"), ".1f"), _fmt(r.get("ar1_percent"), ".1f"))
     Console().print(table)
     console.print(f"report: {out}", highlight=False)
 

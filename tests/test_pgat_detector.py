@@ -88,24 +88,29 @@ def test_cost_is_bounded_by_window_and_shortlist():
 
 
 def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
+    """Keynodes of the tiny world (at their reference poses) through the pgat back end, logged as the
+    pipeline logs them; the .rrd is then read back with the rerun CLI."""
     from pgat_slam.datasets import open_sequence
-    from pipelines.run import run_sequence
+    from pipelines.rerun_log import PipelineRerunLogger
+    from pipelines.slam import BackEnd
 
     ckpt = tmp_path / "tiny.pt"
     model = PGAT(TINY)
     save_checkpoint(ckpt, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
     cfg = Config()
-    cfg.odometry.data.deskew = False
-    cfg.keynodes.spacing_m = 5.0
     cfg.detector.exclude_recent_m = 40.0
     cfg.detector.pgat.checkpoint = ckpt
     cfg.detector.pgat.window_m = 40.0
     cfg.detector.pgat.min_probability = 0.01  # an untrained model: let every shortlisted pair through
-    out = tmp_path / "run"
-    metrics = run_sequence(open_sequence(tiny_sequence), out, cfg, ["none", "pgat"], rrd=out / "rec.rrd", progress=False)
-    assert metrics["loops"]["pgat"]["candidates_verified"] > 0
-    found = chunks(rerun_cli("rrd", "print", "-vvv", str(out / "rec.rrd")))
+    seq = open_sequence(tiny_sequence)
+    backend = BackEnd.create("pgat", cfg)
+    logger = PipelineRerunLogger(tmp_path / "rec.rrd", spawn=False, config=cfg)
+    for k, i in enumerate(range(0, len(seq), 7)):
+        logger.rr.set_frame(i)
+        logger.log_closures(backend, backend.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i)))
+    logger.close()
+    assert backend.closer.decisions, "no candidate was verified"
+    found = chunks(rerun_cli("rrd", "print", "-vvv", str(tmp_path / "rec.rrd")))
     for path in ("/world/pgat/attention/intra_a", "/world/pgat/attention/inter", "/pgat/similarity",
-                 "/scores/best_prob", "/world/trajectory/pgat", "/world/trajectory/odometry"):
+                 "/scores/best_prob", "/world/loops/accepted", "/world/loops/rejected"):
         assert path in found, f"{path} missing from the recording"
-    assert "/world/loops/accepted" in found or "/world/loops/rejected" in found
