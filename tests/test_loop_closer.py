@@ -30,13 +30,16 @@ def _feed(closer, seq, keynodes):
 def test_closures_factors_and_decisions(tiny_sequence):
     seq = open_sequence(tiny_sequence)
     closer = LoopCloser(_config())
-    n = len(seq) // STEP
+    n = len(range(0, len(seq), STEP))
     closures = []
     for k in range(n):
         closures += closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k))
     assert closures, "the tiny world's revisit must be closed"
     for c in closures:
         assert c.match_id < c.query_id and c.verification.accepted
+        T_gt = np.linalg.inv(seq.gt_poses[c.match_id * STEP]) @ seq.gt_poses[c.query_id * STEP]
+        assert np.linalg.norm(T_gt[:3, 3]) < 5.0  # a true revisit
+        assert np.linalg.norm((np.linalg.inv(T_gt) @ c.T_match_query)[:3, 3]) < 0.3  # measured correctly
     factors = closer.factors(closures, key=lambda i: gtsam.symbol("y", i))
     assert len(factors) == len(closures)
     assert factors[0].keys() == [gtsam.symbol("y", closures[0].match_id), gtsam.symbol("y", closures[0].query_id)]
@@ -47,7 +50,7 @@ def test_closures_factors_and_decisions(tiny_sequence):
 def test_recent_keynodes_are_never_candidates(tiny_sequence):
     seq = open_sequence(tiny_sequence)
     closer = LoopCloser(_config())
-    for k in range(len(seq) // STEP):
+    for k in range(len(range(0, len(seq), STEP))):
         closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0])
     travel = np.asarray(closer.db.travel)
     for d in closer.decisions:
@@ -56,7 +59,7 @@ def test_recent_keynodes_are_never_candidates(tiny_sequence):
 
 def test_save_reload_in_a_new_process_continues_identically(tiny_sequence, tmp_path):
     seq = open_sequence(tiny_sequence)
-    n = len(seq) // STEP
+    n = len(range(0, len(seq), STEP))
     whole = _feed(LoopCloser(_config()), seq, range(n))
 
     first = LoopCloser(_config())
