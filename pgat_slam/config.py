@@ -16,7 +16,7 @@ from pgat_slam.descriptors import DescriptorConfig
 from pgat_slam.graph import GraphConfig
 from pgat_slam.keynodes import KeynodeConfig
 from pgat_slam.odometry import OdometryConfig
-from pgat_slam.simulation.config import LidarConfig, RouteConfig, SimulationConfig, WorldConfig
+from pgat_slam.simulation.config import LidarConfig, RouteConfig, SimulationConfig, WorldConfig  # noqa: F401 (re-exported)
 from pgat_slam.verification import VerificationConfig
 
 
