@@ -62,3 +62,14 @@ def chunks(printout: str) -> dict[str, list[str]]:
     return found
 
 
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Small tensors: one torch thread is faster and steadier on a shared 2-core machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -80,3 +80,19 @@ def test_odometry_sigmas_grow_with_distance():
     assert np.all(far > near)
     with pytest.raises(Exception):
         GraphConfig(robust_kernel="tukeyy")
+
+
+def test_huber_is_not_trapped_by_a_long_drift_where_cauchy_is():
+    """Why Huber is the iSAM2 default: after a long drift the first closures have huge residuals;
+    Cauchy's vanishing influence leaves most of the drift in place, Huber's bounded one does not."""
+    n = 100
+    gt = _circle(n, radius=150.0)
+    odo = _drifted(gt, bias=(0.05, 0.02, 0.002))
+    ate = {}
+    for kernel in ("huber", "cauchy"):
+        graph = PoseGraph(GraphConfig(robust_kernel=kernel, gnc=False))
+        for k, pose in enumerate(odo):
+            graph.add_keynode(k, pose)
+        graph.add_loop_closures([_closure(gt, n - 1 - j, j) for j in range(3)])
+        ate[kernel] = _ate(graph, gt)
+    assert ate["huber"] < 0.5 * ate["cauchy"]

@@ -9,13 +9,7 @@ import torch
 from pgat_slam.model import PGAT, MaskedNorm, PGATConfig, count_parameters, normalise_positions
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small tensors: one thread is faster and steadier on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(**kw) -> PGATConfig:

@@ -13,12 +13,7 @@ from pgat_slam.subgraphs import SubgraphIndex
 from pgat_slam.training import TrainConfig, load_checkpoint, split_windows, train, weighted_bce
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 DIM = 16
