@@ -136,9 +136,11 @@ def _kiss_slam_config(cfg, splitting_m: float) -> dict:
             "occupancy_mapper": {"max_range": kiss["data"]["max_range"]}}
 
 
-def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray, radius: float) -> dict:
+def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
     """KISS-SLAM's closures join local maps; one is true when its measured T_query_ref agrees with the
-    reference's relative pose of the two local maps' key scans within ``radius`` metres."""
+    reference's relative pose of the two local maps' key scans (pgat-slam's criterion: 1 m and 3 deg)."""
+    from pipelines.run import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
+
     true = false = unknown = 0
     for c in closures:
         a, b = gt[c["ref_scan"]], gt[c["query_scan"]]
@@ -146,7 +148,8 @@ def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray, radius: float)
             unknown += 1
             continue
         error = np.linalg.inv(np.linalg.inv(b) @ a) @ np.asarray(c["T_query_ref"])
-        if np.linalg.norm(error[:3, 3]) <= radius:
+        err_deg = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+        if np.linalg.norm(error[:3, 3]) <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG:
             true += 1
         else:
             false += 1
@@ -280,7 +283,7 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
             row["loops"] = last["loops"]
             row["keynodes"] = last["keynodes"]
         elif "closures" in last:
-            row["loops"] = (kiss_slam_closure_truth(last["closures"], gt, cfg.output.true_closure_radius)
+            row["loops"] = (kiss_slam_closure_truth(last["closures"], gt)
                             if gt is not None else {"kept": len(last["closures"])})
             row["local_maps"] = last["local_maps"]
         rows[name] = row
@@ -307,9 +310,9 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
                 "peak_rss_mb": "peak resident memory of the variant's own process (imports included)",
                 "rss_growth_mb": "peak RSS minus RSS just before the scan loop",
                 "ate_m": "kiss-icp's absolute_trajectory_error (SE(3)-aligned RMSE) against the reference",
-                "loops": ("pgat-slam: closures kept in the graph; true within output.true_closure_radius of the "
-                          "reference. kiss-slam: closures between local maps; true when the measured relative "
-                          "pose agrees with the reference within the same radius"),
+                "loops": ("closures kept in the graph (pgat-slam: between keynodes; kiss-slam: between local "
+                          "maps); true when the measured relative pose agrees with the reference within 1 m "
+                          "and 3 deg, false otherwise"),
             }}
 
 

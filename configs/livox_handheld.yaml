@@ -2,10 +2,12 @@
 # 70-80 deg field of view, ~0.2 m between keyframes, a campus loop of ~60 m.
 odometry:
   data:
-    max_range: 40.0
+    max_range: 100.0      # kiss-icp scales the rotation part of its adaptive threshold by max_range
     deskew: false
   mapping:
-    voxel_size: 0.25
+    voxel_size: 0.4
+  adaptive_threshold:
+    initial_threshold: 10.0  # handheld: 5-12 deg of rotation between keyframes (kiss-icp default 2.0 diverges)
 keynodes:
   spacing_m: 1.0          # short: handheld
   cloud: local_map        # a single Livox scan is too sparse and narrow for place recognition

@@ -38,16 +38,16 @@ def print_summary(metrics: dict) -> None:
     """The drift table: every trajectory side by side, with its loop statistics."""
     table = Table(title=f"{metrics['sequence']}: {metrics['scans']} scans, {metrics['keynodes']} keynodes"
                   + ("" if metrics.get("complete", True) else " (INTERRUPTED: partial results)"))
-    for col in ("trajectory", "ATE [m]", "RPE [%]", "RPE@10m [m]", "loops kept", "true (<5 m)", "far", "wrong pose",
-                "recall"):
+    for col in ("trajectory", "ATE [m]", "RPE [%]", "RPE@10m [m]", "loops kept", "false (pose off)", "near (<5 m)",
+                "far (>5 m)", "recall"):
         table.add_column(col, justify="right" if col != "trajectory" else "left")
     names = list(metrics["trajectories"]) or ["odometry", *metrics["loops"]]
     for name in names:
         t = metrics["trajectories"].get(name, {})
         loops = metrics["loops"].get(name, {})
         table.add_row(name, _fmt(t.get("ate_m")), _fmt(t.get("rpe_trans_pct")), _fmt(t.get("rpe_trans_m")),
-                      _fmt(loops.get("kept"), "d"), _fmt(loops.get("true"), "d"), _fmt(loops.get("false"), "d"),
-                      _fmt(loops.get("wrong_relative_pose"), "d"), _fmt(loops.get("recall"), ".0%"))
+                      _fmt(loops.get("kept"), "d"), _fmt(loops.get("false"), "d"), _fmt(loops.get("near"), "d"),
+                      _fmt(loops.get("far"), "d"), _fmt(loops.get("recall"), ".0%"))
     Console().print(table)
     for ev in metrics.get("events", [])[:10]:
         console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False, soft_wrap=True)

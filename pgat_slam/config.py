@@ -53,7 +53,7 @@ class OutputConfig(BaseModel):
     plot: bool = Field(True, description="write a trajectory plot PNG")
     rerun_scan_every: int = Field(5, ge=1, description="log every n-th scan to the Rerun recording")
     rerun_scan_points: int = Field(20000, ge=100, description="points per logged scan (random subsample)")
-    true_closure_radius: float = Field(5.0, gt=0, description="m; a closure is true if the reference puts its keynodes this close")
+    true_closure_radius: float = Field(5.0, gt=0, description="m; keynodes the reference puts this close are a revisit (place-recognition recall, near/far)")
 
 
 class Config(BaseModel):

@@ -50,6 +50,9 @@ class PGATConfig(BaseModel):
     use_intra: bool = Field(True, description="intra-subgraph (self) attention blocks")
     use_inter: bool = Field(True, description="inter-subgraph (cross) attention blocks")
     yaw_invariant: bool = Field(True, description="rotate each subgraph into its principal-axis frame (xy)")
+    identity_init: bool = Field(
+        True, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
+    )
     min_spread: float = Field(1e-3, gt=0, description="metres; floor of the spread sigma (one-node subgraphs)")
     norm_eps: float = Field(1e-5, gt=0, description="epsilon of the masked normalisation")
     prob_eps: float = Field(1e-6, gt=0, lt=0.5, description="probabilities are clamped to (eps, 1 - eps)")
@@ -209,6 +212,28 @@ class PGAT(nn.Module):
         self.pos_mlp = MLP([cfg.pos_dim, *cfg.pos_mlp_hidden, w]) if cfg.use_positional_encoding else None
         self.layers = nn.ModuleList(PGATLayer(cfg) for _ in range(cfg.num_layers))
         self.final_proj = nn.Linear(w, cfg.output_dim or w)
+        if cfg.identity_init:
+            self._init_as_identity()
+
+    @torch.no_grad()
+    def _init_as_identity(self) -> None:
+        """Make the untrained network score pairs as its base descriptor does.
+
+        The last layer of every update MLP and of the positional MLP starts at zero (each block then
+        passes x through unchanged), the final projection at the identity, and a non-square input projection
+        at orthonormal rows. An untrained model's p_ij is 0.5 cos(d_i, d_j) + 0.5 exactly when the widths
+        match (a projected version of it otherwise), so training refines the base ranking instead of
+        first having to recover it from random weights. The reference code initialises at random.
+        """
+        blocks = [blk for layer in self.layers for blk in (layer.intra, layer.inter) if blk is not None]
+        last = [blk.fc2 for blk in blocks] + ([self.pos_mlp[-1]] if self.pos_mlp is not None else [])
+        for lin in last:
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
+        for lin in (self.input_proj, self.final_proj):
+            if isinstance(lin, nn.Linear):
+                nn.init.orthogonal_(lin.weight) if lin.weight.shape[0] != lin.weight.shape[1] else nn.init.eye_(lin.weight)
+                nn.init.zeros_(lin.bias)
 
     def encode(self, pos: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Positional-aware descriptors X = proj(D) + MLP(p): (B,N,3), (B,N,E), (B,N) -> (B,N,W)."""

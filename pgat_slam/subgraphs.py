@@ -175,6 +175,11 @@ class PairSampler:
     Pairs are always ``separated`` (other run, or same run with no shared nodes and >= ``same_run_gap_m``
     of travel between them, so revisits within a run count, trivial neighbours along the track do not).
     ``allowed`` (W,) bool restricts the windows (e.g. to a train split).
+
+    A ``hard_negative_rate`` share of pairs are hard negatives: a random node and one of its
+    ``hard_negative_k`` most similar descriptors among nodes at least ``neg_radius`` away, one window
+    containing each. Uniform pairs are mostly easy (the descriptors already differ); retrieval fails on
+    the look-alike places, which a model must see to learn to reject them (not in the paper).
     """
 
     def __init__(
@@ -186,9 +191,15 @@ class PairSampler:
         allowed: np.ndarray | None = None,
         cross_run: bool = True,
         same_run: bool = True,
+        hard_negative_rate: float = 0.0,
+        neg_radius: float = 50.0,
+        hard_negative_k: int = 10,
     ):
         if not 0.0 <= positive_rate <= 1.0:
             raise ValueError(f"positive_rate must be in [0, 1], got {positive_rate}")
+        if not 0.0 <= hard_negative_rate <= 1.0 - positive_rate:
+            raise ValueError(f"hard_negative_rate must be in [0, 1 - positive_rate], got {hard_negative_rate}")
+        self.hard_negative_rate = hard_negative_rate
         if not (cross_run or same_run):
             raise ValueError("at least one of cross_run, same_run must be enabled")
         self.index, self.positive_rate, self.gap = index, positive_rate, same_run_gap_m
@@ -212,6 +223,38 @@ class PairSampler:
                 f"no keynode pair closer than pos_radius={pos_radius} m in different runs or revisits "
                 "within a run: nothing positive to train on"
             )
+        self.hard_negatives = self._hard_negatives(nodes, neg_radius, hard_negative_k) if hard_negative_rate > 0 else None
+
+    def _hard_negatives(self, nodes: np.ndarray, neg_radius: float, k: int) -> np.ndarray:
+        """(n, k) global ids: per node of the split, its most similar descriptors >= neg_radius away (-1 = none)."""
+        desc = self.index.descriptors[nodes].astype(np.float32)
+        desc /= np.linalg.norm(desc, axis=1, keepdims=True).clip(1e-12)
+        pos = self.index.positions[nodes]
+        out = np.full((len(self.index.positions), k), -1, np.int64)
+        for lo in range(0, len(nodes), 1024):  # blocks of 1024 query rows keep memory small
+            sim = desc[lo : lo + 1024] @ desc.T  # (b, n)
+            far = np.linalg.norm(pos[lo : lo + 1024, None] - pos[None], axis=-1) >= neg_radius
+            sim = np.where(far, sim, -np.inf)
+            top = np.argsort(-sim, axis=1)[:, :k]
+            ok = np.take_along_axis(np.isfinite(sim), top, 1)
+            out[nodes[lo : lo + 1024]] = np.where(ok, nodes[top], -1)
+        return out
+
+    def _hard_negative_pair(self, rng: np.random.Generator, tries: int = 20) -> tuple[int, int] | None:
+        for _ in range(tries):
+            g = int(rng.choice(self.windows))
+            g = int(rng.integers(self.index.starts[g], self.index.ends[g]))
+            h = int(self.hard_negatives[g, rng.integers(self.hard_negatives.shape[1])])
+            if h < 0:
+                continue
+            cand = []
+            for node in (g, h):
+                ws = self.index.windows_containing(node)
+                ws = ws[self.allowed[ws]]
+                cand.append(int(rng.choice(ws)) if len(ws) else -1)
+            if min(cand) >= 0 and self._ok(np.array(cand[:1]), np.array(cand[1:]))[0]:
+                return cand[0], cand[1]
+        return None
 
     def _ok(self, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
         ok = self.index.separated(wa, wb, self.gap)
@@ -245,7 +288,13 @@ class PairSampler:
         """n window pairs: (n,), (n,) window ids."""
         out = []
         while len(out) < n:
-            pair = self._positive_pair(rng) if rng.random() < self.positive_rate else None
+            u = rng.random()
+            if u < self.positive_rate:
+                pair = self._positive_pair(rng)
+            elif u < self.positive_rate + self.hard_negative_rate:
+                pair = self._hard_negative_pair(rng)
+            else:
+                pair = None
             pair = pair or self._random_pair(rng)
             if pair is None:
                 raise ValueError("could not sample separated subgraph pairs: too few runs or revisits")

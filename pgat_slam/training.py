@@ -48,6 +48,9 @@ class TrainConfig(BaseModel):
     max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (paper: 200)")
     max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
     positive_rate: float = Field(0.3, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
+    hard_negative_rate: float = Field(
+        0.0, ge=0, le=1, description="share of pairs that are look-alike places >= neg_radius apart (paper: 0)"
+    )
     same_run_gap_m: float = Field(100.0, ge=0, description="metres of travel between two subgraphs of one run")
     cross_run: bool = Field(True, description="pair subgraphs of different runs")
     same_run: bool = Field(True, description="pair subgraphs of one run (revisits)")
@@ -214,7 +217,8 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     index = SubgraphIndex.build(sequences, cfg.max_travel, cfg.max_nodes)
     train_win, val_win = split_windows(index, cfg)
     args = (cfg.pos_radius, cfg.positive_rate, cfg.same_run_gap_m)
-    kw = {"cross_run": cfg.cross_run, "same_run": cfg.same_run}
+    kw = {"cross_run": cfg.cross_run, "same_run": cfg.same_run, "hard_negative_rate": cfg.hard_negative_rate,
+          "neg_radius": cfg.neg_radius}
     sampler = PairSampler(index, *args, allowed=train_win, **kw)
     val = None
     if cfg.val_fraction > 0:

@@ -63,9 +63,9 @@ POSE_CONSISTENT_M, POSE_CONSISTENT_DEG = 1.0, 3.0
 def annotate_decisions(decisions: list[dict], keynode_gt: np.ndarray) -> None:
     """Add the reference's view to every candidate: keynode distance and the error of the measured pose.
 
-    A closure is *true* when the reference puts its keynodes within ``true_closure_radius`` (the usual
-    place-recognition criterion); ``gt_pose_consistent`` says whether the registration's relative pose
-    agrees with the reference (within 1 m and 3 deg), which is what matters to the pose graph.
+    ``gt_pose_consistent``: the registration's relative pose agrees with the reference (within 1 m and
+    3 deg), which is what matters to the pose graph; a kept closure without it counts as *false*.
+    ``gt_distance_m`` feeds the place-recognition view (keynodes within ``true_closure_radius``: near).
     """
     for d in decisions:
         T_gt = np.linalg.inv(keynode_gt[d["match_id"]]) @ keynode_gt[d["query_id"]]
@@ -102,16 +102,17 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
                "rejected_by_gnc": len(b.rejected_by_gnc),
                "kept": len(kept)}
         if keynode_gt is not None:
+            # false = a kept closure whose measured relative pose disagrees with the reference (what harms
+            # the graph); near / far = the place-recognition view (keynodes within true_closure_radius or not)
             stats = detection_stats(kept, keynode_gt, radius=cfg.output.true_closure_radius,
                                     min_gap_m=cfg.detector.exclude_recent_m)
-            row.update({"true": stats["true"], "false": stats["false"], "revisits": stats["revisits"],
-                        "recall": stats["recall"]})
-            verified = detection_stats([(c.query_id, c.match_id) for c in b.closures], keynode_gt,
-                                       radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m)
-            row["false_before_gnc"] = verified["false"]
-            kept_set = set(kept)
-            row["wrong_relative_pose"] = sum(1 for d in b.closer.decisions
-                                             if (d["query_id"], d["match_id"]) in kept_set and not d["gt_pose_consistent"])
+            consistent = {(d["query_id"], d["match_id"]): d["gt_pose_consistent"] for d in b.closer.decisions}
+            verified = [(c.query_id, c.match_id) for c in b.closures]
+            row.update({"true": sum(consistent.get(k, False) for k in kept),
+                        "false": sum(not consistent.get(k, False) for k in kept),
+                        "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"],
+                        "recall": stats["recall"],
+                        "false_before_gnc": sum(not consistent.get(k, False) for k in verified)})
         result["loops"][b.name] = row
     return result
 

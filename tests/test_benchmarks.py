@@ -46,7 +46,7 @@ def test_kiss_slam_closure_truth_checks_the_relative_pose():
     T_query_ref[:3, 3] = [-20.0, 0.0, 0.0]  # the reference start seen from the query's frame
     good = {"ref_scan": 0, "query_scan": 2, "T_query_ref": T_query_ref.tolist()}
     bad = {"ref_scan": 0, "query_scan": 2, "T_query_ref": np.eye(4).tolist()}
-    assert kiss_slam_closure_truth([good, bad], gt, radius=5.0) == {"kept": 2, "true": 1, "false": 1, "unknown": 0}
+    assert kiss_slam_closure_truth([good, bad], gt) == {"kept": 2, "true": 1, "false": 1, "unknown": 0}
 
 
 def test_query_latency_reports_every_part():

@@ -13,8 +13,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(**kw) -> PGATConfig:
+    """A small random-weight model (identity_init off: the defect tests need a model that can fail them)."""
     return PGATConfig(**{"descriptor_dim": 16, "hidden_dim": 16, "num_layers": 2, "num_heads": 2,
-                         "pos_mlp_hidden": [8, 16], **kw})
+                         "pos_mlp_hidden": [8, 16], "identity_init": False, **kw})
 
 
 def walk(batch: int, n: int, seed: int, step: float = 10.0) -> torch.Tensor:
@@ -225,3 +226,17 @@ def test_gradients_reach_every_parameter():
     missing = [n for n, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing, missing
     assert np.isfinite(sum(float(p.grad.abs().sum()) for p in net.parameters()))
+
+
+def test_identity_init_scores_pairs_as_the_base_descriptor():
+    pa, da, ma, pb, db, mb = inputs(seed=3)
+    out = model(identity_init=True)(pa, da, ma, pb, db, mb)
+    cos = torch.nn.functional.normalize(da, dim=-1) @ torch.nn.functional.normalize(db, dim=-1).transpose(1, 2)
+    valid = ma[:, :, None] & mb[:, None, :]
+    torch.testing.assert_close(out["prob"][valid], (0.5 * cos + 0.5)[valid], atol=1e-5, rtol=0)
+    # a narrower hidden width starts from an orthonormal projection of the descriptors, still trainable
+    net = model(identity_init=True, hidden_dim=8)
+    assert torch.allclose(net.input_proj.weight @ net.input_proj.weight.T, torch.eye(8), atol=1e-5)
+    net(pa, da, ma, pb, db, mb)["prob"].sum().backward()
+    assert all(blk.fc2.weight.grad.abs().sum() > 0 for layer in net.layers for blk in (layer.intra, layer.inter))
+    assert model(identity_init=False).layers[0].intra.fc2.weight.abs().sum() > 0

@@ -147,3 +147,18 @@ def test_score_accumulator_edge_cases():
     assert ids.tolist() == [[2, 9, -1]] and np.allclose(scores[0, :2], [0.5, 0.4])
     with pytest.raises(ValueError, match="node ids"):
         acc.add(np.array([-1]), np.array([0]), np.array([0.1]))
+
+
+def test_hard_negatives_are_the_most_similar_far_nodes():
+    runs = [line_run("a", 100, seed=1), line_run("b", 100, y=3.0, seed=2), line_run("c", 100, y=5000.0, seed=3)]
+    index = SubgraphIndex.build(runs, max_travel=50.0)
+    sampler = PairSampler(index, 10.0, 0.3, 100.0, hard_negative_rate=0.5, neg_radius=50.0, hard_negative_k=3)
+    desc = index.descriptors / np.linalg.norm(index.descriptors, axis=1, keepdims=True)
+    for g in (0, 7, len(index.positions) - 1):
+        far = np.flatnonzero(np.linalg.norm(index.positions - index.positions[g], axis=1) >= 50.0)
+        expected = far[np.argsort(-(desc[far] @ desc[g]))[:3]]
+        assert sorted(sampler.hard_negatives[g]) == sorted(expected)
+    wa, wb = sampler.sample(400, np.random.default_rng(2))
+    assert index.separated(wa, wb, 100.0).all()
+    with pytest.raises(ValueError, match="hard_negative_rate"):
+        PairSampler(index, 10.0, 0.6, 100.0, hard_negative_rate=0.5)

@@ -19,8 +19,10 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 DIM = 16
 
 
-def tiny_model() -> PGATConfig:
-    return PGATConfig(descriptor_dim=DIM, hidden_dim=16, num_layers=1, num_heads=2, pos_mlp_hidden=[8, 16])
+def tiny_model(**kw) -> PGATConfig:
+    """Random initial weights by default, so that a working training visibly lowers the loss."""
+    return PGATConfig(**{"descriptor_dim": DIM, "hidden_dim": 16, "num_layers": 1, "num_heads": 2,
+                         "pos_mlp_hidden": [8, 16], "identity_init": False, **kw})
 
 
 def tiny_train(tmp_path, **kw) -> TrainConfig:
@@ -119,6 +121,8 @@ def test_tiny_training_lowers_the_loss_and_writes_checkpoint(tmp_path, runs):
     assert hist["epoch"] == [1, 2, 3, 4, 5]
     assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
     assert all(v is not None and np.isfinite(v) for v in hist["val_loss"])
+    start_as_base = train(runs, tiny_model(identity_init=True), tiny_train(tmp_path / "id", epochs=3), progress=False)
+    assert start_as_base["train_loss"][-1] < start_as_base["train_loss"][0]
     assert (tmp_path / "pgat.pt").is_file() and (tmp_path / "pgat.png").stat().st_size > 1000
     model, meta = load_checkpoint(tmp_path / "pgat.pt", descriptor_dim=DIM, encoder="toy")
     assert isinstance(model, PGAT) and not model.training
