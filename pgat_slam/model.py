@@ -51,7 +51,7 @@ class PGATConfig(BaseModel):
     use_inter: bool = Field(True, description="inter-subgraph (cross) attention blocks")
     yaw_invariant: bool = Field(True, description="rotate each subgraph into its principal-axis frame (xy)")
     identity_init: bool = Field(
-        True, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
+        False, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
     )
     min_spread: float = Field(1e-3, gt=0, description="metres; floor of the spread sigma (one-node subgraphs)")
     norm_eps: float = Field(1e-5, gt=0, description="epsilon of the masked normalisation")
@@ -223,7 +223,11 @@ class PGAT(nn.Module):
         passes x through unchanged), the final projection at the identity, and a non-square input projection
         at orthonormal rows. An untrained model's p_ij is 0.5 cos(d_i, d_j) + 0.5 exactly when the widths
         match (a projected version of it otherwise), so training refines the base ranking instead of
-        first having to recover it from random weights. The reference code initialises at random.
+        first having to recover it from random weights. The reference code initialises at random, and so
+        does the default here: measured on held-out simulated worlds 7 and 8 (single-session AR@1, Scan
+        Context base 45.3), the untrained identity model scores 43.2 (small preset: projected to 128-d),
+        but 20 epochs of the shipped recipe (lr 2e-4) bring it to 24.1: the training objective, not the
+        starting point, moves P-GAT away from the base ranking.
         """
         blocks = [blk for layer in self.layers for blk in (layer.intra, layer.inter) if blk is not None]
         last = [blk.fc2 for blk in blocks] + ([self.pos_mlp[-1]] if self.pos_mlp is not None else [])
