@@ -48,6 +48,7 @@ class TrainConfig(BaseModel):
     max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (paper: 200)")
     max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
     positive_rate: float = Field(0.3, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
+    balanced_loss: bool = Field(False, description="weigh positives and negatives equally in the BCE (paper: no)")
     hard_negative_rate: float = Field(
         0.0, ge=0, le=1, description="share of pairs that are look-alike places >= neg_radius apart (paper: 0)"
     )
@@ -63,10 +64,18 @@ class TrainConfig(BaseModel):
     resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
 
 
-def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """sum(w * BCE(prob, y)) / number of weighted entries; all (B,N,M)."""
+def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:
+    """sum(w * BCE(prob, y)) / number of weighted entries; all (B,N,M).
+
+    ``balanced``: the mean over weighted positives plus the mean over weighted negatives, halved, so the
+    few positives of a batch (about one per query node) weigh as much as its many negatives.
+    """
     prob = torch.where(w > 0, prob, 0.5)  # padded entries hold 0: keep the log finite
-    return F.binary_cross_entropy(prob, y, weight=w, reduction="sum") / w.sum().clamp_min(1.0)
+    if not balanced:
+        return F.binary_cross_entropy(prob, y, weight=w, reduction="sum") / w.sum().clamp_min(1.0)
+    bce = F.binary_cross_entropy(prob, y, reduction="none") * w
+    pos, neg = w * y, w * (1 - y)
+    return 0.5 * ((bce * y).sum() / pos.sum().clamp_min(1.0) + (bce * (1 - y)).sum() / neg.sum().clamp_min(1.0))
 
 
 def split_windows(index: SubgraphIndex, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +109,7 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
     y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
     a, b = a.to(device), b.to(device)
     out = model(a.pos, a.desc, a.mask, b.pos, b.desc, b.mask)
-    return weighted_bce(out["prob"], y.to(device), w.to(device)), float(w.sum())
+    return weighted_bce(out["prob"], y.to(device), w.to(device), cfg.balanced_loss), float(w.sum())
 
 
 def save_checkpoint(

@@ -1,5 +1,6 @@
 """Keynode data loaders, training (loss, splits, checkpoints, resume) and end-to-end evaluation on toy data."""
 
+import math
 import pickle
 
 import numpy as np
@@ -89,6 +90,15 @@ def test_reference_pickle(tmp_path):
 
 
 # -- loss and splits ----------------------------------------------------------------------------------
+
+
+def test_balanced_bce_weighs_positives_like_negatives():
+    prob = torch.tensor([[[0.8, 0.1, 0.2, 0.3, 0.9]]])
+    y = torch.tensor([[[1.0, 0.0, 0.0, 0.0, 0.0]]])
+    w = torch.tensor([[[1.0, 1.0, 1.0, 1.0, 0.0]]])  # the last pair is ignored
+    expected = 0.5 * (-math.log(0.8) + (-math.log(0.9) - math.log(0.8) - math.log(0.7)) / 3)
+    assert float(weighted_bce(prob, y, w, balanced=True)) == pytest.approx(expected, rel=1e-6)
+    assert float(weighted_bce(prob, y, w)) == pytest.approx((-math.log(0.8) * 2 - math.log(0.9) - math.log(0.7)) / 4, rel=1e-6)
 
 
 def test_weighted_bce_is_normalised_by_weighted_entries():
