@@ -154,6 +154,10 @@ def train(
     resume: Optional[Path] = typer.Option(None, help="continue from this checkpoint"),
     seed: int = typer.Option(0),
     threads: Optional[int] = typer.Option(1, help="torch CPU threads"),
+    lr: float = typer.Option(5e-4, help="Adam learning rate"),
+    balanced_loss: bool = typer.Option(True, help="weigh positive and negative pairs equally (paper: off)"),
+    hard_negative_rate: float = typer.Option(0.0, help="share of look-alike negative pairs (paper: 0)"),
+    identity_init: bool = typer.Option(False, help="start the model at the base descriptor's scores"),
 ) -> None:
     """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
     from pipelines.train import train_command
@@ -162,7 +166,9 @@ def train(
         fail(f"unknown preset '{preset}'; choose small or paper")
     history = _guard(train_command, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"), sim_sessions=sessions,
                      sim_variants=variants, epochs=epochs, preset=preset, device=device, resume=resume, seed=seed,
-                     max_travel=max_travel, threads=threads)
+                     max_travel=max_travel, threads=threads, lr=lr,
+                     train_overrides={"balanced_loss": balanced_loss, "hard_negative_rate": hard_negative_rate},
+                     model_overrides={"identity_init": identity_init})
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False)
 
@@ -174,6 +180,7 @@ def evaluate(
     data: Optional[List[Path]] = typer.Option(None, help="keynode files (npz / reference pickle); default: held-out simulated worlds"),
     worlds: str = typer.Option("7,8", help="simulated world seeds to evaluate on"),
     protocol: str = typer.Option("multi-session", help="multi-session or single-session"),
+    calibrate: bool = typer.Option(False, help="also replay the live detector and suggest its min_probability"),
 ) -> None:
     """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
     from pgat_slam.pgat_detector import default_checkpoint
@@ -185,7 +192,7 @@ def evaluate(
     if checkpoint is None:
         fail("no checkpoint given and none ships with this install (train one with `pgat-slam train`)")
     report = _guard(eval_command, checkpoint, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"),
-                    protocol=protocol)
+                    protocol=protocol, calibrate=calibrate)
     table = Table(title=f"place recognition ({protocol})")
     for col in ("method", "AR@1 [%]", "AR@1% [%]"):
         table.add_column(col)
@@ -193,6 +200,11 @@ def evaluate(
         r = report.get(name, {})
         table.add_row(name, _fmt(r.get("ar1"), ".1f"), _fmt(r.get("ar1_percent"), ".1f"))
     Console().print(table)
+    if calibrate:
+        cal = report["detector_calibration"]
+        console.print(f"live detector: {cal['candidates']} candidates, suggested detector.pgat.min_probability "
+                      f"{cal['suggested_min_probability']} (at most {cal['max_false_rate']:.0%} beyond the radius)",
+                      highlight=False)
     console.print(f"report: {out}", highlight=False)
 
 
