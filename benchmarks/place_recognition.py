@@ -63,6 +63,7 @@ def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encode
                 model_overrides: dict | None = None, train_overrides: dict | None = None) -> tuple[PGAT, dict]:
     out = work / f"{name}.pt"
     t0 = time.perf_counter()
+    train_overrides = {"balanced_loss": args.balanced_loss, **(train_overrides or {})}
     history = train_command(out, sequences=seqs, epochs=args.epochs, pairs_per_epoch=args.pairs, batch_size=128,
                             max_travel=window, lr=5e-4, encoder=encoder, device="cpu", model_overrides=model_overrides,
                             train_overrides=train_overrides, progress=False, threads=args.threads)  # fmt: skip
@@ -190,7 +191,8 @@ def part_throughput(args, results: dict) -> None:
 
 def markdown(results: dict) -> str:
     lines = ["# Place recognition: base descriptor vs P-GAT", "", f"Run: {results['started']}, {results['mode']}, "
-             f"{results['epochs']} epochs x {results['pairs']} pairs per short training, {results['threads']} torch thread(s).", ""]  # fmt: skip
+             f"{results['epochs']} epochs x {results['pairs']} pairs per short training"
+             f"{' (balanced loss)' if results.get('balanced_loss') else ' (paper loss)'}, {results['threads']} torch thread(s).", ""]  # fmt: skip
     for key, title in (("sim", "Held-out simulated worlds (shipped checkpoint, Scan Context)"), ("kitti", "KITTI BEV"),
                        ("cross_domain", "Cross-domain: trained on simulation only, tested on KITTI"), ("ablation", "Ablations (short trainings)")):  # fmt: skip
         if key not in results:
@@ -216,6 +218,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--bev-cnn", default=str(BEV_CNN_CHECKPOINT), help="bev-cnn weights (skipped when absent)")
     p.add_argument("--epochs", type=int, default=8, help="epochs per short training")
     p.add_argument("--pairs", type=int, default=1024, help="subgraph pairs per epoch in short trainings")
+    p.add_argument("--balanced-loss", action=argparse.BooleanOptionalAction, default=True,
+                   help="short trainings weigh positive and negative pairs equally (the shipped recipe; paper: off)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--work", default=None, help="folder for the short trainings' checkpoints (default: a temp folder)")
     p.add_argument("--out", default=str(RESULTS), help="results folder")
@@ -232,7 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
     work = Path(args.work or tempfile.mkdtemp(prefix="pgat-bench-"))
     results = {"started": time.strftime("%Y-%m-%d %H:%M"), "mode": "quick" if args.quick else "full", "epochs": args.epochs,
                "bev_cnn_weights": args.bev_cnn if Path(args.bev_cnn).is_file() else None,
-               "pairs": args.pairs, "threads": args.threads, "skipped": []}  # fmt: skip
+               "pairs": args.pairs, "threads": args.threads, "balanced_loss": args.balanced_loss,
+               "skipped": []}  # fmt: skip
     runners = {"sim": lambda: part_sim(args, results), "kitti": lambda: part_kitti(args, results, work),
                "cross": lambda: part_cross(args, results, work), "ablation": lambda: part_ablation(args, results, work),
                "throughput": lambda: part_throughput(args, results)}  # fmt: skip

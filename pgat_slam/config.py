@@ -28,7 +28,7 @@ class PGATDetectorConfig(BaseModel):
     checkpoint: Optional[Path] = Field(None, description="P-GAT checkpoint; None = the shipped default")
     window_m: float = Field(100.0, gt=0, description="m of travel spanned by the query and database subgraphs")
     shortlist_k: int = Field(8, ge=1, description="base-descriptor nearest keynodes whose subgraphs P-GAT scores")
-    min_probability: float = Field(0.6, gt=0, lt=1, description="averaged P-GAT probability needed to become a candidate")
+    min_probability: float = Field(0.8, gt=0, lt=1, description="averaged P-GAT probability needed to become a candidate")
     device: str = Field("cpu", description="torch device for P-GAT")
     threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); 1 is fastest for small batches")
 
