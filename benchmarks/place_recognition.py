@@ -193,6 +193,8 @@ def markdown(results: dict) -> str:
     lines = ["# Place recognition: base descriptor vs P-GAT", "", f"Run: {results['started']}, {results['mode']}, "
              f"{results['epochs']} epochs x {results['pairs']} pairs per short training"
              f"{' (balanced loss)' if results.get('balanced_loss') else ' (paper loss)'}, {results['threads']} torch thread(s).", ""]  # fmt: skip
+    if "note" in results:  # parts merged from several runs: each part's "run" line says how it was made
+        lines[2] = f"Merged results: {results['note']}."
     for key, title in (("sim", "Held-out simulated worlds (shipped checkpoint, Scan Context)"), ("kitti", "KITTI BEV"),
                        ("cross_domain", "Cross-domain: trained on simulation only, tested on KITTI"), ("ablation", "Ablations (short trainings)")):  # fmt: skip
         if key not in results:

@@ -226,8 +226,8 @@ class PGAT(nn.Module):
         first having to recover it from random weights. The reference code initialises at random, and so
         does the default here: measured on held-out simulated worlds 7 and 8 (single-session AR@1, Scan
         Context base 45.3), the untrained identity model scores 43.2 (small preset: projected to 128-d),
-        but 20 epochs of the shipped recipe (lr 2e-4) bring it to 24.1: the training objective, not the
-        starting point, moves P-GAT away from the base ranking.
+        but 20 epochs with the paper's unbalanced BCE (lr 2e-4) bring it to 24.1: the objective, not the
+        starting point, moved P-GAT away from the base ranking (``TrainConfig.balanced_loss`` fixes that).
         """
         blocks = [blk for layer in self.layers for blk in (layer.intra, layer.inter) if blk is not None]
         last = [blk.fc2 for blk in blocks] + ([self.pos_mlp[-1]] if self.pos_mlp is not None else [])
