@@ -189,6 +189,10 @@ def part_throughput(args, results: dict) -> None:
     results["throughput"] = out
 
 
+PART_KEYS = {"sim": "sim", "kitti": "kitti", "cross": "cross_domain", "ablation": "ablation", "throughput": "throughput"}
+PART_KEYS_INV = {v: k for k, v in PART_KEYS.items()}
+
+
 def markdown(results: dict) -> str:
     lines = ["# Place recognition: base descriptor vs P-GAT", "", f"Run: {results['started']}, {results['mode']}, "
              f"{results['epochs']} epochs x {results['pairs']} pairs per short training"
@@ -225,6 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--work", default=None, help="folder for the short trainings' checkpoints (default: a temp folder)")
     p.add_argument("--out", default=str(RESULTS), help="results folder")
+    p.add_argument("--fresh", action="store_true", help="do not keep the parts of an earlier results file")
     args = p.parse_args(argv)
     parts = args.parts.split(",")
     global BEV_CNN_WEIGHTS
@@ -245,6 +250,16 @@ def main(argv: list[str] | None = None) -> dict:
                "throughput": lambda: part_throughput(args, results)}  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    name = "place_recognition_quick" if args.quick else "place_recognition"
+    previous = out / f"{name}.json"
+    if previous.is_file() and not args.fresh:  # keep the parts not re-run now, each with its own run line
+        kept = {k: v for k, v in json.loads(previous.read_text()).items()
+                if k in PART_KEYS.values() and PART_KEYS_INV[k] not in parts}  # fmt: skip
+        for v in kept.values():
+            v.setdefault("run", "an earlier run (see git history)")
+        results |= kept
+        if kept:
+            results["note"] = f"parts {', '.join(kept)} kept from {previous.name} as it was; the others run {results['started']}"
     for part in parts:
         if part not in runners:
             raise SystemExit(f"unknown part {part!r}; choose from {', '.join(runners)}")
@@ -260,7 +275,8 @@ def main(argv: list[str] | None = None) -> dict:
         runners[part]()
         results.setdefault("seconds", {})[part] = round(time.perf_counter() - t0, 1)
         results["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-        name = "place_recognition_quick" if args.quick else "place_recognition"
+        results[PART_KEYS[part]]["run"] = {"started": results["started"], "epochs": args.epochs, "pairs": args.pairs,
+                                           "balanced_loss": args.balanced_loss, "seconds": results["seconds"][part]}
         (out / f"{name}.json").write_text(json.dumps(results, indent=2))  # after every part: partial runs keep results
         (out / f"{name}.md").write_text(markdown(results))
     results["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
