@@ -73,3 +73,18 @@ def test_pool_weights_by_queries():
     b = RecallResult(np.array([1.0, 1.0]), 1.0, 1.0, 3, 30)
     p = pool([a, b])
     assert p.num_queries == 40 and p.ar1 == pytest.approx(0.875) and p.recall_at_n[0] == pytest.approx(0.875)
+
+
+def test_cli_eval_calibrate_prints_a_suggested_threshold(trained, tmp_path):
+    from typer.testing import CliRunner
+
+    from pgat_slam.cli import app
+
+    out, _, runs = trained
+    loop = KeynodeSequence("loop", np.concatenate([r.positions for r in runs]), np.concatenate([r.descriptors for r in runs]))
+    save_npz(tmp_path / "loop.npz", [loop])
+    res = CliRunner().invoke(app, ["eval", str(out), "--data", str(tmp_path / "loop.npz"), "--out", str(tmp_path / "ev"),
+                                   "--protocol", "single-session", "--calibrate"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "suggested detector.pgat.min_probability" in res.output
+    assert "detector_calibration" in json.loads((tmp_path / "ev" / "report_single-session.json").read_text())
