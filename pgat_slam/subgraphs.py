@@ -247,13 +247,9 @@ class PairSampler:
             h = int(self.hard_negatives[g, rng.integers(self.hard_negatives.shape[1])])
             if h < 0:
                 continue
-            cand = []
-            for node in (g, h):
-                ws = self.index.windows_containing(node)
-                ws = ws[self.allowed[ws]]
-                cand.append(int(rng.choice(ws)) if len(ws) else -1)
-            if min(cand) >= 0 and self._ok(np.array(cand[:1]), np.array(cand[1:]))[0]:
-                return cand[0], cand[1]
+            pair = self._windows_holding(int(g), int(h), rng)
+            if pair is not None:
+                return pair
         return None
 
     def _ok(self, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
@@ -265,6 +261,17 @@ class PairSampler:
             ok &= ~same
         return ok
 
+    def _windows_holding(self, g: int, h: int, rng: np.random.Generator) -> tuple[int, int] | None:
+        """A random allowed window containing node g and one containing node h, if they are separated."""
+        cand = []
+        for node in (g, h):
+            ws = self.index.windows_containing(node)
+            ws = ws[self.allowed[ws]]
+            cand.append(int(rng.choice(ws)) if len(ws) else -1)
+        if min(cand) >= 0 and self._ok(np.array(cand[:1]), np.array(cand[1:]))[0]:
+            return cand[0], cand[1]
+        return None
+
     def _random_pair(self, rng: np.random.Generator, tries: int = 100) -> tuple[int, int] | None:
         wa, wb = rng.choice(self.windows, (2, tries))
         ok = np.flatnonzero(self._ok(wa, wb))
@@ -275,13 +282,9 @@ class PairSampler:
             g, h = self.positive_pairs[rng.integers(len(self.positive_pairs))]
             if rng.random() < 0.5:
                 g, h = h, g
-            cand = []
-            for node in (g, h):
-                ws = self.index.windows_containing(node)
-                ws = ws[self.allowed[ws]]
-                cand.append(int(rng.choice(ws)) if len(ws) else -1)
-            if min(cand) >= 0 and self._ok(np.array(cand[:1]), np.array(cand[1:]))[0]:
-                return cand[0], cand[1]
+            pair = self._windows_holding(int(g), int(h), rng)
+            if pair is not None:
+                return pair
         return None
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
