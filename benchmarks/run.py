@@ -139,6 +139,7 @@ def _kiss_slam_config(cfg, splitting_m: float) -> dict:
 def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
     """KISS-SLAM's closures join local maps; one is true when its measured T_query_ref agrees with the
     reference's relative pose of the two local maps' key scans (pgat-slam's criterion: 1 m and 3 deg)."""
+    from pgat_slam.metrics import pose_difference
     from pipelines.run import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
 
     true = false = unknown = 0
@@ -147,9 +148,8 @@ def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             unknown += 1
             continue
-        error = np.linalg.inv(np.linalg.inv(b) @ a) @ np.asarray(c["T_query_ref"])
-        err_deg = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
-        if np.linalg.norm(error[:3, 3]) <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG:
+        err_m, err_deg = pose_difference(np.linalg.inv(b) @ a, c["T_query_ref"])
+        if err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG:
             true += 1
         else:
             false += 1

@@ -90,6 +90,12 @@ def _rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
+def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) of inv(T_a) @ T_b for two (4, 4) poses."""
+    E = np.linalg.inv(T_a) @ np.asarray(T_b)
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(_rotation_angle(E[:3, :3])))
+
+
 def relative_pose_error(
     gt: np.ndarray, est: np.ndarray, delta_m: float = _CFG.rpe_delta_m, rel_tol: float = _CFG.rpe_rel_tol
 ) -> tuple[float, float, int]:

@@ -40,6 +40,7 @@ from pgat_slam.descriptors import (
     shift_distances,
     shift_to_yaw,
 )
+from pgat_slam.metrics import pose_difference
 from pgat_slam.types import Verification
 
 reg = o3d.pipelines.registration
@@ -300,10 +301,8 @@ def verify(
 
     # One more iteration: a converged ICP barely moves; its result also gives fitness and RMSE.
     final = _icp(query, match, T, config.icp_distances[-1], 1)
-    step = np.linalg.inv(T) @ final.transformation
+    step_m, step_deg = pose_difference(T, final.transformation)
     T = np.asarray(final.transformation)
-    step_m = float(np.linalg.norm(step[:3, 3]))
-    step_deg = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))))
     # Fitness and overlap are measured on structure (non-ground) points only: the road surface alone
     # lines up for any two places and would pass any threshold.
     aligned = np.asarray(query.points) @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame

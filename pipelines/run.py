@@ -21,7 +21,7 @@ import numpy as np
 import psutil
 
 from pgat_slam.config import Config, dump_config
-from pgat_slam.metrics import detection_stats, trajectory_metrics
+from pgat_slam.metrics import detection_stats, pose_difference, trajectory_metrics
 from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
 from pipelines.slam import OutputExistsError, SlamPipeline
 
@@ -69,9 +69,7 @@ def annotate_decisions(decisions: list[dict], keynode_gt: np.ndarray) -> None:
     """
     for d in decisions:
         T_gt = np.linalg.inv(keynode_gt[d["match_id"]]) @ keynode_gt[d["query_id"]]
-        E = np.linalg.inv(T_gt) @ np.asarray(d["T_match_query"])
-        err_m = float(np.linalg.norm(E[:3, 3]))
-        err_deg = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        err_m, err_deg = pose_difference(T_gt, np.asarray(d["T_match_query"]))
         d["gt_distance_m"] = float(np.linalg.norm(T_gt[:3, 3]))
         d["gt_pose_error_m"], d["gt_pose_error_deg"] = err_m, err_deg
         d["gt_pose_consistent"] = err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG

@@ -4,6 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from pgat_slam.metrics import (
     closure_is_true,
+    pose_difference,
     detection_stats,
     reference_revisits,
     relative_pose_error,
@@ -142,3 +143,15 @@ def test_detection_stats():
     assert empty["precision"] is None and empty["recall"] == 0.0
     with pytest.raises(ValueError, match="outside"):
         detection_stats([(0, 99)], pos)
+
+
+def test_pose_difference_by_hand():
+    a = np.eye(4)
+    a[:3, 3] = [10.0, 0.0, 0.0]
+    b = np.eye(4)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    b[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    b[:3, 3] = [10.0, 4.0, 3.0]
+    m, deg = pose_difference(a, b)
+    assert m == pytest.approx(5.0) and deg == pytest.approx(30.0)
+    assert pose_difference(b, b) == pytest.approx((0.0, 0.0), abs=1e-6)
