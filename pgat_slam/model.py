@@ -224,10 +224,9 @@ class PGAT(nn.Module):
         at orthonormal rows. An untrained model's p_ij is 0.5 cos(d_i, d_j) + 0.5 exactly when the widths
         match (a projected version of it otherwise), so training refines the base ranking instead of
         first having to recover it from random weights. The reference code initialises at random, and so
-        does the default here: measured on held-out simulated worlds 7 and 8 (single-session AR@1, Scan
-        Context base 45.3), the untrained identity model scores 43.2 (small preset: projected to 128-d),
-        but 20 epochs with the paper's unbalanced BCE (lr 2e-4) bring it to 24.1: the objective, not the
-        starting point, moved P-GAT away from the base ranking (``TrainConfig.balanced_loss`` fixes that).
+        does the default here: measured on held-out simulated worlds (README, P-GAT results), starting at
+        the base's ranking did not survive training with the paper's unbalanced BCE; the balanced loss
+        (``TrainConfig.balanced_loss``) is what helped.
         """
         blocks = [blk for layer in self.layers for blk in (layer.intra, layer.inter) if blk is not None]
         last = [blk.fc2 for blk in blocks] + ([self.pos_mlp[-1]] if self.pos_mlp is not None else [])
