@@ -21,7 +21,7 @@ install() {
 
 cmd=${1:-demo}; shift || true
 case "$cmd" in
-  demo)  install; exec "$PY" -m pgat_slam.cli demo "$@" ;;
+  demo)  install; exec "$PY" -m pipelines.cli demo "$@" ;;
   test)  install; exec "$PY" -m pytest -q "$@" ;;
   bench) install; exec "$PY" -m benchmarks.run "$@" ;;
   *) echo "usage: bash run.sh demo|test|bench [options]" >&2; exit 2 ;;

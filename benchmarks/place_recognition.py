@@ -27,16 +27,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pgat_slam.bev import BEV_CNN_CHECKPOINT, kitti_keynodes, simulated_bev_dataset
+from pgat_slam.bev_encoders import BEV_CNN_CHECKPOINT
 from pgat_slam.descriptors import DescriptorConfig, make_encoder
-from pgat_slam.evaluation import EvalConfig
-from pgat_slam.keynode_data import KeynodeSequence
+from pgat_slam.learning.bev import kitti_keynodes, simulated_bev_dataset
+from pgat_slam.learning.evaluation import EvalConfig, evaluate_sequences, report_dict
+from pgat_slam.learning.keynode_data import KeynodeSequence
+from pgat_slam.learning.sim_keynodes import simulated_sessions
+from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate
+from pgat_slam.learning.training import load_checkpoint
 from pgat_slam.model import PGAT, PGATConfig
 from pgat_slam.pgat_detector import DEFAULT_CHECKPOINT
-from pgat_slam.sim_keynodes import simulated_sessions
-from pgat_slam.subgraphs import PairSampler, SubgraphIndex, collate
-from pgat_slam.training import load_checkpoint
-from pipelines.evaluate import evaluate_sequences, report_dict
 from pipelines.train import DEFAULT_TRAIN_WORLDS, default_cache_dir, train_command
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -74,8 +74,8 @@ def _time_forward(model) -> list[float]:
 def pgat_slam_worker(spec: dict) -> dict:
     """One pipeline run with one back end; returns wall time, stage timings, memory and loop statistics."""
     from benchmarks.common import open_spec_sequence, peak_rss_mb
+    from pgat_slam.assessment import evaluate
     from pgat_slam.config import Config
-    from pipelines.run import evaluate
     from pipelines.slam import SlamPipeline
 
     seq, n = open_spec_sequence(spec)
@@ -139,8 +139,8 @@ def _kiss_slam_config(cfg, splitting_m: float) -> dict:
 def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
     """KISS-SLAM's closures join local maps; one is true when its measured T_query_ref agrees with the
     reference's relative pose of the two local maps' key scans (pgat-slam's criterion: 1 m and 3 deg)."""
+    from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
     from pgat_slam.metrics import pose_difference
-    from pipelines.run import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
 
     true = false = unknown = 0
     for c in closures:

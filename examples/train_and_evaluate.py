@@ -4,15 +4,15 @@
 
 Here the "own sequences" are simulated sessions (tiny worlds, so it runs in a few minutes on a CPU);
 with real data, build `KeynodeSequence(name, positions (n, 3) metres, descriptors (n, E))` per run,
-or save them with `pgat_slam.keynode_data.save_npz` and pass the file to `pgat-slam train --data`.
+or save them with `pgat_slam.learning.keynode_data.save_npz` and pass the file to `pgat-slam train --data`.
 """
 
 import sys
 from pathlib import Path
 
 from pgat_slam.descriptors import make_encoder
+from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.simulation import SimulationConfig
-from pgat_slam.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pipelines.evaluate import eval_command
 from pipelines.train import train_command
 

@@ -258,7 +258,7 @@ def make_encoder(cfg: DescriptorConfig | None = None) -> Encoder:
     """Build the encoder named by ``cfg.encoder`` (default: Scan Context) and check its dim."""
     cfg = cfg or DescriptorConfig()
     if cfg.encoder not in _REGISTRY and cfg.encoder.startswith("bev"):
-        import pgat_slam.bev  # noqa: F401  (registers the BEV encoders; imports torch)
+        import pgat_slam.bev_encoders  # noqa: F401  (registers the BEV encoders; imports torch)
     if cfg.encoder not in _REGISTRY:
         raise ValueError(f"unknown encoder {cfg.encoder!r}; available: {', '.join(available_encoders())}")
     encoder = _REGISTRY[cfg.encoder](cfg)

@@ -56,7 +56,7 @@ class PGATDetector(LoopDetector):
 
     @classmethod
     def from_config(cls, config: Config) -> "PGATDetector":
-        from pgat_slam.training import load_checkpoint
+        from pgat_slam.learning.training import load_checkpoint
 
         d = config.detector
         if d.pgat.threads > 0:

@@ -1,6 +1,6 @@
 """``pgat-slam evaluate``: base descriptor vs P-GAT recall on held-out data, and the live detector's threshold.
 
-Protocols (``pgat_slam.evaluation``): "multi-session" (each run queries the other runs of its world) and
+Protocols (``pgat_slam.learning.evaluation``): "multi-session" (each run queries the other runs of its world) and
 "single-session" (every keynode queries its own run's keynodes >= 100 m of travel behind). Simulated
 data defaults to worlds 7 and 8 (sessions 0-2 x route variants 0-1), which the shipped checkpoint
 never saw; each world is evaluated on its
@@ -15,137 +15,20 @@ candidates above it are false (> 25 m from the query).
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 
 from pgat_slam.descriptors import DescriptorConfig, make_encoder
-from pgat_slam.evaluation import EvalConfig, EvalReport, evaluate_multi_session, evaluate_single_session, plot_recall
-from pgat_slam.keynode_data import KeynodeSequence
-from pgat_slam.model import PGAT
-from pgat_slam.recall import RecallResult
-from pgat_slam.sim_keynodes import SimKeynodeConfig, simulated_sessions
+from pgat_slam.learning.evaluation import EvalConfig, detector_calibration, evaluate_sequences, plot_recall, report_dict
+from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
+from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
+from pgat_slam.learning.training import load_checkpoint
 from pgat_slam.simulation import SimulationConfig
-from pgat_slam.training import load_checkpoint
-from pipelines.train import default_cache_dir, load_keynode_files
+from pipelines.train import default_cache_dir
 
 DEFAULT_EVAL_WORLDS = (7, 8)
-
-
-def pool(results: Sequence[RecallResult]) -> RecallResult:
-    """Recall over the union of the queries of several results (query-weighted means)."""
-    w = np.array([r.num_queries for r in results], float)
-    if w.sum() == 0:
-        return results[0]
-    mean = lambda xs: float(np.dot(w, xs) / w.sum())
-    return RecallResult(
-        recall_at_n=np.average(np.stack([r.recall_at_n for r in results]), axis=0, weights=w),
-        ar1=mean([r.ar1 for r in results]),
-        ar1_percent=mean([r.ar1_percent for r in results]),
-        one_percent_n=int(np.median([r.one_percent_n for r in results])),
-        num_queries=int(w.sum()),
-    )
-
-
-def world_groups(sequences: Sequence[KeynodeSequence]) -> list[list[KeynodeSequence]]:
-    """Group simulated sequences by world seed (name ``sim-seed<k>-...``); anything else is one group."""
-    groups: dict[str, list[KeynodeSequence]] = {}
-    for s in sequences:
-        m = re.match(r"sim-seed(\d+)-", s.name)
-        groups.setdefault(m.group(1) if m else "", []).append(s)
-    return list(groups.values())
-
-
-def evaluate_sequences(
-    model: PGAT, sequences: Sequence[KeynodeSequence], protocol: str, cfg: EvalConfig
-) -> EvalReport:
-    """One protocol over several worlds / runs, pooled."""
-    if protocol == "multi-session":
-        reports = [evaluate_multi_session(model, g, cfg) for g in world_groups(sequences) if len(g) >= 2]
-        if not reports:
-            raise ValueError("multi-session evaluation needs a world with at least 2 runs")
-    elif protocol == "single-session":
-        reports = [evaluate_single_session(model, s, cfg) for s in sequences]
-    else:
-        raise ValueError(f"unknown protocol {protocol!r}; choose 'multi-session' or 'single-session'")
-    return EvalReport(
-        protocol=protocol,
-        base=pool([r.base for r in reports]),
-        pgat=pool([r.pgat for r in reports]),
-        num_pairs=sum(r.num_pairs for r in reports),
-        seconds=sum(r.seconds for r in reports),
-    )
-
-
-def recall_dict(r: RecallResult) -> dict:
-    return {
-        "ar1": round(100 * r.ar1, 2),
-        "ar1_percent": round(100 * r.ar1_percent, 2),
-        "one_percent_n": r.one_percent_n,
-        "num_queries": r.num_queries,
-        "recall_at_n": [round(100 * float(v), 2) for v in r.recall_at_n],
-    }
-
-
-def report_dict(report: EvalReport) -> dict:
-    return {
-        "protocol": report.protocol,
-        "base": recall_dict(report.base),
-        "pgat": recall_dict(report.pgat),
-        "num_pairs": report.num_pairs,
-        "pgat_seconds": round(report.seconds, 2),
-    }
-
-
-def detector_calibration(
-    model: PGAT,
-    sequences: Sequence[KeynodeSequence],
-    window_m: float = 100.0,
-    exclude_recent_m: float = 60.0,
-    shortlist_k: int = 8,
-    max_candidates: int = 3,
-    radius: float = 25.0,
-    max_false_rate: float = 0.01,
-) -> dict:
-    """Replay the live P-GAT detector over each sequence; candidate probabilities vs true distances.
-
-    Returns thresholds -> (candidates, false) counts, the suggested min_probability, and the raw arrays.
-    Positions fed to the detector are the sequences' own (drifted, for simulated data); the true
-    distance uses the same positions (their error is small against ``radius``, see sim_keynodes).
-    """
-    from pgat_slam.detectors import KeynodeDatabase
-    from pgat_slam.pgat_detector import PGATDetector
-
-    probs, dists = [], []
-    for seq in sequences:
-        det = PGATDetector(model, window_m, exclude_recent_m, shortlist_k, 0.0, max_candidates, keep_attention=False)
-        db = KeynodeDatabase()
-        for i in range(len(seq)):
-            pose = np.eye(4)
-            pose[:3, 3] = seq.positions[i]
-            db.add(i, pose, 0.0, seq.descriptors[i], np.zeros((1, 4), np.float32), np.zeros((0, 3), np.float32))
-            for c in det.detect(db, i):
-                probs.append(c.score)
-                dists.append(float(np.linalg.norm(seq.positions[c.query_id] - seq.positions[c.match_id])))
-    probs, dists = np.asarray(probs), np.asarray(dists)
-    false = dists > radius
-    table = []
-    for t in np.round(np.arange(0.5, 1.0, 0.02), 2):
-        above = probs >= t
-        table.append({"min_probability": float(t), "candidates": int(above.sum()), "false": int((above & false).sum()),
-                      "true_within_10m": int((above & (dists < 10)).sum())})
-    ok = [row["min_probability"] for row in table if row["candidates"] and row["false"] <= max_false_rate * row["candidates"]]
-    return {
-        "window_m": window_m,
-        "candidates": int(len(probs)),
-        "false_over_radius": int(false.sum()),
-        "suggested_min_probability": ok[0] if ok else None,
-        "max_false_rate": max_false_rate,
-        "table": table,
-    }
 
 
 def eval_command(

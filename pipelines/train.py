@@ -6,7 +6,7 @@ configurations, the final losses and the wall time).
 
 Simulated data: worlds ``sim_worlds`` x sessions ``0..sim_sessions-1`` x route variants
 ``0..sim_variants-1`` of ``SimulationConfig()`` (2 km drives), keynodes every 10 m with odometry-like
-drift (``pgat_slam.sim_keynodes``), Scan Context descriptors. Keep some world seeds out of training
+drift (``pgat_slam.learning.sim_keynodes``), Scan Context descriptors. Keep some world seeds out of training
 to evaluate on them (``pgat-slam evaluate`` defaults to worlds 7 and 8; the demo world is seed 0).
 """
 
@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Literal
 
 from pgat_slam.descriptors import DescriptorConfig, make_encoder
-from pgat_slam.keynode_data import KeynodeSequence, load_npz, load_reference_pickle
+from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
+from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
+from pgat_slam.learning.training import TrainConfig, train
 from pgat_slam.model import PGATConfig
-from pgat_slam.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.simulation import SimulationConfig
-from pgat_slam.training import TrainConfig, train
 
 DEFAULT_TRAIN_WORLDS = (1, 2, 3, 4, 5, 6)
 
@@ -34,19 +34,6 @@ def default_cache_dir() -> Path:
     from pipelines.demo import default_cache
 
     return default_cache() / "keynodes"
-
-
-def load_keynode_files(paths: Sequence[Path]) -> list[KeynodeSequence]:
-    """npz files (``keynode_data`` layout) and reference-code pickles (.pkl / .pickle) -> sequences."""
-    out: list[KeynodeSequence] = []
-    for path in map(Path, paths):
-        if path.suffix in (".pkl", ".pickle"):
-            out += load_reference_pickle(path)
-        elif path.suffix == ".npz":
-            out += load_npz(path)
-        else:
-            raise ValueError(f"{path}: unknown keynode file type '{path.suffix}' (expected .npz, .pkl or .pickle)")
-    return out
 
 
 def simulated_data(

@@ -6,16 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.bev import (
-    BEVCNNEncoder,
-    BEVTrainConfig,
-    PolarBEVNet,
-    kitti_keynodes,
-    load_kitti_bev,
-    rasterise,
-    train_bev_cnn,
-)
+from pgat_slam.bev_encoders import BEVCNNEncoder, PolarBEVNet, rasterise
 from pgat_slam.descriptors import DescriptorConfig, available_encoders, make_encoder
+from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, train_bev_cnn
 
 KITTI = Path(__file__).resolve().parents[1] / "../shared/data/real/kitti_bev"
 

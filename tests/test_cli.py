@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgat_slam.cli import app
 from pgat_slam.config import Config, dump_config
 from pgat_slam.datasets import SIM_MARKER
+from pipelines.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def assert_nothing_written(out: Path) -> None:
 
 def test_missing_sequence_in_a_real_process(tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "pgat_slam.cli", "run", str(tmp_path / "nowhere"), "-o", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", str(tmp_path / "nowhere"), "-o", str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "300"})
     assert proc.returncode == 2
     lines = (proc.stdout + proc.stderr).strip().splitlines()
@@ -86,8 +86,8 @@ def _checkpoint(path: Path, dim: int) -> Path:
     """A tiny P-GAT checkpoint trained (well, initialised) for ``dim``-d descriptors."""
     import torch
 
+    from pgat_slam.learning.training import TrainConfig, save_checkpoint
     from pgat_slam.model import PGAT, PGATConfig
-    from pgat_slam.training import TrainConfig, save_checkpoint
 
     model = PGAT(PGATConfig(descriptor_dim=dim, num_layers=1, num_heads=1, pos_mlp_hidden=[8]))
     save_checkpoint(path, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")

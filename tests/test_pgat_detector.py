@@ -7,9 +7,9 @@ import torch
 from conftest import chunks
 from pgat_slam.config import Config
 from pgat_slam.detectors import KeynodeDatabase
+from pgat_slam.learning.training import TrainConfig, save_checkpoint
 from pgat_slam.model import PGAT, PGATConfig
 from pgat_slam.pgat_detector import PGATDetector
-from pgat_slam.training import TrainConfig, save_checkpoint
 
 TINY = PGATConfig(descriptor_dim=256, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16])
 

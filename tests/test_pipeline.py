@@ -113,7 +113,7 @@ def test_scan_fault_is_survived_and_reported(short_seq, tmp_path, capsys, fault)
     poses = np.loadtxt(tmp_path / "out" / "short_descriptor_poses_kitti.txt")
     assert poses.shape == (40, 12) and np.isfinite(poses).all()
 
-    from pgat_slam.cli import print_summary
+    from pipelines.cli import print_summary
 
     print_summary(m)
     assert words in " ".join(capsys.readouterr().err.split())  # rich wraps long lines
@@ -250,7 +250,7 @@ def test_same_input_gives_the_same_bytes(short_seq, tmp_path):
     for k in (1, 2):
         run(open_sequence(short_seq), tmp_path / f"run{k}", config=cfg, max_scans=30)
     cli = subprocess.run(
-        [sys.executable, "-m", "pgat_slam.cli", "run", str(short_seq), "--out", str(tmp_path / "run3"),
+        [sys.executable, "-m", "pipelines.cli", "run", str(short_seq), "--out", str(tmp_path / "run3"),
          "--config", str(tmp_path / "config.yaml"), "--detector", "descriptor", "--no-progress", "--max-scans", "30"],
         cwd=REPO, capture_output=True, text=True, timeout=120,
     )

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pgat_slam.recall import one_percent_n, recall_from_ranking, true_matches
+from pgat_slam.learning.recall import one_percent_n, recall_from_ranking, true_matches
 
 
 @pytest.mark.parametrize(

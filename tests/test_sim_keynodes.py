@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pgat_slam.descriptors import make_encoder
-from pgat_slam.sim_keynodes import (
+from pgat_slam.learning.sim_keynodes import (
     WORLD_OFFSET_M,
     DriftConfig,
     SimKeynodeConfig,

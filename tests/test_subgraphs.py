@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.keynode_data import KeynodeSequence
-from pgat_slam.subgraphs import (
+from pgat_slam.learning.keynode_data import KeynodeSequence
+from pgat_slam.learning.subgraphs import (
     PairSampler,
     ScoreAccumulator,
     SubgraphIndex,

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from pgat_slam.keynode_data import KeynodeSequence, make_synthetic_runs, save_npz
-from pgat_slam.training import load_checkpoint
-from pipelines.evaluate import eval_command, pool
+from pgat_slam.learning.evaluation import pool
+from pgat_slam.learning.keynode_data import KeynodeSequence, make_synthetic_runs, save_npz
+from pgat_slam.learning.training import load_checkpoint
+from pipelines.evaluate import eval_command
 from pipelines.train import train_command
 
 TINY_MODEL = {"hidden_dim": 32, "num_layers": 1, "num_heads": 2, "pos_mlp_hidden": [16]}
@@ -67,7 +68,7 @@ def test_eval_command_writes_report_and_curve(trained, tmp_path, protocol):
 
 
 def test_pool_weights_by_queries():
-    from pgat_slam.recall import RecallResult
+    from pgat_slam.learning.recall import RecallResult
 
     a = RecallResult(np.array([0.5, 1.0]), 0.5, 1.0, 1, 10)
     b = RecallResult(np.array([1.0, 1.0]), 1.0, 1.0, 3, 30)
@@ -78,7 +79,7 @@ def test_pool_weights_by_queries():
 def test_cli_eval_calibrate_prints_a_suggested_threshold(trained, tmp_path):
     from typer.testing import CliRunner
 
-    from pgat_slam.cli import app
+    from pipelines.cli import app
 
     out, _, runs = trained
     loop = KeynodeSequence("loop", np.concatenate([r.positions for r in runs]), np.concatenate([r.descriptors for r in runs]))

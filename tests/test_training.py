@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.evaluation import EvalConfig, evaluate_multi_session, evaluate_single_session, plot_recall
-from pgat_slam.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
+from pgat_slam.learning.evaluation import EvalConfig, evaluate_multi_session, evaluate_single_session, plot_recall
+from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
+from pgat_slam.learning.subgraphs import SubgraphIndex
+from pgat_slam.learning.training import TrainConfig, load_checkpoint, split_windows, train, weighted_bce
 from pgat_slam.model import PGAT, PGATConfig
-from pgat_slam.subgraphs import SubgraphIndex
-from pgat_slam.training import TrainConfig, load_checkpoint, split_windows, train, weighted_bce
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -5,7 +5,7 @@ Protocols:
   other runs the database; results are pooled over all queries;
 - single-session revisit (the SLAM case): every keynode queries the keynodes of its own run that lie at
   least ``revisit_gap_m`` of travel behind it (its database grows along the run).
-A query counts if its database holds a keynode within ``radius`` (25 m); see ``pgat_slam.recall``.
+A query counts if its database holds a keynode within ``radius`` (25 m); see ``pgat_slam.learning.recall``.
 
 Base retrieval ranks the database by cosine similarity of the raw descriptors. P-GAT retrieval scores
 subgraph pairs and averages every node pair's scores over all pairs it appears in (Alg. 1,
@@ -27,8 +27,9 @@ behind the query subgraph's first keynode, so no subgraph pair shares keynodes o
 
 from __future__ import annotations
 
+import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -37,11 +38,11 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from pgat_slam.keynode_data import KeynodeSequence
+from pgat_slam.learning.keynode_data import KeynodeSequence
+from pgat_slam.learning.recall import RecallResult, one_percent_n, recall_from_ranking, true_matches
+from pgat_slam.learning.subgraphs import ScoreAccumulator, SubgraphIndex, collate
+from pgat_slam.learning.training import resolve_device
 from pgat_slam.model import PGAT
-from pgat_slam.recall import RecallResult, one_percent_n, recall_from_ranking, true_matches
-from pgat_slam.subgraphs import ScoreAccumulator, SubgraphIndex, collate
-from pgat_slam.training import resolve_device
 
 
 class EvalConfig(BaseModel):
@@ -257,3 +258,117 @@ def plot_recall(report: EvalReport, path: str | Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+# -- several worlds / runs, pooled; the live detector's threshold ------------------------------------
+def pool(results: Sequence[RecallResult]) -> RecallResult:
+    """Recall over the union of the queries of several results (query-weighted means)."""
+    w = np.array([r.num_queries for r in results], float)
+    if w.sum() == 0:
+        return results[0]
+    mean = lambda xs: float(np.dot(w, xs) / w.sum())
+    return RecallResult(
+        recall_at_n=np.average(np.stack([r.recall_at_n for r in results]), axis=0, weights=w),
+        ar1=mean([r.ar1 for r in results]),
+        ar1_percent=mean([r.ar1_percent for r in results]),
+        one_percent_n=int(np.median([r.one_percent_n for r in results])),
+        num_queries=int(w.sum()),
+    )
+
+
+def world_groups(sequences: Sequence[KeynodeSequence]) -> list[list[KeynodeSequence]]:
+    """Group simulated sequences by world seed (name ``sim-seed<k>-...``); anything else is one group."""
+    groups: dict[str, list[KeynodeSequence]] = {}
+    for s in sequences:
+        m = re.match(r"sim-seed(\d+)-", s.name)
+        groups.setdefault(m.group(1) if m else "", []).append(s)
+    return list(groups.values())
+
+
+def evaluate_sequences(
+    model: PGAT, sequences: Sequence[KeynodeSequence], protocol: str, cfg: EvalConfig
+) -> EvalReport:
+    """One protocol over several worlds / runs, pooled."""
+    if protocol == "multi-session":
+        reports = [evaluate_multi_session(model, g, cfg) for g in world_groups(sequences) if len(g) >= 2]
+        if not reports:
+            raise ValueError("multi-session evaluation needs a world with at least 2 runs")
+    elif protocol == "single-session":
+        reports = [evaluate_single_session(model, s, cfg) for s in sequences]
+    else:
+        raise ValueError(f"unknown protocol {protocol!r}; choose 'multi-session' or 'single-session'")
+    return EvalReport(
+        protocol=protocol,
+        base=pool([r.base for r in reports]),
+        pgat=pool([r.pgat for r in reports]),
+        num_pairs=sum(r.num_pairs for r in reports),
+        seconds=sum(r.seconds for r in reports),
+    )
+
+
+def recall_dict(r: RecallResult) -> dict:
+    return {
+        "ar1": round(100 * r.ar1, 2),
+        "ar1_percent": round(100 * r.ar1_percent, 2),
+        "one_percent_n": r.one_percent_n,
+        "num_queries": r.num_queries,
+        "recall_at_n": [round(100 * float(v), 2) for v in r.recall_at_n],
+    }
+
+
+def report_dict(report: EvalReport) -> dict:
+    return {
+        "protocol": report.protocol,
+        "base": recall_dict(report.base),
+        "pgat": recall_dict(report.pgat),
+        "num_pairs": report.num_pairs,
+        "pgat_seconds": round(report.seconds, 2),
+    }
+
+
+def detector_calibration(
+    model: PGAT,
+    sequences: Sequence[KeynodeSequence],
+    window_m: float = 100.0,
+    exclude_recent_m: float = 60.0,
+    shortlist_k: int = 8,
+    max_candidates: int = 3,
+    radius: float = 25.0,
+    max_false_rate: float = 0.01,
+) -> dict:
+    """Replay the live P-GAT detector over each sequence; candidate probabilities vs true distances.
+
+    Returns thresholds -> (candidates, false) counts, the suggested min_probability, and the raw arrays.
+    Positions fed to the detector are the sequences' own (drifted, for simulated data); the true
+    distance uses the same positions (their error is small against ``radius``, see sim_keynodes).
+    """
+    from pgat_slam.detectors import KeynodeDatabase
+    from pgat_slam.pgat_detector import PGATDetector
+
+    probs, dists = [], []
+    for seq in sequences:
+        det = PGATDetector(model, window_m, exclude_recent_m, shortlist_k, 0.0, max_candidates, keep_attention=False)
+        db = KeynodeDatabase()
+        for i in range(len(seq)):
+            pose = np.eye(4)
+            pose[:3, 3] = seq.positions[i]
+            db.add(i, pose, 0.0, seq.descriptors[i], np.zeros((1, 4), np.float32), np.zeros((0, 3), np.float32))
+            for c in det.detect(db, i):
+                probs.append(c.score)
+                dists.append(float(np.linalg.norm(seq.positions[c.query_id] - seq.positions[c.match_id])))
+    probs, dists = np.asarray(probs), np.asarray(dists)
+    false = dists > radius
+    table = []
+    for t in np.round(np.arange(0.5, 1.0, 0.02), 2):
+        above = probs >= t
+        table.append({"min_probability": float(t), "candidates": int(above.sum()), "false": int((above & false).sum()),
+                      "true_within_10m": int((above & (dists < 10)).sum())})
+    ok = [row["min_probability"] for row in table if row["candidates"] and row["false"] <= max_false_rate * row["candidates"]]
+    return {
+        "window_m": window_m,
+        "candidates": int(len(probs)),
+        "false_over_radius": int(false.sum()),
+        "suggested_min_probability": ok[0] if ok else None,
+        "max_false_rate": max_false_rate,
+        "table": table,
+    }

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from pgat_slam.keynode_data import KeynodeSequence, check_descriptor_dims
+from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
 
 
 def travel_windows(

@@ -26,9 +26,9 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pgat_slam.keynode_data import KeynodeSequence, check_descriptor_dims
+from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
+from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
 from pgat_slam.model import PGAT, PGATConfig
-from pgat_slam.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
 
 CHECKPOINT_FORMAT = "pgat-slam-checkpoint/1"
 

@@ -1,4 +1,4 @@
-"""Bird's-eye-view (BEV) density images: the KITTI BEV data, rasterising clouds, and two BEV encoders.
+"""Bird's-eye-view (BEV) density images and the two BEV encoders, for inference in the live pipeline.
 
 Image format (that of ``../shared/data/real/kitti_bev``, from BEVPlace): 151 x 151 uint8 centred on the
 sensor, 0.4 m pixels (about +-30 m). The cloud is voxelised at 0.4 m; a pixel counts the occupied voxels
@@ -9,26 +9,23 @@ x = (75 - r) * 0.4, y = (75 - c) * 0.4. Checked against the KITTI ground-truth p
 into frame i with this convention overlaps occupied pixels 51-63 % of the time on straights and turns,
 the three mirrored conventions 6-44 % (05: frames 100/110, 530/540, 527/543).
 
-Encoders (registered with ``register_encoder`` when this module is imported; ``DescriptorConfig.encoder``
-picks them by name). ``encode(points)`` rasterises a LiDAR cloud into the format above, ``encode_image``
-takes a stored BEV image, so one encoder serves simulated scans and the KITTI images alike.
+Encoders (registered with ``register_encoder`` when this module is imported, which ``make_encoder`` does
+for a name starting with "bev"). ``encode(points)`` rasterises a LiDAR cloud into the format above,
+``encode_image`` takes a stored BEV image, so one encoder serves simulated scans and the KITTI images alike.
 - ``"bev-polar"`` (training-free): the square root of the image (pixel / 255) sampled on a polar grid (``num_rings`` rings to the image
   edge x ``num_sectors`` sectors, bilinear, 2 x 2 samples per bin averaged), then per-ring DFT
   magnitudes along the sectors (yaw-invariant, as for the "scancontext" vector), frequency-major, the
   lowest ``dim`` kept, L2-normalised.
 - ``"bev-cnn"`` (learned, :class:`PolarBEVNet`, 73 k parameters): the image sampled on a 24 x 64 polar grid, four
   convolutions with circular padding along the sectors (yaw-equivariant up to one sector), GeM pooling
-  over the sectors (yaw-invariant), a linear map to ``dim``. Trained by :func:`train_bev_cnn` with an
-  InfoNCE loss on simulated scans (positives < 5 m, negatives > 20 m, random yaw). Weights: the
-  ``DescriptorConfig.checkpoint`` path, else the shipped ``checkpoints/bev_cnn.pt``.
-Keynodes of the KITTI images: :func:`kitti_keynodes` (every ``spacing_m`` of travel, default 5 m: about
-440 keynodes on 05, 245 on 06, about 20 per 100 m subgraph, the paper's subgraph size).
+  over the sectors (yaw-invariant), a linear map to ``dim``. Trained by
+  :func:`pgat_slam.learning.bev.train_bev_cnn`. Weights: the ``DescriptorConfig.checkpoint`` path, else
+  the shipped ``checkpoints/bev_cnn.pt``.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +36,6 @@ from scipy.ndimage import map_coordinates
 from torch import nn
 
 from pgat_slam.descriptors import DescriptorConfig, Encoder, check_points, register_encoder
-from pgat_slam.keynode_data import KeynodeSequence
-from pgat_slam.sim_keynodes import keynode_indices
 
 BEV_CNN_CHECKPOINT = Path(__file__).parent / "checkpoints" / "bev_cnn.pt"
 BEV_CNN_FORMAT = "pgat-slam-bev-cnn/1"
@@ -97,37 +92,6 @@ def check_image(image: np.ndarray, cfg: BEVConfig) -> np.ndarray:
     if img.shape != (cfg.size, cfg.size):
         raise ValueError(f"BEV image must be ({cfg.size}, {cfg.size}), got {img.shape}")
     return img
-
-
-def load_kitti_bev(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """A KITTI BEV folder (imgs/NNNNNN.png, pose.txt) -> images (N,151,151) uint8, poses (N,4,4) T_world_lidar."""
-    from PIL import Image
-
-    seq_dir = Path(seq_dir)
-    pose_file, img_dir = seq_dir / "pose.txt", seq_dir / "imgs"
-    if not pose_file.is_file() or not img_dir.is_dir():
-        raise FileNotFoundError(f"{seq_dir}: not a KITTI BEV folder (needs pose.txt and imgs/)")
-    rows = np.loadtxt(pose_file, ndmin=2)
-    if rows.shape[1] != 12:
-        raise ValueError(f"{pose_file}: expected 12 numbers per line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = rows.reshape(-1, 3, 4)
-    files = sorted(img_dir.glob("*.png"))
-    if len(files) != len(poses):
-        raise ValueError(f"{seq_dir}: {len(files)} images but {len(poses)} poses")
-    images = np.stack([np.asarray(Image.open(f).convert("L")) for f in files])
-    return images, poses
-
-
-def kitti_keynodes(
-    seq_dir: str | Path, encoder: BEVEncoder, spacing_m: float = 5.0, name: str | None = None
-) -> KeynodeSequence:
-    """Keynodes of a KITTI BEV sequence every ``spacing_m`` of travel: GT positions, BEV descriptors."""
-    images, poses = load_kitti_bev(seq_dir)
-    idx = keynode_indices(poses, spacing_m)
-    desc = encoder.encode_images(images[idx])
-    name = name or f"kitti-{Path(seq_dir).name}"
-    return KeynodeSequence(name, poses[idx, :3, 3], desc, idx / 10.0, run_id=name)  # KITTI scans at 10 Hz
 
 
 # -- encoders ----------------------------------------------------------------------------------------
@@ -263,16 +227,10 @@ class BEVCNNEncoder(BEVEncoder):
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
 
-def save_bev_cnn(path: Path, net: PolarBEVNet, meta: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arch = {"dim": net.dim, "rings": net.rings, "sectors": net.sectors, "width": net.width}
-    torch.save({"format": BEV_CNN_FORMAT, "arch": arch, "bev": net.bev.model_dump(), "state_dict": net.state_dict(), "meta": meta}, path)
-
-
 def load_bev_cnn(path: str | Path) -> PolarBEVNet:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"bev-cnn weights not found: {path} (train them with pgat_slam.bev.train_bev_cnn)")
+        raise FileNotFoundError(f"bev-cnn weights not found: {path} (train them with pgat_slam.learning.bev.train_bev_cnn)")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("format") != BEV_CNN_FORMAT:
         raise ValueError(f"{path}: not a bev-cnn weights file ({BEV_CNN_FORMAT} expected)")
@@ -283,99 +241,3 @@ def load_bev_cnn(path: str | Path) -> PolarBEVNet:
 
 register_encoder("bev-polar", BEVPolarEncoder, overwrite=True)
 register_encoder("bev-cnn", BEVCNNEncoder, overwrite=True)
-
-
-# -- training the CNN --------------------------------------------------------------------------------
-class BEVTrainConfig(BaseModel):
-    """Contrastive training of the bev-cnn encoder on BEV images with known positions."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    steps: int = Field(400, ge=1, description="optimiser steps")
-    batch_size: int = Field(48, ge=2, description="anchor-positive pairs per step")
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine decay to 0)")
-    pos_radius: float = Field(5.0, gt=0, description="metres; closer images are positives")
-    neg_radius: float = Field(20.0, gt=0, description="metres; farther images are negatives, between: ignored")
-    temperature: float = Field(0.07, gt=0, description="InfoNCE temperature on cosine similarities")
-    seed: int = Field(0, description="seed of sampling, augmentation and initialisation")
-
-
-def simulated_bev_dataset(
-    seeds: list[int], sessions: list[int], spacing_m: float = 4.0, base=None, cache_dir: Path | None = None
-) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """BEV images of simulated scans every ``spacing_m`` (ground truth, no drift), per (seed, session):
-    (name, images (N,H,W) uint8, positions (N,3)). Worlds are separated by ``sim_keynodes.WORLD_OFFSET_M``
-    as in ``simulated_sessions``; each session is cached as npz.
-    """
-    import hashlib
-
-    from pgat_slam.sim_keynodes import WORLD_OFFSET_M, DriftConfig, SimKeynodeConfig, keynode_scans
-    from pgat_slam.simulation import SimulationConfig
-
-    base = base or SimulationConfig()
-    cfg = SimKeynodeConfig(spacing_m=spacing_m, drift=DriftConfig(enabled=False))
-    out = []
-    for seed in seeds:
-        for session in sessions:
-            sim = base.model_copy(update={"seed": seed, "session": session})
-            key = hashlib.sha1((sim.model_dump_json() + cfg.model_dump_json() + BEVConfig().model_dump_json()).encode()).hexdigest()[:12]
-            path = None if cache_dir is None else Path(cache_dir) / f"bev-seed{seed}-session{session}-{key}.npz"
-            if path is not None and path.is_file():
-                with np.load(path) as z:
-                    img, pos = z["images"], z["positions"]
-            else:
-                _, poses, scans = keynode_scans(sim, cfg)
-                img, pos = np.stack([rasterise(p) for p in scans]), poses[:, :3, 3]
-                if path is not None:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    np.savez_compressed(path, images=img, positions=pos)
-            out.append((f"sim-seed{seed}-session{session}-variant{sim.route.variant}", img, pos + [seed * WORLD_OFFSET_M, 0.0, 0.0]))
-    return out
-
-
-def train_bev_cnn(
-    images: np.ndarray, positions: np.ndarray, cfg: BEVTrainConfig | None = None, net: PolarBEVNet | None = None,
-    log_every: int = 50,
-) -> tuple[PolarBEVNet, list[float]]:
-    """Train on images (N,H,W) uint8 at positions (N,3) (one world frame; other worlds far apart).
-
-    Each step: B anchors, one random positive each (< pos_radius); InfoNCE over the 2B images of the
-    batch, where only images >= neg_radius away count as negatives; every image rotated by a random yaw.
-    Returns the net (eval mode) and the loss per step.
-    """
-    from scipy.spatial import cKDTree
-
-    cfg = cfg or BEVTrainConfig()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    net = net or PolarBEVNet()
-    tree = cKDTree(positions)
-    neighbours = tree.query_ball_point(positions, cfg.pos_radius)
-    anchors = np.array([i for i, nb in enumerate(neighbours) if len(nb) > 1])
-    if len(anchors) < cfg.batch_size:
-        raise ValueError(f"only {len(anchors)} images have a positive within {cfg.pos_radius} m; need {cfg.batch_size}")
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
-    losses, t0 = [], time.perf_counter()
-    net.train()
-    for step in range(cfg.steps):
-        a = rng.choice(anchors, cfg.batch_size, replace=False)
-        p = np.array([rng.choice([j for j in neighbours[i] if j != i]) for i in a])
-        ids = np.concatenate([a, p])  # (2B,)
-        yaw = torch.from_numpy(rng.uniform(-np.pi, np.pi, len(ids))).float()
-        z = net(torch.from_numpy(images[ids]), yaw)  # (2B, D)
-        d = np.linalg.norm(positions[ids][:, None] - positions[ids][None], axis=-1)  # (2B, 2B)
-        b = cfg.batch_size
-        target = np.concatenate([np.arange(b, 2 * b), np.arange(b)])  # each image's partner
-        allowed = torch.from_numpy(d >= cfg.neg_radius)
-        allowed[torch.arange(2 * b), torch.from_numpy(target)] = True
-        logits = (z @ z.T / cfg.temperature).masked_fill(~allowed, float("-inf"))
-        loss = F.cross_entropy(logits, torch.from_numpy(target))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(loss.item())
-        if log_every and (step + 1) % log_every == 0:
-            print(f"bev-cnn step {step + 1}/{cfg.steps} loss {np.mean(losses[-log_every:]):.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    return net.eval(), losses

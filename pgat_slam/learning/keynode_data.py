@@ -184,3 +184,16 @@ def make_synthetic_runs(
         pos = np.concatenate([xy, rng.normal(0.0, 0.1, (len(xy), 1))], 1)
         runs.append(KeynodeSequence(f"toy{r}", pos, desc, timestamps=arc / 10.0, run_id=str(r)))
     return runs
+
+
+def load_keynode_files(paths: Sequence[Path]) -> list[KeynodeSequence]:
+    """npz files (``keynode_data`` layout) and reference-code pickles (.pkl / .pickle) -> sequences."""
+    out: list[KeynodeSequence] = []
+    for path in map(Path, paths):
+        if path.suffix in (".pkl", ".pickle"):
+            out += load_reference_pickle(path)
+        elif path.suffix == ".npz":
+            out += load_npz(path)
+        else:
+            raise ValueError(f"{path}: unknown keynode file type '{path.suffix}' (expected .npz, .pkl or .pickle)")
+    return out

@@ -12,7 +12,7 @@ random error field along travel, e(s) = white noise smoothed by a Gaussian of si
 scaled to RMS ``rms_m`` per horizontal axis (``rms_z_m`` vertically), added to the ground truth.
 Over 100 m of travel the defaults (1.0 m RMS, 200 m) distort the path by about 0.9 m (median; the order
 of KISS-ICP's drift), while the error stays bounded, so the labels that training and evaluation derive from
-the same positions (``pgat_slam.training`` and ``pgat_slam.evaluation`` take one position array) stay
+the same positions (``pgat_slam.learning.training`` and ``pgat_slam.learning.evaluation`` take one position array) stay
 within a few metres of the truth (positives < 10 m, negatives >= 50 m, evaluation radius 25 m).
 Unbounded integrated drift (hundreds of metres of heading error) would corrupt those labels.
 """
@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import gaussian_filter1d
 
 from pgat_slam.descriptors import Encoder
-from pgat_slam.keynode_data import KeynodeSequence, load_npz, save_npz
+from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, save_npz
 from pgat_slam.simulation import SimulationConfig, World, route_poses, scan_rng
 
 _OFFSET_STREAM, _DRIFT_STREAM = 3001, 3002
