@@ -129,9 +129,9 @@ def query_latency(db, model, device: str, queries: int, warmup: int) -> dict:
     from pgat_slam.config import Config
     from pgat_slam.pgat_detector import PGATDetector
 
-    d = Config().detector
-    detector = PGATDetector(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, MIN_PROBABILITY,
-                            d.max_candidates, device)
+    cfg = Config()
+    cfg.detector.pgat.min_probability, cfg.detector.pgat.device = MIN_PROBABILITY, device
+    detector = PGATDetector.from_config(cfg, model=model)
     parts: dict[str, float] = defaultdict(float)
     detector._score = _timed(detector._score, parts, "score")
     detector._candidates = _timed(detector._candidates, parts, "candidates")

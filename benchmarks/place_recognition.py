@@ -34,8 +34,7 @@ from pgat_slam.learning.evaluation import EvalConfig, evaluate_sequences, report
 from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.sim_keynodes import simulated_sessions
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate
-from pgat_slam.learning.training import load_checkpoint
-from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
 from pgat_slam.pgat_detector import DEFAULT_CHECKPOINT
 from pipelines.train import DEFAULT_TRAIN_WORLDS, default_cache_dir, train_command
 

@@ -56,10 +56,10 @@ def _random_pgat_backend(cfg, min_probability: float):
         torch.set_num_threads(d.pgat.threads)  # as PGATDetector.from_config does
     torch.manual_seed(0)
     model = PGAT(PGATConfig.small(descriptor_dim=cfg.descriptor.dim))
-    detector = PGATDetector(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, min_probability,
-                            d.max_candidates, d.pgat.device)
     cfg = cfg.model_copy(deep=True)
     cfg.detector.name = "pgat"
+    cfg.detector.pgat.min_probability = min_probability
+    detector = PGATDetector.from_config(cfg, model=model)
     return BackEnd("pgat", LoopCloser(cfg, detector=detector), PoseGraph(cfg.graph))
 
 

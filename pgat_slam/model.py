@@ -24,11 +24,16 @@ from __future__ import annotations
 
 import itertools
 import math
+import pickle
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch import nn
+
+
+CHECKPOINT_FORMAT = "pgat-slam-checkpoint/1"  # written by pgat_slam.learning.training.save_checkpoint
 
 
 class PGATConfig(BaseModel):
@@ -215,6 +220,11 @@ class PGAT(nn.Module):
         if cfg.identity_init:
             self._init_as_identity()
 
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, map_location: str | torch.device = "cpu") -> PGAT:
+        """The model of a checkpoint, in eval mode (``load_checkpoint`` also returns its metadata)."""
+        return load_checkpoint(path, map_location)[0]
+
     @torch.no_grad()
     def _init_as_identity(self) -> None:
         """Make the untrained network score pairs as its base descriptor does.
@@ -295,3 +305,44 @@ class PGAT(nn.Module):
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def load_checkpoint(
+    path: str | Path,
+    map_location: str | torch.device = "cpu",
+    descriptor_dim: int | None = None,
+    encoder: str | None = None,
+) -> tuple[PGAT, dict]:
+    """Load a P-GAT checkpoint -> (model in eval mode, metadata dict without the state_dict).
+
+    The metadata holds ``encoder``, ``descriptor_dim``, ``model_config`` and ``train_config`` (with the
+    subgraph length ``max_travel``) as training wrote them.
+
+    ``descriptor_dim`` / ``encoder``, when given, must match what the model was trained with.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError) as e:  # corrupt or foreign files
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a pgat-slam checkpoint (format {CHECKPOINT_FORMAT} expected)")
+    try:
+        cfg = PGATConfig(**ckpt["model_config"])
+    except (ValidationError, TypeError) as e:
+        raise ValueError(f"{path}: invalid model_config ({str(e).splitlines()[0]})") from None
+    if descriptor_dim is not None and descriptor_dim != ckpt["descriptor_dim"]:
+        raise ValueError(
+            f"{path}: trained on {ckpt['descriptor_dim']}-d descriptors, got {descriptor_dim}-d"
+        )
+    if encoder is not None and encoder != ckpt["encoder"]:
+        raise ValueError(f"{path}: trained with encoder '{ckpt['encoder']}', not '{encoder}'")
+    model = PGAT(cfg)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path}: weights do not fit the model config ({str(e).splitlines()[0]})") from None
+    model.to(map_location).eval()
+    return model, {k: v for k, v in ckpt.items() if k != "state_dict"}

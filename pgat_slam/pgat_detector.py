@@ -19,6 +19,7 @@ Cost per keynode is O(window x shortlist), independent of the map size except fo
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ import torch
 from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import DescriptorIndex, KeynodeDatabase, LoopDetector
-from pgat_slam.model import PGAT
+from pgat_slam.model import PGAT, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
@@ -39,11 +40,28 @@ def default_checkpoint() -> Path | None:
     return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
 
 
+def load_detector_model(config: Config) -> PGAT:
+    """The model of ``detector.pgat.checkpoint`` (or the shipped one), refused unless it was trained for this
+    configuration: the same encoder and descriptor dim, and subgraphs of ``detector.pgat.window_m`` of travel."""
+    d = config.detector
+    path = d.pgat.checkpoint or default_checkpoint()
+    if path is None:
+        raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "
+                         "train one with `pgat-slam train` and pass detector.pgat.checkpoint")
+    model, meta = load_checkpoint(path, map_location=d.pgat.device, descriptor_dim=config.descriptor.dim,
+                                  encoder=config.descriptor.encoder)
+    trained = (meta.get("train_config") or {}).get("max_travel")
+    if trained is not None and not math.isclose(float(trained), d.pgat.window_m, rel_tol=1e-6):
+        raise ValueError(f"{path}: trained on subgraphs of {float(trained):g} m of travel, detector.pgat.window_m is "
+                         f"{d.pgat.window_m:g} m (set window_m to {float(trained):g} or train for {d.pgat.window_m:g} m)")
+    return model
+
+
 class PGATDetector(LoopDetector):
     name = "pgat"
 
-    def __init__(self, model: PGAT, window_m: float, exclude_recent_m: float, shortlist_k: int,
-                 min_probability: float, max_candidates: int, device: str = "cpu", keep_attention: bool = True):
+    def __init__(self, model: PGAT, *, window_m: float = 100.0, exclude_recent_m: float = 60.0, shortlist_k: int = 8,
+                 min_probability: float = 0.8, max_candidates: int = 3, device: str = "cpu", keep_attention: bool = True):
         self.model = model.to(device).eval()
         self.window_m = window_m
         self.exclude_recent_m = exclude_recent_m
@@ -55,20 +73,16 @@ class PGATDetector(LoopDetector):
         self.reset()
 
     @classmethod
-    def from_config(cls, config: Config) -> "PGATDetector":
-        from pgat_slam.learning.training import load_checkpoint
-
+    def from_config(cls, config: Config, model: PGAT | None = None, keep_attention: bool = True) -> PGATDetector:
+        """The detector ``config.detector`` describes, around ``model`` or the configured checkpoint's."""
         d = config.detector
-        if d.pgat.threads > 0:
-            torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
-        path = d.pgat.checkpoint or default_checkpoint()
-        if path is None:
-            raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "
-                             "train one with `pgat-slam train` and pass detector.pgat.checkpoint")
-        model, _ = load_checkpoint(path, map_location=d.pgat.device, descriptor_dim=config.descriptor.dim,
-                                   encoder=config.descriptor.encoder)
-        return cls(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, d.pgat.min_probability,
-                   d.max_candidates, d.pgat.device)
+        if model is None:
+            if d.pgat.threads > 0:
+                torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
+            model = load_detector_model(config)
+        return cls(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
+                   min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
+                   keep_attention=keep_attention)
 
     def reset(self) -> None:
         self._index = DescriptorIndex(self.exclude_recent_m)

@@ -19,12 +19,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
-
 from pgat_slam.descriptors import DescriptorConfig, make_encoder
 from pgat_slam.learning.evaluation import EvalConfig, detector_calibration, evaluate_sequences, plot_recall, report_dict
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
-from pgat_slam.learning.training import load_checkpoint
+from pgat_slam.model import load_checkpoint
 from pgat_slam.simulation import SimulationConfig
 from pipelines.train import default_cache_dir
 

@@ -96,7 +96,7 @@ def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun
 
     ckpt = tmp_path / "tiny.pt"
     model = PGAT(TINY)
-    save_checkpoint(ckpt, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
+    save_checkpoint(ckpt, model, TrainConfig(max_travel=40.0), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
     cfg = Config()
     cfg.detector.exclude_recent_m = 40.0
     cfg.detector.pgat.checkpoint = ckpt
@@ -114,3 +114,24 @@ def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun
     for path in ("/world/pgat/attention/intra_a", "/world/pgat/attention/inter", "/pgat/similarity",
                  "/scores/best_prob", "/world/loops/accepted", "/world/loops/rejected"):
         assert path in found, f"{path} missing from the recording"
+
+
+@pytest.mark.parametrize(
+    "change, named",
+    [
+        (lambda c: setattr(c.detector.pgat, "window_m", 120.0), "window_m is 120 m"),
+        (lambda c: setattr(c.descriptor, "dim", 128), "trained on 256-d descriptors, got 128-d"),
+        (lambda c: setattr(c.descriptor, "encoder", "bev-polar"), "trained with encoder 'scancontext', not 'bev-polar'"),
+    ],
+    ids=["subgraph length", "descriptor dim", "encoder"],
+)
+def test_detector_refuses_a_checkpoint_trained_for_another_config(tmp_path, change, named):
+    ckpt = tmp_path / "tiny.pt"
+    model = PGAT(TINY)
+    save_checkpoint(ckpt, model, TrainConfig(max_travel=100.0), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
+    cfg = Config()
+    cfg.detector.pgat.checkpoint = ckpt
+    assert PGATDetector.from_config(cfg).window_m == 100.0  # the matching configuration loads
+    change(cfg)
+    with pytest.raises(ValueError, match=named):
+        PGATDetector.from_config(cfg)

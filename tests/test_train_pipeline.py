@@ -7,7 +7,7 @@ import pytest
 
 from pgat_slam.learning.evaluation import pool
 from pgat_slam.learning.keynode_data import KeynodeSequence, make_synthetic_runs, save_npz
-from pgat_slam.learning.training import load_checkpoint
+from pgat_slam.model import load_checkpoint
 from pipelines.evaluate import eval_command
 from pipelines.train import train_command
 

@@ -10,8 +10,8 @@ import torch
 from pgat_slam.learning.evaluation import EvalConfig, evaluate_multi_session, evaluate_single_session, plot_recall
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
 from pgat_slam.learning.subgraphs import SubgraphIndex
-from pgat_slam.learning.training import TrainConfig, load_checkpoint, split_windows, train, weighted_bce
-from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.learning.training import TrainConfig, split_windows, train, weighted_bce
+from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -347,7 +347,8 @@ def detector_calibration(
 
     probs, dists = [], []
     for seq in sequences:
-        det = PGATDetector(model, window_m, exclude_recent_m, shortlist_k, 0.0, max_candidates, keep_attention=False)
+        det = PGATDetector(model, window_m=window_m, exclude_recent_m=exclude_recent_m, shortlist_k=shortlist_k,
+                           min_probability=0.0, max_candidates=max_candidates, keep_attention=False)
         db = KeynodeDatabase()
         for i in range(len(seq)):
             pose = np.eye(4)

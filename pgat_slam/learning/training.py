@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import pickle
 import time
 from pathlib import Path
 from typing import Literal
@@ -24,14 +23,11 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
-from pgat_slam.model import PGAT, PGATConfig
-
-CHECKPOINT_FORMAT = "pgat-slam-checkpoint/1"
-
+from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, load_checkpoint
 
 class TrainConfig(BaseModel):
     """How to train P-GAT (defaults follow the paper where it says)."""
@@ -115,7 +111,7 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
 def save_checkpoint(
     path: Path, model: PGAT, train_cfg: TrainConfig, optimizer, epoch: int, history: dict, encoder: str
 ) -> None:
-    """Write model + training state and the metadata ``load_checkpoint`` checks."""
+    """Write model + training state and the metadata ``pgat_slam.model.load_checkpoint`` checks."""
     path.parent.mkdir(parents=True, exist_ok=True)
     ckpt = {
         "format": CHECKPOINT_FORMAT,
@@ -131,44 +127,6 @@ def save_checkpoint(
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(ckpt, tmp)
     tmp.replace(path)
-
-
-def load_checkpoint(
-    path: str | Path,
-    map_location: str | torch.device = "cpu",
-    descriptor_dim: int | None = None,
-    encoder: str | None = None,
-) -> tuple[PGAT, dict]:
-    """Load a P-GAT checkpoint -> (model in eval mode, metadata dict without the state_dict).
-
-    ``descriptor_dim`` / ``encoder``, when given, must match what the model was trained with.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError) as e:  # corrupt or foreign files
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a pgat-slam checkpoint (format {CHECKPOINT_FORMAT} expected)")
-    try:
-        cfg = PGATConfig(**ckpt["model_config"])
-    except (ValidationError, TypeError) as e:
-        raise ValueError(f"{path}: invalid model_config ({str(e).splitlines()[0]})") from None
-    if descriptor_dim is not None and descriptor_dim != ckpt["descriptor_dim"]:
-        raise ValueError(
-            f"{path}: trained on {ckpt['descriptor_dim']}-d descriptors, got {descriptor_dim}-d"
-        )
-    if encoder is not None and encoder != ckpt["encoder"]:
-        raise ValueError(f"{path}: trained with encoder '{ckpt['encoder']}', not '{encoder}'")
-    model = PGAT(cfg)
-    try:
-        model.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not fit the model config ({str(e).splitlines()[0]})") from None
-    model.to(map_location).eval()
-    return model, {k: v for k, v in ckpt.items() if k != "state_dict"}
 
 
 def plot_history(history: dict, path: Path) -> None:
