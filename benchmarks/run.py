@@ -32,9 +32,11 @@ from benchmarks.common import (
     run_worker,
     sensor_rate_hz,
 )
+from pgat_slam.detectors import available_detectors, why_unavailable
 
 console = Console(stderr=True)
-VARIANTS = ("kiss-icp", "descriptor", "pgat", "kiss-slam")
+DETECTOR_VARIANTS = tuple(d for d in available_detectors() if d != "none")  # pgat-slam, one per loop detector
+VARIANTS = ("kiss-icp", *DETECTOR_VARIANTS, "kiss-slam")
 STAGES = ("reading", "odometry", "keynode", "descriptor", "detection", "verification", "graph", "logging")
 PGAT_RANDOM_MIN_PROBABILITY = 0.55  # an untrained model's probabilities sit around 0.5
 QUICK_MAX_SCANS = 150  # --quick: one repeat over the first scans only
@@ -185,7 +187,6 @@ def run_benchmark(
     when no sequence is given.
     """
     from pgat_slam.datasets import open_sequence
-    from pgat_slam.pgat_detector import default_checkpoint
     from pgat_slam.poses_io import write_json_atomic, write_text_atomic
     from pipelines.slam import MIN_SCAN_POINTS
 
@@ -213,17 +214,16 @@ def run_benchmark(
     if "kiss-icp" in variants:
         specs["kiss-icp"] = {**base, "worker": "kiss_icp", "kiss_config": cfg.odometry.to_kiss().model_dump(),
                              "min_scan_points": MIN_SCAN_POINTS}
-    for name in ("descriptor", "pgat"):
+    for name in DETECTOR_VARIANTS:
         if name not in variants:
             continue
         spec = {**base, "worker": "pgat_slam", "config": cfg.model_dump(mode="json"), "detector": name, "rerun": rerun}
-        if name == "pgat":
-            if pgat_random:
-                spec |= {"pgat_random": True, "min_probability": PGAT_RANDOM_MIN_PROBABILITY}
-            elif cfg.detector.pgat.checkpoint is None and default_checkpoint() is None:
-                notes.append("pgat-slam/pgat skipped: no P-GAT checkpoint ships with this install and the config "
-                             "names none (pass --pgat-random to time an untrained model)")
-                continue
+        if name == "pgat" and pgat_random:
+            spec |= {"pgat_random": True, "min_probability": PGAT_RANDOM_MIN_PROBABILITY}
+        elif (why := why_unavailable(name, cfg)) is not None:
+            notes.append(f"pgat-slam/{name} skipped: {why}" + (" (pass --pgat-random to time an untrained model)"
+                                                              if name == "pgat" else ""))
+            continue
         specs[f"pgat-slam/{name}" + (" (untrained)" if name == "pgat" and pgat_random else "")] = spec
     if "kiss-slam" in variants:
         python = kiss_slam_python or sys.executable

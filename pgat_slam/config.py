@@ -7,10 +7,10 @@ graph -> output. Unknown keys are rejected by name at every level.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pgat_slam.descriptors import DescriptorConfig
 from pgat_slam.graph import GraphConfig
@@ -36,13 +36,22 @@ class PGATDetectorConfig(BaseModel):
 class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: Literal["pgat", "descriptor", "none"] = Field("descriptor", description="loop detector")
+    name: str = Field("descriptor", description="loop detector: a registered name (pgat_slam.detectors.available_detectors())")
     exclude_recent_m: float = Field(60.0, ge=0, description="m of most recent travel that is never a loop candidate")
     top_k: int = Field(10, ge=1, description="nearest neighbours retrieved from the descriptor index")
     max_candidates: int = Field(3, ge=1, description="candidates verified per keynode, best first")
     max_descriptor_distance: float = Field(0.4, gt=0, le=1, description="Scan Context distance above which a neighbour is dropped")
     max_closures_per_keynode: int = Field(1, ge=1, description="verified closures kept per keynode")
     pgat: PGATDetectorConfig = Field(default_factory=PGATDetectorConfig)
+
+    @field_validator("name")
+    @classmethod
+    def _registered(cls, name: str) -> str:
+        from pgat_slam.detectors import available_detectors
+
+        if name not in available_detectors():
+            raise ValueError(f"unknown detector {name!r}; registered: {', '.join(available_detectors())}")
+        return name
 
 
 class OutputConfig(BaseModel):

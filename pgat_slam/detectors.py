@@ -7,18 +7,30 @@ keynodes from the robot's own recent path (``exclude_recent_m`` of travel).
 Built in: ``DescriptorDetector`` (nearest neighbours of the global descriptor through FAISS, re-ranked
 by Scan Context's shift-searched distance, which also gives the yaw for verification). The P-GAT
 detector lives in ``pgat_slam.pgat_detector`` and implements the same interface.
+
+Detectors are plug-ins, made by name: :func:`register_detector` adds one (a factory ``Config ->
+LoopDetector``, its colour in the Rerun views, and what keeps it from running with a configuration);
+the configuration (``detector.name``), the CLI's ``--detector`` and ``--compare``, the demo, the Rerun
+views and the benchmarks all read :func:`available_detectors`. ``"none"`` (odometry only) is the
+baseline every run has; it needs no descriptor.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import faiss
 import numpy as np
 
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.types import LoopCandidate
+
+if TYPE_CHECKING:
+    import faiss
+
+    from pgat_slam.config import Config
 
 
 @dataclass
@@ -120,6 +132,8 @@ class DescriptorIndex:
         """Index every keynode more than ``exclude_recent_m`` of travel before ``query``; returns how many."""
         n = db.eligible(query, self.exclude_recent_m)
         if self._index is None:
+            import faiss
+
             self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
         if self._index.ntotal > n:  # the database was rewound: rebuild
             self._index.reset()
@@ -171,3 +185,79 @@ class DescriptorDetector(LoopDetector):
             )
             for dist, j, sim, yaw in ranked[: self.max_candidates]
         ]
+
+
+# -- the registry --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DetectorSpec:
+    """A registered detector: how to build it, how the views draw it, when it cannot run."""
+
+    name: str
+    factory: Callable[[Config], LoopDetector]
+    color: tuple[int, int, int] = (255, 255, 255)  # RGB of its trajectory in the Rerun views
+    unavailable: Callable[[Config], str | None] | None = None  # why it cannot run with a config, or None
+
+
+_DETECTORS: dict[str, DetectorSpec] = {}
+
+
+def register_detector(
+    name: str,
+    factory: Callable[[Config], LoopDetector],
+    color: tuple[int, int, int] = (255, 255, 255),
+    unavailable: Callable[[Config], str | None] | None = None,
+    overwrite: bool = False,
+) -> None:
+    """Make ``make_detector`` build ``factory(config)`` when ``config.detector.name == name``."""
+    if name in _DETECTORS and not overwrite:
+        raise ValueError(f"detector {name!r} is already registered (pass overwrite=True to replace it)")
+    _DETECTORS[name] = DetectorSpec(name, factory, color, unavailable)
+
+
+def available_detectors() -> list[str]:
+    """Registered detector names, in registration order ("none" first)."""
+    return list(_DETECTORS)
+
+
+def detector_spec(name: str) -> DetectorSpec:
+    if name not in _DETECTORS:
+        raise ValueError(f"unknown detector {name!r}; choose one of {', '.join(_DETECTORS)}")
+    return _DETECTORS[name]
+
+
+def why_unavailable(name: str, config: Config) -> str | None:
+    """Why detector ``name`` cannot run with ``config`` (one line), or None when it can."""
+    spec = detector_spec(name)
+    return spec.unavailable(config) if spec.unavailable is not None else None
+
+
+def make_detector(config: Config) -> LoopDetector:
+    """The detector ``config.detector.name`` names, built by its registered factory."""
+    return detector_spec(config.detector.name).factory(config)
+
+
+def _descriptor_detector(config: Config) -> DescriptorDetector:
+    d = config.detector
+    return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance)
+
+
+def _pgat_detector(config: Config) -> LoopDetector:
+    from pgat_slam.pgat_detector import PGATDetector  # torch is only imported when P-GAT is used
+
+    return PGATDetector.from_config(config)
+
+
+def _pgat_unavailable(config: Config) -> str | None:
+    try:
+        from pgat_slam.pgat_detector import default_checkpoint
+    except ImportError as e:
+        return f"cannot import the P-GAT detector ({e})"
+
+    if config.detector.pgat.checkpoint is None and default_checkpoint() is None:
+        return "no P-GAT checkpoint ships with this install and the config names none (detector.pgat.checkpoint)"
+    return None
+
+
+register_detector("none", lambda config: NoDetector(), color=(230, 120, 40))
+register_detector("descriptor", _descriptor_detector, color=(70, 140, 230))
+register_detector("pgat", _pgat_detector, color=(60, 200, 90), unavailable=_pgat_unavailable)

@@ -28,7 +28,7 @@ import numpy as np
 
 from pgat_slam.config import Config
 from pgat_slam.descriptors import Encoder, ScanContextEncoder, make_encoder
-from pgat_slam.detectors import DescriptorDetector, KeynodeDatabase, LoopDetector, NoDetector
+from pgat_slam.detectors import KeynodeDatabase, LoopDetector, make_detector
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.poses_io import save_npz_atomic
@@ -36,17 +36,6 @@ from pgat_slam.types import LoopCandidate, LoopClosure, Verification
 from pgat_slam.verification import verify
 
 MAP_FORMAT = "pgat-slam-map/1"
-
-
-def make_detector(config: Config) -> LoopDetector:
-    d = config.detector
-    if d.name == "none":
-        return NoDetector()
-    if d.name == "descriptor":
-        return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance)
-    from pgat_slam.pgat_detector import PGATDetector  # torch is only imported when P-GAT is used
-
-    return PGATDetector.from_config(config)
 
 
 class LoopCloser:

@@ -14,9 +14,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="P-GAT loop closure for LiDAR SLAM: KISS-ICP odometry, GTSAM pose graph, Rerun views.")
 console = Console(stderr=True)
 
-DETECTORS = ("none", "descriptor", "pgat")
-
-
 def fail(message: str) -> None:
     """One clear line on stderr and a non-zero exit."""
     console.print(f"[bold red]error:[/] {message}", highlight=False)
@@ -66,8 +63,10 @@ def run(
     seq: Optional[str] = typer.Option(None, "--sequence", help="sequence id for multi-sequence datasets (kitti, ...)"),
     topic: Optional[str] = typer.Option(None, help="point-cloud topic for rosbag/mcap"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML configuration (see dump-config)"),
-    detector: Optional[str] = typer.Option(None, help="loop detector: pgat, descriptor or none (default: the config's)"),
-    compare: bool = typer.Option(False, "--compare", help="odometry only, descriptor and P-GAT side by side in one run"),
+    detector: Optional[str] = typer.Option(None, help="loop detector: a registered name, e.g. pgat, descriptor or none "
+                                           "(default: the config's)"),
+    compare: bool = typer.Option(False, "--compare", help="odometry only and every registered detector that can run, "
+                                 "side by side in one run"),
     keynode_spacing: Optional[float] = typer.Option(None, help="metres between keynodes (overrides the config)"),
     rrd: Optional[Path] = typer.Option(None, help="write a Rerun recording to this file"),
     viewer: bool = typer.Option(False, "--viewer", help="stream to a spawned Rerun viewer"),
@@ -78,18 +77,24 @@ def run(
     """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots."""
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
-    from pipelines.run import run_sequence
+    from pgat_slam.detectors import available_detectors
+    from pipelines.run import compared_detectors, run_sequence
 
     cfg = _guard(load_config, config)
     if detector is not None:
-        if detector not in DETECTORS:
-            fail(f"unknown detector '{detector}'; choose one of {', '.join(DETECTORS)}")
+        if detector not in available_detectors():
+            fail(f"unknown detector '{detector}'; choose one of {', '.join(available_detectors())}")
         cfg.detector.name = detector
     if keynode_spacing is not None:
         if keynode_spacing <= 0:
             fail("--keynode-spacing must be positive")
         cfg.keynodes.spacing_m = keynode_spacing
-    detectors = ["none", "descriptor", "pgat"] if compare else ["none", cfg.detector.name] if cfg.detector.name != "none" else ["none"]
+    if compare:
+        detectors, skipped = compared_detectors(cfg)
+        for name, why in skipped.items():
+            console.print(f"[yellow]--compare: {name} skipped: {why}[/]", highlight=False)
+    else:
+        detectors = ["none", cfg.detector.name] if cfg.detector.name != "none" else ["none"]
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
                      progress=progress, max_scans=max_scans)

@@ -9,7 +9,7 @@ from pathlib import Path
 from pgat_slam.config import Config, SimulationConfig
 from pgat_slam.datasets import SIM_MARKER, open_sequence
 from pgat_slam.simulation import simulate
-from pipelines.run import run_sequence
+from pipelines.run import compared_detectors, run_sequence
 
 
 def default_cache() -> Path:
@@ -33,16 +33,9 @@ def demo_config(sim: SimulationConfig) -> Config:
     return cfg
 
 
-def demo_detectors() -> list[str]:
-    """Odometry only and the descriptor detector; P-GAT too when a checkpoint ships with the package."""
-    try:
-        from pgat_slam.pgat_detector import default_checkpoint
-
-        if default_checkpoint() is not None:
-            return ["none", "descriptor", "pgat"]
-    except ImportError:
-        pass
-    return ["none", "descriptor"]
+def demo_detectors(config: Config | None = None) -> list[str]:
+    """Odometry only and every registered detector that can run (P-GAT when a checkpoint ships)."""
+    return compared_detectors(config or Config())[0]
 
 
 def demo_simulation(tiny: bool = False) -> SimulationConfig:
@@ -54,5 +47,5 @@ def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: b
     sim = demo_simulation(tiny)
     path = simulated_sequence(sim, cache, progress=progress)
     cfg = demo_config(sim)
-    return run_sequence(open_sequence(path), Path(out), cfg, demo_detectors(), overwrite=True,
+    return run_sequence(open_sequence(path), Path(out), cfg, demo_detectors(cfg), overwrite=True,
                         rrd=Path(out) / "recording.rrd", spawn_viewer=viewer, progress=progress)

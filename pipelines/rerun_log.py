@@ -7,9 +7,15 @@ from pathlib import Path
 import numpy as np
 
 from pgat_slam.config import Config
+from pgat_slam.detectors import detector_spec
 from pgat_slam.visualization import RerunConfig, RerunLogger, dense_to_edges
 
-COLORS = {"reference": (160, 160, 160), "odometry": (230, 120, 40), "descriptor": (70, 140, 230), "pgat": (60, 200, 90)}
+COLORS = {"reference": (160, 160, 160), "odometry": detector_spec("none").color}
+
+
+def color(name: str) -> tuple[int, int, int]:
+    """The colour of a trajectory: the reference, odometry, or a registered detector's."""
+    return COLORS[name] if name in COLORS else detector_spec(name).color
 
 
 class PipelineRerunLogger:
@@ -33,7 +39,7 @@ class PipelineRerunLogger:
                 self.rr.log_trajectory("odometry", odom, COLORS["odometry"])
                 for b in pipeline.backends:
                     if b.name != "none":
-                        self.rr.log_trajectory(b.name, np.asarray(list(b.graph.poses().values())), COLORS.get(b.name, (255, 255, 255)))
+                        self.rr.log_trajectory(b.name, np.asarray(list(b.graph.poses().values())), color(b.name))
 
     def log_closures(self, backend, closures) -> None:
         """After a back end handled a keynode: its loop edges and, for P-GAT, the decision it made."""
@@ -73,7 +79,7 @@ class PipelineRerunLogger:
         for b in pipeline.backends:
             if b.name != "none":
                 poses = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
-                self.rr.log_trajectory(b.name, poses, COLORS.get(b.name, (255, 255, 255)))
+                self.rr.log_trajectory(b.name, poses, color(b.name))
                 self.log_closures(b, [])
 
     def close(self, complete: bool = True) -> None:

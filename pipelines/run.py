@@ -48,6 +48,22 @@ def publish_output(staging: Path, out_dir: Path) -> None:
         shutil.rmtree(old) if old.is_dir() else old.unlink()
 
 
+def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
+    """``--compare``: odometry only and every registered detector that can run with ``config``;
+    returns (names, {skipped name: why})."""
+    from pgat_slam.detectors import available_detectors, why_unavailable
+
+    names, skipped = ["none"], {}
+    for name in available_detectors():
+        if name != "none":
+            why = why_unavailable(name, config)
+            if why is None:
+                names.append(name)
+            else:
+                skipped[name] = why
+    return names, skipped
+
+
 def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
     write_text_atomic(staging / "config.yaml", dump_config(cfg))

@@ -1,0 +1,103 @@
+"""A detector is a plug-in: registered in a few lines (here, in this file only), it runs through
+`pgat-slam run --detector NAME` and `--compare` with its own trajectory, metrics and decisions."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgat_slam.config import Config, dump_config
+from pgat_slam.datasets import SIM_MARKER
+from pgat_slam.detectors import KeynodeDatabase, LoopDetector, available_detectors, register_detector
+from pgat_slam.types import LoopCandidate
+from pipelines.cli import app
+
+
+class ToyDetector(LoopDetector):
+    """The most descriptor-similar keynode outside the recent band (brute force)."""
+
+    name = "toy"
+
+    def __init__(self, exclude_recent_m: float):
+        self.exclude_recent_m = exclude_recent_m
+
+    def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        n = db.eligible(query, self.exclude_recent_m)
+        if n == 0:
+            return []
+        sims = np.stack(db.descriptors[:n]) @ db.descriptors[query]  # (n,)
+        j = int(np.argmax(sims))
+        return [LoopCandidate(db.ids[query], db.ids[j], float(sims[j]), self.name)]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def toy_registered():
+    register_detector("toy", lambda config: ToyDetector(config.detector.exclude_recent_m), color=(200, 0, 200),
+                      overwrite=True)
+    yield
+    from pgat_slam import detectors
+
+    detectors._DETECTORS.pop("toy", None)
+
+
+@pytest.fixture(scope="module")
+def seq(tiny_sequence, tmp_path_factory) -> Path:
+    """The first 80 scans of the tiny simulated sequence."""
+    dst = tmp_path_factory.mktemp("plugin") / "seq"
+    (dst / "velodyne").mkdir(parents=True)
+    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
+    for name in ("poses.txt", "times.txt"):
+        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:80]))
+    for f in sorted((tiny_sequence / "velodyne").iterdir())[:80]:
+        shutil.copy(f, dst / "velodyne" / f.name)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory) -> Path:
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.odometry.data.max_range = 60.0
+    cfg.odometry.registration.max_num_threads = 1
+    cfg.detector.exclude_recent_m = 10.0  # a short drive: let the toy detector propose old keynodes at all
+    cfg.output.plot = False
+    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
+    path.write_text(dump_config(cfg))
+    return path
+
+
+def run(*args) -> dict:
+    result = CliRunner().invoke(app, ["run", *map(str, args), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    return json.loads((Path(args[args.index("-o") + 1]) / "metrics.json").read_text())
+
+
+def test_registered_detector_runs_by_name(seq, config_file, tmp_path):
+    assert "toy" in available_detectors()
+    out = tmp_path / "out"
+    metrics = run(seq, "-o", out, "-c", config_file, "--detector", "toy")
+    assert list(metrics["loops"]) == ["toy"] and set(metrics["trajectories"]) == {"odometry", "toy"}
+    decisions = json.loads((out / "loop_candidates.json").read_text())["toy"]
+    assert decisions and {d["detector"] for d in decisions} == {"toy"}  # its candidates were verified
+    assert metrics["loops"]["toy"]["candidates_verified"] == len(decisions)
+    assert (out / "seq_toy_poses_kitti.txt").is_file()
+    assert "detector:\n  name: toy" in (out / "config.yaml").read_text()
+
+
+def test_registered_detector_joins_compare(seq, config_file, tmp_path):
+    metrics = run(seq, "-o", tmp_path / "out", "-c", config_file, "--compare")
+    assert "toy" in metrics["loops"] and "descriptor" in metrics["loops"]
+    assert list(metrics["trajectories"])[0] == "odometry" and "toy" in metrics["trajectories"]
+
+
+def test_config_file_names_a_registered_detector(tmp_path):
+    from pgat_slam.config import ConfigError, load_config
+
+    assert load_config(detector={"name": "toy"}).detector.name == "toy"
+    with pytest.raises(ConfigError, match="unknown detector 'magic'"):
+        load_config(detector={"name": "magic"})
