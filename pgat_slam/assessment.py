@@ -4,9 +4,12 @@ reference poses, loop statistics per back end (the content of ``metrics.json``).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from pgat_slam.metrics import detection_stats, pose_difference, trajectory_metrics
+from pgat_slam.types import LoopDecision, ReferenceCheck
 
 
 def trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -21,26 +24,48 @@ def trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
 POSE_CONSISTENT_M, POSE_CONSISTENT_DEG = 1.0, 3.0
 
 
-def annotate_decisions(decisions: list[dict], keynode_gt: np.ndarray) -> None:
-    """Add the reference's view to every candidate: keynode distance and the error of the measured pose.
+def check_decision(decision: LoopDecision, keynode_gt: np.ndarray) -> ReferenceCheck:
+    """The reference's view of one decision: keynode distance and the error of the measured pose.
 
-    ``gt_pose_consistent``: the registration's relative pose agrees with the reference (within 1 m and
+    ``pose_consistent``: the registration's relative pose agrees with the reference (within 1 m and
     3 deg), which is what matters to the pose graph; a kept closure without it counts as *false*.
-    ``gt_distance_m`` feeds the place-recognition view (keynodes within ``true_closure_radius``: near).
+    ``distance_m`` feeds the place-recognition view (keynodes within ``true_closure_radius``: near).
     """
-    for d in decisions:
-        T_gt = np.linalg.inv(keynode_gt[d["match_id"]]) @ keynode_gt[d["query_id"]]
-        err_m, err_deg = pose_difference(T_gt, np.asarray(d["T_match_query"]))
-        d["gt_distance_m"] = float(np.linalg.norm(T_gt[:3, 3]))
-        d["gt_pose_error_m"], d["gt_pose_error_deg"] = err_m, err_deg
-        d["gt_pose_consistent"] = err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG
+    T_gt = np.linalg.inv(keynode_gt[decision.match_id]) @ keynode_gt[decision.query_id]
+    err_m, err_deg = pose_difference(T_gt, np.asarray(decision.T_match_query))
+    return ReferenceCheck(float(np.linalg.norm(T_gt[:3, 3])), err_m, err_deg,
+                          err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG)
 
 
-def evaluate(pipeline, trajectories: dict[str, np.ndarray]) -> dict:
+def annotate_decisions(decisions: list[LoopDecision], keynode_gt: np.ndarray | None) -> list[LoopDecision]:
+    """Copies of ``decisions`` with the reference's view (``keynode_gt``: (K, 4, 4) reference poses of the
+    keynodes by id); the decisions themselves are left as the loop closer wrote them. None: no reference."""
+    if keynode_gt is None:
+        return list(decisions)
+    return [replace(d, reference=check_decision(d, keynode_gt)) for d in decisions]
+
+
+def keynode_reference(pipeline) -> np.ndarray | None:
+    """(K, 4, 4) reference poses of a run's keynodes, or None without a (finite) reference for all of them."""
+    seq, front = pipeline.sequence, pipeline.front
+    if seq.gt_poses is None:
+        return None
+    gt = np.asarray(seq.gt_poses)[: len(front.odom_poses)][front.keynode_scans]
+    return gt if len(gt) and np.all(np.isfinite(gt[:, :3, 3])) else None
+
+
+def assessed_decisions(pipeline) -> dict[str, list[LoopDecision]]:
+    """Every loop-closing back end's decisions, annotated with the reference's view when there is one."""
+    keynode_gt = keynode_reference(pipeline)
+    return {b.name: annotate_decisions(b.closer.decisions, keynode_gt) for b in pipeline.backends if b.name != "none"}
+
+
+def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str, list[LoopDecision]] | None = None) -> dict:
     """metrics.json's content: drift per trajectory and loop statistics per back end.
 
     ``pipeline``: a finished run (``pipelines.slam.SlamPipeline`` or anything with its ``sequence``,
-    ``front``, ``config`` and ``backends``); ``trajectories``: name -> (N, 4, 4) scan poses.
+    ``front``, ``config`` and ``backends``); ``trajectories``: name -> (N, 4, 4) scan poses;
+    ``decisions``: ``assessed_decisions(pipeline)``, computed here when not given.
     """
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
     n = len(front.odom_poses)
@@ -48,17 +73,11 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray]) -> dict:
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
               "trajectories": trajectory_rows(gt, trajectories), "loops": {}}
-    keynode_gt = None
-    if gt is not None:
-        keynode_gt = gt[front.keynode_scans][:, :3, 3]
-        if not np.all(np.isfinite(keynode_gt)):
-            keynode_gt = None
-    keynode_gt_poses = None if keynode_gt is None else gt[front.keynode_scans]
+    keynode_gt = keynode_reference(pipeline)
+    decisions = assessed_decisions(pipeline) if decisions is None else decisions
     for b in pipeline.backends:
         if b.name == "none":
             continue
-        if keynode_gt_poses is not None:
-            annotate_decisions(b.closer.decisions, keynode_gt_poses)
         kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
         row = {"candidates_verified": len(b.closer.decisions),
                "accepted_by_verification": len(b.closures),
@@ -67,9 +86,9 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray]) -> dict:
         if keynode_gt is not None:
             # false = a kept closure whose measured relative pose disagrees with the reference (what harms
             # the graph); near / far = the place-recognition view (keynodes within true_closure_radius or not)
-            stats = detection_stats(kept, keynode_gt, radius=cfg.output.true_closure_radius,
+            stats = detection_stats(kept, keynode_gt[:, :3, 3], radius=cfg.output.true_closure_radius,
                                     min_gap_m=cfg.detector.exclude_recent_m)
-            consistent = {(d["query_id"], d["match_id"]): d["gt_pose_consistent"] for d in b.closer.decisions}
+            consistent = {(d.query_id, d.match_id): d.reference.pose_consistent for d in decisions[b.name]}
             verified = [(c.query_id, c.match_id) for c in b.closures]
             row.update({"true": sum(consistent.get(k, False) for k in kept),
                         "false": sum(not consistent.get(k, False) for k in kept),

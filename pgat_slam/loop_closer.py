@@ -32,7 +32,7 @@ from pgat_slam.detectors import KeynodeDatabase, LoopDetector, make_detector
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.poses_io import save_npz_atomic
-from pgat_slam.types import LoopCandidate, LoopClosure, Verification
+from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
 from pgat_slam.verification import verify
 
 MAP_FORMAT = "pgat-slam-map/1"
@@ -47,7 +47,7 @@ class LoopCloser:
         self.detector = detector or make_detector(self.config)
         self._contexts = ScanContextEncoder(self.config.descriptor)  # yaw guesses for every detector
         self.db = KeynodeDatabase()
-        self.decisions: list[dict] = []  # every verified candidate: scores, verification figures, decision
+        self.decisions: list[LoopDecision] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
 
     # -- the stream -------------------------------------------------------------------------------------
@@ -97,20 +97,22 @@ class LoopCloser:
             if v.accepted:
                 v = self._check_consistency(q, match, v)
             self.decisions.append(
-                {
-                    "query_id": cand.query_id,
-                    "match_id": cand.match_id,
-                    "detector": cand.detector,
-                    "score": float(cand.score),
-                    **{k: float(v) for k, v in cand.extras.items() if np.isscalar(v)},
-                    "yaw_init_deg": float(np.degrees(v.yaw_init)),
-                    "fitness": float(v.fitness),
-                    "inlier_rmse": float(v.inlier_rmse),
-                    "overlap": float(v.overlap),
-                    "accepted": bool(v.accepted),
-                    "reason": v.reason,
-                    "T_match_query": np.asarray(v.T_match_query).round(6).tolist(),
-                }
+                LoopDecision(
+                    query_id=cand.query_id,
+                    match_id=cand.match_id,
+                    detector=cand.detector,
+                    score=float(cand.score),
+                    extras={k: float(v) for k, v in cand.extras.items() if np.isscalar(v)},
+                    yaw_init_deg=float(np.degrees(v.yaw_init)),
+                    fitness=float(v.fitness),
+                    inlier_rmse=float(v.inlier_rmse),
+                    overlap=float(v.overlap),
+                    accepted=bool(v.accepted),
+                    reason=v.reason,
+                    T_match_query=np.asarray(v.T_match_query, dtype=np.float64).copy(),
+                    query_time=self.db.timestamps[q],
+                    match_time=self.db.timestamps[match],
+                )
             )
             if v.accepted:
                 closures.append(
@@ -155,7 +157,7 @@ class LoopCloser:
         arrays = self.db.to_arrays()
         arrays["format"] = np.array(MAP_FORMAT)
         arrays["config_json"] = np.array(self.config.model_dump_json())
-        arrays["decisions_json"] = np.array(json.dumps(self.decisions))
+        arrays["decisions_json"] = np.array(json.dumps([d.to_dict() for d in self.decisions]))
         arrays["encoder"] = np.array(self.encoder.name)
         save_npz_atomic(Path(path), **arrays)
 
@@ -172,6 +174,6 @@ class LoopCloser:
         if str(arrays["encoder"]) != closer.encoder.name:
             raise ValueError(f"{path} was built with encoder '{arrays['encoder']}', not '{closer.encoder.name}'")
         closer.db = KeynodeDatabase.from_arrays(arrays)
-        closer.decisions = json.loads(str(arrays["decisions_json"]))
+        closer.decisions = [LoopDecision.from_dict(d) for d in json.loads(str(arrays["decisions_json"]))]
         closer.detector.reset()
         return closer

@@ -15,18 +15,6 @@ import numpy as np
 
 
 @dataclass
-class Keynode:
-    """A pose-graph node that takes part in loop closure."""
-
-    id: int
-    pose: np.ndarray  # (4, 4) T_world_sensor in the caller's (odometry or optimised) frame
-    points: np.ndarray  # (N, 3) the keynode's cloud in its own sensor frame
-    timestamp: float = 0.0
-    descriptor: np.ndarray | None = None  # (E,) float32, L2-normalised; filled by an encoder if None
-    scan_index: int = -1  # index of the scan this keynode was taken at (pipeline bookkeeping)
-
-
-@dataclass
 class LoopCandidate:
     """A detector's proposal that keynode ``query_id`` revisits keynode ``match_id``."""
 
@@ -62,3 +50,61 @@ class LoopClosure:
     score: float
     detector: str
     verification: Verification
+
+
+@dataclass(frozen=True)
+class ReferenceCheck:
+    """A loop decision judged against reference poses (ground truth), never seen by the loop closer."""
+
+    distance_m: float  # distance between the two keynodes by the reference
+    pose_error_m: float  # translation error of the measured T_match_query against the reference's
+    pose_error_deg: float  # rotation error, degrees
+    pose_consistent: bool  # both errors within the tolerance: the closure would help the graph
+
+
+@dataclass(frozen=True)
+class LoopDecision:
+    """One verified candidate as the loop closer decided it (written once, never updated)."""
+
+    query_id: int
+    match_id: int
+    detector: str
+    score: float
+    extras: dict[str, float]  # the detector's scalar figures (e.g. pgat_probability, scan_context_distance)
+    yaw_init_deg: float  # the coarse yaw the fine ICP started from
+    fitness: float
+    inlier_rmse: float
+    overlap: float
+    accepted: bool
+    reason: str
+    T_match_query: np.ndarray  # (4, 4) the registration's pose of the query keynode in the match's frame
+    query_time: float = 0.0  # the keynodes' timestamps, seconds
+    match_time: float = 0.0
+    reference: ReferenceCheck | None = None  # set by an assessment pass on a copy (pgat_slam.assessment)
+
+    def to_dict(self) -> dict:
+        """The JSON record: identifiers, scores, verification figures, decision (and the reference's view)."""
+        out = {"query_id": self.query_id, "match_id": self.match_id, "detector": self.detector, "score": self.score,
+               **self.extras, "yaw_init_deg": self.yaw_init_deg, "fitness": self.fitness,
+               "inlier_rmse": self.inlier_rmse, "overlap": self.overlap, "accepted": self.accepted,
+               "reason": self.reason, "T_match_query": np.asarray(self.T_match_query).round(6).tolist(),
+               "query_time": self.query_time, "match_time": self.match_time}
+        if self.reference is not None:
+            r = self.reference
+            out |= {"gt_distance_m": r.distance_m, "gt_pose_error_m": r.pose_error_m,
+                    "gt_pose_error_deg": r.pose_error_deg, "gt_pose_consistent": r.pose_consistent}
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LoopDecision:
+        known = {"query_id", "match_id", "detector", "score", "yaw_init_deg", "fitness", "inlier_rmse", "overlap",
+                 "accepted", "reason", "T_match_query", "query_time", "match_time"}
+        reference = None
+        if "gt_pose_consistent" in d:
+            reference = ReferenceCheck(d["gt_distance_m"], d["gt_pose_error_m"], d["gt_pose_error_deg"],
+                                       d["gt_pose_consistent"])
+        extras = {k: float(v) for k, v in d.items() if k not in known and not k.startswith("gt_")}
+        return cls(int(d["query_id"]), int(d["match_id"]), d["detector"], float(d["score"]), extras,
+                   float(d["yaw_init_deg"]), float(d["fitness"]), float(d["inlier_rmse"]), float(d["overlap"]),
+                   bool(d["accepted"]), d["reason"], np.asarray(d["T_match_query"], dtype=np.float64),
+                   float(d.get("query_time", 0.0)), float(d.get("match_time", 0.0)), reference)

@@ -47,8 +47,8 @@ class PipelineRerunLogger:
             return
         db = backend.closer.db
         pos = {i: p[:3, 3] for i, p in zip(db.ids, db.poses)}
-        accepted = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if d["accepted"]]
-        rejected = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if not d["accepted"]]
+        accepted = [(pos[d.match_id], pos[d.query_id]) for d in backend.closer.decisions if d.accepted]
+        rejected = [(pos[d.match_id], pos[d.query_id]) for d in backend.closer.decisions if not d.accepted]
         self.rr.log_loop_edges(accepted, rejected)
         last = getattr(backend.closer.detector, "last", None)
         if last is None or last["query"] == self._logged_decision_for:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from pgat_slam.assessment import evaluate
+from pgat_slam.assessment import assessed_decisions, evaluate
 from pgat_slam.config import Config, dump_config
 from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
 from pipelines.slam import OutputExistsError, SlamPipeline
@@ -64,6 +64,19 @@ def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
     return names, skipped
 
 
+def decision_records(decisions: list, keynode_scans: list[int], rejected_by_gnc: list) -> list[dict]:
+    """loop_candidates.json's records of one back end: each decision, both keynodes' scan indices, and
+    ``rejected_by_gnc`` on an accepted closure the graph's GNC pass then dropped."""
+    dropped = {(c.query_id, c.match_id) for c in rejected_by_gnc}
+    records = []
+    for d in decisions:
+        r = d.to_dict() | {"query_scan": int(keynode_scans[d.query_id]), "match_scan": int(keynode_scans[d.match_id])}
+        if d.accepted and (d.query_id, d.match_id) in dropped:
+            r["rejected_by_gnc"] = True
+        records.append(r)
+    return records
+
+
 def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
     write_text_atomic(staging / "config.yaml", dump_config(cfg))
@@ -78,9 +91,11 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
             write_kitti(staging / f"{seq.name}_{name}_poses_kitti.txt", poses)
         if cfg.output.tum:
             write_tum(staging / f"{seq.name}_{name}_poses_tum.txt", poses, times)
-    metrics = evaluate(pipeline, trajectories)  # also annotates the decisions with the reference's view
-    decisions = {b.name: b.closer.decisions for b in pipeline.backends if b.name != "none"}
-    write_json_atomic(staging / "loop_candidates.json", decisions)
+    decisions = assessed_decisions(pipeline)
+    metrics = evaluate(pipeline, trajectories, decisions)
+    write_json_atomic(staging / "loop_candidates.json", {
+        b.name: decision_records(decisions[b.name], front.keynode_scans, b.rejected_by_gnc)
+        for b in pipeline.backends if b.name != "none"})
     timings = dict(front.timings)
     for b in pipeline.backends:
         for stage, t in b.timings.items():

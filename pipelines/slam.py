@@ -68,10 +68,6 @@ class BackEnd:
         t0 = time.perf_counter()
         self.rejected_by_gnc = self.graph.finalize()
         self.graph_time += time.perf_counter() - t0
-        rejected = {(c.query_id, c.match_id) for c in self.rejected_by_gnc}
-        for d in self.closer.decisions:
-            if d["accepted"] and (d["query_id"], d["match_id"]) in rejected:
-                d["rejected_by_gnc"] = True
 
     @property
     def timings(self) -> dict[str, float]:

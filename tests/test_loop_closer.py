@@ -43,8 +43,9 @@ def test_closures_factors_and_decisions(tiny_sequence):
     factors = closer.factors(closures, key=lambda i: gtsam.symbol("y", i))
     assert len(factors) == len(closures)
     assert factors[0].keys() == [gtsam.symbol("y", closures[0].match_id), gtsam.symbol("y", closures[0].query_id)]
-    assert {d["accepted"] for d in closer.decisions} >= {True}
-    assert all("reason" in d and "fitness" in d for d in closer.decisions)
+    assert {d.accepted for d in closer.decisions} >= {True}
+    assert all(d.reason and d.fitness >= 0 for d in closer.decisions)
+    assert all(d.query_time == float(d.query_id) and d.match_time == float(d.match_id) for d in closer.decisions)
 
 
 def test_recent_keynodes_are_never_candidates(tiny_sequence):
@@ -54,7 +55,7 @@ def test_recent_keynodes_are_never_candidates(tiny_sequence):
         closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0])
     travel = np.asarray(closer.db.travel)
     for d in closer.decisions:
-        assert travel[d["query_id"]] - travel[d["match_id"]] > closer.config.detector.exclude_recent_m
+        assert travel[d.query_id] - travel[d.match_id] > closer.config.detector.exclude_recent_m
 
 
 def test_save_reload_in_a_new_process_continues_identically(tiny_sequence, tmp_path):
