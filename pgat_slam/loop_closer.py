@@ -109,7 +109,7 @@ class LoopCloser:
                     overlap=float(v.overlap),
                     accepted=bool(v.accepted),
                     reason=v.reason,
-                    T_match_query=np.asarray(v.T_match_query, dtype=np.float64).copy(),
+                    T_match_query=np.asarray(v.T_match_query, dtype=np.float64).round(6),  # as recorded in JSON
                     query_time=self.db.timestamps[q],
                     match_time=self.db.timestamps[match],
                 )

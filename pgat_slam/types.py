@@ -77,7 +77,7 @@ class LoopDecision:
     overlap: float
     accepted: bool
     reason: str
-    T_match_query: np.ndarray  # (4, 4) the registration's pose of the query keynode in the match's frame
+    T_match_query: np.ndarray  # (4, 4) the registration's pose of the query keynode in the match's frame (6 decimals)
     query_time: float = 0.0  # the keynodes' timestamps, seconds
     match_time: float = 0.0
     reference: ReferenceCheck | None = None  # set by an assessment pass on a copy (pgat_slam.assessment)

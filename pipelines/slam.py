@@ -34,6 +34,21 @@ class OutputExistsError(ValueError):
     """The output folder exists and --overwrite was not given."""
 
 
+class SharedDescriptors:
+    """The newest keynode's descriptor, computed by the first back end that needs it and reused by the
+    others of a ``--compare`` run that use the same descriptor configuration."""
+
+    def __init__(self) -> None:
+        self._key: tuple[str, int] | None = None
+        self._descriptor: np.ndarray | None = None
+
+    def get(self, cfg, keynode_id: int) -> np.ndarray | None:
+        return self._descriptor if self._key == (cfg.model_dump_json(), keynode_id) else None
+
+    def put(self, cfg, keynode_id: int, descriptor: np.ndarray) -> None:
+        self._key, self._descriptor = (cfg.model_dump_json(), keynode_id), descriptor
+
+
 @dataclass
 class BackEnd:
     """One loop-closure configuration: a LoopCloser feeding its closures to its own pose graph."""
@@ -44,18 +59,29 @@ class BackEnd:
     closures: list[LoopClosure] = field(default_factory=list)
     rejected_by_gnc: list[LoopClosure] = field(default_factory=list)
     graph_time: float = 0.0
+    shared: SharedDescriptors | None = None  # descriptors shared with the run's other back ends
 
     @classmethod
-    def create(cls, name: str, config: Config) -> "BackEnd":
+    def create(cls, name: str, config: Config, shared: SharedDescriptors | None = None) -> "BackEnd":
         cfg = config.model_copy(deep=True)
         cfg.detector.name = name
-        return cls(name, LoopCloser(cfg), PoseGraph(cfg.graph))
+        return cls(name, LoopCloser(cfg), PoseGraph(cfg.graph), shared=shared)
+
+    @property
+    def closes_loops(self) -> bool:
+        """False for the odometry-only back end, which needs no descriptor and asks no loop closer."""
+        return self.name != "none"
 
     def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float) -> list[LoopClosure]:
         t0 = time.perf_counter()
         self.graph.add_keynode(keynode_id, pose)
         self.graph_time += time.perf_counter() - t0
-        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp)
+        if not self.closes_loops:
+            return []
+        descriptor = None if self.shared is None else self.shared.get(self.closer.config.descriptor, keynode_id)
+        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp, descriptor)
+        if self.shared is not None and descriptor is None:
+            self.shared.put(self.closer.config.descriptor, keynode_id, self.closer.db.descriptors[-1])
         if closures:
             t0 = time.perf_counter()
             self.graph.add_loop_closures(closures)
@@ -113,7 +139,8 @@ class SlamPipeline:
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
         self.sequence = sequence
         self.config = config
-        self.backends = [BackEnd.create(name, config) for name in detectors]
+        shared = SharedDescriptors()
+        self.backends = [BackEnd.create(name, config, shared) for name in detectors]
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()
@@ -160,7 +187,8 @@ class SlamPipeline:
         front = self.front
         k = len(front.keynode_scans)
         return (len(front.odom_poses) == len(front.scan_keynode) == i
-                and all(len(b.graph.keynode_ids) == len(b.closer.db.ids) == k for b in self.backends))
+                and all(len(b.graph.keynode_ids) == k and (not b.closes_loops or len(b.closer.db.ids) == k)
+                        for b in self.backends))
 
     @contextmanager
     def _deferred_sigint(self):
