@@ -32,11 +32,12 @@ from pgat_slam.descriptors import DescriptorConfig, make_encoder
 from pgat_slam.learning.bev import kitti_keynodes, simulated_bev_dataset
 from pgat_slam.learning.evaluation import EvalConfig, evaluate_sequences, report_dict
 from pgat_slam.learning.keynode_data import KeynodeSequence
+from pgat_slam.learning.settings import DEFAULT_TRAIN_WORLDS, LearningConfig, set_options
 from pgat_slam.learning.sim_keynodes import simulated_sessions
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate
 from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
 from pgat_slam.pgat_detector import DEFAULT_CHECKPOINT
-from pipelines.train import DEFAULT_TRAIN_WORLDS, default_cache_dir, train_command
+from pipelines.train import default_cache_dir, model_preset, train_command
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT / "../shared/data/real/kitti_bev"
@@ -59,13 +60,17 @@ def evaluate(model: PGAT, seqs: list[KeynodeSequence], protocol: str, window: fl
 
 
 def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encoder: str, window: float = 100.0,
-                model_overrides: dict | None = None, train_overrides: dict | None = None) -> tuple[PGAT, dict]:
+                model: PGATConfig | None = None, one_run: bool = False) -> tuple[PGAT, dict]:
+    """A short training with the `pgat-slam train` recipe; ``one_run``: a single run, no cross-run pairs and
+    no validation split."""
     out = work / f"{name}.pt"
     t0 = time.perf_counter()
-    train_overrides = {"balanced_loss": args.balanced_loss, **(train_overrides or {})}
-    history = train_command(out, sequences=seqs, epochs=args.epochs, pairs_per_epoch=args.pairs, batch_size=128,
-                            max_travel=window, lr=5e-4, encoder=encoder, device="cpu", model_overrides=model_overrides,
-                            train_overrides=train_overrides, progress=False, threads=args.threads)  # fmt: skip
+    settings = LearningConfig()
+    settings.data.encoder = encoder
+    set_options(settings.train, "train", epochs=args.epochs, pairs_per_epoch=args.pairs, max_travel=window, device="cpu",
+                balanced_loss=args.balanced_loss, threads=args.threads,
+                **({"cross_run": False, "val_fraction": 0.0} if one_run else {}))
+    history = train_command(out, settings, sequences=seqs, model=model, progress=False)
     model, _ = load_checkpoint(out)
     info = {"train_s": round(time.perf_counter() - t0, 1), "train_pairs": args.epochs * args.pairs,
             "final_val_loss": history["val_loss"][-1]}  # fmt: skip
@@ -115,7 +120,7 @@ def part_kitti(args, results: dict, work: Path) -> None:
         seqs = kitti_sequences(encoder)
         for train_on, test_on in (("05", "06"), ("06", "05")):
             model, info = short_train(work, f"kitti{train_on}-{encoder}", [seqs[train_on]], args, encoder,
-                                      train_overrides={"cross_run": False, "val_fraction": 0.0})  # fmt: skip
+                                      one_run=True)  # fmt: skip
             rep = evaluate(model, [seqs[test_on]], "single-session", 100.0)
             rows.append(row(f"{encoder}: train {train_on}, test {test_on}", rep, **info))
             log(f"kitti {rows[-1]}")
@@ -139,6 +144,7 @@ def part_cross(args, results: dict, work: Path) -> None:
 
 def part_ablation(args, results: dict, work: Path) -> None:
     train = sim_sequences(DEFAULT_TRAIN_WORLDS, range(3), range(2))
+    dim = train[0].descriptor_dim
     test = sim_sequences(HELD_OUT, range(3), range(2))
     settings = [
         ("both attentions, 100 m", {}, 100.0),
@@ -151,7 +157,7 @@ def part_ablation(args, results: dict, work: Path) -> None:
     rows = []
     for name, overrides, window in settings:
         model, info = short_train(work, "ablation-" + name.replace(" ", "_").replace(",", ""), train, args, "scancontext",
-                                  window, model_overrides=overrides)  # fmt: skip
+                                  window, model=model_preset("small", dim).model_copy(update=overrides))  # fmt: skip
         for protocol in ("multi-session", "single-session"):
             rows.append(row(f"{name}, {protocol}", evaluate(model, test, protocol, window), **info))
             log(f"ablation {rows[-1]}")

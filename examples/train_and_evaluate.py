@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from pgat_slam.descriptors import make_encoder
+from pgat_slam.learning.settings import LearningConfig, TrainConfig
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.simulation import SimulationConfig
 from pipelines.evaluate import eval_command
@@ -27,8 +28,11 @@ def main(quick: bool = False) -> dict:
                                     OUT / "cache", base, progress=True)
     test_runs = simulated_sessions([9], range(2), range(1), encoder, keynodes, OUT / "cache", base, progress=True)
 
-    train_command(OUT / "pgat_tiny.pt", sequences=train_runs, epochs=2 if quick else 10, max_travel=60.0,
-                  pairs_per_epoch=256 if quick else 1024, batch_size=32, encoder=encoder.name, threads=1)
+    settings = LearningConfig()  # the `pgat-slam train` recipe, shortened
+    settings.data.encoder = encoder.name
+    settings.train = TrainConfig(epochs=2 if quick else 10, pairs_per_epoch=256 if quick else 1024, batch_size=32,
+                                 max_travel=60.0, threads=1)
+    train_command(OUT / "pgat_tiny.pt", settings, sequences=train_runs)
     report = eval_command(OUT / "pgat_tiny.pt", OUT / "eval", sequences=test_runs, protocol="multi-session")
     print({k: report[k] for k in report if k in ("base", "pgat")})
     return report

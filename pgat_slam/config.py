@@ -81,7 +81,8 @@ class ConfigError(ValueError):
     """A configuration file that cannot be used; the message names the key."""
 
 
-def _describe(error: ValidationError) -> str:
+def describe_error(error: ValidationError) -> str:
+    """One line naming the first bad key of a validation error."""
     first = error.errors()[0]
     key = ".".join(str(p) for p in first["loc"])
     if first["type"] == "extra_forbidden":
@@ -106,7 +107,7 @@ def load_config(path: Path | str | None = None, **overrides) -> Config:
     try:
         return Config.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(_describe(e)) from None
+        raise ConfigError(describe_error(e)) from None
 
 
 def dump_config(config: Config) -> str:
@@ -143,4 +144,4 @@ def load_simulation_config(
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(_describe(e)) from None
+        raise ConfigError(describe_error(e)) from None

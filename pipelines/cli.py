@@ -10,6 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pgat_slam.learning.settings import LearningConfig
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="P-GAT loop closure for LiDAR SLAM: KISS-ICP odometry, GTSAM pose graph, Rerun views.")
 console = Console(stderr=True)
@@ -145,35 +147,49 @@ def _ints(text: str, what: str) -> list[int]:
         fail(f"{what} must be comma-separated integers, got '{text}'")
 
 
+LEARNING = LearningConfig()  # the defaults every train / eval option shows (pgat_slam.learning.settings)
+
+
 @app.command()
 def train(
     out: Path = typer.Option(Path("runs/pgat/pgat.pt"), "--out", "-o", help="checkpoint to write (.pt)"),
     data: Optional[List[Path]] = typer.Option(None, help="keynode files (npz or the reference pickle); default: simulated"),
-    worlds: str = typer.Option("1,2,3,4,5,6", help="simulated world seeds to train on (comma-separated)"),
-    sessions: int = typer.Option(3, help="simulated sessions per world"),
-    variants: int = typer.Option(2, help="route variants per world"),
-    epochs: int = typer.Option(30, help="epochs"),
-    preset: str = typer.Option("small", help="model size: small (CPU) or paper (~12 M parameters)"),
-    max_travel: float = typer.Option(100.0, help="metres of travel per subgraph"),
-    device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:1, ..."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML with data / model / train / eval sections"),
+    encoder: Optional[str] = typer.Option(None, help=f"descriptor encoder of the simulated keynodes (default {LEARNING.data.encoder})"),
+    worlds: Optional[str] = typer.Option(None, help="simulated world seeds to train on (comma-separated) "
+                                         f"(default {','.join(map(str, LEARNING.data.train_worlds))})"),
+    sessions: Optional[int] = typer.Option(None, help=f"simulated sessions per world (default {LEARNING.data.sessions})"),
+    variants: Optional[int] = typer.Option(None, help=f"route variants per world (default {LEARNING.data.variants})"),
+    epochs: Optional[int] = typer.Option(None, help=f"epochs (default {LEARNING.train.epochs})"),
+    preset: Optional[str] = typer.Option(None, help=f"model size: small (CPU) or paper (~12 M parameters) (default {LEARNING.model.preset})"),
+    max_travel: Optional[float] = typer.Option(None, help=f"metres of travel per subgraph (default {LEARNING.train.max_travel:g})"),
+    device: Optional[str] = typer.Option(None, help=f"auto, cpu, cuda, cuda:1, ... (default {LEARNING.train.device})"),
     resume: Optional[Path] = typer.Option(None, help="continue from this checkpoint"),
-    seed: int = typer.Option(0),
-    threads: Optional[int] = typer.Option(1, help="torch CPU threads"),
-    lr: float = typer.Option(5e-4, help="Adam learning rate"),
-    balanced_loss: bool = typer.Option(True, help="weigh positive and negative pairs equally (paper: off)"),
-    hard_negative_rate: float = typer.Option(0.0, help="share of look-alike negative pairs (paper: 0)"),
-    identity_init: bool = typer.Option(False, help="start the model at the base descriptor's scores"),
+    seed: Optional[int] = typer.Option(None, help=f"(default {LEARNING.train.seed})"),
+    threads: Optional[int] = typer.Option(None, help=f"torch CPU threads (default {LEARNING.train.threads})"),
+    lr: Optional[float] = typer.Option(None, help=f"Adam learning rate (default {LEARNING.train.lr:g})"),
+    balanced_loss: Optional[bool] = typer.Option(None, "--balanced-loss/--no-balanced-loss",
+                                                 help="weigh positive and negative pairs equally (paper: off) "
+                                                 f"(default {'on' if LEARNING.train.balanced_loss else 'off'})"),
+    hard_negative_rate: Optional[float] = typer.Option(None, help="share of look-alike negative pairs (paper: 0) "
+                                                       f"(default {LEARNING.train.hard_negative_rate:g})"),
+    identity_init: Optional[bool] = typer.Option(None, "--identity-init/--no-identity-init",
+                                                 help="start the model at the base descriptor's scores (default off)"),
 ) -> None:
     """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
+    from pgat_slam.descriptors import available_encoders
+    from pgat_slam.learning.settings import load_learning_config, set_options
     from pipelines.train import train_command
 
-    if preset not in ("small", "paper"):
-        fail(f"unknown preset '{preset}'; choose small or paper")
-    history = _guard(train_command, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"), sim_sessions=sessions,
-                     sim_variants=variants, epochs=epochs, preset=preset, device=device, resume=resume, seed=seed,
-                     max_travel=max_travel, threads=threads, lr=lr,
-                     train_overrides={"balanced_loss": balanced_loss, "hard_negative_rate": hard_negative_rate},
-                     model_overrides={"identity_init": identity_init})
+    settings = _guard(load_learning_config, config)
+    if encoder is not None and encoder not in available_encoders() and not encoder.startswith("bev"):
+        fail(f"unknown encoder '{encoder}'; choose one of {', '.join(available_encoders())}")
+    _guard(set_options, settings.data, "data", encoder=encoder, sessions=sessions, variants=variants,
+           train_worlds=None if worlds is None else _ints(worlds, "--worlds"))
+    _guard(set_options, settings.model, "model", preset=preset, identity_init=identity_init)
+    _guard(set_options, settings.train, "train", epochs=epochs, max_travel=max_travel, device=device, resume=resume,
+           seed=seed, threads=threads, lr=lr, balanced_loss=balanced_loss, hard_negative_rate=hard_negative_rate)
+    history = _guard(train_command, out, settings, data=data or None)
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False)
 
@@ -183,11 +199,14 @@ def evaluate(
     checkpoint: Optional[Path] = typer.Argument(None, help="P-GAT checkpoint (default: the shipped one)"),
     out: Path = typer.Option(Path("results/eval"), "--out", "-o", help="folder for the report and recall plot"),
     data: Optional[List[Path]] = typer.Option(None, help="keynode files (npz / reference pickle); default: held-out simulated worlds"),
-    worlds: str = typer.Option("7,8", help="simulated world seeds to evaluate on"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML with data / eval sections"),
+    worlds: Optional[str] = typer.Option(None, help="simulated world seeds to evaluate on "
+                                         f"(default {','.join(map(str, LEARNING.data.eval_worlds))})"),
     protocol: str = typer.Option("multi-session", help="multi-session or single-session"),
     calibrate: bool = typer.Option(False, help="also replay the live detector and suggest its min_probability"),
 ) -> None:
     """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
+    from pgat_slam.learning.settings import load_learning_config, set_options
     from pgat_slam.pgat_detector import default_checkpoint
     from pipelines.evaluate import eval_command
 
@@ -196,8 +215,9 @@ def evaluate(
     checkpoint = checkpoint or default_checkpoint()
     if checkpoint is None:
         fail("no checkpoint given and none ships with this install (train one with `pgat-slam train`)")
-    report = _guard(eval_command, checkpoint, out, data=data or None, sim_worlds=_ints(worlds, "--worlds"),
-                    protocol=protocol, calibrate=calibrate)
+    settings = _guard(load_learning_config, config)
+    _guard(set_options, settings.data, "data", eval_worlds=None if worlds is None else _ints(worlds, "--worlds"))
+    report = _guard(eval_command, checkpoint, out, settings, data=data or None, protocol=protocol, calibrate=calibrate)
     table = Table(title=f"place recognition ({protocol})")
     for col in ("method", "AR@1 [%]", "AR@1% [%]"):
         table.add_column(col)

@@ -15,31 +15,24 @@ candidates above it are false (> 25 m from the query).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
 from pgat_slam.descriptors import DescriptorConfig, make_encoder
-from pgat_slam.learning.evaluation import EvalConfig, detector_calibration, evaluate_sequences, plot_recall, report_dict
+from pgat_slam.learning.evaluation import detector_calibration, evaluate_sequences, plot_recall, report_dict
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
+from pgat_slam.learning.settings import LearningConfig
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.model import load_checkpoint
 from pgat_slam.simulation import SimulationConfig
 from pipelines.train import default_cache_dir
 
-DEFAULT_EVAL_WORLDS = (7, 8)
-
-
 def eval_command(
     checkpoint: Path,
     out: Path,
+    settings: LearningConfig | None = None,
     data: list[Path] | None = None,
-    sim_worlds: Sequence[int] = DEFAULT_EVAL_WORLDS,
-    sim_sessions: int = 3,
-    sim_variants: int = 2,
     protocol: Literal["multi-session", "single-session"] = "multi-session",
-    max_travel: float | None = None,
-    eval_overrides: dict | None = None,
     keynodes: SimKeynodeConfig | None = None,
     sim_base: SimulationConfig | None = None,
     cache_dir: Path | None = None,
@@ -50,21 +43,26 @@ def eval_command(
     """Evaluate ``checkpoint``: base vs P-GAT AR@1 / AR@1%; writes ``out/recall_<protocol>.png`` and
     ``out/report_<protocol>.json`` and returns the report dict.
 
-    Data: ``sequences``, else keynode files ``data``, else simulated ``sim_worlds`` x ``sim_sessions`` x
-    ``sim_variants`` made with the checkpoint's encoder. ``max_travel`` defaults to the checkpoint's
-    training window. ``calibrate`` adds the live detector's threshold table (single sessions).
+    ``settings.eval``: how (its ``max_travel`` only when set explicitly; otherwise the checkpoint's
+    training window). Data: ``sequences``, else keynode files ``data``, else simulated
+    ``data.eval_worlds`` x ``data.sessions`` x ``data.variants`` made with the checkpoint's encoder.
+    ``calibrate`` adds the live detector's threshold table (single sessions).
     """
+    settings = settings or LearningConfig()
     model, meta = load_checkpoint(checkpoint)
+    d = settings.data
     if sequences is None and data:
         sequences = load_keynode_files(data)
     elif sequences is None:
         enc = make_encoder(DescriptorConfig(encoder=meta["encoder"], dim=meta["descriptor_dim"]))
         sequences = simulated_sessions(
-            list(sim_worlds), range(sim_sessions), range(sim_variants), enc, keynodes, cache_dir or default_cache_dir(),
+            list(d.eval_worlds), range(d.sessions), range(d.variants), enc, keynodes, cache_dir or default_cache_dir(),
             sim_base, progress,
         )
-    window = max_travel or meta["train_config"]["max_travel"]
-    cfg = EvalConfig(max_travel=window, **(eval_overrides or {}))
+    cfg = settings.eval
+    if "max_travel" not in cfg.model_fields_set:
+        cfg = cfg.model_copy(update={"max_travel": meta["train_config"]["max_travel"]})
+    window = cfg.max_travel
     report = evaluate_sequences(model, sequences, protocol, cfg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

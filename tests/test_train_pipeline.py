@@ -7,11 +7,13 @@ import pytest
 
 from pgat_slam.learning.evaluation import pool
 from pgat_slam.learning.keynode_data import KeynodeSequence, make_synthetic_runs, save_npz
-from pgat_slam.model import load_checkpoint
+from pgat_slam.config import ConfigError
+from pgat_slam.learning.settings import LearningConfig, TrainConfig, load_learning_config, set_options
+from pgat_slam.model import PGATConfig, load_checkpoint
 from pipelines.evaluate import eval_command
 from pipelines.train import train_command
 
-TINY_MODEL = {"hidden_dim": 32, "num_layers": 1, "num_heads": 2, "pos_mlp_hidden": [16]}
+TINY_MODEL = PGATConfig.small(descriptor_dim=32, hidden_dim=32, num_layers=1, num_heads=2, pos_mlp_hidden=[16])
 
 
 @pytest.fixture(scope="module")
@@ -21,10 +23,10 @@ def trained(tmp_path_factory):
     data = tmp / "toy.npz"
     save_npz(data, runs)
     out = tmp / "model.pt"
-    history = train_command(
-        out, data=[data], epochs=2, pairs_per_epoch=32, batch_size=16, max_travel=60.0, device="cpu",
-        encoder="toy", model_overrides=TINY_MODEL, progress=False, command="pgat-slam train --test", threads=1,
-    )  # fmt: skip
+    settings = LearningConfig()
+    settings.data.encoder = "toy"
+    settings.train = TrainConfig(epochs=2, pairs_per_epoch=32, batch_size=16, max_travel=60.0, device="cpu", threads=1)
+    history = train_command(out, settings, data=[data], model=TINY_MODEL, progress=False, command="pgat-slam train --test")
     return out, history, runs
 
 
@@ -41,8 +43,8 @@ def test_train_command_writes_checkpoint_curve_and_provenance(trained):
     assert meta["epoch"] == 2 and model.cfg.num_layers == 1
     with pytest.raises(ValueError, match=r"\.pt"):
         train_command(out.with_suffix(".ckpt"), sequences=runs, progress=False)
-    with pytest.raises(ValueError, match="unknown preset"):
-        train_command(out.parent / "x.pt", sequences=runs, preset="huge", progress=False)
+    with pytest.raises(ConfigError, match="'model.preset'"):
+        set_options(LearningConfig().model, "model", preset="huge")
 
 
 @pytest.mark.parametrize("protocol", ["multi-session", "single-session"])
@@ -50,8 +52,10 @@ def test_eval_command_writes_report_and_curve(trained, tmp_path, protocol):
     out, _, runs = trained
     if protocol == "single-session":  # one run driving the path twice: revisits within the run
         runs = [KeynodeSequence("loop", np.concatenate([r.positions for r in runs]), np.concatenate([r.descriptors for r in runs]))]
-    report = eval_command(out, tmp_path, sequences=runs, protocol=protocol, calibrate=protocol == "single-session",
-                          eval_overrides={"device": "cpu"}, progress=False)
+    settings = LearningConfig()
+    settings.eval.device = "cpu"
+    report = eval_command(out, tmp_path, settings, sequences=runs, protocol=protocol,
+                          calibrate=protocol == "single-session", progress=False)
     assert (tmp_path / f"recall_{protocol}.png").is_file()
     saved = json.loads((tmp_path / f"report_{protocol}.json").read_text())
     assert saved["protocol"] == protocol and saved["eval_config"]["max_travel"] == 60.0  # the training window
@@ -89,3 +93,32 @@ def test_cli_eval_calibrate_prints_a_suggested_threshold(trained, tmp_path):
     assert res.exit_code == 0, res.output
     assert "suggested detector.pgat.min_probability" in res.output
     assert "detector_calibration" in json.loads((tmp_path / "ev" / "report_single-session.json").read_text())
+
+
+def test_learning_config_file_sets_train_and_eval_sections(tmp_path):
+    (tmp_path / "l.yaml").write_text("train:\n  epochs: 3\n  balanced_loss: false\neval:\n  radius: 20\ndata:\n  encoder: bev-polar\n")
+    cfg = load_learning_config(tmp_path / "l.yaml")
+    assert (cfg.train.epochs, cfg.train.balanced_loss, cfg.eval.radius, cfg.data.encoder) == (3, False, 20.0, "bev-polar")
+    assert cfg.train.lr == TrainConfig().lr and "max_travel" not in cfg.eval.model_fields_set  # the rest: defaults
+    (tmp_path / "bad.yaml").write_text("train:\n  epoch: 3\n")
+    with pytest.raises(ConfigError, match="unknown configuration key 'train.epoch'"):
+        load_learning_config(tmp_path / "bad.yaml")
+
+
+def test_cli_train_reads_the_config_file_and_its_options_override_it(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import pipelines.train
+    from pipelines.cli import app
+
+    seen = {}
+    monkeypatch.setattr(pipelines.train, "train_command",
+                        lambda out, settings, data=None: seen.update(settings=settings) or {"train_loss": [0.0]})
+    (tmp_path / "l.yaml").write_text("train:\n  epochs: 3\n  lr: 0.001\n")
+    res = CliRunner().invoke(app, ["train", "-o", str(tmp_path / "m.pt"), "-c", str(tmp_path / "l.yaml"), "--lr", "0.002",
+                                   "--encoder", "bev-polar", "--no-balanced-loss"])
+    assert res.exit_code == 0, res.output
+    s = seen["settings"]
+    assert (s.train.epochs, s.train.lr, s.train.balanced_loss, s.data.encoder) == (3, 0.002, False, "bev-polar")
+    assert s.train.max_travel == TrainConfig().max_travel  # not given anywhere: the typed default
+

@@ -32,35 +32,16 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 
 from pgat_slam.learning.keynode_data import KeynodeSequence
+from pgat_slam.learning.settings import EvalConfig
 from pgat_slam.learning.recall import RecallResult, one_percent_n, recall_from_ranking, true_matches
 from pgat_slam.learning.subgraphs import ScoreAccumulator, SubgraphIndex, collate
 from pgat_slam.learning.training import resolve_device
 from pgat_slam.model import PGAT
-
-
-class EvalConfig(BaseModel):
-    """How to evaluate place recognition."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    radius: float = Field(25.0, gt=0, description="metres; a retrieved keynode this close is correct (paper: 25)")
-    max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (as in training)")
-    max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph")
-    candidates: Literal["shortlist", "all"] = Field("shortlist", description="database subgraphs compared")
-    shortlist_nodes: int = Field(5, ge=1, description="base top-k database keynodes voting per query keynode")
-    shortlist_windows: int = Field(16, ge=1, description="database subgraphs compared per query subgraph")
-    batch_size: int = Field(128, ge=1, description="subgraph pairs per forward pass")
-    n_max: int = Field(25, ge=1, description="recall curve AR@1..AR@n_max")
-    revisit_gap_m: float = Field(100.0, ge=0, description="single-session: metres of travel a match lies behind")
-    rounding: Literal["ceil", "round"] = Field("ceil", description="N of AR@1%: ceil(n/100) or round(n/100)")
-    device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', ...")
 
 
 @dataclass

@@ -18,46 +18,15 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
 
 from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
+from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
 from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, load_checkpoint
-
-class TrainConfig(BaseModel):
-    """How to train P-GAT (defaults follow the paper where it says)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    seed: int = Field(0, description="seed of pair sampling, augmentation and initialisation")
-    epochs: int = Field(100, ge=1, description="number of epochs")
-    pairs_per_epoch: int = Field(4096, ge=1, description="subgraph pairs sampled per epoch")
-    batch_size: int = Field(256, ge=1, description="subgraph pairs per step (paper: 256)")
-    lr: float = Field(1e-4, gt=0, description="Adam learning rate, no decay (paper: 1e-4)")
-    pos_radius: float = Field(10.0, gt=0, description="metres; keynode pairs closer are positives (paper: 10)")
-    neg_radius: float = Field(50.0, gt=0, description="metres; pairs at least this far are negatives (paper: 50)")
-    max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (paper: 200)")
-    max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
-    positive_rate: float = Field(0.3, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
-    balanced_loss: bool = Field(False, description="weigh positives and negatives equally in the BCE (paper: no)")
-    hard_negative_rate: float = Field(
-        0.0, ge=0, le=1, description="share of pairs that are look-alike places >= neg_radius apart (paper: 0)"
-    )
-    same_run_gap_m: float = Field(100.0, ge=0, description="metres of travel between two subgraphs of one run")
-    cross_run: bool = Field(True, description="pair subgraphs of different runs")
-    same_run: bool = Field(True, description="pair subgraphs of one run (revisits)")
-    yaw_augmentation: bool = Field(True, description="rotate each subgraph by a random yaw about z")
-    val_fraction: float = Field(0.2, ge=0, lt=1, description="share held out for validation (0 = none)")
-    val_split: Literal["time", "run"] = Field("time", description="hold out each run's tail, or whole runs")
-    val_pairs: int = Field(512, ge=1, description="fixed validation pairs evaluated after each epoch")
-    device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
-    checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")
-    resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
 
 
 def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:

@@ -1,0 +1,138 @@
+"""Typed settings of the learning side, one source of truth for ``pgat-slam train`` / ``eval``, their
+``--config`` files and the library functions: :class:`TrainConfig`, :class:`EvalConfig`, and
+:class:`LearningConfig`, which groups them with the data and model choices. Plain pydantic: importing
+this module loads no torch.
+
+A ``--config`` YAML for ``train`` / ``eval`` holds any subset of the sections ``data``, ``model``,
+``train`` and ``eval``; unknown keys are rejected by name, as for the pipeline's configuration.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+DEFAULT_TRAIN_WORLDS = (1, 2, 3, 4, 5, 6)
+DEFAULT_EVAL_WORLDS = (7, 8)  # never seen by the shipped checkpoint; the demo world is seed 0
+
+
+class TrainConfig(BaseModel):
+    """How to train P-GAT. The defaults are the ``pgat-slam train`` recipe (the shipped checkpoint's but
+    for its 50 epochs); the paper's values are given where they differ."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    seed: int = Field(0, description="seed of pair sampling, augmentation and initialisation")
+    epochs: int = Field(30, ge=1, description="number of epochs")
+    pairs_per_epoch: int = Field(2048, ge=1, description="subgraph pairs sampled per epoch (paper: 4096)")
+    batch_size: int = Field(128, ge=1, description="subgraph pairs per step (paper: 256)")
+    lr: float = Field(5e-4, gt=0, description="Adam learning rate, no decay (paper: 1e-4)")
+    pos_radius: float = Field(10.0, gt=0, description="metres; keynode pairs closer are positives (paper: 10)")
+    neg_radius: float = Field(25.0, gt=0, description="metres; pairs at least this far are negatives (the evaluation radius; paper: 50)")
+    max_travel: float = Field(100.0, gt=0, description="metres of travel per subgraph (the live detector's window_m; paper: 200)")
+    max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
+    positive_rate: float = Field(0.5, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
+    balanced_loss: bool = Field(True, description="weigh positives and negatives equally in the BCE (paper: no)")
+    hard_negative_rate: float = Field(
+        0.0, ge=0, le=1, description="share of pairs that are look-alike places >= neg_radius apart (paper: 0)"
+    )
+    same_run_gap_m: float = Field(100.0, ge=0, description="metres of travel between two subgraphs of one run")
+    cross_run: bool = Field(True, description="pair subgraphs of different runs")
+    same_run: bool = Field(True, description="pair subgraphs of one run (revisits)")
+    yaw_augmentation: bool = Field(True, description="rotate each subgraph by a random yaw about z")
+    val_fraction: float = Field(0.2, ge=0, lt=1, description="share held out for validation (0 = none)")
+    val_split: Literal["time", "run"] = Field("time", description="hold out each run's tail, or whole runs")
+    val_pairs: int = Field(512, ge=1, description="fixed validation pairs evaluated after each epoch")
+    device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
+    checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")
+    resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
+    threads: int | None = Field(1, ge=1, description="torch CPU threads (None: torch's default; 1 is fastest on a shared CPU)")
+
+
+class EvalConfig(BaseModel):
+    """How to evaluate place recognition."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    radius: float = Field(25.0, gt=0, description="metres; a retrieved keynode this close is correct (paper: 25)")
+    max_travel: float = Field(200.0, gt=0, description="metres of travel per subgraph (as in training; `pgat-slam eval` uses "
+                              "the checkpoint's unless this is set)")
+    max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph")
+    candidates: Literal["shortlist", "all"] = Field("shortlist", description="database subgraphs compared")
+    shortlist_nodes: int = Field(5, ge=1, description="base top-k database keynodes voting per query keynode")
+    shortlist_windows: int = Field(16, ge=1, description="database subgraphs compared per query subgraph")
+    batch_size: int = Field(128, ge=1, description="subgraph pairs per forward pass")
+    n_max: int = Field(25, ge=1, description="recall curve AR@1..AR@n_max")
+    revisit_gap_m: float = Field(100.0, ge=0, description="single-session: metres of travel a match lies behind")
+    rounding: Literal["ceil", "round"] = Field("ceil", description="N of AR@1%: ceil(n/100) or round(n/100)")
+    device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', ...")
+
+
+class DataConfig(BaseModel):
+    """The simulated keynode data trained and evaluated on when no keynode files are given."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    train_worlds: list[int] = Field(list(DEFAULT_TRAIN_WORLDS), min_length=1, description="world seeds to train on")
+    eval_worlds: list[int] = Field(list(DEFAULT_EVAL_WORLDS), min_length=1, description="world seeds to evaluate on")
+    sessions: int = Field(3, ge=1, description="sessions per world (parked cars moved)")
+    variants: int = Field(2, ge=1, description="route variants per world")
+    encoder: str = Field("scancontext", description="registered encoder of the keynode descriptors")
+
+
+class ModelChoice(BaseModel):
+    """Which P-GAT to train (``pgat_slam.model.PGATConfig`` presets)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    preset: Literal["small", "paper"] = Field("small", description="small (CPU, 1.4 M parameters) or paper (~12 M)")
+    identity_init: bool = Field(False, description="start the model at the base descriptor's scores")
+
+
+class LearningConfig(BaseModel):
+    """Everything ``pgat-slam train`` and ``pgat-slam eval`` read."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    data: DataConfig = Field(default_factory=DataConfig)
+    model: ModelChoice = Field(default_factory=ModelChoice)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    eval: EvalConfig = Field(default_factory=EvalConfig)
+
+
+def load_learning_config(path: Path | str | None = None) -> LearningConfig:
+    """Defaults, updated by a YAML file of sections; errors name the key (``pgat_slam.config.ConfigError``)."""
+    from pgat_slam.config import ConfigError, describe_error
+
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file does not exist: {path}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path} must hold a mapping of sections")
+    try:
+        return LearningConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(describe_error(e)) from None
+
+
+def set_options(section: BaseModel, where: str, **values) -> None:
+    """Set the fields given (None: keep the current value) on the settings section named ``where``,
+    checked by its types; a bad value raises ``ConfigError`` naming the key."""
+    from pgat_slam.config import ConfigError, describe_error
+
+    for name, value in values.items():
+        if value is None:
+            continue
+        try:
+            setattr(section, name, value)
+        except ValidationError as e:
+            raise ConfigError(describe_error(e).replace(f"'{name}'", f"'{where}.{name}'", 1)) from None
