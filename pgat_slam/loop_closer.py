@@ -33,7 +33,7 @@ from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
-from pgat_slam.verification import verify
+from pgat_slam.verification import information_from_icp, verify
 
 MAP_FORMAT = "pgat-slam-map/1"
 
@@ -116,7 +116,8 @@ class LoopCloser:
             )
             if v.accepted:
                 closures.append(
-                    LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(), cand.score, cand.detector, v)
+                    LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v), cand.score,
+                                cand.detector, v)
                 )
         return closures
 
@@ -138,8 +139,11 @@ class LoopCloser:
         return replace(v, accepted=False, reason=f"inconsistent with the graph: a {correction:.1f} m correction "
                        f"over {travel:.0f} m of travel (> {limit:.1f} m)")
 
-    def _information(self) -> np.ndarray:
+    def _information(self, q: int, match: int, v: Verification) -> np.ndarray:
+        """The closure's 6x6 information: the registration's (``graph.loop_information: icp``) or the fixed sigmas'."""
         g = self.config.graph
+        if g.loop_information == "icp":
+            return information_from_icp(self.db.clouds[q], self.db.clouds[match], v.T_match_query, self.config.verification)
         return np.diag([g.loop_rot_sigma**-2] * 3 + [g.loop_trans_sigma**-2] * 3)
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:

@@ -161,17 +161,6 @@ def trajectory_metrics(
 # Loop-closure truth
 
 
-def closure_is_true(
-    gt_poses: np.ndarray, i_scan: int, j_scan: int, radius: float = _CFG.loop_radius_m
-) -> bool:
-    """Whether scans ``i_scan`` and ``j_scan`` are within ``radius`` m of each other in the reference."""
-    pos = _as_positions("gt_poses", gt_poses)
-    for k in (i_scan, j_scan):
-        if not 0 <= k < len(pos):
-            raise ValueError(f"scan index {k} is outside the reference trajectory of {len(pos)} poses")
-    return bool(np.linalg.norm(pos[i_scan] - pos[j_scan]) <= radius)
-
-
 def reference_revisits(
     gt_keynode_positions: np.ndarray,
     radius: float = _CFG.loop_radius_m,

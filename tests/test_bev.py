@@ -8,7 +8,7 @@ import torch
 
 from pgat_slam.bev_encoders import BEVCNNEncoder, PolarBEVNet, rasterise
 from pgat_slam.descriptors import DescriptorConfig, available_encoders, make_encoder
-from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, train_bev_cnn
+from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, save_bev_cnn, train_bev_cnn
 
 KITTI = Path(__file__).resolve().parents[1] / "../shared/data/real/kitti_bev"
 
@@ -66,7 +66,7 @@ def test_encoders_are_registered_and_bev_polar_is_yaw_invariant():
         enc.encode_image(np.zeros((10, 10), np.uint8))
 
 
-def test_bev_cnn_forward_one_training_step_and_encoder():
+def test_bev_cnn_forward_one_training_step_and_encoder(tmp_path):
     torch.manual_seed(0)
     net = PolarBEVNet(dim=256)
     rng = np.random.default_rng(0)
@@ -82,6 +82,9 @@ def test_bev_cnn_forward_one_training_step_and_encoder():
     d = enc.encode(scene(rng))
     assert d.shape == (256,) and np.isclose(np.linalg.norm(d), 1.0, atol=1e-5)
     assert enc.encode_images(images).shape == (8, 256)
+    save_bev_cnn(tmp_path / "bev.pt", net, {"steps": 1})  # the weights file the encoder loads by path
+    loaded = BEVCNNEncoder(DescriptorConfig(encoder="bev-cnn", checkpoint=str(tmp_path / "bev.pt")))
+    assert np.allclose(loaded.encode_images(images), enc.encode_images(images), atol=1e-6)
 
 
 def kitti(seq: str) -> Path:

@@ -94,3 +94,25 @@ def test_bad_keynodes_and_maps(tmp_path):
         LoopCloser.load(tmp_path / "x.npz")
     with pytest.raises(ValueError, match="does not exist"):
         LoopCloser.load(tmp_path / "missing.npz")
+
+
+def test_icp_loop_information_reaches_the_factor(tiny_sequence):
+    """``graph.loop_information: icp`` gives each closure the registration's information, and its factor uses it."""
+    seq = open_sequence(tiny_sequence)
+    n = len(range(0, len(seq), STEP))
+    fixed_cfg, icp_cfg = _config(), _config()
+    icp_cfg.graph.loop_information = "icp"
+    fixed, icp = LoopCloser(fixed_cfg), LoopCloser(icp_cfg)
+    got_fixed, got_icp = [], []
+    for k in range(n):
+        i = k * STEP
+        got_fixed += fixed.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
+        got_icp += icp.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
+    assert got_icp and [(c.query_id, c.match_id) for c in got_icp] == [(c.query_id, c.match_id) for c in got_fixed]
+    for a, b in zip(got_fixed, got_icp):
+        assert np.allclose(a.information, np.diag([fixed_cfg.graph.loop_rot_sigma**-2] * 3 + [fixed_cfg.graph.loop_trans_sigma**-2] * 3))
+        assert not np.allclose(b.information, a.information) and np.all(np.linalg.eigvalsh(b.information) > 0)
+        noise_fixed = fixed.factors([a])[0].noiseModel().noise()  # the Gaussian inside the robust kernel
+        noise_icp = icp.factors([b])[0].noiseModel().noise()
+        assert np.allclose(noise_icp.information(), b.information) and not np.allclose(noise_fixed.information(), b.information)
+

@@ -3,7 +3,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pgat_slam.metrics import (
-    closure_is_true,
     pose_difference,
     detection_stats,
     reference_revisits,
@@ -119,12 +118,8 @@ def loop_path() -> np.ndarray:
     return np.concatenate([out, back])
 
 
-def test_closure_truth_and_revisits():
+def test_reference_revisits():
     pos = loop_path()
-    assert closure_is_true(pos, 0, 79, radius=5.0)  # 2 m apart
-    assert not closure_is_true(pos, 0, 40, radius=5.0)  # 39 m apart
-    with pytest.raises(ValueError, match="outside"):
-        closure_is_true(pos, 0, 80)
     revisits = reference_revisits(pos, radius=5.0, min_gap_m=30.0)
     # the return leg is a revisit once it is 30 m of travel past the matching outbound node
     assert min(revisits) > 40 and max(revisits) == 79
