@@ -7,7 +7,7 @@ graph -> output. Unknown keys are rejected by name at every level.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -16,8 +16,22 @@ from pgat_slam.descriptors import DescriptorConfig
 from pgat_slam.graph import GraphConfig
 from pgat_slam.keynodes import KeynodeConfig
 from pgat_slam.odometry import OdometryConfig
-from pgat_slam.simulation.config import LidarConfig, RouteConfig, SimulationConfig, WorldConfig  # noqa: F401 (re-exported)
 from pgat_slam.verification import VerificationConfig
+
+if TYPE_CHECKING:
+    from pgat_slam.simulation.config import SimulationConfig
+
+_SIMULATION_NAMES = ("LidarConfig", "RouteConfig", "SimulationConfig", "WorldConfig")
+
+
+def __getattr__(name: str):
+    """The simulator's configuration classes, re-exported here but imported only when asked for (the
+    simulator package loads open3d)."""
+    if name in _SIMULATION_NAMES:
+        from pgat_slam.simulation import config as simulation_config
+
+        return getattr(simulation_config, name)
+    raise AttributeError(f"module 'pgat_slam.config' has no attribute {name!r}")
 
 
 class PGATDetectorConfig(BaseModel):
@@ -123,6 +137,8 @@ def load_simulation_config(
     length: float | None = None,
 ) -> SimulationConfig:
     """The simulator's configuration: defaults (or the tiny preset), a YAML file, then CLI overrides."""
+    from pgat_slam.simulation.config import SimulationConfig
+
     base = SimulationConfig.tiny() if tiny else SimulationConfig()
     data = base.model_dump()
     if path is not None:

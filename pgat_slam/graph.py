@@ -18,11 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from pgat_slam.lazy import LazyModule
 from pgat_slam.types import LoopClosure
+
+gtsam = LazyModule("gtsam")  # imported when a graph or factor is first built
 
 
 class GraphConfig(BaseModel):

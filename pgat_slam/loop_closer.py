@@ -21,9 +21,8 @@ import time
 from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import gtsam
 import numpy as np
 
 from pgat_slam.config import Config
@@ -34,6 +33,9 @@ from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
 from pgat_slam.verification import information_from_icp, verify
+
+if TYPE_CHECKING:
+    import gtsam
 
 MAP_FORMAT = "pgat-slam-map/1"
 

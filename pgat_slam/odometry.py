@@ -7,7 +7,6 @@ from typing import Optional
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 from kiss_icp.config.parser import KISSConfig
-from kiss_icp.kiss_icp import KissICP
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -64,6 +63,8 @@ class Odometry:
     """Registers scans one by one with KISS-ICP; poses are T_world_sensor in the odometry frame."""
 
     def __init__(self, config: Optional[OdometryConfig] = None):
+        from kiss_icp.kiss_icp import KissICP  # the C++ extension: loaded only when odometry runs
+
         self.config = config or OdometryConfig()
         self._kiss = KissICP(self.config.to_kiss())
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
-from scipy.spatial import cKDTree
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from pgat_slam.descriptors import (
@@ -40,10 +38,13 @@ from pgat_slam.descriptors import (
     shift_distances,
     shift_to_yaw,
 )
+from pgat_slam.lazy import LazyModule
 from pgat_slam.metrics import pose_difference
 from pgat_slam.types import Verification
 
-reg = o3d.pipelines.registration
+o3d = LazyModule("open3d")  # imported when a registration first runs
+reg = LazyModule("open3d.pipelines.registration")
+spatial = LazyModule("scipy.spatial")
 
 
 class VerificationConfig(BaseModel):
@@ -312,7 +313,7 @@ def verify(
     if min(len(sq), len(sm)) < config.min_structure_points:
         return _rejected(f"too little structure above the ground (query {len(sq)}, match {len(sm)} < "
                          f"{config.min_structure_points} points)", T, yaw_init)
-    near, _ = cKDTree(sm).query(sq, distance_upper_bound=config.icp_distances[-1])
+    near, _ = spatial.cKDTree(sm).query(sq, distance_upper_bound=config.icp_distances[-1])
     inliers = np.isfinite(near)
     metrics = {
         "fitness": float(inliers.mean()),
