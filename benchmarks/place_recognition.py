@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--pairs", type=int, default=1024, help="subgraph pairs per epoch in short trainings")
     p.add_argument("--balanced-loss", action=argparse.BooleanOptionalAction, default=True,
                    help="short trainings weigh positive and negative pairs equally (the shipped recipe; paper: off)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared 2-core machine)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for small batches)")
     p.add_argument("--work", default=None, help="folder for the short trainings' checkpoints (default: a temp folder)")
     p.add_argument("--out", default=str(RESULTS), help="results folder")
     p.add_argument("--fresh", action="store_true", help="do not keep the parts of an earlier results file")

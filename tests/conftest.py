@@ -66,7 +66,7 @@ def chunks(printout: str) -> dict[str, list[str]]:
 
 @pytest.fixture
 def one_torch_thread():
-    """Small tensors: one torch thread is faster and steadier on a shared 2-core machine."""
+    """Small tensors: one torch thread is faster and steadier than several."""
     import torch
 
     n = torch.get_num_threads()

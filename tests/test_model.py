@@ -1,4 +1,4 @@
-"""P-GAT model: shapes, the reference defects that must not be here, invariances, degenerate input."""
+"""P-GAT model: shapes, padding and order independence, invariances, degenerate input."""
 
 import math
 
@@ -13,7 +13,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(**kw) -> PGATConfig:
-    """A small random-weight model (identity_init off: the defect tests need a model that can fail them)."""
+    """A small random-weight model (identity_init off: the tests below need a model that can fail them)."""
     return PGATConfig(**{"descriptor_dim": 16, "hidden_dim": 16, "num_layers": 2, "num_heads": 2,
                          "pos_mlp_hidden": [8, 16], "identity_init": False, **kw})
 
@@ -97,7 +97,7 @@ def test_masked_norm_uses_valid_nodes_only():
     torch.testing.assert_close(norm(x2, mask)[0, :3], y[0, :3])
 
 
-def test_defect1_padding_never_changes_valid_outputs():
+def test_padding_never_changes_valid_outputs():
     pa, da, ma, pb, db, mb = inputs()
     net = model()
     ref = net(pa, da, ma, pb, db, mb)["prob"]
@@ -114,7 +114,7 @@ def test_defect1_padding_never_changes_valid_outputs():
     torch.testing.assert_close(alone[0], ref[0, :5], atol=1e-5, rtol=0)
 
 
-def test_defect2_swapping_subgraphs_transposes_scores():
+def test_swapping_subgraphs_transposes_scores():
     pa, da, ma, pb, db, mb = inputs(seed=3)
     net = model(seed=1)
     ab = net(pa, da, ma, pb, db, mb, return_attention=True)
@@ -126,7 +126,7 @@ def test_defect2_swapping_subgraphs_transposes_scores():
 @pytest.mark.parametrize(
     "case", ["one_node", "coincident", "one_valid_of_many", "huge_utm_offset"]
 )
-def test_defect4_degenerate_subgraphs_give_no_nan(case):
+def test_degenerate_subgraphs_give_no_nan(case):
     pa, da, ma, pb, db, mb = inputs(batch=2, n=6, m=4, seed=5)
     if case == "one_node":
         pa, da, ma = pa[:, :1], da[:, :1], ma[:, :1] | True
@@ -166,7 +166,7 @@ def rotate_yaw(pos: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def test_defect5_yaw_invariance():
+def test_yaw_canonicalisation_makes_scores_yaw_invariant():
     pa, da, ma, pb, db, mb = inputs(batch=4, n=12, m=9, seed=7)
     net = model(seed=3)
     ref = net(pa, da, ma, pb, db, mb)["prob"]

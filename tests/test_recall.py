@@ -10,7 +10,7 @@ from pgat_slam.learning.recall import one_percent_n, recall_from_ranking, true_m
     "size, ceil_n, round_n",
     [(250, 3, 2), (101, 2, 1), (50, 1, 1), (1234, 13, 12), (350, 4, 4), (150, 2, 2), (100, 1, 1), (1, 1, 1)],
 )
-def test_defect3_one_percent_n_by_hand(size, ceil_n, round_n):
+def test_one_percent_n_by_hand(size, ceil_n, round_n):
     # ceil: the smallest N covering >= 1% of the database; round: PointNetVLAD's round-half-to-even
     assert one_percent_n(size) == ceil_n
     assert one_percent_n(size, "round") == round_n
@@ -23,7 +23,7 @@ def test_one_percent_n_rejects_bad_input():
         one_percent_n(10, "floor")
 
 
-def test_defect3_recall_by_hand_database_of_250():
+def test_recall_by_hand_database_of_250():
     # 4 queries over a database of 250 (AR@1% = top 3 with ceil, top 2 with round):
     # q0: true match at rank 1; q1: first true match at rank 3; q2: at rank 4; q3: no true match in the
     # database at all (left out of the denominator, whatever it retrieves).

@@ -81,3 +81,16 @@ def test_sessions_are_cached_offset_by_world_and_start_at_different_spots(encode
     assert not np.allclose(seqs[0].positions[:5], seqs[1].positions[:5], atol=0.5)
     with pytest.raises(ValueError, match="no \\(seed, session, variant\\)"):
         simulated_sessions([], [0], [0], encoder, progress=False)
+
+
+def test_sequence_names_give_their_world_back():
+    from pgat_slam.learning.evaluation import world_groups
+    from pgat_slam.learning.keynode_data import KeynodeSequence
+    from pgat_slam.learning.sim_keynodes import sequence_name, world_seed
+
+    sim = SimulationConfig(seed=12, session=2)
+    assert world_seed(sequence_name(sim)) == 12 and world_seed("kitti-05") is None
+    seq = lambda name: KeynodeSequence(name, np.zeros((2, 3)) + [[0, 0, 0], [1, 0, 0]], np.eye(2, 4))  # noqa: E731
+    names = [sequence_name(SimulationConfig(seed=s, session=k)) for s, k in ((3, 0), (4, 0), (3, 1))] + ["kitti-05"]
+    groups = world_groups([seq(n) for n in names])
+    assert [[s.name for s in g] for g in groups] == [[names[0], names[2]], [names[1]], ["kitti-05"]]

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pgat_slam.bev_encoders import BEV_CNN_FORMAT, BEVConfig, BEVEncoder, PolarBEVNet, rasterise
 from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.sim_keynodes import keynode_indices
+from pgat_slam.poses_io import read_poses
 
 def load_kitti_bev(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """A KITTI BEV folder (imgs/NNNNNN.png, pose.txt) -> images (N,151,151) uint8, poses (N,4,4) T_world_lidar."""
@@ -29,11 +30,7 @@ def load_kitti_bev(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     pose_file, img_dir = seq_dir / "pose.txt", seq_dir / "imgs"
     if not pose_file.is_file() or not img_dir.is_dir():
         raise FileNotFoundError(f"{seq_dir}: not a KITTI BEV folder (needs pose.txt and imgs/)")
-    rows = np.loadtxt(pose_file, ndmin=2)
-    if rows.shape[1] != 12:
-        raise ValueError(f"{pose_file}: expected 12 numbers per line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    poses, _ = read_poses(pose_file, fmt="kitti")  # (N, 4, 4)
     files = sorted(img_dir.glob("*.png"))
     if len(files) != len(poses):
         raise ValueError(f"{seq_dir}: {len(files)} images but {len(poses)} poses")
@@ -83,7 +80,7 @@ def simulated_bev_dataset(
     """
     import hashlib
 
-    from pgat_slam.learning.sim_keynodes import WORLD_OFFSET_M, DriftConfig, SimKeynodeConfig, keynode_scans
+    from pgat_slam.learning.sim_keynodes import WORLD_OFFSET_M, DriftConfig, SimKeynodeConfig, keynode_scans, sequence_name
     from pgat_slam.simulation import SimulationConfig
 
     base = base or SimulationConfig()
@@ -103,7 +100,7 @@ def simulated_bev_dataset(
                 if path is not None:
                     path.parent.mkdir(parents=True, exist_ok=True)
                     np.savez_compressed(path, images=img, positions=pos)
-            out.append((f"sim-seed{seed}-session{session}-variant{sim.route.variant}", img, pos + [seed * WORLD_OFFSET_M, 0.0, 0.0]))
+            out.append((sequence_name(sim), img, pos + [seed * WORLD_OFFSET_M, 0.0, 0.0]))
     return out
 
 

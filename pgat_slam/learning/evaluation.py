@@ -27,7 +27,6 @@ behind the query subgraph's first keynode, so no subgraph pair shares keynodes o
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -258,11 +257,12 @@ def pool(results: Sequence[RecallResult]) -> RecallResult:
 
 
 def world_groups(sequences: Sequence[KeynodeSequence]) -> list[list[KeynodeSequence]]:
-    """Group simulated sequences by world seed (name ``sim-seed<k>-...``); anything else is one group."""
-    groups: dict[str, list[KeynodeSequence]] = {}
+    """Group simulated sequences by world seed (``sim_keynodes.world_seed`` of the name); anything else is one group."""
+    from pgat_slam.learning.sim_keynodes import world_seed
+
+    groups: dict[int | None, list[KeynodeSequence]] = {}
     for s in sequences:
-        m = re.match(r"sim-seed(\d+)-", s.name)
-        groups.setdefault(m.group(1) if m else "", []).append(s)
+        groups.setdefault(world_seed(s.name), []).append(s)
     return list(groups.values())
 
 

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pgat_slam.metrics import path_distances
+
 
 @dataclass
 class KeynodeSequence:
@@ -72,8 +74,7 @@ class KeynodeSequence:
 
     def travel(self) -> np.ndarray:
         """(n,) cumulative travelled distance in metres along the keynodes, starting at 0."""
-        steps = np.linalg.norm(np.diff(self.positions, axis=0), axis=1)
-        return np.concatenate([[0.0], np.cumsum(steps)])
+        return path_distances(self.positions)
 
 
 def check_descriptor_dims(sequences: Sequence[KeynodeSequence]) -> int:

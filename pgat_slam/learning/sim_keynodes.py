@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -31,6 +32,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from pgat_slam.descriptors import Encoder
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, save_npz
+from pgat_slam.metrics import path_distances
 from pgat_slam.simulation import SimulationConfig, World, route_poses, scan_rng
 
 _OFFSET_STREAM, _DRIFT_STREAM = 3001, 3002
@@ -69,7 +71,7 @@ def keynode_indices(poses: np.ndarray, spacing_m: float, offset_m: float = 0.0) 
         raise ValueError(f"spacing_m must be > 0, got {spacing_m}")
     if not 0 <= offset_m:
         raise ValueError(f"offset_m must be >= 0, got {offset_m}")
-    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))])
+    travel = path_distances(poses[:, :3, 3])
     out, next_at = [], offset_m
     for i, t in enumerate(travel):
         if t >= next_at:
@@ -96,7 +98,14 @@ def _rng(sim: SimulationConfig, stream: int) -> np.random.Generator:
 
 
 def sequence_name(sim: SimulationConfig) -> str:
+    """The name of a simulated drive's keynode sequence; :func:`world_seed` reads the world back from it."""
     return f"sim-seed{sim.seed}-session{sim.session}-variant{sim.route.variant}"
+
+
+def world_seed(name: str) -> int | None:
+    """The world seed of a ``sequence_name``, None for any other name."""
+    m = re.match(r"sim-seed(\d+)-session\d+-variant\d+$", name)
+    return int(m.group(1)) if m else None
 
 
 def keynode_scans(
@@ -133,7 +142,7 @@ def simulated_keynodes(
     if empty.any():  # a keynode that saw nothing in range: KeynodeSequence refuses zero descriptors
         raise ValueError(f"{sequence_name(sim)}: {int(empty.sum())} keynodes have an all-zero descriptor")
     pos = poses[:, :3, 3]
-    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+    travel = path_distances(pos)
     pos = pos + drift_error(travel, cfg.drift, _rng(sim, _DRIFT_STREAM))
     name = sequence_name(sim)
     return KeynodeSequence(name, pos, desc, idx / sim.route.rate_hz, run_id=name)  # scan i at i / rate_hz
