@@ -138,6 +138,8 @@ def test_tiny_training_lowers_the_loss_and_writes_checkpoint(tmp_path, runs):
     assert isinstance(model, PGAT) and not model.training
     assert meta["epoch"] == 5 and meta["encoder"] == "toy" and meta["history"] == hist
     assert meta["train_config"]["epochs"] == 5 and meta["model_config"] == tiny_model().model_dump(mode="json")
+    same = PGAT.from_checkpoint(tmp_path / "pgat.pt")  # the model alone, as the live detector loads it
+    assert all(torch.equal(x, y) for x, y in zip(model.state_dict().values(), same.state_dict().values()))
 
 
 def test_checkpoint_validation_errors(tmp_path, runs):
