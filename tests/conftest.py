@@ -73,3 +73,35 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def small_seq(tiny_sequence, tmp_path_factory) -> Path:
+    """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
+    import shutil
+
+    from pgat_slam.datasets import SIM_MARKER
+
+    dst = tmp_path_factory.mktemp("small") / "seq"
+    (dst / "velodyne").mkdir(parents=True)
+    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
+    for name in ("poses.txt", "times.txt"):
+        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:30]))
+    for f in sorted((tiny_sequence / "velodyne").iterdir())[:30]:
+        shutil.copy(f, dst / "velodyne" / f.name)
+    return dst
+
+
+@pytest.fixture(scope="session")
+def fast_config(tmp_path_factory) -> Path:
+    """A configuration for simulated scans: no deskewing, one ICP thread, no plot."""
+    from pgat_slam.config import Config, dump_config
+
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.odometry.data.max_range = 60.0
+    cfg.odometry.registration.max_num_threads = 1
+    cfg.output.plot = False
+    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
+    path.write_text(dump_config(cfg))
+    return path
