@@ -8,6 +8,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -17,30 +18,101 @@ console = Console(stderr=True)
 DETECTORS = ("none", "descriptor", "pgat")
 
 
-def fail(message: str) -> None:
-    """One clear line on stderr and a non-zero exit."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code=2)
+EXIT_CODES = {  # documented in the README ("Exit codes")
+    0: "success",
+    1: "unexpected internal error (a bug: please report it with the command line)",
+    2: "bad input or an unusable output folder: one line on stderr names the file or option",
+    130: "stopped by Ctrl-C (SIGINT); a run publishes what it has as OUT.partial",
+    143: "stopped by SIGTERM; as Ctrl-C",
+}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would raise KeyboardInterrupt, so both stop the same way."""
+
+
+@app.callback()
+def _main() -> None:
+    """Make SIGTERM behave like Ctrl-C in every command (the scan loop defers both to the end of a scan)."""
+    import signal
+    import threading
+
+    def terminate(signum, frame):
+        raise Terminated
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, terminate)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def fail(message: str, code: int = 2) -> None:
+    """One clear line on stderr (never wrapped) and a non-zero exit."""
+    console.print(f"[bold red]error:[/] {escape(_one_line(message))}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=code)
+
+
+def _os_error(e: OSError) -> str:
+    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+    return f"{e.strerror or type(e).__name__}: {where}" if where else (e.strerror or str(e) or type(e).__name__)
 
 
 def _guard(fn, *args, **kwargs):
+    """Run a library call; every failure becomes one line and a documented exit code (see EXIT_CODES)."""
     try:
         return fn(*args, **kwargs)
-    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
+    except KeyboardInterrupt as e:
+        signal_name = "SIGTERM" if isinstance(e, Terminated) else "SIGINT (Ctrl-C)"
+        fail(f"interrupted by {signal_name}; nothing was published", code=143 if isinstance(e, Terminated) else 130)
+    except OSError as e:  # before ValueError's relatives: FileNotFoundError & co. name their file here
+        fail(_os_error(e))
+    except ValueError as e:
         fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    except typer.Exit:
+        raise
+    except Exception as e:  # noqa: BLE001  (a bug: one line and exit 1; PGAT_SLAM_DEBUG=1 shows the traceback)
+        import os
+
+        if os.environ.get("PGAT_SLAM_DEBUG"):
+            raise
+        fail(f"unexpected {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} (a bug: please report it; "
+             f"PGAT_SLAM_DEBUG=1 shows the traceback)", code=1)
 
 
 def _fmt(v, spec=".2f") -> str:
     return "-" if v is None else format(v, spec)
 
 
+def _table_console() -> Console:
+    """Tables go to stdout; off a terminal (a log file, a pipe) they keep their full width."""
+    return Console() if sys.stdout.isatty() else Console(width=1000)
+
+
+def _event_lines(events: list[dict]) -> list[str]:
+    """The events for the console: time gaps summarised in one line, the others one line each."""
+    gaps = [e for e in events if e.get("kind") == "time_gap"]
+    lines = [f"scan {e['scan']}: {e['event']}" for e in events if e.get("kind") != "time_gap"]
+    if gaps:
+        worst = max(gaps, key=lambda e: e.get("gap_s", 0.0))
+        lines.insert(0, f"{len(gaps)} time gap{'s' if len(gaps) > 1 else ''} in the scan times (worst "
+                        f"{worst.get('gap_s', float('nan')):.3f} s at scan {worst['scan']}): scans missing? "
+                        f"(each listed in metrics.json)")
+    return lines
+
+
+CHANGED_NOTHING_M = 0.01  # kept closures that moved no scan by this much changed nothing
+
+
 def print_summary(metrics: dict) -> None:
     """The drift table: every trajectory side by side, with its loop statistics."""
+    complete = metrics.get("complete", True)
     table = Table(title=f"{metrics['sequence']}: {metrics['scans']} scans, {metrics['keynodes']} keynodes"
-                  + ("" if metrics.get("complete", True) else " (INTERRUPTED: partial results)"))
+                  + ("" if complete else " (INTERRUPTED: partial results)"))
     for col in ("trajectory", "ATE [m]", "RPE [%]", "RPE@10m [m]", "loops kept", "false (pose off)", "near (<5 m)",
                 "far (>5 m)", "recall"):
-        table.add_column(col, justify="right" if col != "trajectory" else "left")
+        table.add_column(escape(col), justify="right" if col != "trajectory" else "left", no_wrap=True)
     names = list(metrics["trajectories"]) or ["odometry", *metrics["loops"]]
     for name in names:
         t = metrics["trajectories"].get(name, {})
@@ -48,12 +120,31 @@ def print_summary(metrics: dict) -> None:
         table.add_row(name, _fmt(t.get("ate_m")), _fmt(t.get("rpe_trans_pct")), _fmt(t.get("rpe_trans_m")),
                       _fmt(loops.get("kept"), "d"), _fmt(loops.get("false"), "d"), _fmt(loops.get("near"), "d"),
                       _fmt(loops.get("far"), "d"), _fmt(loops.get("recall"), ".0%"))
-    Console().print(table)
-    for ev in metrics.get("events", [])[:10]:
-        console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False, soft_wrap=True)
-    if len(metrics.get("events", [])) > 10:
-        console.print(f"[yellow]... {len(metrics['events']) - 10} more events in metrics.json[/]")
-    console.print(f"outputs: {metrics['out_dir']}", highlight=False)
+    _table_console().print(table)
+
+    def say(text: str, style: str = "yellow") -> None:
+        console.print(text, style=style, highlight=False, soft_wrap=True, markup=False)
+
+    for note in metrics.get("notes", []):
+        say(note)
+    for name, loops in metrics["loops"].items():
+        kept = loops.get("kept") or 0
+        if loops.get("unjudged"):
+            say(f"{name}: {loops['unjudged']} of {kept} kept closures not judged (no reference pose at a keynode); "
+                f"true/false count the other {kept - loops['unjudged']}")
+        if kept and loops.get("max_correction_m") is not None and loops["max_correction_m"] < CHANGED_NOTHING_M:
+            say(f"{name}: {kept} loops kept, but no pose moved by more than 1 cm "
+                f"({loops['max_correction_m'] * 100:.2f} cm): the closures confirm the odometry, they changed nothing")
+    lines = _event_lines(metrics.get("events", []))
+    for line in lines[:10]:
+        say(line)
+    if len(lines) > 10:
+        say(f"... {len(lines) - 10} more events in metrics.json")
+    if not complete:
+        say(f"INTERRUPTED by {metrics.get('interrupted_by') or 'the user'}: partial results in {metrics['out_dir']} "
+            f"(not a complete run; see its INCOMPLETE file)", style="bold yellow")
+    else:
+        say(f"outputs: {metrics['out_dir']}", style="none")
 
 
 @app.command()
@@ -61,7 +152,8 @@ def run(
     sequence: Path = typer.Argument(..., help="a sequence folder or file (any kiss-icp format, or `pgat-slam simulate` output)"),
     out: Path = typer.Option(Path("results/run"), "--out", "-o", help="output folder"),
     gt: Optional[Path] = typer.Option(None, help="reference poses (KITTI 3x4 or TUM)"),
-    gt_align: str = typer.Option("auto", help="align the reference by 'index', 'timestamp' or 'auto'"),
+    gt_align: str = typer.Option("auto", help="align the reference: 'index' (pose k = scan k, counts equal), 'prefix' "
+                                 "(pose k = scan k, the scans past the last pose have none), 'timestamp', 'auto'"),
     dataloader: str = typer.Option("auto", help="kiss-icp dataloader (generic, kitti, mulran, rosbag, mcap, ouster, ...)"),
     seq: Optional[str] = typer.Option(None, "--sequence", help="sequence id for multi-sequence datasets (kitti, ...)"),
     topic: Optional[str] = typer.Option(None, help="point-cloud topic for rosbag/mcap"),
@@ -95,7 +187,7 @@ def run(
                      progress=progress, max_scans=max_scans)
     print_summary(metrics)
     if not metrics.get("complete", True):
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=143 if metrics.get("interrupted_by") == "SIGTERM" else 130)
 
 
 @app.command()
@@ -195,11 +287,11 @@ def evaluate(
                     protocol=protocol, calibrate=calibrate)
     table = Table(title=f"place recognition ({protocol})")
     for col in ("method", "AR@1 [%]", "AR@1% [%]"):
-        table.add_column(col)
+        table.add_column(escape(col))
     for name in ("base", "pgat"):
         r = report.get(name, {})
         table.add_row(name, _fmt(r.get("ar1"), ".1f"), _fmt(r.get("ar1_percent"), ".1f"))
-    Console().print(table)
+    _table_console().print(table)
     if calibrate:
         cal = report["detector_calibration"]
         console.print(f"live detector: {cal['candidates']} candidates, suggested detector.pgat.min_probability "
@@ -220,8 +312,10 @@ def dump_config_cmd(
     text = dump_config(_guard(load_config, config))
     if out is None:
         sys.stdout.write(text)
+    elif out.is_dir():
+        fail(f"{out} is a folder; give a file name such as {out / 'config.yaml'}")
     else:
-        write_text_atomic(out, text)
+        _guard(write_text_atomic, out, text)
 
 
 if __name__ == "__main__":

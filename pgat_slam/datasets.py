@@ -4,7 +4,9 @@
 ``name``, ``times`` (seconds per scan or None) and ``gt_poses`` ((N, 4, 4) T_world_sensor or None).
 Scans are read by kiss-icp's own loaders (``kiss_icp.datasets.dataset_factory``); the synthetic layout
 written by ``pgat-slam simulate`` (a ``pgat_sim.json`` marker, ``velodyne/*.bin``, ``poses.txt``,
-``times.txt``) is recognised and its ground truth attached automatically.
+``times.txt``) is recognised and its ground truth attached automatically, and so is a KITTI-layout folder
+(``velodyne/`` with ``poses.txt`` / ``times.txt`` beside or above it). A folder of scans in several formats
+is read with one kiss-icp reader per format (or refused when one scan exists in two formats).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from kiss_icp.datasets import available_dataloaders, dataset_factory, supported_file_extensions
+from kiss_icp.datasets.generic import GenericDataset
 
 from pgat_slam.poses_io import align_reference, read_poses
 
@@ -45,6 +48,7 @@ class ScanSequence:
         self.times = times
         self.gt_poses = gt_poses
         self.source = source
+        self.reference: dict | None = None  # {"file": where the reference poses came from, "align": method}
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -56,8 +60,8 @@ class ScanSequence:
 
 
 def _find_times(scan_dir: Path, n: int) -> np.ndarray | None:
-    """A ``times.txt`` (one time per scan) inside the scan folder or beside it, if it has n rows."""
-    for candidate in (scan_dir / "times.txt", scan_dir.parent / "times.txt"):
+    """A ``times.txt`` (one time per scan) in the scan folder, beside it or one above, if it has n rows."""
+    for candidate in (scan_dir / "times.txt", scan_dir.parent / "times.txt", scan_dir.parent.parent / "times.txt"):
         if candidate.is_file():
             try:
                 times = np.loadtxt(candidate, ndmin=1, dtype=np.float64)
@@ -68,22 +72,132 @@ def _find_times(scan_dir: Path, n: int) -> np.ndarray | None:
     return None
 
 
+GENERIC_SCAN_FOLDERS = {"scans", "velodyne", "velodyne_points", "data", "pointclouds", "points", "lidar", "clouds"}
+
+
+def sequence_name(path: Path) -> str:
+    """The name outputs are called by: the folder (or file stem), or its parent's name when the folder has a
+    generic name (``Scans``, ``velodyne``, ``velodyne_points/data``, ...)."""
+    path = Path(os.path.abspath(path))
+    name = path.stem if path.is_file() else path.name
+    while path.name.lower() in GENERIC_SCAN_FOLDERS and path.parent != path:
+        path = path.parent
+        name = path.name
+    return name or "sequence"
+
+
+def _scan_files(path: Path) -> dict[str, list[str]]:
+    """The scan files of a folder by format: {extension: [file names]} (kiss-icp's extensions)."""
+    by_ext: dict[str, list[str]] = {}
+    exts = supported_file_extensions()
+    for f in os.listdir(path):
+        ext = f.rsplit(".", 1)[-1] if "." in f else ""
+        if ext in exts and (path / f).is_file():
+            by_ext.setdefault(ext, []).append(f)
+    return by_ext
+
+
+class MixedFormatDataset:
+    """A folder of scans in several formats: one kiss-icp generic reader per format, all files in natural order."""
+
+    def __init__(self, path: Path, by_ext: dict[str, list[str]]):
+        import natsort
+
+        self.sequence_id = path.name
+        self.readers = {}
+        for ext, names in by_ext.items():
+            with contextlib.redirect_stdout(io.StringIO()):  # kiss-icp prints its guesses
+                dataset = GenericDataset(path)
+                dataset.scan_files = np.array(natsort.natsorted(str(path / n) for n in names), dtype=str)
+                dataset.file_extension = ext
+                dataset._read_point_cloud = dataset._get_point_cloud_reader()  # guessed from this format's files
+            self.readers[ext] = dataset
+        self.scan_files = natsort.natsorted(str(path / n) for names in by_ext.values() for n in names)
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def __getitem__(self, i: int):
+        file = self.scan_files[i]
+        return self.readers[file.rsplit(".", 1)[-1]].read_point_cloud(file)
+
+
+def _check_generic(path: Path) -> dict[str, list[str]]:
+    if not path.is_dir():
+        raise SequenceError(f"sequence folder does not exist: {path}")
+    by_ext = _scan_files(path)
+    if not by_ext:
+        exts = " ".join("." + e for e in supported_file_extensions())
+        raise SequenceError(f"no readable scans in {path} (looked for {exts})")
+    if len(by_ext) > 1:
+        stems: dict[str, list[str]] = {}
+        for ext, names in by_ext.items():
+            for n in names:
+                stems.setdefault(n.rsplit(".", 1)[0], []).append(ext)
+        twice = sorted(s for s, exts in stems.items() if len(exts) > 1)
+        if twice:
+            found = ", ".join(f"{len(v)} .{k}" for k, v in sorted(by_ext.items()))
+            raise SequenceError(f"{path} mixes scan formats ({found}) and {len(twice)} scans exist in more than one "
+                                f"(e.g. {twice[0]}); keep one format per folder")
+    return by_ext
+
+
+_NEEDS = {"sequence": "--sequence (the sequence id, e.g. 00)", "topic": "--topic (the point-cloud topic)"}
+_OPTIONAL_TOPIC = {"rosbag", "mcap"}  # these pick the only point-cloud topic themselves when none is given
+
+
+def _loader_kwargs(dataloader: str, kwargs: dict) -> dict:
+    """Check that the options a kiss-icp loader requires are given; rosbag/mcap may go without a topic."""
+    import importlib
+    import inspect
+
+    from kiss_icp.datasets import dataloader_types
+
+    try:
+        cls = getattr(importlib.import_module(f"kiss_icp.datasets.{dataloader}"), dataloader_types()[dataloader])
+        params = inspect.signature(cls.__init__).parameters
+    except Exception:  # noqa: BLE001  (an optional dependency is missing: the loader's own error says which)
+        return kwargs
+    kwargs = dict(kwargs)
+    for name in ("sequence", "topic"):
+        if name in params and params[name].default is inspect.Parameter.empty and name not in kwargs:
+            if name == "topic" and dataloader in _OPTIONAL_TOPIC:
+                kwargs["topic"] = None
+            else:
+                raise SequenceError(f"--dataloader {dataloader} needs {_NEEDS[name]}")
+    return kwargs
+
+
 def _load_kiss_dataset(dataloader: str, path: Path, **kwargs):
     if dataloader not in available_dataloaders():
         raise SequenceError(f"unknown dataloader '{dataloader}'; available: {', '.join(available_dataloaders())}")
     if dataloader == "generic":
-        if not path.is_dir():
-            raise SequenceError(f"sequence folder does not exist: {path}")
-        exts = tuple("." + e for e in supported_file_extensions())
-        if not any(f.lower().endswith(exts) for f in os.listdir(path)):
-            raise SequenceError(f"no readable scans in {path} (looked for {' '.join(exts)})")
+        by_ext = _check_generic(path)
+        if len(by_ext) > 1:
+            return MixedFormatDataset(path, by_ext)
+    kwargs = _loader_kwargs(dataloader, kwargs)
+    printed = io.StringIO()
     try:  # kiss-icp's loaders print guesses and may call sys.exit on unreadable files
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(printed):
             return dataset_factory(dataloader, path, **kwargs)
     except SystemExit:
-        raise SequenceError(f"kiss-icp's '{dataloader}' loader cannot read the scans in {path}") from None
-    except (FileNotFoundError, ValueError, KeyError, RuntimeError, ImportError) as e:
-        raise SequenceError(f"kiss-icp's '{dataloader}' loader failed on {path}: {e}") from None
+        topics = [line.strip() for line in printed.getvalue().splitlines() if line.strip().startswith("--topic")]
+        hint = f"; choose one: {', '.join(topics)}" if topics else ""
+        raise SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}{hint}") from None
+    except Exception as e:  # noqa: BLE001  (third-party loaders raise anything on a file they cannot parse)
+        text = str(e).splitlines()[0] if str(e) else ""
+        raise SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}: {type(e).__name__}"
+                            + (f": {text}" if text else "")) from None
+
+
+def kitti_layout(path: Path) -> tuple[Path, Path | None] | None:
+    """A KITTI-layout folder: scans in ``path/velodyne`` (none beside it) -> (scan folder, poses.txt or None).
+    The reference is ``poses.txt`` in ``path`` or above it; KITTI odometry's ``poses/<seq>.txt`` too."""
+    scans = path / "velodyne"
+    if not path.is_dir() or not scans.is_dir() or _scan_files(path) or not _scan_files(scans):
+        return None
+    candidates = [path / "poses.txt", path.parent / "poses.txt", path.parent.parent / "poses" / f"{path.name}.txt"]
+    return scans, next((c for c in candidates if c.is_file()), None)
 
 
 def open_sequence(
@@ -94,11 +208,15 @@ def open_sequence(
     gt: Path | str | None = None,
     gt_align: str = "auto",
 ) -> ScanSequence:
-    """Open a sequence folder/file; ``gt`` is an optional KITTI 3x4 or TUM reference pose file."""
+    """Open a sequence folder/file; ``gt`` is an optional KITTI 3x4 or TUM reference pose file.
+
+    The sequence's ``reference`` records where its reference poses came from ({"file", "align"}, or None).
+    """
     path = Path(path)
     if not path.exists():
         raise SequenceError(f"sequence path does not exist: {path}")
 
+    layout = kitti_layout(path) if dataloader in ("auto", "generic") and not (path / SIM_MARKER).is_file() else None
     if (path / SIM_MARKER).is_file():  # the project's synthetic layout
         dataset = _load_kiss_dataset("generic", path / "velodyne")
         times = _find_times(path / "velodyne", len(dataset))
@@ -106,6 +224,13 @@ def open_sequence(
         if len(sim_gt) != len(dataset):
             raise SequenceError(f"{path / 'poses.txt'} has {len(sim_gt)} poses but {path / 'velodyne'} has {len(dataset)} scans")
         seq = ScanSequence(dataset, path.name, times, sim_gt, path)
+        seq.reference = {"file": str(path / "poses.txt"), "align": "index"}
+    elif layout is not None:  # KITTI layout: velodyne/ with poses.txt and times.txt beside or above it
+        scans, poses_file = layout
+        dataset = _load_kiss_dataset("generic", scans)
+        seq = ScanSequence(dataset, sequence_name(path), _find_times(scans, len(dataset)), None, path)
+        if poses_file is not None and gt is None:
+            gt = poses_file
     else:
         loader = guess_dataloader(path) if dataloader == "auto" else dataloader
         kwargs = {k: v for k, v in (("sequence", sequence), ("topic", topic)) if v is not None}
@@ -114,14 +239,18 @@ def open_sequence(
             raise SequenceError(f"no scans in {path}")
         times = _find_times(path, len(dataset)) if path.is_dir() else None
         own_gt = getattr(dataset, "gt_poses", None)
-        name = str(getattr(dataset, "sequence_id", path.stem))
+        name = sequence_name(path) if loader == "generic" else str(getattr(dataset, "sequence_id", path.stem))
         seq = ScanSequence(dataset, name, times, None if own_gt is None else np.asarray(own_gt), path)
+        if own_gt is not None:
+            seq.reference = {"file": f"the '{loader}' loader's reference", "align": "index"}
 
     if gt is not None:
         ref_poses, ref_times = read_poses(Path(gt))
-        index = align_reference(ref_poses, ref_times, len(seq), seq.times, by=gt_align).index
+        alignment = align_reference(ref_poses, ref_times, len(seq), seq.times, by=gt_align,
+                                    names={"reference": str(gt), "scans": str(path)})
         poses = np.full((len(seq), 4, 4), np.nan)
-        valid = index >= 0
-        poses[valid] = ref_poses[index[valid]]
+        valid = alignment.index >= 0
+        poses[valid] = ref_poses[alignment.index[valid]]
         seq.gt_poses = poses
+        seq.reference = {"file": str(gt), "align": alignment.method}
     return seq

@@ -42,11 +42,13 @@ def plot_trajectories(
     path: str | os.PathLike,
     trajectories: Mapping[str, np.ndarray],
     reference: np.ndarray | None = None,
-    loops: Sequence[tuple[np.ndarray, np.ndarray, bool]] = (),
+    loops: Sequence[tuple] = (),
     title: str = "",
-) -> None:
+) -> Figure:
     """Top-down (x-y, equal aspect) plot of named trajectories, an optional reference (dashed grey) and loop
-    edges ``(position_i (3,), position_j (3,), accepted)``: accepted green, rejected red dotted."""
+    edges ``(position_i (3,), position_j (3,), kept[, group])``: kept solid, rejected dotted. Edges with a
+    group (a back end's name) take the colour of the trajectory of that name and get one legend entry per
+    group and kind; edges without one are drawn green (kept) and red (rejected). Returns the figure."""
     if not trajectories and reference is None:
         raise ValueError("plot_trajectories needs at least one trajectory or a reference")
     fig = Figure(figsize=(7, 7))
@@ -54,20 +56,21 @@ def plot_trajectories(
     if reference is not None:
         ref = _xyz("reference", reference)
         ax.plot(ref[:, 0], ref[:, 1], "--", color=REFERENCE_COLOR, lw=1.2, label="reference")
+    colors = {}
     for name, traj in trajectories.items():
         xyz = _xyz(name, traj)
-        ax.plot(xyz[:, 0], xyz[:, 1], lw=1.2, label=name)
-    for accepted, color, style, label in [
-        (True, ACCEPTED_COLOR, "-", "accepted loops"),
-        (False, REJECTED_COLOR, ":", "rejected loops"),
-    ]:
-        segments = [(np.asarray(a)[:2], np.asarray(b)[:2]) for a, b, ok in loops if bool(ok) == accepted]
-        if segments:
-            ax.add_collection(
-                LineCollection(
-                    segments, colors=color, linestyles=style, lw=1.0, label=f"{label} ({len(segments)})"
-                )
-            )
+        (line,) = ax.plot(xyz[:, 0], xyz[:, 1], lw=1.2, label=name)
+        colors[name] = line.get_color()
+    groups = list(dict.fromkeys(edge[3] if len(edge) > 3 else None for edge in loops))
+    for group in groups:
+        for kept, style, kind in [(True, "-", "kept loops"), (False, ":", "rejected loops")]:
+            segments = [(np.asarray(e[0])[:2], np.asarray(e[1])[:2]) for e in loops
+                        if bool(e[2]) == kept and (e[3] if len(e) > 3 else None) == group]
+            if not segments:
+                continue
+            color = colors.get(group, "0.2") if group is not None else (ACCEPTED_COLOR if kept else REJECTED_COLOR)
+            label = f"{group}: {kind} ({len(segments)})" if group is not None else f"{kind} ({len(segments)})"
+            ax.add_collection(LineCollection(segments, colors=color, linestyles=style, lw=1.0, label=label))
     ax.set_aspect("equal", adjustable="datalim")
     ax.autoscale_view()
     ax.set_xlabel("x [m]")
@@ -77,6 +80,7 @@ def plot_trajectories(
     if title:
         ax.set_title(title)
     _save(fig, path)
+    return fig
 
 
 def plot_recall_curves(

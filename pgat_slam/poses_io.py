@@ -32,10 +32,11 @@ class ReferenceConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    align_by: Literal["auto", "index", "timestamp"] = Field(
+    align_by: Literal["auto", "index", "prefix", "timestamp"] = Field(
         "auto",
-        description="'index': pose k belongs to scan k (counts must match); 'timestamp': nearest reference "
-        "time within max_dt; 'auto': index when the counts match, else timestamp",
+        description="'index': pose k belongs to scan k (counts must match); 'prefix': pose k belongs to scan k, "
+        "scans past the last pose have none; 'timestamp': nearest reference time within max_dt; 'auto': index "
+        "when the counts match, else timestamp",
     )
     max_dt: float = Field(0.05, gt=0, description="seconds; largest scan-to-reference time gap accepted")
 
@@ -270,30 +271,52 @@ def align_reference(
     ref_times: np.ndarray | None,
     n_scans: int,
     scan_times: np.ndarray | None,
-    by: Literal["auto", "index", "timestamp"] = _REF.align_by,
+    by: Literal["auto", "index", "prefix", "timestamp"] = _REF.align_by,
     max_dt: float = _REF.max_dt,
+    names: dict[str, str] | None = None,
 ) -> ReferenceAlignment:
     """Match a reference trajectory to the scans of a sequence.
 
-    ``by="index"`` pairs pose k with scan k and needs equal counts; ``by="timestamp"`` takes, per scan, the
-    reference pose nearest in time if it is within ``max_dt`` s; ``"auto"`` uses the index when the counts
-    match and timestamps otherwise. Use as ``gt = ref_poses[a.index[a.matched]]``, ``est = est[a.matched]``.
+    ``by="index"`` pairs pose k with scan k and needs equal counts; ``by="prefix"`` pairs pose k with scan k
+    for the first min(poses, scans) scans and leaves the rest without a reference; ``by="timestamp"`` takes,
+    per scan, the reference pose nearest in time if it is within ``max_dt`` s; ``"auto"`` uses the index when
+    the counts match and timestamps otherwise. Errors say which option would work. ``names``: {"reference":
+    the file, "scans": the sequence} for the messages. Use as ``gt = ref_poses[a.index[a.matched]]``,
+    ``est = est[a.matched]``.
     """
     n_ref = len(ref_poses)
-    if by not in ("auto", "index", "timestamp"):
-        raise ValueError(f"unknown alignment {by!r}; use 'auto', 'index' or 'timestamp'")
-    count_msg = f"ground truth has {n_ref} poses but the sequence has {n_scans} scans"
-    have_times = ref_times is not None and scan_times is not None
+    if by not in ("auto", "index", "prefix", "timestamp"):
+        raise ValueError(f"unknown alignment {by!r}; use 'auto', 'index', 'prefix' or 'timestamp'")
+    names = names or {}
+    ref_name = names.get("reference", "the reference")
+    lacking = []  # the sides without timestamps, for the messages
+    if ref_times is None:
+        lacking.append(f"the reference {ref_name} has no timestamps (a KITTI pose file has none; TUM has)")
+    if scan_times is None:
+        lacking.append("the scans have no times (no times.txt with one line per scan in, beside or above the scan "
+                       "folder, and none from the loader)")
+    have_times = not lacking
     if by == "auto":
         by = "index" if n_ref == n_scans or not have_times else "timestamp"
+    if by == "prefix":
+        k = min(n_ref, n_scans)
+        index = np.full(n_scans, -1, dtype=np.int64)
+        index[:k] = np.arange(k)
+        return ReferenceAlignment(index, index >= 0, "prefix")
     if by == "index":
         if n_ref != n_scans:
-            hint = "" if have_times else " (and no timestamps on both sides to match by)"
-            raise ValueError(count_msg + hint)
+            options = [f"--gt-align prefix pairs pose k with scan k for the first {min(n_ref, n_scans)} scans"]
+            if have_times:
+                options.append("--gt-align timestamp matches them by time")
+            else:
+                options.append("timestamp alignment is not possible: " + "; ".join(lacking))
+            raise ValueError(f"ground truth has {n_ref} poses but the sequence has {n_scans} scans: "
+                             + "; ".join(options))
         return ReferenceAlignment(np.arange(n_scans), np.ones(n_scans, dtype=bool), "index")
 
     if not have_times:
-        raise ValueError("timestamp alignment needs timestamps for both the reference and the scans")
+        raise ValueError("timestamp alignment needs timestamps on both sides, but " + " and ".join(lacking)
+                         + "; --gt-align index or prefix pair pose k with scan k instead")
     rt = np.asarray(ref_times, dtype=np.float64)
     st = np.asarray(scan_times, dtype=np.float64)
     if rt.shape != (n_ref,):

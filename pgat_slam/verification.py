@@ -231,6 +231,16 @@ def structure_mask(points: np.ndarray, cell: float, height: float) -> np.ndarray
     return points[:, 2] - lowest[column] > height
 
 
+def threshold_reason(name: str, value: float, op: str, limit: float, unit: str = "") -> str:
+    """``"fitness 0.498 < 0.500"``: a failed threshold with as many decimals (2 to 6) as it takes for the
+    value and the limit to read differently."""
+    for decimals in range(2, 7):
+        a, b = f"{value:.{decimals}f}", f"{limit:.{decimals}f}"
+        if a != b:
+            break
+    return f"{name} {a} {op} {b}{unit}"
+
+
 def _rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **metrics: float) -> Verification:
     return Verification(False, reason, np.eye(4) if T is None else T, yaw_init=yaw_init, **metrics)
 
@@ -293,7 +303,7 @@ def verify(
         T = np.asarray(_icp(query_coarse, match_coarse, T, distance, config.icp_max_iterations).transformation)
     coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
     if coarse_fitness < config.min_fitness:  # the coarse fitness (at a wider distance) is the larger one
-        return _rejected(f"fitness {coarse_fitness:.2f} < {config.min_fitness:.2f} (coarse)", T, yaw_init,
+        return _rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
                          fitness=coarse_fitness)
     T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
     if not np.isfinite(T).all():
@@ -323,11 +333,11 @@ def verify(
     checks = [
         (step_m <= config.converged_translation and step_deg <= config.converged_rotation_deg,
          f"icp did not converge (last step {step_m:.3f} m, {step_deg:.2f} deg)"),
-        (translation <= config.max_translation, f"translation {translation:.1f} > {config.max_translation:.1f} m"),
-        (metrics["fitness"] >= config.min_fitness, f"fitness {metrics['fitness']:.2f} < {config.min_fitness:.2f}"),
+        (translation <= config.max_translation, threshold_reason("translation", translation, ">", config.max_translation, " m")),
+        (metrics["fitness"] >= config.min_fitness, threshold_reason("fitness", metrics["fitness"], "<", config.min_fitness)),
         (metrics["inlier_rmse"] <= config.max_inlier_rmse,
-         f"rmse {metrics['inlier_rmse']:.2f} > {config.max_inlier_rmse:.2f} m"),
-        (metrics["overlap"] >= config.min_overlap, f"overlap {metrics['overlap']:.2f} < {config.min_overlap:.2f}"),
+         threshold_reason("rmse", metrics["inlier_rmse"], ">", config.max_inlier_rmse, " m")),
+        (metrics["overlap"] >= config.min_overlap, threshold_reason("overlap", metrics["overlap"], "<", config.min_overlap)),
     ]
     for ok, reason in checks:
         if not ok:

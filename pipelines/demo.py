@@ -8,6 +8,7 @@ from pathlib import Path
 
 from pgat_slam.config import Config, SimulationConfig
 from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.output_folder import check_output
 from pgat_slam.simulation import simulate
 from pipelines.run import run_sequence
 
@@ -51,6 +52,7 @@ def demo_simulation(tiny: bool = False) -> SimulationConfig:
 
 
 def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: bool = False, progress: bool = True) -> dict:
+    check_output(out, overwrite=True)  # before minutes of simulation: a folder pgat-slam did not write is refused
     sim = demo_simulation(tiny)
     path = simulated_sequence(sim, cache, progress=progress)
     cfg = demo_config(sim)

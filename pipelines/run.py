@@ -1,51 +1,42 @@
 """``pgat-slam run``: one sequence through the pipeline, outputs written atomically to one folder.
 
-Outputs in OUT_DIR (built in a hidden sibling folder and renamed into place when complete):
+Outputs in OUT_DIR (built in a hidden sibling folder and renamed into place when complete; a run stopped
+early lands in OUT_DIR.partial with an INCOMPLETE file; see pgat_slam.output_folder):
+    .pgat-slam-output                    marker: pgat-slam wrote this folder (and may replace it)
     config.yaml                          the full configuration used
     <seq>_<backend>_poses_kitti.txt      one pose per scan, KITTI 3x4 (T_world_sensor); backend = odometry,
     <seq>_<backend>_poses_tum.txt        descriptor or pgat; same in TUM format (t x y z qx qy qz qw)
     loop_candidates.json                 every verified candidate: scores, verification figures, decision
     metrics.json                         drift per trajectory, closures accepted/true/false, recall, timings
-    trajectories.png                     top-down plot, accepted (green) and rejected (red) loop edges
+    trajectories.png                     top-down plot, every back end's kept (solid) and rejected (dotted) edges
     recording.rrd                        with --rrd (or the path given)
 """
 
 from __future__ import annotations
 
-import os
-import shutil
+import hashlib
+import importlib.metadata
+import resource
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 
 from pgat_slam.config import Config, dump_config
 from pgat_slam.metrics import detection_stats, pose_difference, trajectory_metrics
+from pgat_slam.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
 from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
-from pipelines.slam import OutputExistsError, SlamPipeline
+from pipelines.slam import SlamPipeline
 
 
-def prepare_output(out_dir: Path, overwrite: bool) -> Path:
-    """Check OUT_DIR and return the hidden staging folder to write into."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise OutputExistsError(f"output folder exists: {out_dir} (pass --overwrite to replace it)")
-    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    return staging
-
-
-def publish_output(staging: Path, out_dir: Path) -> None:
-    """Move the finished staging folder into place. An old OUT_DIR is renamed aside first and deleted last,
-    so a crash at any moment leaves a complete folder: the old one (maybe under its hidden name) or the new."""
-    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-    if out_dir.exists():
-        os.replace(out_dir, old)
-    os.replace(staging, out_dir)
-    if old.exists():
-        shutil.rmtree(old) if old.is_dir() else old.unlink()
+def prepare_output(out_dir: Path, overwrite: bool, sequence: Path | None = None,
+                   reference: Path | None = None) -> tuple[Path, list[str]]:
+    """Check OUT_DIR (see pgat_slam.output_folder), clean stale staging folders; returns the marked staging
+    folder to write into and notes about what was cleaned."""
+    check_output(out_dir, overwrite, sequence=sequence, reference=reference)
+    notes = clean_stale(out_dir)
+    return make_staging(out_dir), notes
 
 
 def _trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -75,6 +66,43 @@ def annotate_decisions(decisions: list[dict], keynode_gt: np.ndarray) -> None:
         d["gt_pose_consistent"] = err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG
 
 
+def judge_loops(kept: list[tuple[int, int]], verified: list[tuple[int, int]], decisions: list[dict],
+                keynode_gt: np.ndarray, radius: float, min_gap_m: float) -> dict:
+    """The reference's verdict on one back end's closures (keynode index pairs, query first).
+
+    ``keynode_gt``: (K, 4, 4) reference pose per keynode, NaN where the reference has none. A closure is
+    judged only when both its keynodes have a reference pose; the others are counted as ``unjudged`` and
+    leave the rest of the count intact. Decisions with both poses get the annotations of annotate_decisions.
+    """
+    valid = np.all(np.isfinite(keynode_gt.reshape(len(keynode_gt), -1)), axis=1)  # (K,)
+    if valid.sum() < 2:
+        return {"unjudged": len(kept)}
+    annotate_decisions([d for d in decisions if valid[d["query_id"]] and valid[d["match_id"]]], keynode_gt)
+    judged = [(q, m) for q, m in kept if valid[q] and valid[m]]
+    remap = np.full(len(keynode_gt), -1)
+    remap[valid] = np.arange(int(valid.sum()))  # keynode id -> index among the keynodes with a reference
+    # false = a kept closure whose measured relative pose disagrees with the reference (what harms the graph);
+    # near / far = the place-recognition view (keynodes within true_closure_radius or not)
+    stats = detection_stats([(remap[q], remap[m]) for q, m in judged], keynode_gt[valid][:, :3, 3], radius=radius,
+                            min_gap_m=min_gap_m)
+    consistent = {(d["query_id"], d["match_id"]): d["gt_pose_consistent"] for d in decisions
+                  if "gt_pose_consistent" in d}
+    return {"true": sum(consistent.get(k, False) for k in judged),
+            "false": sum(not consistent.get(k, False) for k in judged),
+            "unjudged": len(kept) - len(judged),
+            "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"], "recall": stats["recall"],
+            "false_before_gnc": sum(not consistent[k] for k in verified if k in consistent)}
+
+
+def trace_decisions(decisions: list[dict], keynode_scans: list[int], times: np.ndarray | None) -> None:
+    """Give every decision both keynodes' scan indices and scan times (None without times)."""
+    for d in decisions:
+        for end in ("query", "match"):
+            scan = int(keynode_scans[d[f"{end}_id"]])
+            d[f"{end}_scan"] = scan
+            d[f"{end}_time"] = None if times is None else float(times[scan])
+
+
 def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dict:
     """metrics.json's content: drift per trajectory and loop statistics per back end."""
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
@@ -83,41 +111,65 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
               "trajectories": _trajectory_rows(gt, trajectories), "loops": {}}
-    keynode_gt = None
-    if gt is not None:
-        keynode_gt = gt[front.keynode_scans][:, :3, 3]
-        if not np.all(np.isfinite(keynode_gt)):
-            keynode_gt = None
-    keynode_gt_poses = None if keynode_gt is None else gt[front.keynode_scans]
+    if front.interrupted:
+        result["interrupted_by"] = front.stop_signal
+    reference = getattr(seq, "reference", None)
+    if reference is not None and gt is not None:
+        with_ref = int(np.all(np.isfinite(gt.reshape(n, -1)), axis=1).sum())
+        result["reference"] = {**reference, "scans_with_reference": with_ref, "scans": n}
+    keynode_gt = None if gt is None else gt[front.keynode_scans]  # (K, 4, 4), NaN rows without a reference
+    odom_xyz = trajectories["odometry"][:, :3, 3]
     for b in pipeline.backends:
         if b.name == "none":
             continue
-        if keynode_gt_poses is not None:
-            annotate_decisions(b.closer.decisions, keynode_gt_poses)
         kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
         row = {"candidates_verified": len(b.closer.decisions),
                "accepted_by_verification": len(b.closures),
                "rejected_by_gnc": len(b.rejected_by_gnc),
-               "kept": len(kept)}
+               "kept": len(kept),
+               # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
+               "max_correction_m": float(np.max(np.linalg.norm(trajectories[b.name][:, :3, 3] - odom_xyz, axis=1)))}
         if keynode_gt is not None:
-            # false = a kept closure whose measured relative pose disagrees with the reference (what harms
-            # the graph); near / far = the place-recognition view (keynodes within true_closure_radius or not)
-            stats = detection_stats(kept, keynode_gt, radius=cfg.output.true_closure_radius,
-                                    min_gap_m=cfg.detector.exclude_recent_m)
-            consistent = {(d["query_id"], d["match_id"]): d["gt_pose_consistent"] for d in b.closer.decisions}
-            verified = [(c.query_id, c.match_id) for c in b.closures]
-            row.update({"true": sum(consistent.get(k, False) for k in kept),
-                        "false": sum(not consistent.get(k, False) for k in kept),
-                        "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"],
-                        "recall": stats["recall"],
-                        "false_before_gnc": sum(not consistent.get(k, False) for k in verified)})
+            row.update(judge_loops(kept, [(c.query_id, c.match_id) for c in b.closures], b.closer.decisions,
+                                   keynode_gt, cfg.output.true_closure_radius, cfg.detector.exclude_recent_m))
         result["loops"][b.name] = row
     return result
 
 
+SCHEMA_VERSION = 2  # metrics.json: 2 adds schema_version, versions, command, config hash, reference, unjudged
+
+
+def _package_version() -> str:
+    try:
+        return importlib.metadata.version("pgat-slam")
+    except importlib.metadata.PackageNotFoundError:
+        import pgat_slam
+
+        return pgat_slam.__version__
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far (the high-water mark, not the current size), MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+def loop_edges(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> list[tuple]:
+    """Every back end's loop edges for the plot: (position (3,), position (3,), kept, back end name)."""
+    front, edges = pipeline.front, []
+    for b in pipeline.backends:
+        if b.name == "none":
+            continue
+        kp = trajectories[b.name][front.keynode_scans][:, :3, 3]
+        edges += [(kp[c.query_id], kp[c.match_id], True, b.name) for c in b.graph.loop_closures]
+        edges += [(kp[c.query_id], kp[c.match_id], False, b.name) for c in b.rejected_by_gnc]
+    return edges
+
+
 def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
-    write_text_atomic(staging / "config.yaml", dump_config(cfg))
+    config_text = dump_config(cfg)
+    write_text_atomic(staging / "config.yaml", config_text)
     odom = np.asarray(front.odom_poses)
     trajectories = {"odometry": odom}
     for b in pipeline.backends:
@@ -129,8 +181,12 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
             write_kitti(staging / f"{seq.name}_{name}_poses_kitti.txt", poses)
         if cfg.output.tum:
             write_tum(staging / f"{seq.name}_{name}_poses_tum.txt", poses, times)
-    metrics = evaluate(pipeline, trajectories)  # also annotates the decisions with the reference's view
+    metrics = {"schema_version": SCHEMA_VERSION, "pgat_slam_version": _package_version(), "command": list(sys.argv),
+               "config_sha256": hashlib.sha256(config_text.encode()).hexdigest()}
+    metrics.update(evaluate(pipeline, trajectories))  # also annotates the decisions with the reference's view
     decisions = {b.name: b.closer.decisions for b in pipeline.backends if b.name != "none"}
+    for records in decisions.values():
+        trace_decisions(records, front.keynode_scans, times)
     write_json_atomic(staging / "loop_candidates.json", decisions)
     timings = dict(front.timings)
     for b in pipeline.backends:
@@ -138,23 +194,19 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
             timings[f"{b.name}.{stage}"] = t
     metrics["timing_s"] = {"wall": wall_s, **timings}
     metrics["fps"] = len(odom) / wall_s if wall_s > 0 else None
-    metrics["peak_rss_mb"] = psutil.Process().memory_info().rss / 2**20  # current RSS at the end
+    metrics["peak_rss_mb"] = peak_rss_mb()
     write_json_atomic(staging / "metrics.json", metrics)
 
     if cfg.output.plot:
         from pgat_slam.plots import plot_trajectories
 
-        loops = []
-        for b in pipeline.backends[-1:]:  # the last back end's loop edges: kept green, rejected by GNC red
-            if b.name == "none":
-                continue
-            kp = trajectories[b.name][front.keynode_scans][:, :3, 3]
-            loops += [(kp[c.query_id], kp[c.match_id], True) for c in b.graph.loop_closures]
-            loops += [(kp[c.query_id], kp[c.match_id], False) for c in b.rejected_by_gnc]
         gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[: len(odom)]
         if gt is not None and np.all(np.isfinite(gt[0])):
             gt = np.linalg.inv(gt[0]) @ gt  # the reference in the odometry frame (both start at the first scan)
-        plot_trajectories(staging / "trajectories.png", trajectories, reference=gt, loops=loops,
+        elif gt is not None:
+            gt = None  # no reference pose at the first scan: no common frame to draw it in
+        plot_trajectories(staging / "trajectories.png", trajectories, reference=gt,
+                          loops=loop_edges(pipeline, trajectories),
                           title=f"{seq.name}: {len(front.keynode_scans)} keynodes")
     return metrics
 
@@ -172,9 +224,15 @@ def _staged(path: Path | None, out_dir: Path, staging: Path) -> Path | None:
 def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], overwrite: bool = False,
                  rrd: Path | None = None, spawn_viewer: bool = False, progress: bool = True,
                  max_scans: int | None = None) -> dict:
-    """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json)."""
+    """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json).
+
+    A run stopped by Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.output_folder);
+    ``metrics["out_dir"]`` says where the files went.
+    """
     out_dir = Path(out_dir)
-    staging = prepare_output(out_dir, overwrite)
+    reference = (getattr(sequence, "reference", None) or {}).get("file")
+    staging, notes = prepare_output(out_dir, overwrite, sequence=getattr(sequence, "source", None),
+                                    reference=reference)
     logger = None
     try:
         if rrd is not None or spawn_viewer:
@@ -190,11 +248,14 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
             logger.finish(pipeline)
             logger.close()
             logger = None
-        publish_output(staging, out_dir)
+        front = pipeline.front
+        why = f"stopped by {front.stop_signal} after {len(front.odom_poses)} of {len(sequence)} scans"
+        final = publish(staging, out_dir, complete=not front.interrupted, why=why)
     except BaseException:
         if logger is not None:
             logger.close(complete=False)
-        shutil.rmtree(staging, ignore_errors=True)
+        remove_staging(staging)
         raise
-    metrics["out_dir"] = str(out_dir)
+    metrics["out_dir"] = str(final)
+    metrics["notes"] = notes
     return metrics

@@ -8,6 +8,7 @@ is declared, and loop decisions use only what came before it. ``--compare`` is t
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 import time
 from collections import defaultdict, deque
@@ -22,16 +23,13 @@ from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.odometry import Odometry
+from pgat_slam.output_folder import OutputExistsError  # noqa: F401  (re-exported)
 from pgat_slam.types import LoopClosure
 
 MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
 TIME_GAP_FACTOR = 3.0  # a time step above this many median scan periods is reported as a gap
 RANGE_SPIKE_FACTOR = 5.0  # a scan whose median range jumps by this factor against the recent ones is skipped
 RANGE_WINDOW = 20  # recent scans whose median ranges are the reference for range spikes
-
-
-class OutputExistsError(ValueError):
-    """The output folder exists and --overwrite was not given."""
 
 
 @dataclass
@@ -88,6 +86,7 @@ class FrontEnd:
     events: list[dict] = field(default_factory=list)  # skipped scans and data faults, logged
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     interrupted: bool = False
+    stop_signal: str | None = None  # what stopped an interrupted run: "SIGINT" (Ctrl-C) or "SIGTERM"
 
     def scan_poses(self, keynode_poses: list[np.ndarray]) -> np.ndarray:
         """Every scan's pose from its keynode's (optimised) pose and the odometry offset to it."""
@@ -105,13 +104,36 @@ def clean_scan(points: np.ndarray) -> tuple[np.ndarray, str | None]:
     return points[finite], note
 
 
+class PlainProgress:
+    """Progress as plain lines on stderr, every ``every_frac`` of the scans or ``every_s`` seconds, whichever
+    comes first: for logs and pipes, where a live bar shows nothing until the end."""
+
+    def __init__(self, name: str, total: int, every_s: float = 10.0, every_frac: float = 0.05, stream=None):
+        self.name, self.total, self.every_s = name, total, every_s
+        self.step = max(1, int(round(total * every_frac)))
+        self.stream = stream
+        self.t0 = self.last = time.monotonic()
+        self.next_count = self.step
+
+    def update(self, done: int, info: str = "") -> None:
+        now = time.monotonic()
+        if done < self.total and done < self.next_count and now - self.last < self.every_s:
+            return
+        self.last, self.next_count = now, done + self.step
+        pct = 100.0 * done / self.total if self.total else 100.0
+        line = f"{self.name}: {done}/{self.total} scans ({pct:.0f}%), {now - self.t0:.0f} s" + (f", {info}" if info else "")
+        stream = self.stream or sys.stderr
+        print(line, file=stream, flush=True)
+
+
 class SlamPipeline:
     """Runs a sequence through odometry and the requested back ends, and writes the outputs.
 
     Data faults never stop a run: unreadable, empty or implausible scans are skipped (the pose is held)
-    and, like time gaps and non-increasing timestamps, logged in ``front.events``. Ctrl-C during the scan
-    loop stops it after the current scan (the results so far are kept, ``front.interrupted``); a second
-    Ctrl-C aborts at once (KeyboardInterrupt).
+    and, like time gaps and non-increasing timestamps, logged in ``front.events``. Ctrl-C or SIGTERM during
+    the scan loop stops it after the current scan (the results so far are kept, ``front.interrupted``,
+    ``front.stop_signal``); a second one aborts at once (KeyboardInterrupt). Progress: a live bar on a
+    terminal, plain lines (PlainProgress) elsewhere.
     """
 
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
@@ -137,7 +159,9 @@ class SlamPipeline:
             self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
         columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                    TextColumn("{task.fields[info]}")]
-        with Progress(*columns, disable=not self.progress, transient=False) as bar, self._deferred_sigint():
+        live = self.progress and sys.stderr.isatty()
+        plain = PlainProgress(self.sequence.name, n) if self.progress and not live else None
+        with Progress(*columns, disable=not live, transient=False) as bar, self._deferred_stop():
             task = bar.add_task(f"{self.sequence.name}", total=n, info="")
             for i in range(n):
                 try:
@@ -148,10 +172,14 @@ class SlamPipeline:
                     if not self._consistent(i):  # raised half-way through a scan: nothing safe to keep
                         raise
                     front.interrupted = True
+                    front.stop_signal = front.stop_signal or "SIGINT"
                     front.events.append({"scan": i, "kind": "interrupted", "event": "interrupted by the user"})
                     break
-                bar.update(task, advance=1, info=f"{len(front.keynode_scans)} keynodes, "
-                           + ", ".join(f"{b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none"))
+                info = f"{len(front.keynode_scans)} keynodes" + "".join(
+                    f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none")
+                bar.update(task, advance=1, info=info)
+                if plain is not None:
+                    plain.update(i + 1, info)
         if not front.keynode_scans:
             why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
             raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")
@@ -167,22 +195,30 @@ class SlamPipeline:
                 and all(len(b.graph.keynode_ids) == len(b.closer.db.ids) == k for b in self.backends))
 
     @contextmanager
-    def _deferred_sigint(self):
-        """While the scan loop runs, the first SIGINT only asks it to stop after the current scan."""
+    def _deferred_stop(self):
+        """While the scan loop runs, the first SIGINT or SIGTERM only asks it to stop after the current scan;
+        a second one goes to the handler that was there before (the CLI's), else raises KeyboardInterrupt."""
         if threading.current_thread() is not threading.main_thread():
             yield
             return
+        previous = {}
 
         def request_stop(signum, frame):
             if self._stop_requested:
+                handler = previous.get(signum)
+                if callable(handler):
+                    handler(signum, frame)
                 raise KeyboardInterrupt
             self._stop_requested = True
+            self.front.stop_signal = signal.Signals(signum).name
 
-        previous = signal.signal(signal.SIGINT, request_stop)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, request_stop)
         try:
             yield
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
     def _event(self, i: int, kind: str, text: str) -> None:
         self.front.events.append({"scan": i, "kind": kind, "event": text})
@@ -196,6 +232,7 @@ class SlamPipeline:
             elif self._period and dt > TIME_GAP_FACTOR * self._period:
                 self._event(i, "time_gap", f"time gap of {dt:.3f} s ({dt / self._period:.0f}x the median scan "
                             f"period {self._period:.3f} s): scans missing?")
+                self.front.events[-1]["gap_s"] = dt
         if len(points) < MIN_SCAN_POINTS:
             return "too_few_points", f"{len(points)} valid points (< {MIN_SCAN_POINTS})"
         ranges = np.linalg.norm(points, axis=1)

@@ -139,8 +139,14 @@ def test_existing_output_is_refused_then_replaced(tmp_path, seq, config_file):
     assert code == 2 and "output folder exists" in output and "--overwrite" in output
     assert [p.name for p in out.iterdir()] == ["old.txt"]
     code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5", "--overwrite")
+    assert code == 2 and "not written by pgat-slam" in output  # a folder of the user's is never replaced
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    (out / "old.txt").unlink()  # an empty folder is used as is
+    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5")
     assert code == 0, output
-    assert not (out / "old.txt").exists() and json.loads((out / "metrics.json").read_text())["scans"] == 5
+    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "6", "--overwrite")  # ours: replaced
+    assert code == 0, output
+    assert json.loads((out / "metrics.json").read_text())["scans"] == 6
 
 
 def test_corrupt_scan_file_is_reported(tmp_path, seq, config_file):
@@ -179,6 +185,7 @@ def test_interrupted_run_exits_130(tmp_path, seq, config_file, monkeypatch):
     code, output = invoke(seq, "-o", tmp_path / "out", "-c", config_file)
     assert code == 130, output
     assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output
-    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    partial = tmp_path / "out.partial"  # never under the final name
+    metrics = json.loads((partial / "metrics.json").read_text())
     assert metrics["complete"] is False and metrics["scans"] == 10
-    assert len(np.loadtxt(tmp_path / "out" / "seq_odometry_poses_kitti.txt")) == 10
+    assert len(np.loadtxt(partial / "seq_odometry_poses_kitti.txt")) == 10 and not (tmp_path / "out").exists()

@@ -440,7 +440,9 @@ def test_case8_outputs_are_named_and_stamped(tmp_path, small_seq, fast_config, m
 
     monkeypatch.setattr(pipelines.slam.SlamPipeline, "run", hungry)
     out = tmp_path / "out"
-    code, output = invoke(scans, "-o", out, "-c", fast_config, "--max-scans", "5")
+    args = [str(scans), "-o", str(out), "-c", str(fast_config), "--max-scans", "5"]
+    monkeypatch.setattr(sys, "argv", ["pgat-slam", "run", *args])  # what a real process would have
+    code, output = invoke(*args)
     assert code == 0, output
     assert (out / "drive_0042_odometry_poses_kitti.txt").is_file()
     metrics = json.loads((out / "metrics.json").read_text())

@@ -12,18 +12,18 @@ Layout::
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
+import logging
 from pathlib import Path
 
 import numpy as np
 from rich.progress import Progress
 
+from pgat_slam.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
 from pgat_slam.simulation.config import SimulationConfig
 from pgat_slam.simulation.route import route_poses
 from pgat_slam.simulation.world import World
 
+log = logging.getLogger(__name__)
 MARKER = "pgat_sim.json"
 FORMAT, VERSION = "pgat-sim", 1
 _NOISE_STREAM = 2000
@@ -37,17 +37,25 @@ def scan_rng(config: SimulationConfig, index: int) -> np.random.Generator:
 def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
     """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
 
-    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
+    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``; a folder that is
+    not a simulated sequence is never replaced. The scans are written into a marked staging folder beside
+    ``out_dir`` (see pgat_slam.output_folder), removed on any error or interrupt.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise FileExistsError(f"{out_dir} exists and is not a directory")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out_dir} is not empty (pass overwrite=True to replace it)")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{out_dir} is not empty (pass overwrite=True to replace it)")
+        if not (out_dir / MARKER).is_file():
+            raise FileExistsError(f"{out_dir} is not a simulated sequence (no {MARKER} in it), so it is not replaced; "
+                                  f"move it away or choose another folder")
+    check_output(out_dir, overwrite=True, option="the output folder", marker=MARKER)  # not the current folder, nor above it
+    for note in clean_stale(out_dir):
+        log.warning(note)
     poses = route_poses(config)  # (N, 4, 4)
     world = World.from_config(config)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    tmp = make_staging(out_dir)
     try:
         (tmp / "velodyne").mkdir()
         n_points = np.zeros(len(poses), int)
@@ -74,11 +82,9 @@ def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, ove
             "config": config.model_dump(),
         }
         (tmp / MARKER).write_text(json.dumps(meta, indent=2))
-        if out_dir.exists():  # empty, or replaced with overwrite=True
-            shutil.rmtree(out_dir)
-        os.rename(tmp, out_dir)
+        publish(tmp, out_dir)  # an old sequence is renamed aside and removed only once the new one is in place
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_staging(tmp)
         raise
     return out_dir
 
