@@ -29,6 +29,10 @@ class SequenceError(ValueError):
     """A sequence that cannot be read; the message names what is wrong."""
 
 
+class ScanReadError(ValueError):
+    """One scan file that cannot be read; the message starts with the file's name."""
+
+
 def guess_dataloader(path: Path) -> str:
     """kiss-icp's own rule: .bag or metadata.yaml -> rosbag, .pcap -> ouster, .mcap -> mcap, else generic."""
     if path.is_file():
@@ -54,7 +58,13 @@ class ScanSequence:
         return len(self.dataset)
 
     def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        frame = self.dataset[i]
+        try:
+            frame = self.dataset[i]
+        except Exception as e:  # noqa: BLE001  (readers raise anything on a broken file: name the file)
+            files = getattr(self.dataset, "scan_files", None)
+            where = Path(files[i]).name if files is not None and i < len(files) else f"scan {i}"
+            text = str(e).splitlines()[0] if str(e) else ""
+            raise ScanReadError(f"{where}: {type(e).__name__}" + (f": {text}" if text else "")) from None
         points, stamps = frame if isinstance(frame, tuple) else (frame, np.array([]))
         return np.asarray(points, dtype=np.float64)[:, :3], np.asarray(stamps, dtype=np.float64).ravel()
 
@@ -97,21 +107,41 @@ def _scan_files(path: Path) -> dict[str, list[str]]:
     return by_ext
 
 
-class MixedFormatDataset:
-    """A folder of scans in several formats: one kiss-icp generic reader per format, all files in natural order."""
+READER_GUESSES = 20  # files of one format tried in turn until kiss-icp's generic loader finds a reader
+
+
+def _generic_reader(path: Path, ext: str, files: list[str]) -> GenericDataset:
+    """kiss-icp's generic dataset over ``files`` (one format). kiss-icp guesses the reader from the first file
+    and exits when that one is broken; here the guess is made from the first file of the format it can read."""
+    dataset = GenericDataset.__new__(GenericDataset)  # its __init__ lists the folder and guesses from file 0
+    dataset.sequence_id = path.name
+    dataset.scans_dir = os.path.join(os.path.realpath(path), "")
+    dataset.file_extension = ext
+    for candidate in files[:READER_GUESSES]:
+        dataset.scan_files = np.array([candidate], dtype=str)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # kiss-icp prints its guesses
+                dataset._read_point_cloud = dataset._get_point_cloud_reader()
+            break
+        except SystemExit:
+            continue
+    else:
+        raise SequenceError(f"kiss-icp's generic loader cannot read any of the first {min(len(files), READER_GUESSES)} "
+                            f".{ext} files in {path} (e.g. {Path(files[0]).name})")
+    dataset.scan_files = np.array(files, dtype=str)
+    return dataset
+
+
+class FolderScans:
+    """A folder of scans through kiss-icp's generic loader: one reader per format, all files in natural order
+    (kiss-icp alone picks one reader from the first file and misreads or skips the files of other formats)."""
 
     def __init__(self, path: Path, by_ext: dict[str, list[str]]):
         import natsort
 
         self.sequence_id = path.name
-        self.readers = {}
-        for ext, names in by_ext.items():
-            with contextlib.redirect_stdout(io.StringIO()):  # kiss-icp prints its guesses
-                dataset = GenericDataset(path)
-                dataset.scan_files = np.array(natsort.natsorted(str(path / n) for n in names), dtype=str)
-                dataset.file_extension = ext
-                dataset._read_point_cloud = dataset._get_point_cloud_reader()  # guessed from this format's files
-            self.readers[ext] = dataset
+        self.readers = {ext: _generic_reader(path, ext, natsort.natsorted(str(path / n) for n in names))
+                        for ext, names in by_ext.items()}
         self.scan_files = natsort.natsorted(str(path / n) for names in by_ext.values() for n in names)
 
     def __len__(self) -> int:
@@ -172,9 +202,7 @@ def _load_kiss_dataset(dataloader: str, path: Path, **kwargs):
     if dataloader not in available_dataloaders():
         raise SequenceError(f"unknown dataloader '{dataloader}'; available: {', '.join(available_dataloaders())}")
     if dataloader == "generic":
-        by_ext = _check_generic(path)
-        if len(by_ext) > 1:
-            return MixedFormatDataset(path, by_ext)
+        return FolderScans(path, _check_generic(path))
     kwargs = _loader_kwargs(dataloader, kwargs)
     printed = io.StringIO()
     try:  # kiss-icp's loaders print guesses and may call sys.exit on unreadable files

@@ -19,6 +19,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from pgat_slam.config import Config
+from pgat_slam.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
@@ -253,7 +254,8 @@ class SlamPipeline:
             points, stamps = self.sequence[i]
         except Exception as e:  # an unreadable file: log it, hold the pose, go on
             points, stamps = np.zeros((0, 3)), np.array([])
-            self._event(i, "unreadable", f"unreadable scan: {type(e).__name__}: {e}")
+            self._event(i, "unreadable", f"unreadable scan {e}" if isinstance(e, ScanReadError)
+                        else f"unreadable scan: {type(e).__name__}: {e}")
         points, note = clean_scan(points)
         if note:
             self._event(i, "non_finite", note)
