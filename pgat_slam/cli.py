@@ -207,12 +207,12 @@ def simulate(
 
     cfg = _guard(load_simulation_config, config, tiny=tiny, seed=seed, session=session, variant=variant, length=length)
     path = _guard(run_simulation, out_dir, cfg, overwrite=overwrite)
-    console.print(f"wrote {path}", highlight=False)
+    console.print(f"wrote {path}", highlight=False, soft_wrap=True)
 
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("results/demo"), "--out", "-o", help="output folder (replaced)"),
+    out: Path = typer.Option(Path("results/demo"), "--out", "-o", help="output folder (replaced if pgat-slam wrote it)"),
     cache: Optional[Path] = typer.Option(None, help="where the simulated demo sequence is cached"),
     tiny: bool = typer.Option(False, "--tiny", help="the tiny world (seconds instead of minutes)"),
     viewer: bool = typer.Option(False, "--viewer", help="also stream to a spawned Rerun viewer"),
@@ -222,7 +222,10 @@ def demo(
 
     metrics = _guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer)
     print_summary(metrics)
-    console.print(f"recording: {out / 'recording.rrd'}  (open it with: rerun {out / 'recording.rrd'})", highlight=False)
+    rrd = Path(metrics["out_dir"]) / "recording.rrd"
+    console.print(f"recording: {rrd}  (open it with: rerun {rrd})", highlight=False, soft_wrap=True)
+    if not metrics.get("complete", True):
+        raise typer.Exit(code=143 if metrics.get("interrupted_by") == "SIGTERM" else 130)
 
 
 def _ints(text: str, what: str) -> list[int]:
@@ -262,7 +265,7 @@ def train(
                      train_overrides={"balanced_loss": balanced_loss, "hard_negative_rate": hard_negative_rate},
                      model_overrides={"identity_init": identity_init})
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
-                  f"{history['train_loss'][-1]:.4f}", highlight=False)
+                  f"{history['train_loss'][-1]:.4f}", highlight=False, soft_wrap=True)
 
 
 @app.command("eval")
@@ -296,8 +299,8 @@ def evaluate(
         cal = report["detector_calibration"]
         console.print(f"live detector: {cal['candidates']} candidates, suggested detector.pgat.min_probability "
                       f"{cal['suggested_min_probability']} (at most {cal['max_false_rate']:.0%} beyond the radius)",
-                      highlight=False)
-    console.print(f"report: {out}", highlight=False)
+                      highlight=False, soft_wrap=True)
+    console.print(f"report: {out}", highlight=False, soft_wrap=True)
 
 
 @app.command("dump-config")

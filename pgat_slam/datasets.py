@@ -220,11 +220,12 @@ def _load_kiss_dataset(dataloader: str, path: Path, **kwargs):
 
 def kitti_layout(path: Path) -> tuple[Path, Path | None] | None:
     """A KITTI-layout folder: scans in ``path/velodyne`` (none beside it) -> (scan folder, poses.txt or None).
-    The reference is ``poses.txt`` in ``path`` or above it; KITTI odometry's ``poses/<seq>.txt`` too."""
+    The reference is ``poses.txt`` (LiDAR poses) in ``path`` or above it. KITTI odometry's own
+    ``poses/<seq>.txt`` holds camera poses and is not attached: ``--dataloader kitti`` converts those."""
     scans = path / "velodyne"
     if not path.is_dir() or not scans.is_dir() or _scan_files(path) or not _scan_files(scans):
         return None
-    candidates = [path / "poses.txt", path.parent / "poses.txt", path.parent.parent / "poses" / f"{path.name}.txt"]
+    candidates = [path / "poses.txt", path.parent / "poses.txt"]
     return scans, next((c for c in candidates if c.is_file()), None)
 
 

@@ -180,11 +180,15 @@ def test_refuses_a_non_empty_folder_unless_overwrite(tiny_seq, tmp_path):
     with pytest.raises(FileExistsError, match="not empty"):
         simulate(out, cfg, progress=False)
     assert (out / "keep.txt").exists()
-    simulate(out, cfg, progress=False, overwrite=True)
-    assert not (out / "keep.txt").exists() and is_simulated(out)
+    with pytest.raises(FileExistsError, match="not a simulated sequence"):  # a user's folder is never replaced
+        simulate(out, cfg, progress=False, overwrite=True)
+    assert (out / "keep.txt").read_text() == "mine"
     empty = tmp_path / "empty"
     empty.mkdir()
     assert is_simulated(simulate(empty, cfg, progress=False))
+    cfg.route.length = 20.0
+    simulate(empty, cfg, progress=False, overwrite=True)  # a simulated sequence is replaced
+    assert is_simulated(empty) and sorted(p.name for p in tmp_path.iterdir()) == ["empty", "seq"]
 
 
 def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
