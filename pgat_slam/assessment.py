@@ -39,19 +39,28 @@ def check_decision(decision: LoopDecision, keynode_gt: np.ndarray) -> ReferenceC
 
 def annotate_decisions(decisions: list[LoopDecision], keynode_gt: np.ndarray | None) -> list[LoopDecision]:
     """Copies of ``decisions`` with the reference's view (``keynode_gt``: (K, 4, 4) reference poses of the
-    keynodes by id); the decisions themselves are left as the loop closer wrote them. None: no reference."""
+    keynodes by id, NaN rows where the reference has none); the decisions themselves are left as the loop
+    closer wrote them. A decision with a keynode lacking a reference pose stays unjudged (reference None)."""
     if keynode_gt is None:
         return list(decisions)
-    return [replace(d, reference=check_decision(d, keynode_gt)) for d in decisions]
+    valid = _valid_rows(keynode_gt)
+    return [replace(d, reference=check_decision(d, keynode_gt)) if valid[d.query_id] and valid[d.match_id] else d
+            for d in decisions]
+
+
+def _valid_rows(poses: np.ndarray) -> np.ndarray:
+    """(K,) bool: rows of a (K, 4, 4) pose array that are finite."""
+    return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)
 
 
 def keynode_reference(pipeline) -> np.ndarray | None:
-    """(K, 4, 4) reference poses of a run's keynodes, or None without a (finite) reference for all of them."""
+    """(K, 4, 4) reference poses of a run's keynodes (NaN rows where the reference has none), or None
+    when fewer than two keynodes have one."""
     seq, front = pipeline.sequence, pipeline.front
     if seq.gt_poses is None:
         return None
     gt = np.asarray(seq.gt_poses)[: len(front.odom_poses)][front.keynode_scans]
-    return gt if len(gt) and np.all(np.isfinite(gt[:, :3, 3])) else None
+    return gt if len(gt) and _valid_rows(gt).sum() >= 2 else None
 
 
 def assessed_decisions(pipeline) -> dict[str, list[LoopDecision]]:
@@ -73,27 +82,45 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
               "trajectories": trajectory_rows(gt, trajectories), "loops": {}}
+    if front.interrupted:
+        result["interrupted_by"] = getattr(front, "stop_signal", None)
+    reference = getattr(seq, "reference", None)
+    if reference is not None and gt is not None:
+        result["reference"] = {**reference, "scans_with_reference": int(_valid_rows(gt).sum()), "scans": n}
     keynode_gt = keynode_reference(pipeline)
+    valid = None if keynode_gt is None else _valid_rows(keynode_gt)
     decisions = assessed_decisions(pipeline) if decisions is None else decisions
+    odom_xyz = np.asarray(front.odom_poses).reshape(-1, 4, 4)[:, :3, 3]
     for b in pipeline.backends:
         if b.name == "none":
             continue
         kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
+        moved = (np.linalg.norm(trajectories[b.name][:, :3, 3] - odom_xyz, axis=1)
+                 if b.name in trajectories and len(odom_xyz) else np.zeros(1))
         row = {"candidates_verified": len(b.closer.decisions),
                "accepted_by_verification": len(b.closures),
                "rejected_by_gnc": len(b.rejected_by_gnc),
-               "kept": len(kept)}
+               "kept": len(kept),
+               # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
+               "max_correction_m": float(np.max(moved))}
         if keynode_gt is not None:
-            # false = a kept closure whose measured relative pose disagrees with the reference (what harms
-            # the graph); near / far = the place-recognition view (keynodes within true_closure_radius or not)
-            stats = detection_stats(kept, keynode_gt[:, :3, 3], radius=cfg.output.true_closure_radius,
-                                    min_gap_m=cfg.detector.exclude_recent_m)
-            consistent = {(d.query_id, d.match_id): d.reference.pose_consistent for d in decisions[b.name]}
+            # A closure is judged only when both its keynodes have a reference pose; the others are counted
+            # as unjudged. false = a kept closure whose measured relative pose disagrees with the reference
+            # (what harms the graph); near / far = the place-recognition view (keynodes within
+            # true_closure_radius or not).
+            judged = [(q, m) for q, m in kept if valid[q] and valid[m]]
+            remap = np.full(len(keynode_gt), -1)
+            remap[valid] = np.arange(int(valid.sum()))  # keynode id -> index among keynodes with a reference
+            stats = detection_stats([(int(remap[q]), int(remap[m])) for q, m in judged], keynode_gt[valid][:, :3, 3],
+                                    radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m)
+            consistent = {(d.query_id, d.match_id): d.reference.pose_consistent for d in decisions[b.name]
+                          if d.reference is not None}
             verified = [(c.query_id, c.match_id) for c in b.closures]
-            row.update({"true": sum(consistent.get(k, False) for k in kept),
-                        "false": sum(not consistent.get(k, False) for k in kept),
+            row.update({"true": sum(consistent.get(k, False) for k in judged),
+                        "false": sum(not consistent.get(k, False) for k in judged),
+                        "unjudged": len(kept) - len(judged),
                         "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"],
                         "recall": stats["recall"],
-                        "false_before_gnc": sum(not consistent.get(k, False) for k in verified)})
+                        "false_before_gnc": sum(not consistent[k] for k in verified if k in consistent)})
         result["loops"][b.name] = row
     return result
