@@ -12,8 +12,10 @@ is read with one kiss-icp reader per format (or refused when one scan exists in 
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -205,17 +207,33 @@ def _load_kiss_dataset(dataloader: str, path: Path, **kwargs):
         return FolderScans(path, _check_generic(path))
     kwargs = _loader_kwargs(dataloader, kwargs)
     printed = io.StringIO()
-    try:  # kiss-icp's loaders print guesses and may call sys.exit on unreadable files
-        with contextlib.redirect_stdout(printed):
-            return dataset_factory(dataloader, path, **kwargs)
-    except SystemExit:
-        topics = [line.strip() for line in printed.getvalue().splitlines() if line.strip().startswith("--topic")]
-        hint = f"; choose one: {', '.join(topics)}" if topics else ""
-        raise SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}{hint}") from None
-    except Exception as e:  # noqa: BLE001  (third-party loaders raise anything on a file they cannot parse)
-        text = str(e).splitlines()[0] if str(e) else ""
-        raise SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}: {type(e).__name__}"
-                            + (f": {text}" if text else "")) from None
+    error = None
+    with _quiet_cleanup():
+        try:  # kiss-icp's loaders print guesses and may call sys.exit on unreadable files
+            with contextlib.redirect_stdout(printed):
+                return dataset_factory(dataloader, path, **kwargs)
+        except SystemExit:
+            topics = [line.strip() for line in printed.getvalue().splitlines() if line.strip().startswith("--topic")]
+            hint = f"; choose one: {', '.join(topics)}" if topics else ""
+            error = SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}{hint}")
+        except Exception as e:  # noqa: BLE001  (third-party loaders raise anything on a file they cannot parse)
+            text = str(e).splitlines()[0] if str(e) else ""
+            error = SequenceError(f"kiss-icp's '{dataloader}' loader cannot read {path}: {type(e).__name__}"
+                                  + (f": {text}" if text else ""))
+    raise error
+
+
+@contextlib.contextmanager
+def _quiet_cleanup():
+    """A loader that fails half-way through its __init__ may raise again in its __del__ (rosbag's does), which
+    Python prints as a traceback; such errors are dropped here, once the failure has been turned into a line."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        yield
+    finally:
+        gc.collect()
+        sys.unraisablehook = hook
 
 
 def kitti_layout(path: Path) -> tuple[Path, Path | None] | None:

@@ -118,7 +118,7 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
         with_ref = int(np.all(np.isfinite(gt.reshape(n, -1)), axis=1).sum())
         result["reference"] = {**reference, "scans_with_reference": with_ref, "scans": n}
     keynode_gt = None if gt is None else gt[front.keynode_scans]  # (K, 4, 4), NaN rows without a reference
-    odom_xyz = trajectories["odometry"][:, :3, 3]
+    odom = trajectories.get("odometry")
     for b in pipeline.backends:
         if b.name == "none":
             continue
@@ -126,9 +126,11 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
         row = {"candidates_verified": len(b.closer.decisions),
                "accepted_by_verification": len(b.closures),
                "rejected_by_gnc": len(b.rejected_by_gnc),
-               "kept": len(kept),
-               # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
-               "max_correction_m": float(np.max(np.linalg.norm(trajectories[b.name][:, :3, 3] - odom_xyz, axis=1)))}
+               "kept": len(kept)}
+        if odom is not None and b.name in trajectories:
+            # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
+            moved = np.linalg.norm(trajectories[b.name][:, :3, 3] - odom[:, :3, 3], axis=1)  # (N,)
+            row["max_correction_m"] = float(moved.max())
         if keynode_gt is not None:
             row.update(judge_loops(kept, [(c.query_id, c.match_id) for c in b.closures], b.closer.decisions,
                                    keynode_gt, cfg.output.true_closure_radius, cfg.detector.exclude_recent_m))

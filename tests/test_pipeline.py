@@ -19,6 +19,7 @@ import pytest
 
 from pgat_slam.config import Config, dump_config
 from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.output_folder import MARKER
 from pipelines.run import run_sequence
 from pipelines.slam import BackEnd
 
@@ -172,12 +173,14 @@ class Interrupting(FaultySequence):
 def test_keyboard_interrupt_keeps_partial_results(short_seq, tmp_path):
     out = tmp_path / "out"
     m = run(Interrupting(open_sequence(short_seq), 40, at=20), out, rrd=out / "recording.rrd")
-    saved = json.loads((out / "metrics.json").read_text())
+    partial = tmp_path / "out.partial"  # an interrupted run is never published under the final name
+    assert not out.exists() and m["out_dir"] == str(partial) and (partial / "INCOMPLETE").is_file()
+    saved = json.loads((partial / "metrics.json").read_text())
     assert saved["complete"] is False and saved["scans"] == 20 and m["complete"] is False
     assert saved["events"][-1] == {"scan": 20, "kind": "interrupted", "event": "interrupted by the user"}
-    assert len(np.loadtxt(out / "short_odometry_poses_kitti.txt")) == 20
-    assert (out / "recording.rrd").stat().st_size > 0 and not (out / "recording.rrd.partial").exists()
-    assert leftovers(out) == []
+    assert len(np.loadtxt(partial / "short_odometry_poses_kitti.txt")) == 20
+    assert (partial / "recording.rrd").stat().st_size > 0 and not (partial / "recording.rrd.partial").exists()
+    assert leftovers(partial) == []
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGINT") or os.name == "nt", reason="POSIX signals")
@@ -205,6 +208,7 @@ def test_exception_mid_way_leaves_old_output_untouched(short_seq, tmp_path, monk
     out = tmp_path / "out"
     out.mkdir()
     (out / "old.txt").write_text("previous run")
+    (out / MARKER).touch()  # an earlier run's folder
     scans = FaultySequence(open_sequence(short_seq), 40)
     from pgat_slam.odometry import Odometry
 
@@ -220,7 +224,7 @@ def test_exception_mid_way_leaves_old_output_untouched(short_seq, tmp_path, monk
     monkeypatch.setattr(Odometry, "register", failing)
     with pytest.raises(RuntimeError, match="exploded"):
         run(scans, out, overwrite=True, rrd=out / "recording.rrd")
-    assert sorted(p.name for p in out.iterdir()) == ["old.txt"] and leftovers(out) == []
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"] and leftovers(out) == []
     with pytest.raises(RuntimeError, match="exploded"):
         calls.clear()
         run(scans, tmp_path / "fresh", rrd=tmp_path / "fresh.rrd")  # a recording outside the output folder
@@ -232,6 +236,7 @@ def test_overwrite_replaces_the_old_output(short_seq, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "old.txt").write_text("previous run")
+    (out / MARKER).touch()  # an earlier run's folder (one without the marker is refused: test_user_failures)
     run(FaultySequence(open_sequence(short_seq), 10), out, overwrite=True)
     assert not (out / "old.txt").exists() and (out / "metrics.json").is_file() and leftovers(out) == []
 

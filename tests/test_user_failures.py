@@ -295,10 +295,11 @@ def test_case4_loader_options_missing(tmp_path):
     scans.mkdir()
     code, output = invoke(scans, "--dataloader", "kitti", "-o", tmp_path / "out")
     assert code == 2 and len(error_lines(output)) == 1 and "--sequence" in output, output
-    bag = tmp_path / "drive.bag"
+    bag = tmp_path / "drive.bag"  # any .bag: the rosbag loader, no --topic given
     bag.write_bytes(np.random.default_rng(0).bytes(2000))
-    code, output = invoke(bag, "-o", tmp_path / "out")
-    assert code == 2 and len(error_lines(output)) == 1 and "drive.bag" in output, output
+    proc = run_real(["run", str(bag), "-o", str(tmp_path / "out")], tmp_path)
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "drive.bag" in lines[0], lines
 
 
 def test_case4_errors_are_not_wrapped_in_a_real_process(tmp_path):
