@@ -69,6 +69,30 @@ def assessed_decisions(pipeline) -> dict[str, list[LoopDecision]]:
     return {b.name: annotate_decisions(b.closer.decisions, keynode_gt) for b in pipeline.backends if b.name != "none"}
 
 
+def judge_loops(kept: list[tuple[int, int]], verified: list[tuple[int, int]], decisions: list[LoopDecision],
+                keynode_gt: np.ndarray, radius: float, min_gap_m: float) -> dict:
+    """The reference's verdict on one back end's closures (keynode id pairs, query first).
+
+    ``decisions``: the back end's decisions as :func:`annotate_decisions` returns them; ``keynode_gt``:
+    (K, 4, 4) reference pose per keynode, NaN rows where the reference has none. A closure is judged only
+    when both its keynodes have a reference pose; the others are counted as ``unjudged``. false = a kept
+    closure whose measured relative pose disagrees with the reference (what harms the graph); near / far =
+    the place-recognition view (keynodes within ``radius`` or not).
+    """
+    valid = _valid_rows(keynode_gt)
+    judged = [(q, m) for q, m in kept if valid[q] and valid[m]]
+    remap = np.full(len(keynode_gt), -1)
+    remap[valid] = np.arange(int(valid.sum()))  # keynode id -> index among the keynodes with a reference
+    stats = detection_stats([(int(remap[q]), int(remap[m])) for q, m in judged], keynode_gt[valid][:, :3, 3],
+                            radius=radius, min_gap_m=min_gap_m)
+    consistent = {(d.query_id, d.match_id): d.reference.pose_consistent for d in decisions if d.reference is not None}
+    return {"true": sum(consistent.get(k, False) for k in judged),
+            "false": sum(not consistent.get(k, False) for k in judged),
+            "unjudged": len(kept) - len(judged),
+            "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"], "recall": stats["recall"],
+            "false_before_gnc": sum(not consistent[k] for k in verified if k in consistent)}
+
+
 def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str, list[LoopDecision]] | None = None) -> dict:
     """metrics.json's content: drift per trajectory and loop statistics per back end.
 
@@ -88,7 +112,6 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
     if reference is not None and gt is not None:
         result["reference"] = {**reference, "scans_with_reference": int(_valid_rows(gt).sum()), "scans": n}
     keynode_gt = keynode_reference(pipeline)
-    valid = None if keynode_gt is None else _valid_rows(keynode_gt)
     decisions = assessed_decisions(pipeline) if decisions is None else decisions
     odom_xyz = np.asarray(front.odom_poses).reshape(-1, 4, 4)[:, :3, 3]
     for b in pipeline.backends:
@@ -104,23 +127,7 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
                # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
                "max_correction_m": float(np.max(moved))}
         if keynode_gt is not None:
-            # A closure is judged only when both its keynodes have a reference pose; the others are counted
-            # as unjudged. false = a kept closure whose measured relative pose disagrees with the reference
-            # (what harms the graph); near / far = the place-recognition view (keynodes within
-            # true_closure_radius or not).
-            judged = [(q, m) for q, m in kept if valid[q] and valid[m]]
-            remap = np.full(len(keynode_gt), -1)
-            remap[valid] = np.arange(int(valid.sum()))  # keynode id -> index among keynodes with a reference
-            stats = detection_stats([(int(remap[q]), int(remap[m])) for q, m in judged], keynode_gt[valid][:, :3, 3],
-                                    radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m)
-            consistent = {(d.query_id, d.match_id): d.reference.pose_consistent for d in decisions[b.name]
-                          if d.reference is not None}
-            verified = [(c.query_id, c.match_id) for c in b.closures]
-            row.update({"true": sum(consistent.get(k, False) for k in judged),
-                        "false": sum(not consistent.get(k, False) for k in judged),
-                        "unjudged": len(kept) - len(judged),
-                        "near": stats["true"], "far": stats["false"], "revisits": stats["revisits"],
-                        "recall": stats["recall"],
-                        "false_before_gnc": sum(not consistent[k] for k in verified if k in consistent)})
+            row.update(judge_loops(kept, [(c.query_id, c.match_id) for c in b.closures], decisions[b.name],
+                                   keynode_gt, cfg.output.true_closure_radius, cfg.detector.exclude_recent_m))
         result["loops"][b.name] = row
     return result

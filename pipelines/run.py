@@ -57,14 +57,15 @@ def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
 
 def decision_records(decisions: list, keynode_scans: list[int], rejected_by_gnc: list,
                      times: np.ndarray | None = None) -> list[dict]:
-    """loop_candidates.json's records of one back end: each decision, both keynodes' scan indices, and
+    """loop_candidates.json's records of one back end: each decision, both keynodes' scan indices and times, and
     ``rejected_by_gnc`` on an accepted closure the graph's GNC pass then dropped."""
     dropped = {(c.query_id, c.match_id) for c in rejected_by_gnc}
     records = []
     for d in decisions:
         r = d.to_dict() | {"query_scan": int(keynode_scans[d.query_id]), "match_scan": int(keynode_scans[d.match_id])}
-        if times is not None:  # the scans' own times (the keynode timestamps may be scan indices without times)
-            r |= {"query_time": float(times[r["query_scan"]]), "match_time": float(times[r["match_scan"]])}
+        # the scans' own times; None for a sequence without times (its keynode timestamps are scan indices)
+        r |= {"query_time": None if times is None else float(times[r["query_scan"]]),
+              "match_time": None if times is None else float(times[r["match_scan"]])}
         if d.accepted and (d.query_id, d.match_id) in dropped:
             r["rejected_by_gnc"] = True
         records.append(r)

@@ -359,18 +359,21 @@ def test_case6_gt_align_prefix_pairs_pose_k_with_scan_k(tmp_path, small_seq, fas
 
 
 def test_case6_missing_reference_pose_unjudges_only_its_closures():
-    from pipelines.run import judge_loops
+    from pgat_slam.assessment import annotate_decisions, judge_loops
+    from pgat_slam.types import LoopDecision
 
     gt = np.tile(np.eye(4), (6, 1, 1))
     gt[:, 0, 3] = [0, 50, 100, 0.5, 50.5, 100.5]  # keynodes 3, 4, 5 revisit 0, 1, 2
     gt[4] = np.nan  # keynode 4 has no reference pose
     kept = [(3, 0), (4, 1), (5, 2)]
-    decisions = [{"query_id": q, "match_id": m, "T_match_query": np.eye(4).tolist()} for q, m in kept]
-    for d in decisions:
-        d["T_match_query"][0][3] = 0.5
-    row = judge_loops(kept, kept, decisions, gt, radius=5.0, min_gap_m=30.0)
+    T = np.eye(4)
+    T[0, 3] = 0.5
+    decisions = [LoopDecision(q, m, "descriptor", 1.0, {}, 0.0, 0.9, 0.1, 0.9, True, "accepted", T) for q, m in kept]
+    judged = annotate_decisions(decisions, gt)
+    row = judge_loops(kept, kept, judged, gt, radius=5.0, min_gap_m=30.0)
     assert row["true"] == 2 and row["false"] == 0 and row["unjudged"] == 1 and row["near"] == 2
-    assert "gt_pose_consistent" not in decisions[1] and decisions[0]["gt_pose_consistent"] is True
+    assert judged[1].reference is None and judged[0].reference.pose_consistent is True
+    assert all(d.reference is None for d in decisions)  # the loop closer's records are left as written
 
 
 def test_case6_summary_says_how_many_were_unjudged(capsys):
@@ -454,14 +457,15 @@ def test_case8_outputs_are_named_and_stamped(tmp_path, small_seq, fast_config, m
 
 
 def test_case8_closure_records_carry_scan_indices_and_times():
-    from pipelines.run import trace_decisions
+    from pgat_slam.types import LoopDecision
+    from pipelines.run import decision_records
 
-    decisions = [{"query_id": 2, "match_id": 0}]
-    trace_decisions(decisions, keynode_scans=[0, 7, 19], times=np.arange(30) * 0.1)
-    assert decisions == [{"query_id": 2, "match_id": 0, "query_scan": 19, "match_scan": 0,
-                          "query_time": pytest.approx(1.9), "match_time": 0.0}]
-    trace_decisions(decisions, keynode_scans=[0, 7, 19], times=None)
-    assert decisions[0]["query_time"] is None
+    decisions = [LoopDecision(2, 0, "descriptor", 1.0, {}, 0.0, 0.9, 0.1, 0.9, True, "accepted", np.eye(4))]
+    r = decision_records(decisions, keynode_scans=[0, 7, 19], rejected_by_gnc=[], times=np.arange(30) * 0.1)[0]
+    assert (r["query_id"], r["match_id"], r["query_scan"], r["match_scan"]) == (2, 0, 19, 0)
+    assert r["query_time"] == pytest.approx(1.9) and r["match_time"] == 0.0
+    r = decision_records(decisions, keynode_scans=[0, 7, 19], rejected_by_gnc=[], times=None)[0]
+    assert r["query_time"] is None and r["match_time"] is None
 
 
 def test_case8_plot_draws_every_detectors_edges(tmp_path):
