@@ -63,9 +63,8 @@ def decision_records(decisions: list, keynode_scans: list[int], rejected_by_gnc:
     records = []
     for d in decisions:
         r = d.to_dict() | {"query_scan": int(keynode_scans[d.query_id]), "match_scan": int(keynode_scans[d.match_id])}
-        # the scans' own times; None for a sequence without times (its keynode timestamps are scan indices)
-        r |= {"query_time": None if times is None else float(times[r["query_scan"]]),
-              "match_time": None if times is None else float(times[r["match_scan"]])}
+        if times is not None:  # the scans' own times (else the keynode timestamps the loop closer was given)
+            r |= {"query_time": float(times[r["query_scan"]]), "match_time": float(times[r["match_scan"]])}
         if d.accepted and (d.query_id, d.match_id) in dropped:
             r["rejected_by_gnc"] = True
         records.append(r)

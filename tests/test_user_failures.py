@@ -465,7 +465,7 @@ def test_case8_closure_records_carry_scan_indices_and_times():
     assert (r["query_id"], r["match_id"], r["query_scan"], r["match_scan"]) == (2, 0, 19, 0)
     assert r["query_time"] == pytest.approx(1.9) and r["match_time"] == 0.0
     r = decision_records(decisions, keynode_scans=[0, 7, 19], rejected_by_gnc=[], times=None)[0]
-    assert r["query_time"] is None and r["match_time"] is None
+    assert (r["query_time"], r["match_time"]) == (0.0, 0.0)  # without scan times: the keynodes' own timestamps
 
 
 def test_case8_plot_draws_every_detectors_edges(tmp_path):
