@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from pgat_slam.consistency import ConsistencyConfig
 from pgat_slam.descriptors import DescriptorConfig
 from pgat_slam.graph import GraphConfig
 from pgat_slam.keynodes import KeynodeConfig
@@ -38,6 +39,9 @@ class DetectorConfig(BaseModel):
 
     name: Literal["pgat", "descriptor", "none"] = Field("descriptor", description="loop detector")
     exclude_recent_m: float = Field(60.0, ge=0, description="m of most recent travel that is never a loop candidate")
+    exclude_recent_s: float = Field(20.0, ge=0, description="s; keynodes this recent are never loop candidates (travel "
+                                    "alone is overstated by jittery odometry)")
+    exclude_recent_keynodes: int = Field(3, ge=1, description="this many most recent keynodes are never loop candidates")
     top_k: int = Field(10, ge=1, description="nearest neighbours retrieved from the descriptor index")
     max_candidates: int = Field(3, ge=1, description="candidates verified per keynode, best first")
     max_descriptor_distance: float = Field(0.4, gt=0, le=1, description="Scan Context distance above which a neighbour is dropped")
@@ -64,8 +68,18 @@ class Config(BaseModel):
     descriptor: DescriptorConfig = Field(default_factory=DescriptorConfig)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
+    consistency: ConsistencyConfig = Field(default_factory=ConsistencyConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @model_validator(mode="after")
+    def _submaps_do_not_overlap(self) -> "Config":
+        """Two keynodes' submaps must not share scans, or registration repeats the odometry."""
+        k = self.keynodes
+        if k.cloud == "submap" and self.detector.exclude_recent_keynodes <= 2 * k.submap_scans:
+            raise ValueError(f"detector.exclude_recent_keynodes ({self.detector.exclude_recent_keynodes}) must exceed "
+                             f"2 x keynodes.submap_scans ({2 * k.submap_scans}): nearer keynodes' submaps share scans")
+        return self
 
 
 class ConfigError(ValueError):
@@ -75,6 +89,8 @@ class ConfigError(ValueError):
 def _describe(error: ValidationError) -> str:
     first = error.errors()[0]
     key = ".".join(str(p) for p in first["loc"])
+    if not key:  # a check across sections: its message names the keys
+        return f"bad configuration: {first['msg'].removeprefix('Value error, ')}"
     if first["type"] == "extra_forbidden":
         return f"unknown configuration key '{key}'"
     return f"bad value for '{key}': {first['msg']}"

@@ -54,9 +54,19 @@ class KeynodeDatabase:
         self.clouds.append(np.asarray(cloud, dtype=np.float32))
         return len(self.ids) - 1
 
-    def eligible(self, query: int, exclude_recent_m: float) -> int:
-        """Number of keynodes (a prefix) that lie more than ``exclude_recent_m`` of travel before ``query``."""
-        return int(np.searchsorted(np.asarray(self.travel[: query + 1]), self.travel[query] - exclude_recent_m, side="right"))
+    def eligible(self, query: int, exclude_recent_m: float, exclude_recent_s: float = 0.0,
+                 exclude_recent_keynodes: int = 0) -> int:
+        """Number of keynodes (a prefix) older than ``query`` by more than ``exclude_recent_m`` of travel,
+        more than ``exclude_recent_s`` seconds and at least ``exclude_recent_keynodes`` keynodes.
+
+        Travel alone is not enough: jittery odometry overstates it, so near neighbours would pass;
+        time and keynode count do not depend on the odometry.
+        """
+        by_travel = np.searchsorted(np.asarray(self.travel[: query + 1]), self.travel[query] - exclude_recent_m, side="right")
+        stamps = np.maximum.accumulate(np.asarray(self.timestamps[: query + 1]))  # non-decreasing, for the search
+        by_time = np.searchsorted(stamps, self.timestamps[query] - exclude_recent_s, side="right")
+        by_count = max(0, query + 1 - max(exclude_recent_keynodes, 1))
+        return int(min(by_travel, by_time, by_count, query))
 
     # -- persistence ------------------------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -112,13 +122,15 @@ class NoDetector(LoopDetector):
 class DescriptorIndex:
     """FAISS inner-product index over the keynodes outside the recent band, grown as they leave it."""
 
-    def __init__(self, exclude_recent_m: float):
+    def __init__(self, exclude_recent_m: float, exclude_recent_s: float = 0.0, exclude_recent_keynodes: int = 0):
         self.exclude_recent_m = exclude_recent_m
+        self.exclude_recent_s = exclude_recent_s
+        self.exclude_recent_keynodes = exclude_recent_keynodes
         self._index: faiss.IndexFlatIP | None = None
 
     def sync(self, db: KeynodeDatabase, query: int) -> int:
-        """Index every keynode more than ``exclude_recent_m`` of travel before ``query``; returns how many."""
-        n = db.eligible(query, self.exclude_recent_m)
+        """Index every keynode outside the recent band of ``query`` (KeynodeDatabase.eligible); returns how many."""
+        n = db.eligible(query, self.exclude_recent_m, self.exclude_recent_s, self.exclude_recent_keynodes)
         if self._index is None:
             self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
         if self._index.ntotal > n:  # the database was rewound: rebuild
@@ -137,15 +149,18 @@ class DescriptorDetector(LoopDetector):
 
     name = "descriptor"
 
-    def __init__(self, exclude_recent_m: float, top_k: int, max_candidates: int, max_distance: float):
+    def __init__(self, exclude_recent_m: float, top_k: int, max_candidates: int, max_distance: float,
+                 exclude_recent_s: float = 0.0, exclude_recent_keynodes: int = 0):
         self.exclude_recent_m = exclude_recent_m
+        self.exclude_recent_s = exclude_recent_s
+        self.exclude_recent_keynodes = exclude_recent_keynodes
         self.top_k = top_k
         self.max_candidates = max_candidates
         self.max_distance = max_distance
         self.reset()
 
     def reset(self) -> None:
-        self._index = DescriptorIndex(self.exclude_recent_m)
+        self._index = DescriptorIndex(self.exclude_recent_m, self.exclude_recent_s, self.exclude_recent_keynodes)
 
     def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         n = self._index.sync(db, query)

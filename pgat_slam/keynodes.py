@@ -1,4 +1,18 @@
-"""Keynode selection by travelled distance, and the cloud each keynode carries."""
+"""Keynode selection by travelled distance, and the cloud each keynode carries.
+
+Keynode clouds (``cloud``):
+- ``scan``: the keynode's scan (dense 360 deg sensors).
+- ``submap``: the keynode's scan plus the scans just before and after it (at most ``submap_scans``
+  each side and ``submap_m`` of travel), composed with the short-range odometry between them and
+  expressed in the keynode's frame. The scans after the keynode are added as they arrive
+  (:class:`SubmapBuilder`), so a keynode's cloud is complete once it can be a loop match; a new
+  (query) keynode carries its past half. Two keynodes' submaps share no scan when they are more
+  than ``2 * submap_scans`` scans apart (the loop detector's ``exclude_recent_keynodes``), so
+  registering them gives evidence independent of the odometry between them.
+- ``local_map``: a crop of KISS-ICP's local map. On a short walk that map holds the whole scene,
+  so two keynode crops of it register to the odometry's own relative pose, drift included; kept
+  for comparison only.
+"""
 
 from __future__ import annotations
 
@@ -12,9 +26,12 @@ class KeynodeConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     spacing_m: float = Field(10.0, gt=0, description="travel between keynodes (paper: ~10-20 m on Oxford/MulRan; ~1-2 m handheld)")
-    cloud: Literal["scan", "local_map"] = Field(
-        "scan", description="keynode cloud: the scan itself, or KISS-ICP's local map around it (denser; for sparse sensors)"
+    cloud: Literal["scan", "submap", "local_map"] = Field(
+        "scan", description="keynode cloud: the scan itself, a submap of its own neighbouring scans (sparse sensors), "
+        "or a crop of KISS-ICP's local map (not independent of the odometry: for comparison only)"
     )
+    submap_scans: int = Field(10, ge=0, description="submap: scans before and after the keynode scan (each side)")
+    submap_m: float = Field(3.0, gt=0, description="m; submap: travel from the keynode covered on each side")
     cloud_range: float = Field(80.0, gt=0, description="m, crop of the keynode cloud around the keynode")
 
 
@@ -56,3 +73,52 @@ def keynode_cloud(config: KeynodeConfig, pose: np.ndarray, scan: np.ndarray, loc
     else:
         points = scan
     return points[np.linalg.norm(points, axis=1) <= config.cloud_range]
+
+
+class SubmapBuilder:
+    """Assembles keynode submaps from the scans around each keynode (see the module docstring).
+
+    ``add_scan`` for every registered scan, in order; it returns the keynodes whose submap is
+    complete with that scan as (keynode index, (N, 3) cloud in the keynode frame).
+    ``keynode_cloud`` gives a new keynode's past half (the scans before it and its own).
+    """
+
+    def __init__(self, config: KeynodeConfig):
+        self.config = config
+        self._recent: list[tuple[np.ndarray, np.ndarray, float]] = []  # (pose, points (N, 3), travel m)
+        self._open: list[tuple[int, np.ndarray, float, list[np.ndarray], int]] = []  # keynode, pose, travel, parts, scans
+        self.travel = 0.0
+
+    def add_scan(self, pose: np.ndarray, points: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        if self._recent:
+            self.travel += float(np.linalg.norm(pose[:3, 3] - self._recent[-1][0][:3, 3]))
+        self._recent.append((pose, points, self.travel))
+        del self._recent[: max(0, len(self._recent) - self.config.submap_scans - 1)]
+        done, still_open = [], []
+        for k, key_pose, key_travel, parts, n in self._open:
+            if self.travel - key_travel <= self.config.submap_m:
+                parts.append(_in_frame(key_pose, pose, points))
+                n += 1
+            if n >= self.config.submap_scans or self.travel - key_travel > self.config.submap_m:
+                done.append((k, self._crop(np.vstack(parts))))
+            else:
+                still_open.append((k, key_pose, key_travel, parts, n))
+        self._open = still_open
+        return done
+
+    def keynode_cloud(self, k: int) -> np.ndarray:
+        """The past half of the submap of keynode ``k``, whose scan was the last one added."""
+        key_pose, _, key_travel = self._recent[-1]
+        parts = [_in_frame(key_pose, p, pts) for p, pts, t in self._recent if key_travel - t <= self.config.submap_m]
+        if self.config.submap_scans > 0:
+            self._open.append((k, key_pose, key_travel, parts, 0))
+        return self._crop(np.vstack(parts))
+
+    def _crop(self, points: np.ndarray) -> np.ndarray:
+        return points[np.linalg.norm(points, axis=1) <= self.config.cloud_range]
+
+
+def _in_frame(key_pose: np.ndarray, pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 3) ``points`` of the scan at ``pose`` expressed in the frame at ``key_pose``."""
+    T = np.linalg.inv(key_pose) @ pose
+    return points @ T[:3, :3].T + T[:3, 3]

@@ -27,10 +27,12 @@ import gtsam
 import numpy as np
 
 from pgat_slam.config import Config
+from pgat_slam.consistency import Closure, ConsistencyChecker
 from pgat_slam.descriptors import Encoder, ScanContextEncoder, make_encoder
 from pgat_slam.detectors import DescriptorDetector, KeynodeDatabase, LoopDetector, NoDetector
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
+from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, Verification
 from pgat_slam.verification import verify
@@ -43,7 +45,8 @@ def make_detector(config: Config) -> LoopDetector:
     if d.name == "none":
         return NoDetector()
     if d.name == "descriptor":
-        return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance)
+        return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance,
+                                  d.exclude_recent_s, d.exclude_recent_keynodes)
     from pgat_slam.pgat_detector import PGATDetector  # torch is only imported when P-GAT is used
 
     return PGATDetector.from_config(config)
@@ -58,6 +61,7 @@ class LoopCloser:
         self.detector = detector or make_detector(self.config)
         self._contexts = ScanContextEncoder(self.config.descriptor)  # yaw guesses for every detector
         self.db = KeynodeDatabase()
+        self.consistency = ConsistencyChecker(self.config.consistency)  # PCM over the verified closures
         self.decisions: list[dict] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
 
@@ -83,6 +87,7 @@ class LoopCloser:
         elif len(descriptor) != self.encoder.dim:
             raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
         context = self._contexts.scan_context(points)
+        self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))
         cloud = voxel_downsample(points, self.config.verification.voxel_size)
         query = self.db.add(keynode_id, pose, timestamp, descriptor, context, cloud)
         self.timings["descriptor"] += time.perf_counter() - t0
@@ -96,14 +101,23 @@ class LoopCloser:
         self.timings["verification"] += time.perf_counter() - t0
         return closures
 
+    def set_cloud(self, keynode_id: int, points: np.ndarray) -> None:
+        """Replace a keynode's cloud ((N, 3), its sensor frame), e.g. once the scans after it completed its submap."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        self.db.clouds[self.db.index_of(keynode_id)] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
+
     def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
+        verified = 0
         for cand in candidates:
-            if len(closures) >= self.config.detector.max_closures_per_keynode:
+            if verified >= self.config.detector.max_closures_per_keynode:
                 break
             q, match = self.db.index_of(cand.query_id), self.db.index_of(cand.match_id)
             if match >= q:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
+            if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
+                continue
             v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
             if v.accepted:
                 v = self._check_consistency(q, match, v)
@@ -118,16 +132,48 @@ class LoopCloser:
                     "fitness": float(v.fitness),
                     "inlier_rmse": float(v.inlier_rmse),
                     "overlap": float(v.overlap),
+                    "margin": float(v.margin),
                     "accepted": bool(v.accepted),
                     "reason": v.reason,
                     "T_match_query": np.asarray(v.T_match_query).round(6).tolist(),
                 }
             )
             if v.accepted:
-                closures.append(
-                    LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(), cand.score, cand.detector, v)
-                )
+                verified += 1
+                closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(), cand.score,
+                                      cand.detector, v)
+                closures += self._check_pcm(q, match, closure)
         return closures
+
+    def _closure_of(self, decision: int, T: np.ndarray) -> tuple[int, LoopClosure]:
+        """The consistency key of a verified candidate, rebuilt from its decision record (after load)."""
+        d = self.decisions[decision]
+        v = Verification(True, "accepted", T, d["fitness"], d["inlier_rmse"], d["overlap"], np.radians(d["yaw_init_deg"]))
+        return decision, LoopClosure(d["query_id"], d["match_id"], T, self._information(), d["score"], d["detector"], v)
+
+    def _eligible(self, q: int) -> int:
+        d = self.config.detector
+        return self.db.eligible(q, d.exclude_recent_m, d.exclude_recent_s, d.exclude_recent_keynodes)
+
+    def _check_pcm(self, q: int, match: int, closure: LoopClosure) -> list[LoopClosure]:
+        """Offer a verified closure to the consistency check (pgat_slam.consistency); returns the closures
+        that enter the graph now (this one and pending ones it supports, or none). Updates the decisions."""
+        record = self.decisions[-1]
+        T_odom = self.consistency.relative(match, q)  # the odometry's relative pose, for the record
+        record["odometry_difference_m"], record["odometry_difference_deg"] = pose_difference(T_odom, closure.T_match_query)
+        status, committed = self.consistency.add(Closure((len(self.decisions) - 1, closure), q, match, closure.T_match_query))
+        record["consistency"] = status
+        if status != "committed":
+            record["accepted"] = False
+            record["reason"] = status if status != "pending" else "pending: awaits a consistent second closure"
+        out = []
+        for c in committed:
+            index, lc = c.key
+            self.decisions[index].update(accepted=True, reason="accepted", consistency="committed")
+            if index != len(self.decisions) - 1:
+                self.decisions[index]["committed_with"] = closure.query_id
+            out.append(lc)
+        return out
 
     def _check_consistency(self, q: int, match: int, v: Verification) -> Verification:
         """Reject a registration that would move the graph by more than drift can explain.
@@ -164,6 +210,7 @@ class LoopCloser:
     def save(self, path: Path | str) -> None:
         """Save the keynode database, the configuration and the decisions to one .npz file (atomically)."""
         arrays = self.db.to_arrays()
+        arrays.update(self.consistency.to_arrays(lambda key: key[0]))  # keys: (decision index, LoopClosure)
         arrays["format"] = np.array(MAP_FORMAT)
         arrays["config_json"] = np.array(self.config.model_dump_json())
         arrays["decisions_json"] = np.array(json.dumps(self.decisions))
@@ -184,5 +231,6 @@ class LoopCloser:
             raise ValueError(f"{path} was built with encoder '{arrays['encoder']}', not '{closer.encoder.name}'")
         closer.db = KeynodeDatabase.from_arrays(arrays)
         closer.decisions = json.loads(str(arrays["decisions_json"]))
+        closer.consistency = ConsistencyChecker.from_arrays(closer.config.consistency, arrays, closer._closure_of)
         closer.detector.reset()
         return closer

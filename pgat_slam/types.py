@@ -49,6 +49,7 @@ class Verification:
     inlier_rmse: float = float("inf")  # metres, over the inlier correspondences
     overlap: float = 0.0  # fraction of occupied voxels shared by both clouds after alignment
     yaw_init: float = 0.0  # rad, the coarse yaw the fine ICP started from
+    margin: float = 0.0  # 1 - coarse fitness of the best distinct rival alignment / the best's (1: no rival)
 
 
 @dataclass

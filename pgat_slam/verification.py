@@ -63,11 +63,20 @@ class VerificationConfig(BaseModel):
     ground_cell: float = Field(2.0, gt=0, description="metres; column size of the ground filter (see structure_mask)")
     ground_height: float = Field(0.3, ge=0, description="metres above a column's lowest point that count as structure")
     min_structure_points: int = Field(50, ge=1, description="reject when either cloud has fewer structure points")
-    initial_alignment: Literal["scancontext_yaw", "fpfh_ransac", "both"] = Field(
-        "scancontext_yaw",
+    initial_alignment: Literal["auto", "scancontext_yaw", "fpfh_ransac", "both"] = Field(
+        "auto",
         description="coarse alignment: yaw hypotheses from the yaw guess / Scan Context column shifts, "
-        "an FPFH + RANSAC global registration, or both (all hypotheses compete on ICP fitness)",
+        "an FPFH + RANSAC global registration, or both (all hypotheses compete on ICP fitness); auto: the "
+        "yaw guess and the Scan Context shifts, and FPFH + RANSAC only when they fit badly or are ambiguous",
     )
+    min_margin: float = Field(
+        0.1, ge=0, lt=1, description="reject when a distinct alignment's coarse fitness is within this fraction "
+        "of the best's (self-similar scenes: roads, corridors)")
+    distinct_m: float = Field(2.0, gt=0, description="m; alignments farther apart than this are distinct hypotheses")
+    distinct_deg: float = Field(10.0, gt=0, description="deg; alignments turned more than this are distinct hypotheses")
+    max_refinement_m: float = Field(
+        3.0, gt=0, description="m; reject when fine ICP moves the coarse estimate (yaw + BEV or RANSAC) farther")
+    max_refinement_deg: float = Field(10.0, gt=0, description="deg; the same bound for rotation")
     num_yaw_hypotheses: int = Field(2, ge=1, description="Scan Context shifts tried when no yaw guess is given")
     try_opposite_yaw: bool = Field(False, description="also try the first yaw hypothesis turned by 180 deg")
     yaw_num_sectors: int = Field(
@@ -231,6 +240,20 @@ def structure_mask(points: np.ndarray, cell: float, height: float) -> np.ndarray
     return points[:, 2] - lowest[column] > height
 
 
+def _best_and_rival(hypotheses: list, config: VerificationConfig) -> tuple[tuple | None, tuple | None]:
+    """The hypothesis with the best coarse fitness, and the best one that ended distinctly elsewhere
+    (more than ``distinct_m`` or ``distinct_deg`` from it); None where there is none."""
+    if not hypotheses:
+        return None, None
+    ranked = sorted(hypotheses, key=lambda h: -h[3])
+    best = ranked[0]
+    for h in ranked[1:]:
+        d_m, d_deg = pose_difference(best[2], h[2])
+        if d_m > config.distinct_m or d_deg > config.distinct_deg:
+            return best, h
+    return best, None
+
+
 def _rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **metrics: float) -> Verification:
     return Verification(False, reason, np.eye(4) if T is None else T, yaw_init=yaw_init, **metrics)
 
@@ -260,35 +283,54 @@ def verify(
     query_coarse = query.voxel_down_sample(config.coarse_voxel_size)
     match_coarse = _with_normals(match.voxel_down_sample(config.coarse_voxel_size), config.coarse_voxel_size)
 
-    inits: list[tuple[float, np.ndarray]] = []  # (yaw, T_match_query)
-    if config.initial_alignment in ("scancontext_yaw", "both"):
-        if yaw_guess is not None:
-            yaws = [yaw_guess]
-        else:
-            yaws = yaw_hypotheses(np.asarray(query.points), np.asarray(match.points), config)
-        if config.try_opposite_yaw:
-            yaws.append(yaws[0] + np.pi)
-        xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
-        for yaw in yaws:
-            init = _rz(yaw)
-            init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
-                                          config.bev_radius, config.max_translation)
-            inits.append((float(yaw), init))
-    if config.initial_alignment in ("fpfh_ransac", "both"):
-        T = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config.fpfh_max_iterations,
-                         config.fpfh_seed)
-        inits.append((float(np.arctan2(T[1, 0], T[0, 0])), T))
+    # Cheap test first: both clouds need structure above the ground (the ground alone aligns anywhere).
+    nsq, nsm = (int(structure_mask(np.asarray(c.points), config.ground_cell, config.ground_height).sum())
+                for c in (query, match))
+    if min(nsq, nsm) < config.min_structure_points:
+        return _rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
+                         f"{config.min_structure_points} points)")
 
-    # Every hypothesis gets a few iterations of the first (widest) ICP stage on the coarse clouds;
-    # the best by coarse fitness runs all but the last stage there, and the last on the fine clouds.
+    # Initial hypotheses, none from odometry: yaws (the guess, Scan Context shifts) with the BEV
+    # correlation's translation; FPFH + RANSAC when configured, or ("auto") when the yaw hypotheses
+    # are ambiguous or fit badly. Each gets a few iterations of the widest ICP stage on the coarse clouds.
     coarse_stages = config.icp_distances[:-1] or config.icp_distances
-    coarse_fitness, T, yaw_init = -1.0, np.eye(4), 0.0
-    for yaw, init in inits:
+    hypotheses: list[tuple[float, np.ndarray, np.ndarray, float]] = []  # (yaw, initial T, T after ICP, fitness)
+
+    def try_hypothesis(yaw: float, init: np.ndarray) -> None:
         result = _icp(query_coarse, match_coarse, init, coarse_stages[0], config.hypothesis_iterations)
         T_i = np.asarray(result.transformation)
         fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
-        if fitness > coarse_fitness:
-            coarse_fitness, T, yaw_init = fitness, T_i, yaw
+        hypotheses.append((float(yaw), init, T_i, fitness))
+
+    if config.initial_alignment in ("scancontext_yaw", "both", "auto"):
+        yaws = [] if yaw_guess is None else [float(yaw_guess)]
+        if yaw_guess is None or config.initial_alignment == "auto":
+            yaws += yaw_hypotheses(np.asarray(query.points), np.asarray(match.points), config)
+        if config.try_opposite_yaw:
+            yaws.append(yaws[0] + np.pi)
+        xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
+        seen: list[float] = []
+        for yaw in yaws:
+            if any(abs(np.angle(np.exp(1j * (yaw - y)))) < np.radians(1e-3) for y in seen):
+                continue  # the same yaw twice (a guess equal to a Scan Context shift)
+            seen.append(yaw)
+            init = _rz(yaw)
+            init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
+                                          config.bev_radius, config.max_translation)
+            try_hypothesis(yaw, init)
+    used_global = config.initial_alignment in ("fpfh_ransac", "both")
+    if not used_global and config.initial_alignment == "auto":
+        best, second = _best_and_rival(hypotheses, config)
+        used_global = best is None or best[3] < config.min_fitness or (
+            second is not None and second[3] > (1 - config.min_margin) * best[3])
+    if used_global:
+        T_g = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config.fpfh_max_iterations,
+                           config.fpfh_seed)
+        try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
+
+    best, second = _best_and_rival(hypotheses, config)
+    yaw_init, T_init, T, coarse_fitness = best
+    margin = 1.0 - (second[3] / coarse_fitness if second is not None and coarse_fitness > 0 else 0.0)
     for distance in coarse_stages:
         T = np.asarray(_icp(query_coarse, match_coarse, T, distance, config.icp_max_iterations).transformation)
     coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
@@ -309,20 +351,23 @@ def verify(
     match_xyz = np.asarray(match.points)
     sq = aligned[structure_mask(np.asarray(query.points), config.ground_cell, config.ground_height)]
     sm = match_xyz[structure_mask(match_xyz, config.ground_cell, config.ground_height)]
-    if min(len(sq), len(sm)) < config.min_structure_points:
-        return _rejected(f"too little structure above the ground (query {len(sq)}, match {len(sm)} < "
-                         f"{config.min_structure_points} points)", T, yaw_init)
     near, _ = cKDTree(sm).query(sq, distance_upper_bound=config.icp_distances[-1])
     inliers = np.isfinite(near)
     metrics = {
         "fitness": float(inliers.mean()),
         "inlier_rmse": float(np.sqrt(np.mean(near[inliers] ** 2))) if inliers.any() else float("inf"),
         "overlap": voxel_overlap(sq, sm, config.overlap_voxel_size),
+        "margin": margin,
     }
     translation = float(np.linalg.norm(T[:3, 3]))
+    refine_m, refine_deg = pose_difference(T_init, T)  # how far ICP moved the coarse estimate
     checks = [
         (step_m <= config.converged_translation and step_deg <= config.converged_rotation_deg,
          f"icp did not converge (last step {step_m:.3f} m, {step_deg:.2f} deg)"),
+        (margin >= config.min_margin, f"ambiguous: a distinct alignment fits almost as well (margin {margin:.2f} "
+         f"< {config.min_margin:.2f})"),
+        (refine_m <= config.max_refinement_m and refine_deg <= config.max_refinement_deg,
+         f"coarse and fine estimates disagree (ICP moved {refine_m:.1f} m, {refine_deg:.1f} deg)"),
         (translation <= config.max_translation, f"translation {translation:.1f} > {config.max_translation:.1f} m"),
         (metrics["fitness"] >= config.min_fitness, f"fitness {metrics['fitness']:.2f} < {config.min_fitness:.2f}"),
         (metrics["inlier_rmse"] <= config.max_inlier_rmse,

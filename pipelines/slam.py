@@ -19,7 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from pgat_slam.config import Config
 from pgat_slam.graph import PoseGraph
-from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
+from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.odometry import Odometry
 from pgat_slam.types import LoopClosure
@@ -121,6 +121,7 @@ class SlamPipeline:
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()
+        self._submaps: SubmapBuilder | None = None  # keynode submaps (keynodes.cloud: submap), made by run()
         self._stop_requested = False
         self._recent_ranges: deque[float] = deque(maxlen=RANGE_WINDOW)  # median range of recent scans, m
         self._period: float | None = None  # median scan period, s
@@ -130,6 +131,7 @@ class SlamPipeline:
         cfg, front = self.config, self.front
         odometry = Odometry(cfg.odometry)
         selector = KeynodeSelector(cfg.keynodes)
+        self._submaps = SubmapBuilder(cfg.keynodes) if cfg.keynodes.cloud == "submap" else None
         n = len(self.sequence) if max_scans is None else min(max_scans, len(self.sequence))
         times = self.sequence.times
         if times is not None and len(times) > 1:
@@ -235,12 +237,21 @@ class SlamPipeline:
         front.timings["odometry"] += time.perf_counter() - t0
         front.odom_poses.append(pose)
         is_keynode = selector.update(pose)
+        if self._submaps is not None:  # older keynodes' submaps take this scan; completed ones are handed over
+            t0 = time.perf_counter()
+            for k, cloud in self._submaps.add_scan(pose, points):
+                for b in self.backends:
+                    b.closer.set_cloud(k, cloud)
+            front.timings["keynode"] += time.perf_counter() - t0
         if is_keynode:
             t0 = time.perf_counter()
             k = len(front.keynode_scans)
             front.keynode_scans.append(i)
-            local_map = odometry.local_map() if cfg.keynodes.cloud == "local_map" else None
-            cloud = keynode_cloud(cfg.keynodes, pose, points, local_map)
+            if self._submaps is not None:
+                cloud = self._submaps.keynode_cloud(k)
+            else:
+                local_map = odometry.local_map() if cfg.keynodes.cloud == "local_map" else None
+                cloud = keynode_cloud(cfg.keynodes, pose, points, local_map)
             front.timings["keynode"] += time.perf_counter() - t0
             stamp = float(times[i]) if times is not None else float(i)
             for b in self.backends:

@@ -57,15 +57,21 @@ def test_yaw_guess_is_used(street, match_cloud):
     assert v.accepted, v.reason
     assert v.yaw_init == pytest.approx(np.radians(-97))
     assert pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
-    # A yaw guess 90 deg off is the only hypothesis, so ICP cannot recover and the pair is rejected.
-    assert not verify(raycast(street, *query), match_cloud, yaw_guess=np.radians(-10)).accepted
+    # With scancontext_yaw a yaw guess 90 deg off is the only hypothesis, so ICP cannot recover and the
+    # pair is rejected; auto also tries the Scan Context shifts and recovers.
+    guess_only = VerificationConfig(initial_alignment="scancontext_yaw")
+    assert not verify(raycast(street, *query), match_cloud, guess_only, yaw_guess=np.radians(-10)).accepted
+    v = verify(raycast(street, *query), match_cloud, yaw_guess=np.radians(-10))
+    assert v.accepted and pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
 
 
 def test_opposite_yaw_hypothesis(street, match_cloud):
     query = (4.0, 1.0, np.radians(170))
     wrong_way = np.radians(-10)  # a guess pointing the other way
-    assert not verify(raycast(street, *query), match_cloud, yaw_guess=wrong_way).accepted
-    v = verify(raycast(street, *query), match_cloud, VerificationConfig(try_opposite_yaw=True), yaw_guess=wrong_way)
+    guess_only = VerificationConfig(initial_alignment="scancontext_yaw")
+    assert not verify(raycast(street, *query), match_cloud, guess_only, yaw_guess=wrong_way).accepted
+    v = verify(raycast(street, *query), match_cloud, guess_only.model_copy(update={"try_opposite_yaw": True}),
+               yaw_guess=wrong_way)
     assert v.accepted, v.reason
     assert pose_error(relative_pose(query), v.T_match_query)[0] < 0.2
 

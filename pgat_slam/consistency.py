@@ -1,0 +1,200 @@
+"""Pairwise consistency of loop closures with each other and with the odometry (PCM), live.
+
+A closure (query q, match m, measured T_m_q) is checked before it may enter the pose graph:
+
+- Against the odometry alone (unary test): the correction ``inv(O_m_q) @ T_m_q`` between the
+  odometry's relative pose O_m_q and the measured one must be explained by odometry drift over the
+  travel between m and q plus the registration noise.
+- Against every other closure (pairwise test, Mangelson et al., ICRA 2018): closures a and b, with
+  the odometry between their ends, form a cycle ``T_ma_qa @ O_qa_qb @ inv(T_mb_qb) @ O_mb_ma`` that
+  composes to the identity when both are right. Its error, in GTSAM's tangent order
+  [rx ry rz tx ty tz], is weighted by a diagonal covariance: twice the registration noise plus the
+  drift of the two odometry legs (sigmas that grow linearly with their travel); the squared
+  Mahalanobis distance must stay under the chi-square bound with 6 degrees of freedom.
+
+Decision, live and monotone: the closures already handed to the graph ("committed") always form a
+consistent set. A new closure that passes the unary test is kept "pending"; the largest set of
+pending closures that are pairwise consistent with each other and with every committed closure
+(a maximum clique, exact: these graphs hold tens of closures) is committed as soon as the committed
+set plus it holds ``min_support`` closures. So a first, lone closure waits until a second closure
+agrees with it (the cycle through both and the odometry closes); a false closure, which is alone
+in its disagreement, is never committed. A group of false closures that agree with each other but
+not with the odometry fails the unary test. A closure that never finds support stays out.
+
+The odometry relative poses come from the keynode poses as the caller hands them in: the pose of a
+new keynode, relative to the previous keynode's pose at that moment, is its odometry step; the steps
+are chained here, so later graph corrections do not enter the test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.stats import chi2
+
+
+class ConsistencyConfig(BaseModel):
+    """PCM: the consistency of loop closures with each other and with the odometry."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="check closures for consistency before they enter the graph")
+    min_support: int = Field(
+        2, ge=1, description="closures a consistent set must hold before it enters the graph (1: no waiting)")
+    probability: float = Field(0.99, gt=0, lt=1, description="chi-square probability of the consistency bound (6 dof)")
+    loop_trans_sigma: float = Field(0.2, gt=0, description="m, registration noise of one closure, per axis")
+    loop_rot_sigma_deg: float = Field(0.5, gt=0, description="deg, registration noise of one closure, per axis")
+    drift_trans_per_m: float = Field(
+        0.02, gt=0, description="m of odometry translation drift per axis per metre of travel (1 sigma)")
+    drift_rot_deg_per_m: float = Field(
+        0.1, gt=0, description="deg of odometry rotation drift per axis per metre of travel (1 sigma)")
+    max_pending: int = Field(200, ge=1, description="pending closures kept (the oldest are dropped first)")
+
+
+def _log(T: np.ndarray) -> np.ndarray:
+    """(6,) tangent vector [rx ry rz tx ty tz] of a 4x4 pose (GTSAM's Pose3 logmap)."""
+    return gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(T, dtype=np.float64)))
+
+
+@dataclass(eq=False)  # identity: a closure is itself, whatever its numbers
+class Closure:
+    """What the consistency test needs of one closure; ``key`` identifies it to the caller."""
+
+    key: object
+    query: int  # keynode positions (insertion order) in the odometry chain
+    match: int
+    T_match_query: np.ndarray  # (4, 4) measured
+
+
+@dataclass
+class ConsistencyChecker:
+    """Keeps the odometry chain of the keynodes and the committed / pending closures."""
+
+    config: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    odometry: list[np.ndarray] = field(default_factory=list)  # (4, 4) per keynode, chained odometry frame
+    travel: list[float] = field(default_factory=list)  # m, odometry path length per keynode
+    committed: list[Closure] = field(default_factory=list)
+    pending: list[Closure] = field(default_factory=list)
+
+    def add_keynode(self, step: np.ndarray) -> None:
+        """Append a keynode by its odometry step (T_prev_new; ignored for the first keynode)."""
+        step = np.asarray(step, dtype=np.float64)
+        if not self.odometry:
+            self.odometry.append(np.eye(4))
+            self.travel.append(0.0)
+            return
+        self.odometry.append(self.odometry[-1] @ step)
+        self.travel.append(self.travel[-1] + float(np.linalg.norm(step[:3, 3])))
+
+    def relative(self, a: int, b: int) -> np.ndarray:
+        """(4, 4) odometry T_a_b between keynode positions a and b."""
+        return np.linalg.inv(self.odometry[a]) @ self.odometry[b]
+
+    # -- persistence ----------------------------------------------------------------------------------
+    def to_arrays(self, key_of: Callable[[object], int] = int) -> dict[str, np.ndarray]:
+        """The odometry chain and the committed / pending closures (``key_of`` turns keys into ints)."""
+        rows = [(key_of(c.key), c.query, c.match, state, *np.asarray(c.T_match_query).ravel())
+                for state, group in ((1, self.committed), (0, self.pending)) for c in group]
+        return {"consistency_odometry": np.asarray(self.odometry, dtype=np.float64).reshape(-1, 4, 4),
+                "consistency_travel": np.asarray(self.travel, dtype=np.float64),
+                "consistency_closures": np.asarray(rows, dtype=np.float64).reshape(-1, 20)}
+
+    @classmethod
+    def from_arrays(cls, config: ConsistencyConfig, a: dict[str, np.ndarray],
+                    make_key: Callable[[int, np.ndarray], object] = lambda key, T: key) -> "ConsistencyChecker":
+        """Inverse of to_arrays; ``make_key(int key, T_match_query)`` rebuilds a closure's key."""
+        c = cls(config, list(a["consistency_odometry"]), [float(t) for t in a["consistency_travel"]])
+        for key, query, match, state, *T in a["consistency_closures"]:
+            T = np.asarray(T).reshape(4, 4)
+            closure = Closure(make_key(int(key), T), int(query), int(match), T)
+            (c.committed if state else c.pending).append(closure)
+        return c
+
+    # -- the tests ------------------------------------------------------------------------------------
+    @property
+    def bound(self) -> float:
+        return float(chi2.ppf(self.config.probability, 6))
+
+    def _sigmas2(self, travel: float, loops: int) -> np.ndarray:
+        """(6,) variances [rx ry rz tx ty tz] of ``loops`` registrations plus ``travel`` m of odometry."""
+        c = self.config
+        rot = loops * np.radians(c.loop_rot_sigma_deg) ** 2 + (np.radians(c.drift_rot_deg_per_m) * travel) ** 2
+        trans = loops * c.loop_trans_sigma**2 + (c.drift_trans_per_m * travel) ** 2
+        return np.array([rot] * 3 + [trans] * 3)
+
+    def unary_distance(self, c: Closure) -> float:
+        """Squared Mahalanobis distance of the closure's correction to the odometry."""
+        e = _log(np.linalg.inv(self.relative(c.match, c.query)) @ c.T_match_query)
+        travel = abs(self.travel[c.query] - self.travel[c.match])
+        return float(np.sum(e**2 / self._sigmas2(travel, 1)))
+
+    def pair_distance(self, a: Closure, b: Closure) -> float:
+        """Squared Mahalanobis distance of the cycle a -> odometry -> b^-1 -> odometry from the identity."""
+        cycle = a.T_match_query @ self.relative(a.query, b.query) @ np.linalg.inv(b.T_match_query) \
+            @ self.relative(b.match, a.match)  # maps match_a into itself: identity if both are right
+        travel = abs(self.travel[a.query] - self.travel[b.query]) + abs(self.travel[a.match] - self.travel[b.match])
+        return float(np.sum(_log(cycle) ** 2 / self._sigmas2(travel, 2)))
+
+    def consistent(self, a: Closure, b: Closure) -> bool:
+        return self.pair_distance(a, b) <= self.bound
+
+    # -- the decision ---------------------------------------------------------------------------------
+    def add(self, closure: Closure) -> tuple[str, list[Closure]]:
+        """Offer a verified closure; returns (its status, the closures committed now, oldest first).
+
+        Status: "inconsistent with odometry" (dropped), "inconsistent with committed closures"
+        (dropped), "committed" or "pending".
+        """
+        if not self.config.enabled:
+            self.committed.append(closure)
+            return "committed", [closure]
+        if self.unary_distance(closure) > self.bound:
+            return "inconsistent with odometry", []
+        if not all(self.consistent(closure, c) for c in self.committed):
+            return "inconsistent with committed closures", []
+        self.pending.append(closure)
+        if len(self.pending) > self.config.max_pending:
+            self.pending.pop(0)
+        clique = self._max_clique(self.pending)
+        if closure in clique and len(self.committed) + len(clique) >= self.config.min_support:
+            self.committed += clique
+            self.pending = [p for p in self.pending if p not in clique
+                            and all(self.consistent(p, c) for c in clique)]
+            return "committed", clique
+        return "pending", []
+
+    def _max_clique(self, nodes: list[Closure]) -> list[Closure]:
+        """The largest pairwise-consistent subset of ``nodes`` (Bron-Kerbosch with pivoting), in order.
+
+        Ties go to the clique with the newest closure (the one just added is last in ``nodes``).
+        """
+        n = len(nodes)
+        adj = [set() for _ in range(n)]
+        for i in range(n):
+            for j in range(i + 1, n):
+                if self.consistent(nodes[i], nodes[j]):
+                    adj[i].add(j)
+                    adj[j].add(i)
+        best: list[int] = []
+
+        def expand(r: list[int], p: set[int], x: set[int]) -> None:
+            nonlocal best
+            if not p and not x:
+                if len(r) > len(best) or (len(r) == len(best) and max(r) > max(best)):
+                    best = list(r)
+                return
+            if len(r) + len(p) < len(best):
+                return
+            pivot = max(p | x, key=lambda u: len(adj[u] & p))
+            for v in sorted(p - adj[pivot]):
+                expand(r + [v], p & adj[v], x & adj[v])
+                p = p - {v}
+                x = x | {v}
+
+        if n:
+            expand([], set(range(n)), set())
+        return [nodes[i] for i in sorted(best)]
