@@ -10,13 +10,17 @@ odometry:
     initial_threshold: 10.0  # handheld: 5-12 deg of rotation between keyframes (kiss-icp default 2.0 diverges)
 keynodes:
   spacing_m: 1.0          # short: handheld
-  cloud: local_map        # a single Livox scan is too sparse and narrow for place recognition
+  cloud: submap           # a single Livox scan is too sparse and narrow: the keynode's own neighbouring scans
+  submap_scans: 10        # each side of the keynode scan (~2 m of walking, a wider field of view when turning)
+  submap_m: 3.0
   cloud_range: 30.0
 descriptor:
   max_range: 30.0
   sensor_height: null     # heights above the lowest point (the sensor height is not fixed)
 detector:
   exclude_recent_m: 15.0
+  exclude_recent_s: 30.0      # walking pace: travel alone is overstated by jittery odometry
+  exclude_recent_keynodes: 21 # > 2 x submap_scans: no two compared submaps share a scan
 verification:
   voxel_size: 0.25
   coarse_voxel_size: 0.5

@@ -8,8 +8,9 @@ odometry:
     initial_threshold: 6.0
 keynodes:
   spacing_m: 10.0
-  cloud: local_map
+  cloud: scan             # one 360 deg scan of ~13k points is enough, and it is the keynode's own evidence
 descriptor:
   sensor_height: 1.8
 detector:
   exclude_recent_m: 100.0
+  exclude_recent_s: 30.0

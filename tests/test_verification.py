@@ -236,3 +236,38 @@ def test_information_matches_gtsam_perturbation():
     swapped = info[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])]
     ratios = [cost(xi) / (xi @ swapped @ xi) for xi in rng.normal(0, 1e-3, (10, 6))]
     assert max(ratios) / min(ratios) > 1.5
+
+
+def _kitti_pairs():
+    """(scan_a, scan_b, label, T_a_b) rows of kitti_loop_pairs/pairs.txt, and the scan folder."""
+    from conftest import shared_data
+
+    root = shared_data("real/kitti_loop_pairs")
+    rows = []
+    for line in (root / "pairs.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            a, b, label, *T = line.split()
+            rows.append((a, b, label, np.vstack([np.asarray(T, float).reshape(3, 4), [0, 0, 0, 1]])))
+    return root / "scans", rows
+
+
+@pytest.mark.realdata
+def test_real_kitti_loop_pairs_from_no_guess():
+    """Real HDL-64 scans (KITTI 00 and 08), no pose or yaw guess: both loops (one driven the other way,
+    149 deg of yaw) are accepted within 0.3 m / 1 deg of the ground truth; the pair 308 m apart is not."""
+    scans, rows = _kitti_pairs()
+    assert [r[2] for r in rows] == ["loop", "loop", "no_loop"]
+
+    def load(name: str) -> np.ndarray:
+        return np.fromfile(scans / name, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+
+    for a, b, label, T_a_b in rows:
+        # pairs.txt gives the pose of scan b in scan a's frame: with b as the query and a as the match
+        # that is verify's T_match_query.
+        v = verify(load(b), load(a), VerificationConfig(), yaw_guess=None)
+        if label == "loop":
+            assert v.accepted, (a, b, v.reason)
+            t_err, r_err = pose_error(T_a_b, v.T_match_query)
+            assert t_err <= 0.3 and r_err <= 1.0, (a, b, t_err, r_err)
+        else:
+            assert not v.accepted, (a, b, v.reason)
