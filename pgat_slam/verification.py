@@ -1,25 +1,34 @@
 """Geometric verification of a loop candidate: register the query keynode cloud to the match's.
 
-Both clouds are (N, 3) float64 in their own sensor frames; the drifted odometry poses are not
-used. Steps:
+Both clouds are (N, 3) float64 in their own sensor frames, each built from its own keynode's scans
+(pgat_slam.keynodes); no odometry pose enters, so the result is evidence independent of the
+odometry's relative pose. Steps:
 
-1. Voxel-downsample both clouds (``voxel_size``); estimate the match cloud's normals.
-2. Initial alignment hypotheses. Yaw: the candidate's ``yaw_guess`` if given, else the
-   ``num_yaw_hypotheses`` best local minima of the Scan Context distance over column shifts
-   (:func:`pgat_slam.descriptors.shift_distances`), optionally the first turned by 180 deg. For
-   each yaw the xy translation is the peak of the cross-correlation of bird's-eye-view structure
-   images (:func:`bev_translation`). Optionally (or instead) an FPFH + RANSAC global registration
-   (open3d).
+1. Voxel-downsample both clouds (``voxel_size``); estimate the match cloud's normals. Cheap
+   rejections first: too few points, too little structure above the ground.
+2. Initial alignment hypotheses, never from odometry. Yaw: the candidate's ``yaw_guess`` and (with
+   ``initial_alignment: auto``, or without a guess) the ``num_yaw_hypotheses`` best local minima of
+   the Scan Context distance over column shifts (:func:`pgat_slam.descriptors.shift_distances`),
+   optionally the first turned by 180 deg. For each yaw the xy translation is the peak of the
+   cross-correlation of bird's-eye-view structure images (:func:`bev_translation`). Global
+   registration (FPFH features + RANSAC, open3d) is added when configured, or under ``auto`` only
+   when the yaw hypotheses fit badly (coarse fitness below min_fitness) or are ambiguous (a distinct
+   rival within ``min_margin``), which keeps it off most candidates.
 3. Point-to-plane ICP (open3d, Tukey kernel) over the ``icp_distances`` schedule (max
    correspondence distances, coarse to fine): every hypothesis gets ``hypothesis_iterations`` of
    the first stage on ``coarse_voxel_size`` clouds; the one with the highest fitness there runs
    all but the last stage on the coarse clouds (rejected if its coarse fitness, which is measured
    at the wider coarse_voxel_size distance, is already below min_fitness) and the last stage on
    the ``voxel_size`` clouds.
-4. One more ICP iteration from the result must barely move it ("icp did not converge" otherwise);
-   fitness and inlier RMSE are measured there, at the last distance of the schedule.
-5. Acceptance: |translation| <= max_translation, fitness >= min_fitness, inlier RMSE <=
-   max_inlier_rmse, voxel overlap >= min_overlap; the first failed test is the rejection reason.
+4. One more ICP iteration from the result must barely move it ("icp did not converge" otherwise).
+   Fitness (fraction of the query's structure points with a match structure point within the last
+   ICP distance), inlier RMSE and voxel overlap are measured on structure (non-ground) points only.
+5. Acceptance, each test meaningful on sparse clouds too (fitness alone is not): converged; the
+   best hypothesis beats every distinct rival by ``min_margin`` (self-similar roads and corridors
+   give several almost equal alignments); fine ICP stays within ``max_refinement_m`` /
+   ``max_refinement_deg`` of the coarse estimate it started from (coarse and fine agree);
+   |translation| <= max_translation; fitness >= min_fitness; inlier RMSE <= max_inlier_rmse;
+   overlap >= min_overlap. The first failed test is the rejection reason.
 
 :func:`information_from_icp` gives the 6x6 information matrix of an accepted registration in
 GTSAM's tangent order.
@@ -90,6 +99,8 @@ class VerificationConfig(BaseModel):
         description="metres; extent of the bird's-eye-view images whose correlation gives the initial translation",
     )
     fpfh_max_iterations: int = Field(100_000, gt=0, description="RANSAC iterations of the FPFH registration")
+    fpfh_max_nn: int = Field(100, ge=5, description="neighbours (within 5 coarse voxels) of one FPFH feature")
+    fpfh_mutual: bool = Field(True, description="FPFH correspondences must be mutual nearest neighbours")
     fpfh_seed: int = Field(0, ge=0, description="seed of open3d's random generator for the FPFH RANSAC")
     icp_distances: list[float] = Field(
         [2.0, 1.0, 0.5], description="metres; ICP max correspondence distance per stage, coarse to fine"
@@ -187,17 +198,18 @@ def bev_translation(query_xy: np.ndarray, match_xy: np.ndarray, cell: float, rad
 
 
 def _fpfh_ransac(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, voxel: float,
-                 max_iterations: int, seed: int) -> np.ndarray:
+                 config: "VerificationConfig") -> np.ndarray:
     """(4, 4) T_match_query from FPFH feature matching + RANSAC on ``voxel``-downsampled clouds."""
-    o3d.utility.random.seed(seed)  # open3d's global generator: reproducible RANSAC
+    o3d.utility.random.seed(config.fpfh_seed)  # open3d's global generator: reproducible RANSAC
+    max_iterations = config.fpfh_max_iterations
     feats = [
         reg.compute_fpfh_feature(
-            _with_normals(pcd, voxel), o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+            _with_normals(pcd, voxel), o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=config.fpfh_max_nn)
         )
         for pcd in (query, match)
     ]
     result = reg.registration_ransac_based_on_feature_matching(
-        query, match, feats[0], feats[1], True, 1.5 * voxel,
+        query, match, feats[0], feats[1], config.fpfh_mutual, 1.5 * voxel,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
         reg.RANSACConvergenceCriteria(max_iterations, 0.999),
@@ -324,8 +336,7 @@ def verify(
         used_global = best is None or best[3] < config.min_fitness or (
             second is not None and second[3] > (1 - config.min_margin) * best[3])
     if used_global:
-        T_g = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config.fpfh_max_iterations,
-                           config.fpfh_seed)
+        T_g = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config)
         try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
 
     best, second = _best_and_rival(hypotheses, config)

@@ -93,3 +93,24 @@ def test_bad_keynodes_and_maps(tmp_path):
         LoopCloser.load(tmp_path / "x.npz")
     with pytest.raises(ValueError, match="does not exist"):
         LoopCloser.load(tmp_path / "missing.npz")
+
+
+def test_closures_measure_the_place_not_the_drifted_odometry(tiny_sequence):
+    """Keynode poses with 2 % drift: a closure's pose comes from the two keynodes' own scans, so it agrees
+    with the truth and differs from the drifted odometry's relative pose by metres."""
+    seq = open_sequence(tiny_sequence)
+    closer = LoopCloser(_config())
+    gt = [seq.gt_poses[k * STEP] for k in range(len(range(0, len(seq), STEP)))]
+    travel = np.concatenate([[0.0], np.cumsum([np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in zip(gt[:-1], gt[1:])])])
+    closures = []
+    for k, (T, d) in enumerate(zip(gt, travel)):
+        drift = np.eye(4)
+        drift[:3, 3] = [0.02 * d, 0.01 * d, 0.0]  # world-frame position drift growing with travel
+        closures += closer.add_keynode(k, drift @ T, seq[k * STEP][0], float(k))
+    assert closures
+    for c in closures:
+        T_gt = np.linalg.inv(gt[c.match_id]) @ gt[c.query_id]
+        assert np.linalg.norm((np.linalg.inv(T_gt) @ c.T_match_query)[:3, 3]) < 0.3
+    for d in closer.decisions:
+        if d["accepted"]:
+            assert d["odometry_difference_m"] > 1.0, d  # not the odometry's relative pose
