@@ -12,6 +12,10 @@ Frames: ``pose`` is T_world_sensor in the caller's frame (odometry or optimised)
 positions relative to other keynodes in a local window (P-GAT normalises every subgraph), never an
 absolute frame. A closure's ``T_match_query`` is the query keynode's pose in the match keynode's frame,
 measured by registration of the two keynode clouds; the factor is BetweenFactorPose3(match, query).
+A verified closure enters the returned list only once it is consistent with the odometry and the other
+closures (pgat_slam.consistency); a first, lone one waits for support, so ``add_keynode`` may return
+closures whose query is an earlier keynode. Each decision records its ``consistency`` status and the
+registration's difference from the odometry's relative pose (``odometry_difference_m`` / ``_deg``).
 """
 
 from __future__ import annotations
@@ -231,6 +235,10 @@ class LoopCloser:
             raise ValueError(f"{path} was built with encoder '{arrays['encoder']}', not '{closer.encoder.name}'")
         closer.db = KeynodeDatabase.from_arrays(arrays)
         closer.decisions = json.loads(str(arrays["decisions_json"]))
-        closer.consistency = ConsistencyChecker.from_arrays(closer.config.consistency, arrays, closer._closure_of)
+        if "consistency_odometry" in arrays:
+            closer.consistency = ConsistencyChecker.from_arrays(closer.config.consistency, arrays, closer._closure_of)
+        else:  # a map saved before the consistency check: its chain from the saved poses, no closures
+            for k, pose in enumerate(closer.db.poses):
+                closer.consistency.add_keynode(np.linalg.inv(closer.db.poses[k - 1]) @ pose if k else np.eye(4))
         closer.detector.reset()
         return closer

@@ -108,3 +108,17 @@ def test_disabled_commits_everything():
     c, gt = checker(rng, ConsistencyConfig(enabled=False))
     far = Closure("far", 110, 10, pose(50.0, 0.0, 0.0))
     assert c.add(far) == ("committed", [far])
+
+
+def test_state_round_trips_through_arrays():
+    rng = np.random.default_rng(6)
+    c, gt = checker(rng)
+    c.add(true_closure(gt, 110, 10, rng))  # pending
+    c.add(Closure(7, 115, 15, np.linalg.inv(gt[15]) @ gt[115]))  # commits both
+    c.add(Closure(8, 100, 3, np.linalg.inv(gt[3]) @ gt[100] @ pose(0.0, 0.0, np.radians(0.1))))
+    c.committed[0].key = 5  # int keys for storage
+    back = ConsistencyChecker.from_arrays(c.config, c.to_arrays())
+    np.testing.assert_allclose(np.asarray(back.odometry), np.asarray(c.odometry))
+    assert [x.key for x in back.committed] == [x.key for x in c.committed]
+    assert [x.key for x in back.pending] == [x.key for x in c.pending]
+    assert back.unary_distance(back.committed[1]) == pytest.approx(c.unary_distance(c.committed[1]))
