@@ -12,6 +12,10 @@ Frames: ``pose`` is T_world_sensor in the caller's frame (odometry or optimised)
 positions relative to other keynodes in a local window (P-GAT normalises every subgraph), never an
 absolute frame. A closure's ``T_match_query`` is the query keynode's pose in the match keynode's frame,
 measured by registration of the two keynode clouds; the factor is BetweenFactorPose3(match, query).
+A verified closure enters the returned list only once it is consistent with the odometry and the other
+closures (pgat_slam.consistency); a first, lone one waits for support, so ``add_keynode`` may return
+closures whose query is an earlier keynode. Each decision records its ``consistency`` status and the
+registration's difference from the odometry's relative pose (``odometry_difference_m`` / ``_deg``).
 """
 
 from __future__ import annotations
@@ -26,10 +30,12 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from pgat_slam.config import Config
+from pgat_slam.consistency import Closure, ConsistencyChecker
 from pgat_slam.descriptors import Encoder, ScanContextEncoder, make_encoder
 from pgat_slam.detectors import KeynodeDatabase, LoopDetector, make_detector
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
+from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
 from pgat_slam.verification import information_from_icp, verify
@@ -49,6 +55,7 @@ class LoopCloser:
         self.detector = detector or make_detector(self.config)
         self._contexts = ScanContextEncoder(self.config.descriptor)  # yaw guesses for every detector
         self.db = KeynodeDatabase()
+        self.consistency = ConsistencyChecker(self.config.consistency)  # PCM over the verified closures
         self.decisions: list[LoopDecision] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
 
@@ -74,6 +81,7 @@ class LoopCloser:
         elif len(descriptor) != self.encoder.dim:
             raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
         context = self._contexts.scan_context(points)
+        self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))
         cloud = voxel_downsample(points, self.config.verification.voxel_size)
         query = self.db.add(keynode_id, pose, timestamp, descriptor, context, cloud)
         self.timings["descriptor"] += time.perf_counter() - t0
@@ -87,14 +95,23 @@ class LoopCloser:
         self.timings["verification"] += time.perf_counter() - t0
         return closures
 
+    def set_cloud(self, keynode_id: int, points: np.ndarray) -> None:
+        """Replace a keynode's cloud ((N, 3), its sensor frame), e.g. once the scans after it completed its submap."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        self.db.clouds[self.db.index_of(keynode_id)] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
+
     def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
+        verified = 0
         for cand in candidates:
-            if len(closures) >= self.config.detector.max_closures_per_keynode:
+            if verified >= self.config.detector.max_closures_per_keynode:
                 break
             q, match = self.db.index_of(cand.query_id), self.db.index_of(cand.match_id)
             if match >= q:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
+            if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
+                continue
             v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
             if v.accepted:
                 v = self._check_consistency(q, match, v)
@@ -114,14 +131,48 @@ class LoopCloser:
                     T_match_query=np.asarray(v.T_match_query, dtype=np.float64).round(6),  # as recorded in JSON
                     query_time=self.db.timestamps[q],
                     match_time=self.db.timestamps[match],
+                    margin=float(v.margin),
                 )
             )
             if v.accepted:
-                closures.append(
-                    LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v), cand.score,
-                                cand.detector, v)
-                )
+                verified += 1
+                closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v),
+                                      cand.score, cand.detector, v)
+                closures += self._check_pcm(q, match, closure)
         return closures
+
+    def _closure_of(self, decision: int, T: np.ndarray) -> tuple[int, LoopClosure]:
+        """The consistency key of a verified candidate, rebuilt from its decision record (after load)."""
+        d = self.decisions[decision]
+        v = Verification(True, "accepted", T, d.fitness, d.inlier_rmse, d.overlap, np.radians(d.yaw_init_deg))
+        q, match = self.db.index_of(d.query_id), self.db.index_of(d.match_id)
+        return decision, LoopClosure(d.query_id, d.match_id, T, self._information(q, match, v), d.score, d.detector, v)
+
+    def _eligible(self, q: int) -> int:
+        d = self.config.detector
+        return self.db.eligible(q, d.exclude_recent_m, d.exclude_recent_s, d.exclude_recent_keynodes)
+
+    def _check_pcm(self, q: int, match: int, closure: LoopClosure) -> list[LoopClosure]:
+        """Offer a verified closure to the consistency check (pgat_slam.consistency); returns the closures
+        that enter the graph now (this one and pending ones it supports, or none). Updates the decisions."""
+        T_odom = self.consistency.relative(match, q)  # the odometry's relative pose, for the record
+        diff_m, diff_deg = pose_difference(T_odom, closure.T_match_query)
+        status, committed = self.consistency.add(Closure((len(self.decisions) - 1, closure), q, match, closure.T_match_query))
+        record = replace(self.decisions[-1], odometry_difference_m=diff_m, odometry_difference_deg=diff_deg,
+                         consistency=status)
+        if status != "committed":
+            record = replace(record, accepted=False,
+                             reason=status if status != "pending" else "pending: awaits a consistent second closure")
+        self.decisions[-1] = record
+        out = []
+        for c in committed:
+            index, lc = c.key
+            update = {"accepted": True, "reason": "accepted", "consistency": "committed"}
+            if index != len(self.decisions) - 1:  # a pending closure that this one supports
+                update["committed_with"] = closure.query_id
+            self.decisions[index] = replace(self.decisions[index], **update)
+            out.append(lc)
+        return out
 
     def _check_consistency(self, q: int, match: int, v: Verification) -> Verification:
         """Reject a registration that would move the graph by more than drift can explain.
@@ -161,6 +212,7 @@ class LoopCloser:
     def save(self, path: Path | str) -> None:
         """Save the keynode database, the configuration and the decisions to one .npz file (atomically)."""
         arrays = self.db.to_arrays()
+        arrays.update(self.consistency.to_arrays(lambda key: key[0]))  # keys: (decision index, LoopClosure)
         arrays["format"] = np.array(MAP_FORMAT)
         arrays["config_json"] = np.array(self.config.model_dump_json())
         arrays["decisions_json"] = np.array(json.dumps([d.to_dict() for d in self.decisions]))
@@ -181,5 +233,10 @@ class LoopCloser:
             raise ValueError(f"{path} was built with encoder '{arrays['encoder']}', not '{closer.encoder.name}'")
         closer.db = KeynodeDatabase.from_arrays(arrays)
         closer.decisions = [LoopDecision.from_dict(d) for d in json.loads(str(arrays["decisions_json"]))]
+        if "consistency_odometry" in arrays:
+            closer.consistency = ConsistencyChecker.from_arrays(closer.config.consistency, arrays, closer._closure_of)
+        else:  # a map saved before the consistency check: its chain from the saved poses, no closures
+            for k, pose in enumerate(closer.db.poses):
+                closer.consistency.add_keynode(np.linalg.inv(closer.db.poses[k - 1]) @ pose if k else np.eye(4))
         closer.detector.reset()
         return closer

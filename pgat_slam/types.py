@@ -37,6 +37,7 @@ class Verification:
     inlier_rmse: float = float("inf")  # metres, over the inlier correspondences
     overlap: float = 0.0  # fraction of occupied voxels shared by both clouds after alignment
     yaw_init: float = 0.0  # rad, the coarse yaw the fine ICP started from
+    margin: float = 0.0  # 1 - coarse fitness of the best distinct rival alignment / the best's (1: no rival)
 
 
 @dataclass
@@ -80,6 +81,12 @@ class LoopDecision:
     T_match_query: np.ndarray  # (4, 4) the registration's pose of the query keynode in the match's frame (6 decimals)
     query_time: float = 0.0  # the keynodes' timestamps, seconds
     match_time: float = 0.0
+    margin: float = 1.0  # verification's margin over the best distinct rival alignment (1: no rival)
+    # the consistency check (pgat_slam.consistency), for registrations that passed verification:
+    odometry_difference_m: float | None = None  # how far the registration is from the odometry's relative pose
+    odometry_difference_deg: float | None = None
+    consistency: str | None = None  # "committed", "pending" or why the check rejected it
+    committed_with: int | None = None  # the later query keynode whose consistent closure committed this pending one
     reference: ReferenceCheck | None = None  # set by an assessment pass on a copy (pgat_slam.assessment)
 
     def to_dict(self) -> dict:
@@ -88,7 +95,10 @@ class LoopDecision:
                **self.extras, "yaw_init_deg": self.yaw_init_deg, "fitness": self.fitness,
                "inlier_rmse": self.inlier_rmse, "overlap": self.overlap, "accepted": self.accepted,
                "reason": self.reason, "T_match_query": np.asarray(self.T_match_query).round(6).tolist(),
-               "query_time": self.query_time, "match_time": self.match_time}
+               "query_time": self.query_time, "match_time": self.match_time, "margin": self.margin}
+        for key in ("odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
         if self.reference is not None:
             r = self.reference
             out |= {"gt_distance_m": r.distance_m, "gt_pose_error_m": r.pose_error_m,
@@ -98,13 +108,17 @@ class LoopDecision:
     @classmethod
     def from_dict(cls, d: dict) -> LoopDecision:
         known = {"query_id", "match_id", "detector", "score", "yaw_init_deg", "fitness", "inlier_rmse", "overlap",
-                 "accepted", "reason", "T_match_query", "query_time", "match_time"}
+                 "accepted", "reason", "T_match_query", "query_time", "match_time", "margin",
+                 "odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with"}
         reference = None
         if "gt_pose_consistent" in d:
             reference = ReferenceCheck(d["gt_distance_m"], d["gt_pose_error_m"], d["gt_pose_error_deg"],
                                        d["gt_pose_consistent"])
-        extras = {k: float(v) for k, v in d.items() if k not in known and not k.startswith("gt_")}
+        extras = {k: float(v) for k, v in d.items()
+                  if k not in known and not k.startswith("gt_") and isinstance(v, (int, float))}
         return cls(int(d["query_id"]), int(d["match_id"]), d["detector"], float(d["score"]), extras,
                    float(d["yaw_init_deg"]), float(d["fitness"]), float(d["inlier_rmse"]), float(d["overlap"]),
                    bool(d["accepted"]), d["reason"], np.asarray(d["T_match_query"], dtype=np.float64),
-                   float(d.get("query_time", 0.0)), float(d.get("match_time", 0.0)), reference)
+                   float(d.get("query_time", 0.0)), float(d.get("match_time", 0.0)), float(d.get("margin", 1.0)),
+                   d.get("odometry_difference_m"), d.get("odometry_difference_deg"), d.get("consistency"),
+                   d.get("committed_with"), reference)
