@@ -5,11 +5,14 @@
    database: a drive on a 100 m street grid with a keynode every 10 m (so places are revisited), random unit
    descriptors and Scan Context matrices; a randomly initialised model (latency does not depend on training).
    Queries are timed at the end of the database after a warm-up, so the detector's running sums and FAISS
-   index are in their steady state.
+   index are in their steady state. Two paths in the same run: ``cached`` (the default detector: incremental
+   shortlist, P-GAT's per-subgraph part kept, fused pair blocks) and ``plain`` (``cache=False``: one
+   ``PGAT.forward`` per query, the detector before caching), the baseline the speed-up is a ratio against.
 3. The memory P-GAT adds (RSS before importing torch vs. the peak after loading the model and querying a
    5000-keynode database), in a fresh interpreter.
 Everything runs with torch threads = 1 and = torch's default, and on CUDA too when it is available.
-Issue targets: <= 20 ms per keynode at 5000 keynodes with the CPU preset, flat from 100 to 5000; <= 300 MB.
+Issue targets: <= 10 ms median and <= 15 ms 95th percentile per keynode at 5000 keynodes, one CPU thread,
+the small preset, flat from 100 to 5000; <= 300 MB added.
 Outputs in OUT: pgat_latency.json, .md and pgat_latency.png (latency vs database size).
 """
 
@@ -37,7 +40,8 @@ DB_SIZES = (100, 1000, 5000)
 BATCH, NODES, DIM = 64, 20, 256
 SPACING_M, BLOCK_M = 10.0, 100.0
 MIN_PROBABILITY = 0.5  # an untrained model scores about 0.5: candidates (and their yaw search) are produced
-TARGET_MS, TARGET_MB = 20.0, 300.0
+TARGET_MS, TARGET_P95_MS, TARGET_MB = 10.0, 15.0, 300.0
+PATHS = ("cached", "plain")  # PGATDetector(cache=True) and the baseline PGATDetector(cache=False)
 
 
 def synthetic_database(size: int, seed: int = 0, dim: int = DIM, rings: int = 20, sectors: int = 60):
@@ -116,11 +120,12 @@ def _timed(fn, totals: dict, key: str):
     return wrapper
 
 
-def query_latency(db, model, device: str, queries: int, warmup: int) -> dict:
+def query_latency(db, model, device: str, queries: int, warmup: int, cache: bool = True) -> dict:
     """Time ``PGATDetector.detect`` for each of the last ``queries`` keynodes of ``db``.
 
     Returns per-query wall and CPU seconds (CPU time is what a query costs on an idle core: on a loaded
-    machine wall time also counts waiting for one) and the mean wall time of its parts: the P-GAT forward,
+    machine wall time also counts waiting for one) and the mean wall time of its parts: the P-GAT forward
+    (``PGAT.forward``, or ``prepare`` + ``match`` on the cached path),
     the rest of ``_score`` (stacking the subgraphs into tensors and back), the FAISS shortlist search,
     ``_candidates`` (averaged scores, yaw search) and the rest of ``detect`` (windows, score accumulation).
     """
@@ -131,18 +136,29 @@ def query_latency(db, model, device: str, queries: int, warmup: int) -> dict:
 
     d = Config().detector
     detector = PGATDetector(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, MIN_PROBABILITY,
-                            d.max_candidates, device)
+                            d.max_candidates, device, cache=cache)
     parts: dict[str, float] = defaultdict(float)
     detector._score = _timed(detector._score, parts, "score")
+    detector._score_cached = _timed(detector._score_cached, parts, "score")
     detector._candidates = _timed(detector._candidates, parts, "candidates")
-    detector._index.search = _timed(detector._index.search, parts, "faiss_search")
+    if cache:  # the incremental shortlist, FAISS for new nodes included
+        detector._shortlist = _timed(detector._shortlist, parts, "faiss_search")
+    else:
+        detector._index.search = _timed(detector._index.search, parts, "faiss_search")
     timed_forward, shapes = _timed(model.forward, parts, "forward"), []
+    model.prepare = _timed(model.prepare, parts, "forward")
 
     def forward(pos_a, desc_a, mask_a, pos_b, *args, **kwargs):
         shapes.append((pos_a.shape[0], pos_a.shape[1], pos_b.shape[1]))  # (pairs, query nodes, database nodes)
         return timed_forward(pos_a, desc_a, mask_a, pos_b, *args, **kwargs)
 
-    model.forward = forward
+    timed_match = _timed(model.match, parts, "forward")
+
+    def match(xa, xb, *args, **kwargs):
+        shapes.append((xa.shape[0], xa.shape[1], xb.shape[1]))
+        return timed_match(xa, xb, *args, **kwargs)
+
+    model.forward, model.match = forward, match
     start = len(db) - queries - warmup
     if start < 1:
         raise ValueError(f"a database of {len(db)} keynodes is too small for {queries} + {warmup} queries")
@@ -151,18 +167,21 @@ def query_latency(db, model, device: str, queries: int, warmup: int) -> dict:
         if q == start + warmup:
             parts.clear()
             shapes.clear()
+            detector.cache_stats = {"windows": 0, "prepared": 0}
         t0, c0 = time.perf_counter(), time.process_time()
         detector.detect(db, q)
         _sync(device)
         if q >= start + warmup:
             wall.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
-    del model.forward  # back to the class's forward
+    del model.forward, model.match, model.prepare  # back to the class's methods
     n = len(wall)
     breakdown = {"forward": parts["forward"], "score_other": parts["score"] - parts["forward"],
                  "faiss_search": parts["faiss_search"], "candidates": parts["candidates"]}
     breakdown["detect_other"] = sum(wall) - sum(breakdown.values())
+    stats = detector.cache_stats
     return {"wall_s": wall, "cpu_s": cpu, "parts_ms": {k: v / n * 1e3 for k, v in breakdown.items()},
+            "prepared_fraction": stats["prepared"] / stats["windows"] if cache and stats["windows"] else None,
             "mean_forward_shape": np.mean(shapes, axis=0).round(1).tolist() if shapes else None}
 
 
@@ -188,7 +207,8 @@ def memory_worker(spec: dict) -> dict:
     return out
 
 
-def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZES) -> dict:
+def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZES,
+                paths: tuple[str, ...] = PATHS) -> dict:
     """Measure everything, write pgat_latency.json/.md/.png into OUT, return the report."""
     import torch
 
@@ -198,7 +218,7 @@ def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZE
     default_threads = torch.get_num_threads()
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     iters = {"small": 2 if quick else 20, "paper": 1 if quick else 5}
-    queries, warmup = (8, 12) if quick else (60, 15)
+    queries, warmup = (40, 12) if quick else (100, 15)
     thread_settings = [1] if quick else sorted({1, default_threads})
 
     forward, latency = [], []
@@ -212,23 +232,27 @@ def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZE
                               f"({r['ms_per_forward']:.1f} ms / {BATCH} pairs)", highlight=False)
             for size in sizes:
                 db = synthetic_database(size)
-                t = query_latency(db, make_model("small", device), device, queries, warmup)
-                latency.append({"db_size": size, "preset": "small", "device": device, "threads": threads,
-                                "median_ms": percentile_ms(t["wall_s"], 50), "p95_ms": percentile_ms(t["wall_s"], 95),
-                                "cpu_median_ms": percentile_ms(t["cpu_s"], 50), "parts_ms": t["parts_ms"],
-                                "mean_forward_shape_pairs_n_m": t["mean_forward_shape"],
-                                "queries": len(t["wall_s"])})
-                r = latency[-1]
-                console.print(f"detect  small {device} threads={threads} db={size:5d}: median {r['median_ms']:.1f} ms "
-                              f"(CPU {r['cpu_median_ms']:.1f} ms), p95 {r['p95_ms']:.1f} ms; "
-                              + ", ".join(f"{k} {v:.1f}" for k, v in r["parts_ms"].items()), highlight=False)
+                for path in paths:  # the same database and model weights for both paths
+                    t = query_latency(db, make_model("small", device), device, queries, warmup, cache=path == "cached")
+                    latency.append({"db_size": size, "preset": "small", "device": device, "threads": threads,
+                                    "path": path, "median_ms": percentile_ms(t["wall_s"], 50),
+                                    "p95_ms": percentile_ms(t["wall_s"], 95),
+                                    "cpu_median_ms": percentile_ms(t["cpu_s"], 50),
+                                    "cpu_p95_ms": percentile_ms(t["cpu_s"], 95), "parts_ms": t["parts_ms"],
+                                    "mean_forward_shape_pairs_n_m": t["mean_forward_shape"],
+                                    "prepared_fraction": t["prepared_fraction"], "queries": len(t["wall_s"])})
+                    r = latency[-1]
+                    console.print(f"detect  small {path:<6} {device} threads={threads} db={size:5d}: median "
+                                  f"{r['median_ms']:.1f} ms (CPU {r['cpu_median_ms']:.1f} ms), p95 {r['p95_ms']:.1f} ms; "
+                                  + ", ".join(f"{k} {v:.1f}" for k, v in r["parts_ms"].items()), highlight=False)
     torch.set_num_threads(default_threads)
     memory = [run_worker({"worker": "pgat_memory", "db_size": max(sizes), "preset": p, "device": d,
                           "queries": queries}) for d in devices for p in ("small", "paper")]
 
     report = {"machine": machine, "default_threads": default_threads, "batch": BATCH, "nodes": NODES,
               "descriptor_dim": DIM, "forward": forward, "latency": latency, "memory": memory,
-              "targets": {"latency_ms_at_5000": TARGET_MS, "added_memory_mb": TARGET_MB},
+              "targets": {"latency_ms_at_5000": TARGET_MS, "p95_ms_at_5000": TARGET_P95_MS,
+                          "added_memory_mb": TARGET_MB},
               "verdict": verdict(latency, memory),
               "setup": {"spacing_m": SPACING_M, "min_probability": MIN_PROBABILITY, "queries": queries,
                         "warmup": warmup, "detector": "PGATDetector with the default Config().detector settings"}}
@@ -241,13 +265,21 @@ def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZE
 
 
 def verdict(latency: list[dict], memory: list[dict]) -> dict:
-    """The issue's targets, checked on CPU with one thread and the small preset."""
-    cpu1 = {r["db_size"]: r["median_ms"] for r in latency if r["device"] == "cpu" and r["threads"] == 1}
+    """The issue's targets, checked on CPU with one thread and the small preset, on the first path measured
+    (the cached detector unless ``--no-cache``); the speed-up is plain / cached median at the largest database."""
+    rows = [r for r in latency if r["device"] == "cpu" and r["threads"] == 1]
+    path = rows[0]["path"]
+    cpu1 = {r["db_size"]: r for r in rows if r["path"] == path}
+    plain = {r["db_size"]: r for r in rows if r["path"] == "plain"}
     largest, smallest = max(cpu1), min(cpu1)
     mem = [m["added_mb"] for m in memory if m["device"] == "cpu" and m["preset"] == "small"]
-    return {"median_ms_at_largest": cpu1[largest], "largest_db": largest,
-            "growth_smallest_to_largest": cpu1[largest] / cpu1[smallest],
-            "latency_target_met": cpu1[largest] <= TARGET_MS,
+    best = cpu1[largest]
+    return {"path": path, "median_ms_at_largest": best["median_ms"], "p95_ms_at_largest": best["p95_ms"],
+            "largest_db": largest,
+            "growth_smallest_to_largest": best["median_ms"] / cpu1[smallest]["median_ms"],
+            "speedup_vs_plain": (plain[largest]["median_ms"] / best["median_ms"]
+                                 if path != "plain" and largest in plain else None),
+            "latency_target_met": best["median_ms"] <= TARGET_MS and best["p95_ms"] <= TARGET_P95_MS,
             "added_mb_small": mem[0] if mem else None,
             "memory_target_met": bool(mem) and mem[0] <= TARGET_MB}
 
@@ -258,9 +290,10 @@ PARTS = ("forward", "score_other", "faiss_search", "candidates", "detect_other")
 def _rows(report: dict) -> tuple[list[list[str]], list[list[str]], list[list[str]]]:
     fwd = [[r["preset"], f"{r['parameters'] / 1e6:.2f} M", r["device"], str(r["threads"]), f"{r['ms_per_forward']:.1f}",
             f"{r['cpu_ms_per_forward']:.1f}", f"{r['pairs_per_s']:.0f}"] for r in report["forward"]]
-    lat = [[str(r["db_size"]), r["device"], str(r["threads"]), f"{r['median_ms']:.2f}", f"{r['p95_ms']:.2f}",
-            f"{r['cpu_median_ms']:.2f}", *(f"{r['parts_ms'][k]:.2f}" for k in PARTS),
-            "x".join(f"{v:g}" for v in r["mean_forward_shape_pairs_n_m"] or [])] for r in report["latency"]]
+    lat = [[str(r["db_size"]), r["path"], r["device"], str(r["threads"]), f"{r['median_ms']:.2f}", f"{r['p95_ms']:.2f}",
+            f"{r['cpu_median_ms']:.2f}", f"{r['cpu_p95_ms']:.2f}", *(f"{r['parts_ms'][k]:.2f}" for k in PARTS),
+            "x".join(f"{v:g}" for v in r["mean_forward_shape_pairs_n_m"] or []),
+            "-" if r.get("prepared_fraction") is None else f"{r['prepared_fraction']:.2f}"] for r in report["latency"]]
     mem = [[m["preset"], m["device"], str(m["db_size"]), f"{m['rss_before_torch_mb']:.0f}",
             f"{m['rss_after_torch_import_mb']:.0f}", f"{m['rss_after_model_mb']:.0f}", f"{m['peak_rss_mb']:.0f}",
             f"{m['added_mb']:.0f}"] for m in report["memory"]]
@@ -268,8 +301,9 @@ def _rows(report: dict) -> tuple[list[list[str]], list[list[str]], list[list[str
 
 
 FWD_COLS = ("preset", "parameters", "device", "threads", f"ms / forward ({BATCH} pairs)", "CPU ms", "pairs/s")
-LAT_COLS = ("keynodes", "device", "threads", "median [ms]", "p95 [ms]", "CPU median [ms]", "forward", "tensors",
-            "FAISS", "candidates", "rest of detect", "forward shape (pairs x N x M)")
+LAT_COLS = ("keynodes", "path", "device", "threads", "median [ms]", "p95 [ms]", "CPU median [ms]", "CPU p95 [ms]",
+            "forward", "tensors",
+            "FAISS", "candidates", "rest of detect", "forward shape (pairs x N x M)", "windows prepared afresh")
 MEM_COLS = ("preset", "device", "keynodes", "RSS before torch [MB]", "after import", "after model", "peak after queries",
             "added [MB]")
 
@@ -294,13 +328,19 @@ def to_markdown(report: dict) -> str:
         f"{report['setup']['queries']} timed queries after {report['setup']['warmup']} warm-up ones. Wall time on a "
         "loaded machine includes waiting for a core; CPU time is the query's own cost. The parts are mean wall ms: "
         "the P-GAT forward, building its input tensors and reading the output back, the FAISS shortlist search, "
-        "_candidates (averaging, yaw search) and the rest of detect (windows, score accumulation).", "",
+        "_candidates (averaging, yaw search) and the rest of detect (windows, score accumulation). Path `cached` is "
+        "the default detector, `plain` the baseline without caches (`PGATDetector(cache=False)`), measured in the "
+        "same run on the same database; 'windows prepared afresh' is the fraction of database windows whose "
+        "per-subgraph part was not kept from the previous query (random descriptors make the shortlist churn more "
+        "than real ones).", "",
         table(LAT_COLS, lat), "",
         "## Memory added by P-GAT", "", table(MEM_COLS, mem), "",
         "## Targets (CPU, one thread, small preset)", "",
-        f"- latency at {v['largest_db']} keynodes: {v['median_ms_at_largest']:.2f} ms median (target <= "
-        f"{TARGET_MS:.0f} ms): {'met' if v['latency_target_met'] else 'NOT met'}; growth from the smallest "
-        f"database: {v['growth_smallest_to_largest']:.2f}x",
+        f"- latency at {v['largest_db']} keynodes ({v['path']} path): {v['median_ms_at_largest']:.2f} ms median, "
+        f"{v['p95_ms_at_largest']:.2f} ms p95 (targets <= {TARGET_MS:.0f} / {TARGET_P95_MS:.0f} ms): "
+        f"{'met' if v['latency_target_met'] else 'NOT met'}; growth from the smallest database: "
+        f"{v['growth_smallest_to_largest']:.2f}x" + ("" if v["speedup_vs_plain"] is None else
+                                                     f"; {v['speedup_vs_plain']:.2f}x faster than the plain path"),
         f"- memory added: {_fmt_mb(v['added_mb_small'])} (target <= {TARGET_MB:.0f} MB): "
         f"{'met' if v['memory_target_met'] else 'NOT met'}", ""])
 
@@ -316,12 +356,14 @@ def plot_latency(latency: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key in sorted({(r["device"], r["threads"]) for r in latency}):
-        rows = sorted((r for r in latency if (r["device"], r["threads"]) == key), key=lambda r: r["db_size"])
+    for key in sorted({(r["device"], r["threads"], r["path"]) for r in latency}):
+        rows = sorted((r for r in latency if (r["device"], r["threads"], r["path"]) == key), key=lambda r: r["db_size"])
         x = [r["db_size"] for r in rows]
-        line, = ax.plot(x, [r["median_ms"] for r in rows], "o-", label=f"{key[0]}, {key[1]} thread(s): median")
-        ax.plot(x, [r["p95_ms"] for r in rows], "x--", color=line.get_color(), label=f"{key[0]}, {key[1]} thread(s): p95")
-    ax.axhline(TARGET_MS, color="red", lw=0.8, ls=":", label=f"target {TARGET_MS:.0f} ms")
+        name = f"{key[2]}, {key[0]}, {key[1]} thread(s)"
+        line, = ax.plot(x, [r["median_ms"] for r in rows], "o-", label=f"{name}: median")
+        ax.plot(x, [r["p95_ms"] for r in rows], "x--", color=line.get_color(), label=f"{name}: p95")
+    ax.axhline(TARGET_MS, color="red", lw=0.8, ls=":", label=f"target median {TARGET_MS:.0f} ms")
+    ax.axhline(TARGET_P95_MS, color="red", lw=0.8, ls="-.", label=f"target p95 {TARGET_P95_MS:.0f} ms")
     ax.set_xscale("log")
     ax.set_xlabel("keynodes in the database")
     ax.set_ylabel("PGATDetector.detect per keynode [ms]")
@@ -346,8 +388,10 @@ def print_report(report: dict) -> None:
             t.add_row(*r)
         out.print(t)
     v = report["verdict"]
-    console.print(f"latency target {'met' if v['latency_target_met'] else 'NOT met'}: {v['median_ms_at_largest']:.2f} ms "
-                  f"at {v['largest_db']} keynodes ({v['growth_smallest_to_largest']:.2f}x the smallest); memory target "
+    speedup = "" if v["speedup_vs_plain"] is None else f", {v['speedup_vs_plain']:.2f}x faster than plain"
+    console.print(f"latency target {'met' if v['latency_target_met'] else 'NOT met'} ({v['path']} path): "
+                  f"{v['median_ms_at_largest']:.2f} ms median, {v['p95_ms_at_largest']:.2f} ms p95 at {v['largest_db']} "
+                  f"keynodes ({v['growth_smallest_to_largest']:.2f}x the smallest{speedup}); memory target "
                   f"{'met' if v['memory_target_met'] else 'NOT met'}: {_fmt_mb(v['added_mb_small'])}", highlight=False)
     for f in report.get("files", []):
         console.print(f"wrote {f}", highlight=False)
@@ -361,6 +405,7 @@ def main(
     out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", help="output folder"),
     quick: bool = typer.Option(False, "--quick", help="fewer iterations and queries (well under 2 minutes)"),
     sizes: Optional[str] = typer.Option(None, help="comma-separated database sizes (default 100,1000,5000)"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="measure only the plain detector (cache=False)"),
 ) -> None:
     """P-GAT forward throughput, live detector latency versus database size, and memory."""
     try:
@@ -369,7 +414,7 @@ def main(
         console.print(f"[bold red]error:[/] --sizes must be comma-separated integers, got '{sizes}'", highlight=False)
         raise typer.Exit(code=2)
     try:
-        report = run_latency(out, quick, size_list)
+        report = run_latency(out, quick, size_list, ("plain",) if no_cache else PATHS)
     except ValueError as e:
         console.print(f"[bold red]error:[/] {str(e).splitlines()[0]}", highlight=False)
         raise typer.Exit(code=2)

@@ -116,9 +116,12 @@ class DescriptorIndex:
         self.exclude_recent_m = exclude_recent_m
         self._index: faiss.IndexFlatIP | None = None
 
-    def sync(self, db: KeynodeDatabase, query: int) -> int:
-        """Index every keynode more than ``exclude_recent_m`` of travel before ``query``; returns how many."""
-        n = db.eligible(query, self.exclude_recent_m)
+    def sync(self, db: KeynodeDatabase, query: int, eligible: int | None = None) -> int:
+        """Index every keynode more than ``exclude_recent_m`` of travel before ``query``; returns how many.
+
+        ``eligible``: that count when the caller already has it (``db.eligible`` converts the travel list).
+        """
+        n = db.eligible(query, self.exclude_recent_m) if eligible is None else eligible
         if self._index is None:
             self._index = faiss.IndexFlatIP(len(db.descriptors[query]))
         if self._index.ntotal > n:  # the database was rewound: rebuild

@@ -292,6 +292,96 @@ class PGAT(nn.Module):
         return out
 
 
+    # -- the live detector's path: per-subgraph work done once, the pairs' work in fused calls -------------
+    @property
+    def prepares_first_intra(self) -> bool:
+        """Whether ``prepare`` includes the first layer's intra block (not when it is also the last layer,
+        whose attention weights ``match`` may have to return)."""
+        return len(self.layers) > 1 and self.layers[0].intra is not None
+
+    def prepare(self, pos: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """What depends on one subgraph alone: encode, then the first intra block. (B,N,3), (B,N,E), (B,N) -> (B,N,W).
+
+        The result depends only on the subgraph's own nodes (positions, descriptors), so a caller may keep
+        it for a subgraph that recurs across queries and pass it to ``match`` with any partner.
+        """
+        x = self.encode(pos, desc, mask)
+        if self.prepares_first_intra:
+            x, _ = _block(self.layers[0].intra, x, x, *_masks(mask, x.dtype))
+        return x
+
+    def match(self, xa: torch.Tensor, xb: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor,
+              return_attention: bool = False) -> dict[str, torch.Tensor]:
+        """``forward`` from two prepared states: xa (B,N,W), xb (B,M,W) from ``prepare``; same outputs.
+
+        Both subgraphs go through each block in one call: they are padded to P = max(N, M) nodes and stacked
+        on the batch axis, A then B, (2B,P,W). An intra block then attends within each half, an inter block
+        from each half to the other (the senders are the stack with its halves swapped). Padding never
+        changes a valid output (masked attention and normalisation), so this equals two separate calls.
+        Attention weights, when asked for, are those of the last layer only (``forward``'s default).
+        """
+        B, N, M = xa.shape[0], xa.shape[1], xb.shape[1]
+        P = max(N, M)
+        x = torch.cat([F.pad(xa, (0, 0, 0, P - N)), F.pad(xb, (0, 0, 0, P - M))])  # (2B,P,W)
+        mask = torch.cat([F.pad(mask_a, (0, P - N)), F.pad(mask_b, (0, P - M))])  # (2B,P)
+        valid, count, bias = _masks(mask, x.dtype)
+        swapped_bias = torch.cat([bias[B:], bias[:B]])  # the other subgraph's senders
+        att: dict[str, torch.Tensor] = {}
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            weights = return_attention and i == last
+            if layer.intra is not None and not (i == 0 and self.prepares_first_intra):
+                x, w = _block(layer.intra, x, x, valid, count, bias)
+                if weights:
+                    att |= {"intra_a": w[:B, :, :N, :N], "intra_b": w[B:, :, :M, :M]}
+            if layer.inter is not None:
+                x, w = _block(layer.inter, x, torch.cat([x[B:], x[:B]]), valid, count, swapped_bias)
+                if weights:
+                    att |= {"inter_ab": w[:B, :, :N, :M], "inter_ba": w[B:, :, :M, :N]}
+        fa = F.normalize(self.final_proj(x[:B, :N]), dim=-1)  # (B,N,O)
+        fb = F.normalize(self.final_proj(x[B:, :M]), dim=-1)  # (B,M,O)
+        valid = mask_a[:, :, None] & mask_b[:, None, :]  # (B,N,M)
+        sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
+        eps = self.cfg.prob_eps
+        prob = torch.where(valid, (0.5 * sim + 0.5).clamp(eps, 1 - eps), 0.0)
+        return {"prob": prob, "sim": sim, "desc_a": fa, "desc_b": fb} | att
+
+
+def _masks(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """mask (B,N) bool -> what ``_block`` uses: valid (B,N,1) 0/1, count (B,1,1) valid nodes (at least 1),
+    bias (B,1,1,N) additive attention mask, 0 for a valid sender and -inf for padding."""
+    valid = mask[..., None].to(dtype)
+    bias = torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, float("-inf"))
+    return valid, valid.sum(1, keepdim=True).clamp_min(1.0), bias[:, None, None]
+
+
+def _block(block: AttentionalBlock, x: torch.Tensor, s: torch.Tensor, valid_x: torch.Tensor, count_x: torch.Tensor,
+           bias_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``AttentionalBlock.forward`` written out, for ``PGAT.prepare`` and ``PGAT.match``.
+
+    x (B,N,D) receivers, s (B,M,D) senders, valid_x (B,N,1) and count_x (B,1,1) from ``_masks`` of the
+    receivers, bias_s (B,1,1,M) that of the senders -> (B,N,D), weights (B,H,N,M). Same result; faster on
+    CPU for subgraphs of a few dozen nodes, where torch's softmax kernel (and the fused attention built on
+    it) costs several times the exp-and-sum written here, and the masked normalisation reuses the masks.
+    """
+    a = block.attn
+    B, N, D = x.shape
+    M, H = s.shape[1], a.num_heads
+    q = a.q(x).view(B, N, H, D // H).transpose(1, 2).reshape(B * H, N, D // H)
+    k, v = a.kv(s).view(B, M, 2, H, D // H).permute(2, 0, 3, 1, 4).reshape(2, B * H, M, D // H)
+    logits = torch.baddbmm(bias_s.expand(B, H, N, M).reshape(B * H, N, M), q, k.transpose(1, 2),
+                           alpha=1 / math.sqrt(D // H))  # (BH,N,M)
+    e = (logits - logits.amax(-1, keepdim=True)).exp_()  # every row has a valid sender: the max is finite
+    w = e.div_(e.sum(-1, keepdim=True))  # (BH,N,M)
+    m = a.out((w @ v).view(B, H, N, D // H).transpose(1, 2).reshape(B, N, D))
+    h = block.fc1(torch.cat([x, m], -1))  # (B,N,F), then MaskedNorm over the valid nodes
+    norm, count = block.norm, count_x * h.shape[-1]
+    d = h - (h * valid_x).sum((1, 2), keepdim=True) / count
+    var = (d * d * valid_x).sum((1, 2), keepdim=True) / count
+    h = torch.relu(torch.addcmul(norm.bias, d * torch.rsqrt(var + norm.eps), norm.weight))
+    return x + block.fc2(h), w.view(B, H, N, M)
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)

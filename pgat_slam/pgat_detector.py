@@ -15,6 +15,19 @@ When keynode q arrives:
 5. Candidates: for each query-window node, its best database node by averaged probability, if at least
    ``min_probability`` and not yet verified; the best ``max_candidates`` of those, highest first.
 Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
+
+With ``cache`` (the default) nothing that a query shares with the previous one is recomputed, and the
+outputs are the same (within float rounding; tests/test_pgat_detector.py compares both paths):
+- travel is kept as a growing numpy array instead of converting the database's list per query;
+- the shortlist is incremental: each query-window node keeps its nearest neighbours and how many
+  keynodes were indexed then; later queries score only the keynodes indexed since (a new node is searched
+  in full once);
+- P-GAT's per-subgraph part (``PGAT.prepare``: encoding and the first intra block) runs once for the
+  query window instead of once per pair, and is kept for each database window while its members and
+  their positions are unchanged (an optimised pose invalidates it); the pairs then go through
+  ``PGAT.match``, which runs both subgraphs of every pair through each block in one call.
+``cache=False`` is the plain path (one ``PGAT.forward`` per query, FAISS over the whole window), kept as
+the baseline of ``benchmarks/pgat_latency.py --no-cache``.
 """
 
 from __future__ import annotations
@@ -43,7 +56,8 @@ class PGATDetector(LoopDetector):
     name = "pgat"
 
     def __init__(self, model: PGAT, window_m: float, exclude_recent_m: float, shortlist_k: int,
-                 min_probability: float, max_candidates: int, device: str = "cpu", keep_attention: bool = True):
+                 min_probability: float, max_candidates: int, device: str = "cpu", keep_attention: bool = True,
+                 cache: bool = True):
         self.model = model.to(device).eval()
         self.window_m = window_m
         self.exclude_recent_m = exclude_recent_m
@@ -52,6 +66,7 @@ class PGATDetector(LoopDetector):
         self.max_candidates = max_candidates
         self.device = torch.device(device)
         self.keep_attention = keep_attention
+        self.cache = cache
         self.reset()
 
     @classmethod
@@ -76,10 +91,32 @@ class PGATDetector(LoopDetector):
         self._verified: set[tuple[int, int]] = set()
         self.last: dict | None = None  # what the last forward pass saw, for visualisation
         self.used_positions: list[tuple[int, int]] = []  # (query, newest db position used): causality audit
+        self._travel = np.zeros(0)  # (capacity,) m, db.travel copied as it grows; valid up to _travel_n
+        self._travel_n = 0
+        self._hits: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # pos -> (indexed, sims (k,), ids (k,))
+        self._prepared: dict[tuple[int, int], tuple[list[int], np.ndarray, torch.Tensor]] = {}  # (lo, hi) -> ids, pos, (M,W)
+        self.cache_stats = {"windows": 0, "prepared": 0}  # database windows scored / prepared afresh
+
+    def _travel_array(self, db: KeynodeDatabase) -> np.ndarray:
+        """db.travel as a numpy array (len(db),); with the cache, only the keynodes added since are copied."""
+        if not self.cache:
+            return np.asarray(db.travel)
+        n, have = len(db.travel), self._travel_n
+        if have > n or (have and self._travel[have - 1] != db.travel[have - 1]):  # rewound or replaced
+            have = 0
+            self._hits.clear()
+            self._prepared.clear()
+        if n > len(self._travel):
+            grown = np.zeros(max(2 * len(self._travel), n, 256))
+            grown[:have] = self._travel[:have]
+            self._travel = grown
+        self._travel[have:n] = db.travel[have:n]
+        self._travel_n = n
+        return self._travel[:n]
 
     # -- windows ---------------------------------------------------------------------------------------
-    def _query_window(self, db: KeynodeDatabase, q: int) -> np.ndarray:
-        travel = np.asarray(db.travel[: q + 1])
+    def _query_window(self, travel: np.ndarray, q: int) -> np.ndarray:
+        travel = travel[: q + 1]
         start = int(np.searchsorted(travel, travel[q] - self.window_m, side="left"))
         return np.arange(start, q + 1)
 
@@ -90,26 +127,32 @@ class PGATDetector(LoopDetector):
 
     # -- detection -------------------------------------------------------------------------------------
     def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
-        window = self._query_window(db, query)
+        travel = self._travel_array(db)
+        window = self._query_window(travel, query)
         alive = set(window.tolist())
         self._sums = {k: v for k, v in self._sums.items() if k[0] in alive}
-        n = self._index.sync(db, query)
+        eligible = int(np.searchsorted(travel[: query + 1], travel[query] - self.exclude_recent_m, side="right"))
+        n = self._index.sync(db, query, eligible if self.cache else None)
         if n == 0:
             return []
 
         # Shortlist: nearest old keynodes of every query-window node, best shortlist_k overall.
         k = min(self.shortlist_k, n)
-        sims, idx = self._index.search(np.stack([db.descriptors[i] for i in window]), k)
+        sims, idx = self._shortlist(db, window, n, k) if self.cache else \
+            self._index.search(np.stack([db.descriptors[i] for i in window]), k)
         best: dict[int, float] = {}
         for s, j in zip(sims.ravel(), idx.ravel()):
             if j >= 0 and s > best.get(int(j), -np.inf):
                 best[int(j)] = float(s)
         centres = sorted(best, key=lambda j: (-best[j], j))[:k]
-        travel = np.asarray(db.travel)
         windows = sorted({self._database_window(travel, c, n) for c in centres})
         self.used_positions.append((query, max(hi for _, hi in windows) - 1))
 
-        probs, attention = self._score(db, window, windows)
+        probs, attention = (self._score_cached if self.cache else self._score)(db, window, windows)
+        if self.cache:
+            self._accumulate(travel, window, windows, probs)
+            self._remember(db, query, window, windows, probs, attention)
+            return self._candidates(db, window)
         for (lo, hi), p in zip(windows, probs):
             for a, i in enumerate(window):
                 # an older query-window node may sit close to the database: keep only pairs that are
@@ -123,6 +166,97 @@ class PGATDetector(LoopDetector):
                     acc[1] += 1
         self._remember(db, query, window, windows, probs, attention)
         return self._candidates(db, window)
+
+    def _accumulate(self, travel: np.ndarray, window: np.ndarray, windows: list[tuple[int, int]], probs) -> None:
+        """The loop of ``detect`` on Python floats: the same sums, in the same order, in a fraction of the time.
+
+        Travel is non-decreasing, so the pairs of query node i that lie outside i's recent band are the
+        database window's first ``searchsorted(travel[lo:hi], travel[i] - exclude_recent_m)`` nodes.
+        """
+        sums = self._sums
+        limits = travel[window] - self.exclude_recent_m  # (N,)
+        for (lo, hi), p in zip(windows, probs):
+            counts = np.searchsorted(travel[lo:hi], limits, side="left").tolist()
+            for i, row, c in zip(window.tolist(), p.tolist(), counts):
+                for j, v in zip(range(lo, lo + c), row[:c]):
+                    acc = sums.get((i, j))
+                    if acc is None:
+                        sums[(i, j)] = [v, 1]
+                    else:
+                        acc[0] += v
+                        acc[1] += 1
+
+    def _shortlist(self, db: KeynodeDatabase, window: np.ndarray, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each window node's k nearest of the n indexed keynodes: similarities (Q, k), positions (Q, k).
+
+        A node seen by an earlier query merges its kept neighbours with the keynodes indexed since; a node
+        seen first (the query) is searched in full. k only grows while n < shortlist_k, and then the kept
+        lists hold every indexed keynode, so the merge is exact.
+        """
+        self._hits = {i: h for i, h in self._hits.items() if i >= window[0] and h[0] <= n}
+        fresh = [i for i in window.tolist() if i not in self._hits]
+        if fresh:
+            s, j = self._index.search(np.stack([db.descriptors[i] for i in fresh]), k)
+            self._hits |= {i: (n, s[r], j[r]) for r, i in enumerate(fresh)}
+        sims, idx = np.empty((len(window), k), np.float32), np.empty((len(window), k), np.int64)
+        for r, i in enumerate(window.tolist()):
+            done, s, j = self._hits[i]
+            if done < n:  # score the keynodes indexed since, keep the best k
+                new = np.stack(db.descriptors[done:n]) @ db.descriptors[i]  # (n - done,)
+                s, j = np.concatenate([s, new]), np.concatenate([j, np.arange(done, n)])
+                top = np.argsort(-s, kind="stable")[:k]
+                s, j = s[top], j[top]
+                self._hits[i] = (n, s, j)
+            sims[r], idx[r] = s[:k], j[:k]
+        return sims, idx
+
+    @torch.no_grad()
+    def _score_cached(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
+        """``_score`` through ``PGAT.prepare`` (query window once, database windows kept) and ``PGAT.match``."""
+        def tensors(rows: list[np.ndarray], positions: list[np.ndarray]):
+            size = max(len(r) for r in rows)
+            pos = np.zeros((len(rows), size, 3))
+            desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
+            mask = np.zeros((len(rows), size), bool)
+            for b, (r, p) in enumerate(zip(rows, positions)):
+                pos[b, : len(r)] = p
+                desc[b, : len(r)] = [db.descriptors[i] for i in r]
+                mask[b, : len(r)] = True
+            return (torch.from_numpy(pos).to(self.device), torch.from_numpy(desc).to(self.device),
+                    torch.from_numpy(mask).to(self.device))
+
+        def positions(lo: int, hi: int) -> np.ndarray:  # (M, 3) current positions of keynodes lo..hi-1
+            return np.array([db.poses[i][:3, 3] for i in range(lo, hi)])
+
+        xa = self.model.prepare(*tensors([window], [positions(window[0], window[-1] + 1)]))  # (1,N,W)
+        kept, todo = {}, []
+        for lo, hi in windows:
+            ids, pos = db.ids[lo:hi], positions(lo, hi)
+            entry = self._prepared.get((lo, hi))
+            if entry is not None and entry[0] == ids and np.array_equal(entry[1], pos):
+                kept[(lo, hi)] = entry
+            else:
+                todo.append((lo, hi, ids, pos))
+        if todo:  # prepare the new (or moved) database windows in one batch
+            x = self.model.prepare(*tensors([np.arange(lo, hi) for lo, hi, _, _ in todo], [p for *_, p in todo]))
+            for b, (lo, hi, ids, pos) in enumerate(todo):
+                kept[(lo, hi)] = (ids, pos, x[b, : hi - lo])
+        self._prepared = kept  # only this query's windows: the next query shares most of them
+        self.cache_stats["windows"] += len(windows)
+        self.cache_stats["prepared"] += len(todo)
+
+        size = max(hi - lo for lo, hi in windows)
+        xb = torch.zeros(len(windows), size, xa.shape[-1], dtype=xa.dtype, device=self.device)  # (B,M,W)
+        mb = torch.zeros(len(windows), size, dtype=torch.bool, device=self.device)
+        for b, (lo, hi) in enumerate(windows):
+            xb[b, : hi - lo] = kept[(lo, hi)][2]
+            mb[b, : hi - lo] = True
+        ma = torch.ones(len(windows), len(window), dtype=torch.bool, device=self.device)
+        out = self.model.match(xa.expand(len(windows), -1, -1), xb, ma, mb, return_attention=self.keep_attention)
+        prob = out["prob"].cpu().numpy()
+        probs = [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
+        attention = {k: v.cpu().numpy() for k, v in out.items() if k.startswith(("intra", "inter"))}
+        return probs, attention
 
     @torch.no_grad()
     def _score(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):

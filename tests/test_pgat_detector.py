@@ -82,9 +82,59 @@ def test_cost_is_bounded_by_window_and_shortlist():
     det = _detector()
     for q in range(len(db)):
         det.detect(db, q)
-    window = len(det._query_window(db, len(db) - 1))
+    window = len(det._query_window(np.asarray(db.travel), len(db) - 1))
     max_db_window = int(det.window_m / 10) + 2
     assert len(det._sums) <= window * det.shortlist_k * max_db_window  # the accumulator is pruned
+
+
+def test_cached_path_gives_the_plain_forward_probabilities():
+    """cache=True (incremental shortlist, kept database windows, PGAT.prepare + match) against cache=False
+    (one PGAT.forward per query): the same windows, probabilities, attention and running sums within 1e-5,
+    also after poses move (a loop closure re-optimising the map invalidates kept windows)."""
+    db = _database(160)
+    torch.manual_seed(0)
+    model = PGAT(TINY).eval()
+    plain, cached = (PGATDetector(model, window_m=60.0, exclude_recent_m=80.0, shortlist_k=4, min_probability=0.0,
+                                  max_candidates=3, cache=c) for c in (False, True))
+    compared = 0
+    for q in range(len(db)):
+        if q == 120:  # an optimisation moves every pose
+            for i in range(q):
+                db.poses[i] = db.poses[i].copy()
+                db.poses[i][:2, 3] += 0.05 * i * np.array([1.0, -0.5])
+        plain.detect(db, q)
+        cached.detect(db, q)
+        assert plain._sums.keys() == cached._sums.keys()
+        for key, (total, count) in plain._sums.items():
+            assert count == cached._sums[key][1]
+            assert abs(total / count - cached._sums[key][0] / count) < 1e-5
+        if plain.last is not None and plain.last["query"] == q:
+            a, b = plain.last, cached.last
+            np.testing.assert_array_equal(a["match_nodes"], b["match_nodes"])
+            np.testing.assert_allclose(a["similarity"], b["similarity"], atol=1e-5, rtol=0)
+            for k in a["attention"]:
+                np.testing.assert_allclose(a["attention"][k], b["attention"][k], atol=1e-5, rtol=0)
+            compared += 1
+    assert compared > 50
+    assert 0 < cached.cache_stats["prepared"] < cached.cache_stats["windows"], "no database window was reused"
+
+
+def test_match_equals_forward_with_padding():
+    """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side."""
+    torch.manual_seed(1)
+    model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8])).eval()
+    pa, pb = torch.rand(3, 5, 3, dtype=torch.float64) * 50, torch.rand(3, 7, 3, dtype=torch.float64) * 50
+    da, db = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
+    ma, mb = torch.ones(3, 5, dtype=torch.bool), torch.ones(3, 7, dtype=torch.bool)
+    ma[1, 3:] = False
+    mb[2, 1:] = False
+    with torch.no_grad():
+        ref = model(pa, da, ma, pb, db, mb, return_attention=True)
+        out = model.match(model.prepare(pa, da, ma), model.prepare(pb, db, mb), ma, mb, return_attention=True)
+    assert ref.keys() == out.keys()
+    for k in ref:
+        valid = torch.isfinite(ref[k])
+        torch.testing.assert_close(out[k][valid], ref[k][valid], atol=1e-5, rtol=0)
 
 
 def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
