@@ -51,8 +51,13 @@ class OutputConfig(BaseModel):
     kitti: bool = Field(True, description="write poses in KITTI 3x4 format")
     tum: bool = Field(True, description="write poses in TUM format")
     plot: bool = Field(True, description="write a trajectory plot PNG")
-    rerun_scan_every: int = Field(5, ge=1, description="log every n-th scan to the Rerun recording")
-    rerun_scan_points: int = Field(20000, ge=100, description="points per logged scan (random subsample)")
+    # The Rerun recording: scans are nearly all of its bytes (12 per point). Keynode scans are logged at
+    # world/keynode_scan, the others (every n-th) at world/scan; the defaults keep the demo's 2 km well under
+    # 40 MB (benchmarks/rerun_size.py).
+    rerun_scan_every: int = Field(10, ge=1, description="log every n-th scan to the Rerun recording (keynodes always)")
+    rerun_scan_points: int = Field(2000, ge=0, description="points per logged non-keynode scan (random subsample; 0 = all)")
+    rerun_keynode_points: int = Field(12000, ge=0, description="points per logged keynode scan (random subsample; 0 = all)")
+    rerun_everything: bool = Field(False, description="log every scan at full resolution (the demo: about 0.5 MB per scan)")
     true_closure_radius: float = Field(5.0, gt=0, description="m; keynodes the reference puts this close are a revisit (place-recognition recall, near/far)")
 
 

@@ -39,7 +39,7 @@ class RerunConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    max_scan_points: int = Field(20_000, ge=1, description="scan points logged per frame (random subsample)")
+    max_scan_points: int = Field(20_000, ge=0, description="scan points logged per frame (random subsample; 0 = all)")
     top_k_edges: int = Field(
         30, ge=1, description="strongest attention edges logged per type (intra a/b, inter)"
     )
@@ -169,16 +169,22 @@ class RerunLogger:
     def set_frame(self, i: int) -> None:
         self.rec.set_time("frame", sequence=int(i))
 
-    def log_scan(self, pose: np.ndarray, points: np.ndarray) -> None:
-        """Current scan (N, 3) in the sensor frame, drawn in the world frame, at most max_scan_points."""
+    def log_scan(self, pose: np.ndarray, points: np.ndarray, max_points: int | None = None,
+                 entity: str = "world/scan") -> None:
+        """A scan (N, 3) in the sensor frame, drawn in the world frame at ``entity``.
+
+        At most ``max_points`` points (random subsample; None = ``max_scan_points``, 0 = every point). The
+        points are most of a recording's bytes: 12 per point.
+        """
         pose, points = _pose(pose), np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-        if len(points) > self.cfg.max_scan_points:
-            points = points[self._rng.choice(len(points), self.cfg.max_scan_points, replace=False)]
+        limit = self.cfg.max_scan_points if max_points is None else max_points
+        if 0 < limit < len(points):
+            points = points[self._rng.choice(len(points), limit, replace=False)]
         world = points @ pose[:3, :3].T + pose[:3, 3]
         self.rec.log(
-            "world/scan",
+            entity,
             rr.Points3D(world.astype(np.float32), colors=SCAN_COLOR, radii=self.cfg.point_radius),
         )
 

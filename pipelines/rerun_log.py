@@ -17,33 +17,52 @@ class PipelineRerunLogger:
 
     def __init__(self, rrd_path: Path | None, spawn: bool, config: Config):
         self.cfg = config
-        self.rr = RerunLogger(rrd_path, spawn=spawn, config=RerunConfig(max_scan_points=config.output.rerun_scan_points))
+        out = config.output
+        self.rr = RerunLogger(rrd_path, spawn=spawn, config=RerunConfig(max_scan_points=out.rerun_scan_points))
+        # (every n-th scan, points per scan, points per keynode scan); 0 points = all of them
+        self.scans = (1, 0, 0) if out.rerun_everything else (out.rerun_scan_every, out.rerun_scan_points,
+                                                               out.rerun_keynode_points)
         self._logged_decision_for = -1
+        self._logged_edges: dict[str, tuple[int, int]] = {}  # back end -> (decisions, accepted) last drawn
 
     def log_scan_step(self, pipeline, i: int, pose: np.ndarray, points: np.ndarray, is_keynode: bool) -> None:
         self.rr.set_frame(i)
-        if i % self.cfg.output.rerun_scan_every == 0 or is_keynode:
-            self.rr.log_scan(pose, points)
+        every, scan_points, keynode_points = self.scans
+        if is_keynode:
+            self.rr.log_scan(pose, points, keynode_points, entity="world/keynode_scan")
+        elif i % every == 0:
+            self.rr.log_scan(pose, points, scan_points)
+        if is_keynode or i % every == 0:
             self.rr.log_pose(pose)
         if is_keynode:
             front = pipeline.front
-            odom = np.asarray([front.odom_poses[s] for s in front.keynode_scans])
-            self.rr.log_keynodes(odom[:, :3, 3])
-            if len(front.keynode_scans) % 5 == 0:  # growing lines are re-logged whole: not every keynode
+            if len(front.keynode_scans) % 5 == 0:  # growing lines and point sets are re-logged whole: not every keynode
+                odom = np.asarray([front.odom_poses[s] for s in front.keynode_scans])
+                self.rr.log_keynodes(odom[:, :3, 3])
                 self.rr.log_trajectory("odometry", odom, COLORS["odometry"])
                 for b in pipeline.backends:
                     if b.name != "none":
                         self.rr.log_trajectory(b.name, np.asarray(list(b.graph.poses().values())), COLORS.get(b.name, (255, 255, 255)))
 
-    def log_closures(self, backend, closures) -> None:
-        """After a back end handled a keynode: its loop edges and, for P-GAT, the decision it made."""
+    def log_closures(self, backend, closures, force: bool = False) -> None:
+        """After a back end handled a keynode: its loop edges and, for P-GAT, the decision it made.
+
+        The edges are re-logged whole (at the current, optimised poses), so only when a closure was accepted,
+        every 5th keynode with new rejections, or when ``force``d: otherwise they grow the recording with the
+        square of the run's length.
+        """
         if backend.name == "none":
             return
         db = backend.closer.db
-        pos = {i: p[:3, 3] for i, p in zip(db.ids, db.poses)}
-        accepted = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if d["accepted"]]
-        rejected = [(pos[d["match_id"]], pos[d["query_id"]]) for d in backend.closer.decisions if not d["accepted"]]
-        self.rr.log_loop_edges(accepted, rejected)
+        decisions = backend.closer.decisions
+        count = (len(decisions), sum(bool(d["accepted"]) for d in decisions))
+        before = self._logged_edges.get(backend.name, (0, 0))
+        if force or count[1] != before[1] or (count[0] != before[0] and len(db) % 5 == 0):
+            self._logged_edges[backend.name] = count
+            pos = {i: p[:3, 3] for i, p in zip(db.ids, db.poses)}
+            accepted = [(pos[d["match_id"]], pos[d["query_id"]]) for d in decisions if d["accepted"]]
+            rejected = [(pos[d["match_id"]], pos[d["query_id"]]) for d in decisions if not d["accepted"]]
+            self.rr.log_loop_edges(accepted, rejected)
         last = getattr(backend.closer.detector, "last", None)
         if last is None or last["query"] == self._logged_decision_for:
             return
@@ -70,11 +89,13 @@ class PipelineRerunLogger:
                 gt = np.linalg.inv(gt[0]) @ gt
                 self.rr.log_trajectory("reference", gt, COLORS["reference"])
         self.rr.log_trajectory("odometry", np.asarray(front.odom_poses), COLORS["odometry"])
+        if front.keynode_scans:
+            self.rr.log_keynodes(np.asarray([front.odom_poses[s][:3, 3] for s in front.keynode_scans]))
         for b in pipeline.backends:
             if b.name != "none":
                 poses = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
                 self.rr.log_trajectory(b.name, poses, COLORS.get(b.name, (255, 255, 255)))
-                self.log_closures(b, [])
+                self.log_closures(b, [], force=True)
 
     def close(self, complete: bool = True) -> None:
         self.rr.close(complete=complete)

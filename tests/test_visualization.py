@@ -165,3 +165,59 @@ def test_recall_and_loss_plots(tmp_path):
         plot_recall_curves(tmp_path / "r.png", {"x": ([1, 2], [0.5])})
     with pytest.raises(ValueError, match="non-empty"):
         plot_loss(tmp_path / "l.png", {"train": []})
+
+
+def test_pipeline_logger_decimates_scans(tmp_path, monkeypatch):
+    """Keynode scans at their own resolution (world/keynode_scan), every n-th other scan subsampled
+    (world/scan), and ``rerun_everything`` logging every scan with every point."""
+    from types import SimpleNamespace
+
+    import pgat_slam.visualization as vis
+    from pgat_slam.config import Config
+    from pipelines.rerun_log import PipelineRerunLogger
+
+    logged: list[tuple[int, str, int]] = []  # (frame, entity, points)
+    frame = {"i": -1}
+    real_points = vis.rr.Points3D
+
+    def spy(positions, **kwargs):
+        frame["n"] = len(positions)
+        return real_points(positions, **kwargs)
+
+    monkeypatch.setattr(vis.rr, "Points3D", spy)
+
+    def replay(cfg, name):
+        logger = PipelineRerunLogger(tmp_path / f"{name}.rrd", spawn=False, config=cfg)
+        real_log = logger.rr.rec.log
+
+        def log(entity, *args, **kwargs):
+            if entity in ("world/scan", "world/keynode_scan"):
+                logged.append((frame["i"], entity, frame["n"]))
+            return real_log(entity, *args, **kwargs)
+
+        logger.rr.rec.log = log
+        front = SimpleNamespace(odom_poses=[], keynode_scans=[])
+        pipe = SimpleNamespace(front=front, backends=[])
+        rng = np.random.default_rng(0)
+        for i in range(30):
+            frame["i"] = i
+            pose = np.eye(4)
+            pose[0, 3] = i
+            front.odom_poses.append(pose)
+            if i % 7 == 0:
+                front.keynode_scans.append(i)
+            logger.log_scan_step(pipe, i, pose, rng.normal(size=(5000, 3)), i % 7 == 0)
+        logger.close()
+
+    cfg = Config()
+    cfg.output.rerun_scan_every, cfg.output.rerun_scan_points, cfg.output.rerun_keynode_points = 4, 300, 0
+    replay(cfg, "default")
+    keynodes = [(i, n) for i, e, n in logged if e == "world/keynode_scan"]
+    scans = [(i, n) for i, e, n in logged if e == "world/scan"]
+    assert keynodes == [(i, 5000) for i in range(0, 30, 7)]
+    assert scans == [(i, 300) for i in range(30) if i % 4 == 0 and i % 7]
+    logged.clear()
+    cfg.output.rerun_everything = True
+    replay(cfg, "everything")
+    assert sorted(i for i, _, _ in logged) == list(range(30)) and {n for _, _, n in logged} == {5000}
+    assert (tmp_path / "everything.rrd").stat().st_size > 3 * (tmp_path / "default.rrd").stat().st_size
