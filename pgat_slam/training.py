@@ -9,7 +9,10 @@ Validation holds out keynodes by time (the last ``val_fraction`` of each run's t
 training and validation subgraphs never share a keynode, and windows crossing the boundary are dropped.
 
 Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
-equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files.
+equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files. Rank r takes
+every world-th pair from the r-th, so with ``batch_size`` per rank a step of all ranks covers the pairs one
+process would take with ``world x batch_size``, and the loss is weighed so that it is that process's loss
+(tests/test_ddp.py checks the two agree).
 """
 
 from __future__ import annotations
@@ -267,17 +270,27 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             t0 = time.perf_counter()
             rng = np.random.default_rng([cfg.seed, 0, epoch])
             wa, wb = sampler.sample(share * world, rng)
-            wa, wb = wa[rank * share : (rank + 1) * share], wb[rank * share : (rank + 1) * share]
+            wa, wb = wa[rank::world], wb[rank::world]  # interleaved: step s of all ranks = step s of one process
             aug = np.random.default_rng([cfg.seed, 2, epoch, rank])
             net.train()
             total = 0.0
             for s in range(steps):
                 sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
-                loss, _ = _pair_loss(net, index, wa[sl], wb[sl], cfg, aug, device)
+                loss, weight = _pair_loss(net, index, wa[sl], wb[sl], cfg, aug, device)
+                if world > 1:  # each rank's mean, weighed by its share of the weighted entries: DDP's gradient
+                    # average is then that of the mean over every rank's entries, as one process would take it
+                    # (exactly for the plain BCE; for balanced_loss, whose two means have their own counts, nearly)
+                    weights = torch.tensor([weight], dtype=torch.float64, device=device)
+                    torch.distributed.all_reduce(weights)
+                    loss = loss * float(weight * world / max(weights.item(), 1.0))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                total += loss.item()
+                step = loss.detach()
+                if world > 1:  # the loss over every rank's pairs (the same on every rank)
+                    torch.distributed.all_reduce(step)
+                    step = step / world
+                total += step.item()
                 bar.update(task, advance=1, epoch=epoch + 1, loss=total / (s + 1))
             val_loss = None
             if val is not None:
