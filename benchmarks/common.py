@@ -32,6 +32,7 @@ WORKERS = {  # spec["worker"] -> "module:function"
     "pgat_slam": "benchmarks.run:pgat_slam_worker",
     "kiss_slam": "benchmarks.common:kiss_slam_worker",
     "pgat_memory": "benchmarks.pgat_latency:memory_worker",
+    "long_run": "benchmarks.long_run:pipeline_worker",
 }
 
 

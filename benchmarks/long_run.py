@@ -1,0 +1,166 @@
+"""``python -m benchmarks.long_run``: a long simulated drive, memory and time per scan over the whole run.
+
+The demo's world and lidar with a longer route (``--km``, default 5; the route keeps circling the town, so
+places are revisited again and again), simulated once and cached like the demo's sequence. The pipeline
+(``SlamPipeline`` with the demo's configuration and one back end, ``--detector``, default the descriptor
+detector) runs in a fresh interpreter, so its peak RSS is its own; each scan's wall time and the RSS after it
+are recorded, and at the end what the back end keeps per keynode (clouds, descriptors, FAISS, graph).
+Targets (issue 15): peak RSS under 2 GB; time per scan flat, the median of the last tenth of the scans
+within 1.2x of the first tenth's. Outputs in OUT: long_run.json, long_run.md and long_run.png
+(time per scan and RSS over the run).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+
+from benchmarks.common import machine_info, peak_rss_mb, rss_mb, run_worker
+
+console = Console(stderr=True)
+TARGET_PEAK_MB, TARGET_FLAT = 2048.0, 1.2
+
+
+def long_simulation(km: float):
+    from pipelines.demo import demo_simulation
+
+    sim = demo_simulation()
+    sim.route.length = km * 1000.0
+    return sim
+
+
+def pipeline_worker(spec: dict) -> dict:
+    """In a fresh interpreter: run the cached sequence at spec['path']; per-scan seconds and RSS."""
+    from pgat_slam.config import SimulationConfig
+    from pgat_slam.datasets import open_sequence
+    from pipelines.demo import demo_config
+    from pipelines.slam import SlamPipeline
+
+    seq = open_sequence(Path(spec["path"]))
+    cfg = demo_config(SimulationConfig.model_validate(spec["simulation"]))
+    pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
+    seconds, rss = [], []
+    scan = pipeline._scan
+
+    def timed_scan(*args, **kwargs):
+        t0 = time.perf_counter()
+        scan(*args, **kwargs)
+        seconds.append(time.perf_counter() - t0)
+        rss.append(rss_mb())
+
+    pipeline._scan = timed_scan
+    t0 = time.perf_counter()
+    front = pipeline.run(spec.get("max_scans"))
+    total = time.perf_counter() - t0
+    backend = pipeline.backends[0]
+    db = backend.closer.db
+    kept = {"keynodes": len(db), "cloud_points": int(sum(len(c) for c in db.clouds)),
+            "cloud_mb": sum(c.nbytes for c in db.clouds) / 2**20,
+            "descriptor_mb": sum(d.nbytes for d in db.descriptors) / 2**20,
+            "context_mb": sum(c.nbytes for c in db.contexts) / 2**20,
+            "graph_factors": int(backend.graph._isam.getFactorsUnsafe().size())}
+    return {"scans": len(seconds), "seconds": seconds, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
+            "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept}
+
+
+def tenth_ratio(seconds: list[float]) -> tuple[float, float, float]:
+    """Median seconds per scan of the first and last tenth of the run, and last / first."""
+    n = max(1, len(seconds) // 10)
+    first, last = float(np.median(seconds[:n])), float(np.median(seconds[-n:]))
+    return first, last, last / first
+
+
+def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans: int | None) -> dict:
+    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pipelines.demo import simulated_sequence
+
+    sim = long_simulation(km)
+    t0 = time.perf_counter()
+    path = simulated_sequence(sim, cache, progress=True)
+    simulate_s = time.perf_counter() - t0
+    console.print(f"sequence {path} ({simulate_s:.0f} s); running the pipeline ...", highlight=False)
+    r = run_worker({"worker": "long_run", "path": str(path), "simulation": sim.model_dump(mode="json"),
+                    "detector": detector, "max_scans": max_scans})
+    first, last, ratio = tenth_ratio(r["seconds"])
+    report = {"machine": machine_info(), "km": km, "detector": detector, "simulate_s": simulate_s, **r,
+              "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
+              "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
+              "peak_met": r["peak_rss_mb"] < TARGET_PEAK_MB, "flat_met": ratio <= TARGET_FLAT}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "long_run.json", report)
+    write_text_atomic(out / "long_run.md", to_markdown(report))
+    plot(report, out / "long_run.png")
+    return report
+
+
+def to_markdown(r: dict) -> str:
+    m, k = r["machine"], r["kept"]
+    return "\n".join([
+        "# Long run: memory and time per scan", "",
+        f"{m['date']}; {m['cpu']}, {m['logical_cores']} logical cores, load average at start "
+        f"{', '.join(map(str, m['load_average_1_5_15']))}; commit {m['git_commit']}. The demo world, a "
+        f"{r['km']:g} km route ({r['scans']} scans), detector `{r['detector']}`, the demo's configuration.", "",
+        "| scans | keynodes | closures | total [s] | median s/scan, first tenth | last tenth | last / first | "
+        "peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
+        f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
+        f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} | {r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
+        f"- peak RSS under {TARGET_PEAK_MB:.0f} MB: {'met' if r['peak_met'] else 'NOT met'}",
+        f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
+        f"{'met' if r['flat_met'] else 'NOT met'}",
+        f"- stage totals [s]: " + ", ".join(f"{s} {v:.1f}" for s, v in r["timings"].items()), ""])
+
+
+def plot(r: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = np.asarray(r["seconds"])
+    w = max(1, len(s) // 50)
+    rolling = np.convolve(s, np.ones(w) / w, mode="valid")
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    a.plot(s, ".", ms=1.5, alpha=0.4, label="per scan")
+    a.plot(np.arange(len(rolling)) + w // 2, rolling, label=f"mean of {w}")
+    a.set_ylabel("s per scan")
+    a.legend(fontsize=7)
+    a.set_title(f"{r['km']:g} km simulated run ({r['detector']})")
+    b.plot(r["rss_mb"])
+    b.axhline(TARGET_PEAK_MB, color="red", lw=0.8, ls=":", label="2 GB target")
+    b.set_ylabel("RSS [MB]")
+    b.set_xlabel("scan")
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def main(
+    out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", help="output folder"),
+    km: float = typer.Option(5.0, min=0.1, help="route length in km"),
+    detector: str = typer.Option("descriptor", help="back end: descriptor, pgat or none"),
+    cache: Optional[Path] = typer.Option(None, help="simulation cache folder (default: the demo's)"),
+    max_scans: Optional[int] = typer.Option(None, min=10, help="stop after this many scans"),
+) -> None:
+    """Peak memory and time per scan over a long simulated run."""
+    if detector not in ("descriptor", "pgat", "none"):
+        console.print(f"[bold red]error:[/] --detector must be descriptor, pgat or none, got '{detector}'")
+        raise typer.Exit(code=2)
+    r = run_long(out, km, detector, cache, max_scans)
+    console.print(f"{r['scans']} scans: peak RSS {r['peak_rss_mb']:.0f} MB ({'met' if r['peak_met'] else 'NOT met'}); "
+                  f"median s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
+                  f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'}); wrote {out / 'long_run.md'}",
+                  highlight=False)
+
+
+if __name__ == "__main__":
+    app()
