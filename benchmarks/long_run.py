@@ -6,7 +6,9 @@ places are revisited again and again), simulated once and cached like the demo's
 detector) runs in a fresh interpreter, so its peak RSS is its own; each scan's wall time and the RSS after it
 are recorded, and at the end what the back end keeps per keynode (clouds, descriptors, FAISS, graph).
 Targets (issue 15): peak RSS under 2 GB; time per scan flat, the median of the last tenth of the scans
-within 1.2x of the first tenth's. Outputs in OUT: long_run.json, long_run.md and long_run.png
+within 1.2x of the first tenth's. Judged on CPU time per scan (the process's own cost: on a shared
+machine wall time also counts waiting for a core, which changes with the neighbours' load); the wall
+time ratio is reported too. Outputs in OUT: long_run.json, long_run.md and long_run.png
 (time per scan and RSS over the run).
 """
 
@@ -44,13 +46,14 @@ def pipeline_worker(spec: dict) -> dict:
     seq = open_sequence(Path(spec["path"]))
     cfg = demo_config(SimulationConfig.model_validate(spec["simulation"]))
     pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
-    seconds, rss = [], []
+    seconds, cpu, rss = [], [], []
     scan = pipeline._scan
 
     def timed_scan(*args, **kwargs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scan(*args, **kwargs)
         seconds.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         rss.append(rss_mb())
 
     pipeline._scan = timed_scan
@@ -64,7 +67,7 @@ def pipeline_worker(spec: dict) -> dict:
             "descriptor_mb": sum(d.nbytes for d in db.descriptors) / 2**20,
             "context_mb": sum(c.nbytes for c in db.contexts) / 2**20,
             "graph_factors": int(backend.graph._isam.getFactorsUnsafe().size())}
-    return {"scans": len(seconds), "seconds": seconds, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
+    return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
             "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept}
 
 
@@ -80,15 +83,19 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
     from pipelines.demo import simulated_sequence
 
     sim = long_simulation(km)
+    machine = machine_info()  # the load average before the run
     t0 = time.perf_counter()
     path = simulated_sequence(sim, cache, progress=True)
     simulate_s = time.perf_counter() - t0
     console.print(f"sequence {path} ({simulate_s:.0f} s); running the pipeline ...", highlight=False)
     r = run_worker({"worker": "long_run", "path": str(path), "simulation": sim.model_dump(mode="json"),
                     "detector": detector, "max_scans": max_scans})
-    first, last, ratio = tenth_ratio(r["seconds"])
-    report = {"machine": machine_info(), "km": km, "detector": detector, "simulate_s": simulate_s, **r,
+    first, last, ratio = tenth_ratio(r["cpu_seconds"])
+    n = max(1, len(r["cpu_seconds"]) // 10)
+    tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]
+    report = {"machine": machine, "km": km, "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
+              "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
               "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
               "peak_met": r["peak_rss_mb"] < TARGET_PEAK_MB, "flat_met": ratio <= TARGET_FLAT}
     out.mkdir(parents=True, exist_ok=True)
@@ -105,14 +112,19 @@ def to_markdown(r: dict) -> str:
         f"{m['date']}; {m['cpu']}, {m['logical_cores']} logical cores, load average at start "
         f"{', '.join(map(str, m['load_average_1_5_15']))}; commit {m['git_commit']}. The demo world, a "
         f"{r['km']:g} km route ({r['scans']} scans), detector `{r['detector']}`, the demo's configuration.", "",
-        "| scans | keynodes | closures | total [s] | median s/scan, first tenth | last tenth | last / first | "
-        "peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
+        "| scans | keynodes | closures | total wall [s] | median CPU s/scan, first tenth | last tenth | last / first "
+        "(wall) | peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
         f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
-        f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} | {r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
+        f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} ({r['wall_last_over_first']:.2f}) | "
+        f"{r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
         f"- peak RSS under {TARGET_PEAK_MB:.0f} MB: {'met' if r['peak_met'] else 'NOT met'}",
         f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
         f"{'met' if r['flat_met'] else 'NOT met'}",
-        f"- stage totals [s]: " + ", ".join(f"{s} {v:.1f}" for s, v in r["timings"].items()), ""])
+        "- median CPU s/scan per tenth of the run: " + ", ".join(f"{t:.3f}" for t in r["cpu_tenths_s"]),
+        f"- RSS after the first scan {r['rss_mb'][0]:.0f} MB, after the last {r['rss_mb'][-1]:.0f} MB; kept per "
+        f"keynode: cloud {k['cloud_mb'] * 1024 / max(k['keynodes'], 1):.0f} kB, descriptor and Scan Context "
+        f"{(k['descriptor_mb'] + k['context_mb']) * 1024 / max(k['keynodes'], 1):.1f} kB; graph factors {k['graph_factors']}",
+        f"- front-end stage totals [s]: " + ", ".join(f"{s} {v:.1f}" for s, v in r["timings"].items()), ""])
 
 
 def plot(r: dict, path: Path) -> None:
@@ -121,13 +133,13 @@ def plot(r: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = np.asarray(r["seconds"])
+    s = np.asarray(r["cpu_seconds"])
     w = max(1, len(s) // 50)
     rolling = np.convolve(s, np.ones(w) / w, mode="valid")
     fig, (a, b) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     a.plot(s, ".", ms=1.5, alpha=0.4, label="per scan")
     a.plot(np.arange(len(rolling)) + w // 2, rolling, label=f"mean of {w}")
-    a.set_ylabel("s per scan")
+    a.set_ylabel("CPU s per scan")
     a.legend(fontsize=7)
     a.set_title(f"{r['km']:g} km simulated run ({r['detector']})")
     b.plot(r["rss_mb"])
@@ -157,7 +169,7 @@ def main(
         raise typer.Exit(code=2)
     r = run_long(out, km, detector, cache, max_scans)
     console.print(f"{r['scans']} scans: peak RSS {r['peak_rss_mb']:.0f} MB ({'met' if r['peak_met'] else 'NOT met'}); "
-                  f"median s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
+                  f"median CPU s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
                   f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'}); wrote {out / 'long_run.md'}",
                   highlight=False)
 

@@ -275,6 +275,9 @@ def verdict(latency: list[dict], memory: list[dict]) -> dict:
     mem = [m["added_mb"] for m in memory if m["device"] == "cpu" and m["preset"] == "small"]
     best = cpu1[largest]
     return {"path": path, "median_ms_at_largest": best["median_ms"], "p95_ms_at_largest": best["p95_ms"],
+            "cpu_median_ms_at_largest": best["cpu_median_ms"], "cpu_p95_ms_at_largest": best["cpu_p95_ms"],
+            "cpu_speedup_vs_plain": (plain[largest]["cpu_median_ms"] / best["cpu_median_ms"]
+                                     if path != "plain" and largest in plain else None),
             "largest_db": largest,
             "growth_smallest_to_largest": best["median_ms"] / cpu1[smallest]["median_ms"],
             "speedup_vs_plain": (plain[largest]["median_ms"] / best["median_ms"]
@@ -341,6 +344,9 @@ def to_markdown(report: dict) -> str:
         f"{'met' if v['latency_target_met'] else 'NOT met'}; growth from the smallest database: "
         f"{v['growth_smallest_to_largest']:.2f}x" + ("" if v["speedup_vs_plain"] is None else
                                                      f"; {v['speedup_vs_plain']:.2f}x faster than the plain path"),
+        f"- CPU time per query at {v['largest_db']} keynodes (the query's own cost, without the waiting for a "
+        f"core): {v['cpu_median_ms_at_largest']:.2f} ms median, {v['cpu_p95_ms_at_largest']:.2f} ms p95"
+        + ("" if v["cpu_speedup_vs_plain"] is None else f"; {v['cpu_speedup_vs_plain']:.2f}x less than the plain path"),
         f"- memory added: {_fmt_mb(v['added_mb_small'])} (target <= {TARGET_MB:.0f} MB): "
         f"{'met' if v['memory_target_met'] else 'NOT met'}", ""])
 

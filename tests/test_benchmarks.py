@@ -56,3 +56,28 @@ def test_query_latency_reports_every_part():
     assert len(out["wall_s"]) == 3 and len(out["cpu_s"]) == 3
     assert set(out["parts_ms"]) == {"forward", "score_other", "faiss_search", "candidates", "detect_other"}
     assert out["mean_forward_shape"][0] >= 1
+
+
+def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
+    """The recording-size replay grows with the output settings; the long-run worker records every scan."""
+    from benchmarks.long_run import pipeline_worker, tenth_ratio
+    from benchmarks.rerun_size import replay, settings
+    from pgat_slam.datasets import open_sequence
+    from pgat_slam.simulation import SimulationConfig
+    from pipelines.demo import demo_config
+
+    seq = open_sequence(tiny_sequence)
+    sizes = {}
+    for name, fields in settings().items():
+        cfg = demo_config(SimulationConfig.tiny())
+        cfg.output = cfg.output.model_copy(update=fields)
+        r = replay(seq, 60, cfg, tmp_path / f"{name}.rrd")
+        assert r["scans"] == 60 and r["keynodes"] > 1
+        sizes[name] = r["bytes"]
+    assert sizes["default"] < sizes["before"] < sizes["everything"]
+
+    out = pipeline_worker({"path": str(tiny_sequence), "simulation": SimulationConfig.tiny().model_dump(mode="json"),
+                           "detector": "descriptor", "max_scans": 30})
+    assert out["scans"] == len(out["seconds"]) == len(out["cpu_seconds"]) == len(out["rss_mb"]) == 30
+    assert out["kept"]["keynodes"] > 0 and out["peak_rss_mb"] >= max(out["rss_mb"]) * 0.99
+    assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
