@@ -26,11 +26,21 @@ console = Console(stderr=True)
 DIM = 16
 
 
+def _learning():
+    """The learning modules (keynode_data, training), in pgat_slam.learning since the layout of issue 11."""
+    try:
+        from pgat_slam.learning import keynode_data, training
+    except ImportError:
+        from pgat_slam import keynode_data, training
+    return keynode_data, training
+
+
 def tiny_setup(epochs: int, pairs_per_epoch: int, batch_size: int, checkpoint: Path):
     """The dataset and configs every process builds identically: (runs, model config, train config)."""
-    from pgat_slam.keynode_data import make_synthetic_runs
     from pgat_slam.model import PGATConfig
-    from pgat_slam.training import TrainConfig
+
+    keynode_data, training = _learning()
+    make_synthetic_runs, TrainConfig = keynode_data.make_synthetic_runs, training.TrainConfig
 
     runs = make_synthetic_runs(num_runs=3, length_m=800.0, descriptor_dim=DIM, seed=0)
     model = PGATConfig(descriptor_dim=DIM, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16, 32])
@@ -49,8 +59,7 @@ def _worker(rank: int, world: int, port: int, spec: dict) -> None:
     """One process: train, then write its final weights, history and timing to spec['out']/rank<r>.pt."""
     import torch
 
-    import pgat_slam.training as training
-
+    _, training = _learning()
     torch.set_num_threads(1)
     if world > 1:
         os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),

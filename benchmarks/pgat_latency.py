@@ -135,8 +135,9 @@ def query_latency(db, model, device: str, queries: int, warmup: int, cache: bool
     from pgat_slam.pgat_detector import PGATDetector
 
     d = Config().detector
-    detector = PGATDetector(model, d.pgat.window_m, d.exclude_recent_m, d.pgat.shortlist_k, MIN_PROBABILITY,
-                            d.max_candidates, device, cache=cache)
+    detector = PGATDetector(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m,
+                            shortlist_k=d.pgat.shortlist_k, min_probability=MIN_PROBABILITY,
+                            max_candidates=d.max_candidates, device=device, cache=cache)
     parts: dict[str, float] = defaultdict(float)
     detector._score = _timed(detector._score, parts, "score")
     detector._score_cached = _timed(detector._score_cached, parts, "score")
