@@ -140,9 +140,13 @@ class DescriptorIndex:
         self.exclude_recent_keynodes = exclude_recent_keynodes
         self._index: faiss.IndexFlatIP | None = None
 
-    def sync(self, db: KeynodeDatabase, query: int) -> int:
-        """Index every keynode outside the recent band of ``query`` (KeynodeDatabase.eligible); returns how many."""
-        n = db.eligible(query, self.exclude_recent_m, self.exclude_recent_s, self.exclude_recent_keynodes)
+    def sync(self, db: KeynodeDatabase, query: int, eligible: int | None = None) -> int:
+        """Index every keynode outside the recent band of ``query`` (KeynodeDatabase.eligible); returns how many.
+
+        ``eligible``: that count when the caller already has it (``db.eligible`` converts the travel list).
+        """
+        n = (db.eligible(query, self.exclude_recent_m, self.exclude_recent_s, self.exclude_recent_keynodes)
+             if eligible is None else eligible)
         if self._index is None:
             import faiss
 
