@@ -28,10 +28,7 @@ DIM = 16
 
 def _learning():
     """The learning modules (keynode_data, training), in pgat_slam.learning since the layout of issue 11."""
-    try:
-        from pgat_slam.learning import keynode_data, training
-    except ImportError:
-        from pgat_slam import keynode_data, training
+    from pgat_slam.learning import keynode_data, training
     return keynode_data, training
 
 
