@@ -6,6 +6,12 @@ odometry:
     deskew: false
   adaptive_threshold:
     initial_threshold: 6.0
+  health:                 # a car: failed registrations are retried from other motion priors
+    max_speed_mps: 60.0   # keyframe times are coarse: bound the step loosely, the inlier check does the rest
+    max_turn_rate_dps: 45.0
+    step_slack_m: 2.0
+    step_slack_deg: 5.0
+    yaw_search_deg: [15.0, 30.0]
 keynodes:
   spacing_m: 10.0
   cloud: local_map

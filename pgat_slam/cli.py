@@ -15,6 +15,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 console = Console(stderr=True)
 
 DETECTORS = ("none", "descriptor", "pgat")
+ODOMETRY_UNTRUSTED_EXIT = 3  # outputs written, but the odometry failed where it could not be recovered
 
 
 def fail(message: str) -> None:
@@ -49,6 +50,11 @@ def print_summary(metrics: dict) -> None:
                       _fmt(loops.get("kept"), "d"), _fmt(loops.get("false"), "d"), _fmt(loops.get("near"), "d"),
                       _fmt(loops.get("far"), "d"), _fmt(loops.get("recall"), ".0%"))
     Console().print(table)
+    from pipelines.run import odometry_warning
+
+    warning = odometry_warning(metrics)
+    if warning:
+        console.print(f"[bold red]{warning}[/]", highlight=False, soft_wrap=True)
     for ev in metrics.get("events", [])[:10]:
         console.print(f"[yellow]scan {ev['scan']}:[/] {ev['event']}", highlight=False, soft_wrap=True)
     if len(metrics.get("events", [])) > 10:
@@ -74,8 +80,14 @@ def run(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output folder"),
     max_scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    deterministic: bool = typer.Option(False, "--deterministic", help="bit-identical reruns: one thread for KISS-ICP, "
+                                       "Open3D, FAISS and torch (odometry.deterministic; slower on multi-core machines)"),
 ) -> None:
-    """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots."""
+    """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots.
+
+    Exit codes: 0 done; 2 bad input or options; 3 done, but the odometry cannot be trusted (see the summary
+    and metrics.json odometry_health); 130 interrupted (partial results).
+    """
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
     from pipelines.run import run_sequence
@@ -89,6 +101,8 @@ def run(
         if keynode_spacing <= 0:
             fail("--keynode-spacing must be positive")
         cfg.keynodes.spacing_m = keynode_spacing
+    if deterministic:
+        cfg.odometry.deterministic = True
     detectors = ["none", "descriptor", "pgat"] if compare else ["none", cfg.detector.name] if cfg.detector.name != "none" else ["none"]
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
@@ -96,6 +110,8 @@ def run(
     print_summary(metrics)
     if not metrics.get("complete", True):
         raise typer.Exit(code=130)
+    if not metrics.get("odometry_health", {}).get("trusted", True):
+        raise typer.Exit(code=ODOMETRY_UNTRUSTED_EXIT)
 
 
 @app.command()

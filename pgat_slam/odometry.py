@@ -1,14 +1,42 @@
-"""LiDAR odometry: KISS-ICP, used as it is, behind a small typed configuration."""
+"""LiDAR odometry: KISS-ICP's own components, with a failure check and recovery around each registration.
+
+Each scan is registered as KISS-ICP does (deskew, voxelise, ICP against the local map from the
+constant-velocity guess, adaptive threshold, map update). Then the result is checked:
+
+- *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
+  bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``);
+- *registration support*: the share of the scan's points that land near the previous scan (inliers)
+  must not collapse against its recent level (``health.inlier_collapse_ratio``).
+
+A scan that fails either check is registered again from other motion priors: no motion, the constant
+velocity scaled by the actual time step, and a coarse yaw search around the previous pose. Every
+candidate is scored by its inliers against the local map; the best plausible one is kept. Failures,
+recoveries and the worst step are counted in :class:`OdometryHealth`, which the pipeline reports
+(``metrics.json`` ``odometry_health``; ``trusted`` is false when a failure could not be recovered or the
+trajectory never moved while the scans changed).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 from kiss_icp.config.parser import KISSConfig
 from kiss_icp.kiss_icp import KissICP
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.spatial import cKDTree
+
+from pgat_slam.metrics import pose_difference
+from scipy.spatial.transform import Rotation
+
+INLIER_SAMPLE = 1500  # scan points (at most) whose inliers are counted per scan; enough for a stable share
+INLIER_WINDOW = 20  # recent scans whose median inlier share is the reference for a collapse
+MIN_INLIER_HISTORY = 5  # scans needed before a collapse can be judged
+SWITCH_MARGIN = 0.02  # a recovery candidate must beat the first registration's inlier share by this much
+MAX_FAILURE_RECORDS = 50  # failures listed one by one in the health report (all are counted)
+_IDENTITY = np.eye(4)
 
 
 class _Strict:
@@ -18,24 +46,65 @@ class _Strict:
 class OdometryData(_Strict, DataConfig):
     """kiss-icp's ``data`` section (max_range, min_range, deskew)."""
 
+    max_range: float = Field(100.0, gt=0, description="m; points farther from the sensor are dropped")
+    min_range: float = Field(0.0, ge=0, description="m; points closer to the sensor are dropped")
+    deskew: bool = Field(True, description="motion-compensate scans that carry per-point times")
+
+    @model_validator(mode="after")
+    def _range_order(self):
+        if self.min_range >= self.max_range:
+            raise ValueError(f"min_range ({self.min_range:g}) must be below max_range ({self.max_range:g})")
+        return self
+
 
 class OdometryMapping(_Strict, MappingConfig):
     """kiss-icp's ``mapping`` section (voxel_size, max_points_per_voxel)."""
+
+    voxel_size: Optional[float] = Field(None, gt=0, description="m; None = max_range / 100 (kiss-icp's rule)")
+    max_points_per_voxel: int = Field(20, ge=1)
 
 
 class OdometryRegistration(_Strict, RegistrationConfig):
     """kiss-icp's ``registration`` section.
 
-    ``max_num_threads`` defaults to 1 here (kiss-icp: 0 = all cores): with several threads KISS-ICP's
-    sums are added in a varying order and runs differ in the last bits, so the same input would not
-    give the same trajectory. The setting is process-wide: the first KissICP created fixes it.
+    ``max_num_threads`` 0 (kiss-icp's default) uses every core. With several threads KISS-ICP adds its
+    sums in a varying order and reruns differ in the last bits; ``odometry.deterministic`` pins it to 1.
+    The setting is process-wide: the first KissICP a process creates fixes it.
     """
 
-    max_num_threads: int = Field(1, ge=0, description="KISS-ICP threads; 1 = bit-for-bit reproducible, 0 = all cores")
+    max_num_iterations: int = Field(500, ge=1)
+    convergence_criterion: float = Field(0.0001, gt=0)
+    max_num_threads: int = Field(0, ge=0, description="KISS-ICP threads; 0 = all cores (kiss-icp's default)")
 
 
 class OdometryThreshold(_Strict, AdaptiveThresholdConfig):
     """kiss-icp's ``adaptive_threshold`` section."""
+
+    fixed_threshold: Optional[float] = Field(None, gt=0)
+    initial_threshold: float = Field(2.0, gt=0)
+    min_motion_th: float = Field(0.1, ge=0)
+
+
+class OdometryHealthConfig(BaseModel):
+    """When a registration counts as failed, and how a failed one is retried."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="check every registration and retry failed ones from other motion priors")
+    max_speed_mps: float = Field(40.0, gt=0, description="m/s the sensor can move (car: 40)")
+    max_turn_rate_dps: float = Field(90.0, gt=0, description="deg/s the sensor can turn (car: 90)")
+    step_slack_m: float = Field(0.5, ge=0, description="m allowed on top of speed x time step (timing jitter)")
+    step_slack_deg: float = Field(5.0, ge=0, description="deg allowed on top of turn rate x time step")
+    inlier_collapse_ratio: float = Field(0.5, gt=0, lt=1, description="a scan whose inlier share falls below this "
+                                         "fraction of the recent median has failed")
+    yaw_search_deg: list[float] = Field([15.0, 30.0, 45.0, 90.0], description="yaw offsets (deg, both signs) "
+                                        "tried from the previous pose when a registration failed")
+
+    @model_validator(mode="after")
+    def _positive_yaws(self):
+        if any(not 0 < y <= 180 for y in self.yaw_search_deg):
+            raise ValueError("yaw_search_deg values must lie in (0, 180]")
+        return self
 
 
 class OdometryConfig(BaseModel):
@@ -47,12 +116,18 @@ class OdometryConfig(BaseModel):
     mapping: OdometryMapping = Field(default_factory=OdometryMapping)
     registration: OdometryRegistration = Field(default_factory=OdometryRegistration)
     adaptive_threshold: OdometryThreshold = Field(default_factory=OdometryThreshold)
+    health: OdometryHealthConfig = Field(default_factory=OdometryHealthConfig)
+    deterministic: bool = Field(False, description="bit-identical reruns: one thread for KISS-ICP, Open3D, FAISS and "
+                                "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
 
     def to_kiss(self) -> KISSConfig:
+        registration = self.registration.model_dump()
+        if self.deterministic:
+            registration["max_num_threads"] = 1
         cfg = KISSConfig(
             data=DataConfig(**self.data.model_dump()),
             mapping=MappingConfig(**self.mapping.model_dump()),
-            registration=RegistrationConfig(**self.registration.model_dump()),
+            registration=RegistrationConfig(**registration),
             adaptive_threshold=AdaptiveThresholdConfig(**self.adaptive_threshold.model_dump()),
         )
         if cfg.mapping.voxel_size is None:  # the same rule as kiss_icp.config.load_config
@@ -60,20 +135,243 @@ class OdometryConfig(BaseModel):
         return cfg
 
 
+_process_threads: int | None = None  # KISS-ICP's thread count, fixed by the first KissICP of this process
+
+
+def pin_threads() -> None:
+    """One thread for every library that sums in parallel (Open3D, FAISS, torch): reruns give the same bits."""
+    import faiss
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(1)
+    faiss.omp_set_num_threads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # torch is only needed by the P-GAT detector
+        pass
+
+
+def _make_kiss(cfg: KISSConfig, deterministic: bool) -> KissICP:
+    """A KissICP; in deterministic mode, refuses a process whose KISS-ICP already runs on several threads."""
+    global _process_threads
+    threads = int(cfg.registration.max_num_threads or 0)
+    if _process_threads is None:
+        _process_threads = threads
+    elif deterministic and _process_threads != 1:
+        raise RuntimeError("deterministic odometry needs one KISS-ICP thread, but this process already runs KISS-ICP "
+                           f"with {_process_threads or 'all'} threads (kiss-icp fixes it per process): start a fresh one")
+    return KissICP(cfg)
+
+
+def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """The rigid motion ``T`` (4, 4) stretched to ``s`` times its amount (rotation vector and translation scaled)."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(T[:3, :3]).as_rotvec() * s).as_matrix()
+    out[:3, 3] = T[:3, 3] * s
+    return out
+
+
+def _yaw(deg: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    return T
+
+
+def step_size(T: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation angle (deg) of a relative pose (4, 4)."""
+    return pose_difference(_IDENTITY, T)
+
+
+def _inlier_share(tree: cKDTree, points: np.ndarray, tol: float) -> float:
+    if len(points) == 0 or tree.n == 0:
+        return 0.0
+    dist, _ = tree.query(points, k=1, distance_upper_bound=tol)
+    return float(np.mean(np.isfinite(dist)))
+
+
+@dataclass
+class OdometryHealth:
+    """How far a run's odometry can be trusted; ``as_dict`` is what metrics.json holds."""
+
+    scans: int = 0
+    failures: int = 0  # registrations that failed a check
+    recovered: int = 0  # of them, retried to a candidate that passed
+    unrecovered: int = 0  # of them, no candidate passed (the best one was kept)
+    records: list[dict] = field(default_factory=list)  # the first failures, one by one
+    worst_step: dict = field(default_factory=dict)  # the step closest to (or furthest beyond) its bound
+    path_m: float = 0.0  # travelled, m
+    turn_deg: float = 0.0  # turned, deg
+    still: bool = False  # set by the pipeline: the trajectory never moved while the scans changed
+
+    @property
+    def trusted(self) -> bool:
+        return self.unrecovered == 0 and not self.still
+
+    def as_dict(self) -> dict:
+        return {"trusted": self.trusted, "scans": self.scans, "failures": self.failures, "recovered": self.recovered,
+                "unrecovered": self.unrecovered, "path_m": self.path_m, "turn_deg": self.turn_deg, "still": self.still,
+                "worst_step": self.worst_step, "failure_records": self.records}
+
+
 class Odometry:
-    """Registers scans one by one with KISS-ICP; poses are T_world_sensor in the odometry frame."""
+    """Registers scans one by one (KISS-ICP plus the failure check); poses are T_world_sensor, odometry frame."""
 
     def __init__(self, config: Optional[OdometryConfig] = None):
         self.config = config or OdometryConfig()
-        self._kiss = KissICP(self.config.to_kiss())
+        self._kiss = _make_kiss(self.config.to_kiss(), self.config.deterministic)
+        self.health = OdometryHealth()
+        self._voxel = float(self._kiss.config.mapping.voxel_size)
+        self._last_time: float | None = None
+        self._last_dt: float | None = None  # time step of the previous registration, s
+        self._period: float | None = None  # the sensor's scan period, s (for deskewing across gaps)
+        self._prev_tree: cKDTree | None = None  # the previous scan's registration points, world frame
+        self._inliers: list[float] = []  # recent inlier shares
 
-    def register(self, points: np.ndarray, timestamps: np.ndarray | None = None) -> np.ndarray:
-        """Register one scan ((N, 3) float64, sensor frame); returns its pose (4, 4)."""
+    def set_scan_period(self, period: float | None) -> None:
+        """The sensor's nominal scan period (median time step); deskewing uses it across time gaps."""
+        self._period = period if period and period > 0 else None
+
+    def register(self, points: np.ndarray, timestamps: np.ndarray | None = None, time: float | None = None) -> np.ndarray:
+        """Register one scan ((N, 3) float64, sensor frame; ``timestamps`` per point, ``time`` of the scan, s).
+
+        Returns its pose (4, 4).
+        """
+        kiss, health = self._kiss, self.health
         stamps = np.asarray([] if timestamps is None else timestamps, dtype=np.float64)
         if stamps.size != len(points):
             stamps = np.array([])  # no per-point times: deskewing is off for this scan
-        self._kiss.register_frame(np.ascontiguousarray(points, dtype=np.float64), stamps)
-        return self._kiss.last_pose.copy()
+        dt = None
+        if time is not None and self._last_time is not None and time > self._last_time:
+            dt = float(time - self._last_time)
+        last_pose, last_delta = kiss.last_pose, kiss.last_delta
+
+        # deskew with the motion over one scan period, not over a time gap between keyframes
+        deskew_delta = last_delta
+        if self._period and self._last_dt and self._last_dt > 1.5 * self._period:
+            deskew_delta = scale_motion(last_delta, self._period / self._last_dt)
+        frame = kiss.preprocessor.preprocess(np.ascontiguousarray(points, dtype=np.float64), stamps, deskew_delta)
+        source, frame_downsample = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+        prior = last_pose @ last_delta
+        pose = kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
+                                                     max_correspondance_distance=3 * sigma, kernel=sigma)
+        if self.config.health.enabled and len(source):
+            if not kiss.local_map.empty():
+                pose = self._check_and_recover(source, pose, last_pose, last_delta, sigma, dt)
+            self._prev_tree = cKDTree(source @ pose[:3, :3].T + pose[:3, 3])
+
+        kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(prior) @ pose)
+        kiss.local_map.update(frame_downsample, pose)
+        kiss.last_delta = np.linalg.inv(last_pose) @ pose
+        kiss.last_pose = pose
+        health.scans += 1
+        m, deg = step_size(kiss.last_delta)
+        health.path_m += m
+        health.turn_deg += deg
+        if time is not None:
+            self._last_dt = dt if dt is not None else self._last_dt
+            self._last_time = float(time)
+        return pose.copy()
+
+    # -- the failure check ---------------------------------------------------------------------------------
+    def _bounds(self, dt: float | None) -> tuple[float, float] | None:
+        """(m, deg) a step may reach in time ``dt``; None without a time step (no bound)."""
+        h = self.config.health
+        if dt is None:
+            return None
+        return h.max_speed_mps * dt + h.step_slack_m, h.max_turn_rate_dps * dt + h.step_slack_deg
+
+    def _plausible(self, step: np.ndarray, bounds) -> tuple[bool, float]:
+        """Whether a step fits the bounds, and its largest ratio to them."""
+        if bounds is None:
+            return True, 0.0
+        m, deg = step_size(step)
+        ratio = max(m / bounds[0], deg / bounds[1])
+        return ratio <= 1.0, ratio
+
+    def _sample(self, source: np.ndarray) -> np.ndarray:
+        if len(source) <= INLIER_SAMPLE:
+            return source
+        return source[np.linspace(0, len(source) - 1, INLIER_SAMPLE).astype(np.int64)]  # even, deterministic
+
+    def _check_and_recover(self, source, pose, last_pose, last_delta, sigma, dt) -> np.ndarray:
+        h, health = self.config.health, self.health
+        tol = 1.5 * self._voxel  # registration points are 1.5 voxels apart
+        bounds = self._bounds(dt)
+        sample = self._sample(source)
+        step = np.linalg.inv(last_pose) @ pose
+        ok_motion, ratio = self._plausible(step, bounds)
+        recent = float(np.median(self._inliers)) if len(self._inliers) >= MIN_INLIER_HISTORY else None
+
+        def inliers(pose) -> tuple[float | None, bool]:
+            if self._prev_tree is None:
+                return None, True
+            share = _inlier_share(self._prev_tree, sample @ pose[:3, :3].T + pose[:3, 3], tol)
+            return share, recent is None or share >= h.inlier_collapse_ratio * recent
+
+        share, ok_inliers = inliers(pose)
+        if not (ok_motion and ok_inliers):
+            m, deg = step_size(step)
+            why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
+                                        f"for {dt:.3f} s"]
+            why += [] if ok_inliers else [f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}"]
+            pose, chosen, _ = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
+            step = np.linalg.inv(last_pose) @ pose
+            ok_motion, ratio = self._plausible(step, bounds)
+            share, ok_inliers = inliers(pose)
+            ok = ok_motion and ok_inliers
+            health.failures += 1
+            if ok:
+                health.recovered += 1
+            else:
+                health.unrecovered += 1
+            if len(health.records) < MAX_FAILURE_RECORDS:
+                health.records.append({"scan": health.scans, "why": "; ".join(why), "prior": chosen,
+                                       "recovered": ok, "step_m": step_size(step)[0], "step_deg": step_size(step)[1]})
+        if bounds is not None and ratio >= health.worst_step.get("bound_ratio", -1.0):
+            m, deg = step_size(step)
+            health.worst_step = {"scan": health.scans, "step_m": m, "step_deg": deg, "dt_s": dt,
+                                 "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
+        if share is not None:
+            self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
+        return pose
+
+    def _recover(self, source, first, last_pose, last_delta, sigma, dt, bounds) -> tuple[np.ndarray, str, bool]:
+        """Register ``source`` from every other motion prior; returns (pose, prior name, plausible)."""
+        kiss, h = self._kiss, self.config.health
+        priors = {"identity": last_pose}
+        if dt is not None and self._last_dt:
+            priors["velocity_x_dt"] = last_pose @ scale_motion(last_delta, min(dt / self._last_dt, 10.0))
+        for y in h.yaw_search_deg:
+            for sign in (1, -1):
+                priors[f"yaw{sign * y:+g}"] = last_pose @ _yaw(sign * y)
+        map_points = kiss.local_map.point_cloud()
+        near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
+        tree = cKDTree(map_points[near])
+        tol = self._voxel
+
+        def score(pose):
+            return _inlier_share(tree, source @ pose[:3, :3].T + pose[:3, 3], tol)
+
+        def ratio(pose):
+            return self._plausible(np.linalg.inv(last_pose) @ pose, bounds)[1]
+
+        candidates = [("velocity", first, score(first), ratio(first))]
+        for name, prior in priors.items():
+            pose = kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
+                                                         max_correspondance_distance=3 * sigma, kernel=sigma)
+            candidates.append((name, pose, score(pose), ratio(pose)))
+        plausible = [c for c in candidates if c[3] <= 1.0]
+        if not plausible:  # nothing fits the motion bounds: the least implausible step
+            best = min(candidates, key=lambda c: c[3])
+            return best[1], best[0], False
+        best = plausible[0]
+        for c in plausible[1:]:  # more inliers win, by a margin over the earlier (simpler) priors
+            if c[2] > best[2] + SWITCH_MARGIN:
+                best = c
+        return best[1], best[0], True
 
     @property
     def pose(self) -> np.ndarray:

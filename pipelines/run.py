@@ -48,6 +48,20 @@ def publish_output(staging: Path, out_dir: Path) -> None:
         shutil.rmtree(old) if old.is_dir() else old.unlink()
 
 
+def odometry_warning(metrics: dict) -> str | None:
+    """One line saying why the run's odometry cannot be trusted; None when it can."""
+    h = metrics.get("odometry_health") or {}
+    if h.get("trusted", True):
+        return None
+    if h.get("still"):
+        return (f"odometry UNTRUSTED: the trajectory never moved over {h['scans']} registered scans although the scans "
+                "changed (check units, range limits and the scan frame)")
+    first = next((r for r in h.get("failure_records", []) if not r["recovered"]), None)
+    where = f" (first at scan {first['scan']}: {first['why']})" if first else ""
+    return (f"odometry UNTRUSTED: {h['unrecovered']} of {h['scans']} registrations failed and could not be recovered"
+            f"{where}; {h['recovered']} more were recovered")
+
+
 def _trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
     if gt is None:
         return {}
@@ -82,6 +96,7 @@ def evaluate(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> dic
     gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[:n]
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
+              "odometry_health": front.odometry_health,
               "trajectories": _trajectory_rows(gt, trajectories), "loops": {}}
     keynode_gt = None
     if gt is not None:

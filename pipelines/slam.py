@@ -21,13 +21,20 @@ from pgat_slam.config import Config
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
-from pgat_slam.odometry import Odometry
+from pgat_slam.odometry import Odometry, pin_threads
 from pgat_slam.types import LoopClosure
 
 MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
 TIME_GAP_FACTOR = 3.0  # a time step above this many median scan periods is reported as a gap
 RANGE_SPIKE_FACTOR = 5.0  # a scan whose median range jumps by this factor against the recent ones is skipped
 RANGE_WINDOW = 20  # recent scans whose median ranges are the reference for range spikes
+MILLIMETRE_MEDIAN_RANGE = 1000.0  # m; a scan whose median range exceeds this is in the wrong units (mm?)
+OUT_OF_RANGE_SCANS = 10  # this many scans in a row with (nearly) every point outside the range limits: an error
+STILL_MIN_SCANS = 10  # registered scans needed before a trajectory that never moved is judged
+
+
+class ScanUnitsError(ValueError):
+    """The scans cannot be registered as they are (wrong units, every point outside the range limits)."""
 
 
 class OutputExistsError(ValueError):
@@ -88,6 +95,7 @@ class FrontEnd:
     events: list[dict] = field(default_factory=list)  # skipped scans and data faults, logged
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     interrupted: bool = False
+    odometry_health: dict = field(default_factory=dict)  # pgat_slam.odometry.OdometryHealth.as_dict()
 
     def scan_poses(self, keynode_poses: list[np.ndarray]) -> np.ndarray:
         """Every scan's pose from its keynode's (optimised) pose and the odometry offset to it."""
@@ -124,10 +132,16 @@ class SlamPipeline:
         self._stop_requested = False
         self._recent_ranges: deque[float] = deque(maxlen=RANGE_WINDOW)  # median range of recent scans, m
         self._period: float | None = None  # median scan period, s
+        self._registered = 0  # scans given to the odometry
+        self._out_of_range = 0  # consecutive scans with (nearly) every point outside the odometry's range limits
+        self._scan_change = 0.0  # m; largest change of a scan's median range against the first scan's
+        self._first_scan: tuple[float, np.ndarray] | None = None  # median range and centroid of the first scan
 
     # -- the scan loop ----------------------------------------------------------------------------------
     def run(self, max_scans: int | None = None) -> FrontEnd:
         cfg, front = self.config, self.front
+        if cfg.odometry.deterministic:
+            pin_threads()
         odometry = Odometry(cfg.odometry)
         selector = KeynodeSelector(cfg.keynodes)
         n = len(self.sequence) if max_scans is None else min(max_scans, len(self.sequence))
@@ -135,6 +149,7 @@ class SlamPipeline:
         if times is not None and len(times) > 1:
             steps = np.diff(np.asarray(times, dtype=np.float64))
             self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
+        odometry.set_scan_period(self._period)
         columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                    TextColumn("{task.fields[info]}")]
         with Progress(*columns, disable=not self.progress, transient=False) as bar, self._deferred_sigint():
@@ -155,6 +170,13 @@ class SlamPipeline:
         if not front.keynode_scans:
             why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
             raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")
+        health = odometry.health
+        health.scans = self._registered
+        # the same pose for every scan while the scans change: registration never worked
+        poses = np.asarray(front.odom_poses)
+        moved = float(np.abs(poses - poses[0]).max())
+        health.still = bool(self._registered >= STILL_MIN_SCANS and moved < 1e-9 and self._scan_change > 0.01)
+        front.odometry_health = health.as_dict()
         for b in self.backends:
             b.finish()
         return front
@@ -200,6 +222,11 @@ class SlamPipeline:
             return "too_few_points", f"{len(points)} valid points (< {MIN_SCAN_POINTS})"
         ranges = np.linalg.norm(points, axis=1)
         median = float(np.median(ranges))
+        if median > MILLIMETRE_MEDIAN_RANGE:
+            if self._registered == 0:  # from the start: the whole sequence is in another unit
+                raise ScanUnitsError(f"scan {i}: median range {median:.0f} m: the scans look like millimetres (or "
+                                     "another unit); pgat-slam needs metres")
+            return "range_spike", f"median range {median:.0f} m (> {MILLIMETRE_MEDIAN_RANGE:g} m: not metres?)"
         recent = float(np.median(self._recent_ranges)) if len(self._recent_ranges) >= 5 else None
         self._recent_ranges.append(median)  # skipped scans count too: a lasting change is accepted soon
         if recent and not recent / RANGE_SPIKE_FACTOR <= median <= recent * RANGE_SPIKE_FACTOR:
@@ -207,6 +234,22 @@ class SlamPipeline:
             return "range_spike", (f"range spike: median range {median:.1f} m against {recent:.1f} m in the recent "
                                    f"scans, {np.mean(ranges > max_range):.0%} of points beyond the odometry "
                                    f"max_range ({max_range:g} m)")
+        data = self.config.odometry.data
+        in_range = int(np.count_nonzero((ranges >= data.min_range) & (ranges <= data.max_range)))
+        if in_range < MIN_SCAN_POINTS:
+            self._out_of_range += 1
+            if self._out_of_range >= OUT_OF_RANGE_SCANS:
+                raise ScanUnitsError(f"scan {i}: {self._out_of_range} scans in a row with (almost) every point outside "
+                                     f"odometry.data range limits [{data.min_range:g}, {data.max_range:g}] m (median "
+                                     f"range {median:.1f} m)")
+            return "out_of_range", (f"{in_range} points within odometry.data range limits [{data.min_range:g}, "
+                                    f"{data.max_range:g}] m (< {MIN_SCAN_POINTS})")
+        self._out_of_range = 0
+        centroid = points.mean(axis=0)
+        if self._first_scan is None:
+            self._first_scan = (median, centroid)
+        self._scan_change = max(self._scan_change, abs(median - self._first_scan[0]),
+                                float(np.linalg.norm(centroid - self._first_scan[1])))
         return None
 
     def _scan(self, i: int, odometry: Odometry, selector: KeynodeSelector, times) -> None:
@@ -231,7 +274,8 @@ class SlamPipeline:
             return
 
         t0 = time.perf_counter()
-        pose = odometry.register(points, stamps)
+        pose = odometry.register(points, stamps, time=None if times is None else float(times[i]))
+        self._registered += 1
         front.timings["odometry"] += time.perf_counter() - t0
         front.odom_poses.append(pose)
         is_keynode = selector.update(pose)

@@ -73,3 +73,17 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def pytest_configure(config):
+    """KISS-ICP's thread count is fixed by the first KissICP of a process: pin this test process to one
+    thread, so that in-process reruns compare bytes (runs in fresh processes keep kiss-icp's default)."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    import pgat_slam.odometry as odometry
+
+    cfg = load_config(None)
+    cfg.registration.max_num_threads = 1
+    KissICP(cfg)
+    odometry._process_threads = 1

@@ -211,11 +211,11 @@ def test_exception_mid_way_leaves_old_output_untouched(short_seq, tmp_path, monk
     register = Odometry.register
     calls = []
 
-    def failing(self, points, stamps=None):
+    def failing(self, points, stamps=None, **kwargs):
         calls.append(1)
         if len(calls) == 20:
             raise RuntimeError("odometry exploded")
-        return register(self, points, stamps)
+        return register(self, points, stamps, **kwargs)
 
     monkeypatch.setattr(Odometry, "register", failing)
     with pytest.raises(RuntimeError, match="exploded"):

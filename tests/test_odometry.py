@@ -1,0 +1,194 @@
+"""The odometry front end: its configuration is validated, implausible input is refused, failed
+registrations are detected and recovered, and ``--deterministic`` reruns give the same bytes."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgat_slam.cli import ODOMETRY_UNTRUSTED_EXIT, app
+from pgat_slam.config import Config, ConfigError, dump_config, load_config
+from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.metrics import pose_difference
+from pgat_slam.odometry import Odometry, OdometryConfig, scale_motion
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sim_config() -> Config:
+    cfg = Config()
+    cfg.odometry.data.deskew = False
+    cfg.odometry.data.max_range = 60.0
+    cfg.output.plot = False
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def short_seq(tiny_sequence, tmp_path_factory) -> Path:
+    """The first 40 scans of the tiny simulated sequence, in the simulator's layout."""
+    dst = tmp_path_factory.mktemp("odo") / "seq"
+    (dst / "velodyne").mkdir(parents=True)
+    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
+    for name in ("poses.txt", "times.txt"):
+        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:40]))
+    for f in sorted((tiny_sequence / "velodyne").iterdir())[:40]:
+        shutil.copy(f, dst / "velodyne" / f.name)
+    return dst
+
+
+def invoke(*args) -> tuple[int, str]:
+    result = CliRunner().invoke(app, ["run", *map(str, args), "--no-progress"])
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result.exit_code, " ".join(result.output.split())
+
+
+# -- configuration ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("mapping:\n    voxel_size: -0.4\n", "odometry.mapping.voxel_size"),
+        ("mapping:\n    voxel_size: 0\n", "odometry.mapping.voxel_size"),
+        ("mapping:\n    max_points_per_voxel: 0\n", "odometry.mapping.max_points_per_voxel"),
+        ("data:\n    max_range: -100\n", "odometry.data.max_range"),
+        ("data:\n    min_range: -1\n", "odometry.data.min_range"),
+        ("data:\n    min_range: 50\n    max_range: 40\n", "odometry.data"),
+        ("adaptive_threshold:\n    initial_threshold: 0\n", "odometry.adaptive_threshold.initial_threshold"),
+        ("adaptive_threshold:\n    fixed_threshold: -1\n", "odometry.adaptive_threshold.fixed_threshold"),
+        ("adaptive_threshold:\n    min_motion_th: -0.1\n", "odometry.adaptive_threshold.min_motion_th"),
+        ("registration:\n    max_num_iterations: 0\n", "odometry.registration.max_num_iterations"),
+        ("registration:\n    max_num_threads: -2\n", "odometry.registration.max_num_threads"),
+        ("registration:\n    convergence_criterion: 0\n", "odometry.registration.convergence_criterion"),
+        ("health:\n    max_speed_mps: 0\n", "odometry.health.max_speed_mps"),
+        ("health:\n    yaw_search_deg: [15, 400]\n", "odometry.health"),
+    ],
+)
+def test_every_odometry_field_is_validated(tmp_path, text, key):
+    path = tmp_path / "c.yaml"
+    path.write_text("odometry:\n  " + text)
+    with pytest.raises(ConfigError, match=f"bad value for '{key}"):
+        load_config(path)
+
+
+def test_speed_is_the_default_and_determinism_pins_one_thread():
+    cfg = OdometryConfig()
+    assert cfg.to_kiss().registration.max_num_threads == 0  # kiss-icp's own default: every core
+    cfg.deterministic = True
+    assert cfg.to_kiss().registration.max_num_threads == 1
+
+
+# -- implausible input -----------------------------------------------------------------------------------
+class Scaled:
+    """A view of a sequence with every scan's points multiplied by ``factor`` (e.g. metres -> millimetres)."""
+
+    def __init__(self, base, factor: float):
+        self.base, self.factor = base, factor
+        self.name, self.times, self.gt_poses = base.name, base.times, base.gt_poses
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        points, stamps = self.base[i]
+        return points * self.factor, stamps
+
+
+def test_millimetre_scans_are_an_error(short_seq, tmp_path):
+    from pipelines.run import run_sequence
+
+    with pytest.raises(ValueError, match="look like millimetres"):
+        run_sequence(Scaled(open_sequence(short_seq), 1000.0), tmp_path / "out", sim_config(), ["none"],
+                     progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_range_limits_that_remove_every_point_are_an_error(short_seq, tmp_path):
+    cfg = sim_config()
+    cfg.odometry.data.max_range = 0.5  # every simulated point lies farther away
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_config(cfg))
+    code, text = invoke(short_seq, "--out", tmp_path / "out", "--config", path)
+    assert code == 2 and "outside odometry.data range limits [0, 0.5] m" in text, text
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_trajectory_that_never_moves_is_reported_untrusted(short_seq, tmp_path, monkeypatch):
+    cfg = sim_config()
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_config(cfg))
+    monkeypatch.setattr(Odometry, "register", lambda self, points, stamps=None, time=None: np.eye(4))
+    code, text = invoke(short_seq, "--out", tmp_path / "out", "--config", path, "--max-scans", "20")
+    assert code == ODOMETRY_UNTRUSTED_EXIT, text
+    assert "odometry UNTRUSTED: the trajectory never moved over 20 registered scans" in text
+    import json
+
+    health = json.loads((tmp_path / "out" / "metrics.json").read_text())["odometry_health"]
+    assert health["trusted"] is False and health["still"] is True
+
+
+# -- failure detection and recovery ----------------------------------------------------------------------
+def _drive(seq, config: OdometryConfig, n: int, kick_at: int, kick: np.ndarray):
+    """Register ``n`` scans; before scan ``kick_at`` the constant-velocity guess is replaced by ``kick``."""
+    odo = Odometry(config)
+    poses = []
+    for i in range(n):
+        if i == kick_at:
+            odo._kiss.last_delta = kick  # a wrong motion prior, as after a time gap or a sudden turn
+        points, _ = seq[i]
+        poses.append(odo.register(points, None, time=float(seq.times[i])))
+    return odo, np.asarray(poses)
+
+
+def test_a_wrong_motion_prior_is_detected_and_recovered(short_seq):
+    seq = open_sequence(short_seq)
+    kick = np.eye(4)
+    kick[:3, 3] = [12.0, -9.0, 0.0]  # 15 m sideways in 0.1 s
+    cfg = sim_config().odometry
+    n, k = 30, 15
+
+    _, clean = _drive(seq, cfg, n, n, kick)  # never kicked
+    cfg.health.enabled = False
+    _, blind = _drive(seq, cfg, n, k, kick)
+    cfg.health.enabled = True
+    odo, checked = _drive(seq, cfg, n, k, kick)
+
+    assert pose_difference(clean[-1], blind[-1])[0] > 3.0  # without the check the wrong prior ruins the trajectory
+    assert pose_difference(clean[-1], checked[-1])[0] < 0.2
+    h = odo.health
+    assert h.failures == 1 and h.recovered == 1 and h.unrecovered == 0 and h.trusted
+    assert h.records[0]["scan"] == k and "beyond" in h.records[0]["why"]
+
+
+def test_scale_motion_stretches_rotation_and_translation():
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg yaw
+    T[:3, 3] = [2.0, 0.0, 0.0]
+    half = scale_motion(T, 0.5)
+    assert pose_difference(np.eye(4), half)[1] == pytest.approx(45.0)
+    assert np.allclose(half[:3, 3], [1.0, 0.0, 0.0])
+
+
+# -- determinism -----------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_deterministic_reruns_give_the_same_bytes(tiny_sequence, tmp_path):
+    """The tiny world twice, each in a fresh process with --deterministic and kiss-icp's default threads
+    otherwise: identical pose files and loop candidates."""
+    cfg = sim_config()
+    assert cfg.odometry.registration.max_num_threads == 0
+    (tmp_path / "c.yaml").write_text(dump_config(cfg))
+    for k in (1, 2):
+        cli = subprocess.run(
+            [sys.executable, "-m", "pgat_slam.cli", "run", str(tiny_sequence), "--out", str(tmp_path / f"run{k}"),
+             "--config", str(tmp_path / "c.yaml"), "--detector", "descriptor", "--no-progress", "--deterministic"],
+            cwd=REPO, capture_output=True, text=True, timeout=600,
+        )
+        assert cli.returncode in (0, ODOMETRY_UNTRUSTED_EXIT), cli.stderr
+    files = sorted(p.name for p in (tmp_path / "run1").iterdir() if p.name.endswith(("_kitti.txt", "_tum.txt")))
+    assert len(files) == 4
+    for name in [*files, "loop_candidates.json"]:
+        assert (tmp_path / "run2" / name).read_bytes() == (tmp_path / "run1" / name).read_bytes(), name
