@@ -22,8 +22,11 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel (the first one seen), order preserved."""
     if voxel <= 0 or len(points) == 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    keys = np.floor(points / voxel).astype(np.int64)  # (N, 3)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]  # one integer per voxel (1-D unique is fast)
+    _, first = np.unique(flat, return_index=True)  # first occurrence of each voxel
     return points[np.sort(first)]
 
 
