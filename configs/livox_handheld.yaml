@@ -8,6 +8,12 @@ odometry:
     voxel_size: 0.4
   adaptive_threshold:
     initial_threshold: 10.0  # handheld: 5-12 deg of rotation between keyframes (kiss-icp default 2.0 diverges)
+  health:                 # a walking person: failed registrations are retried from other motion priors
+    max_speed_mps: 2.0
+    max_turn_rate_dps: 120.0
+    step_slack_m: 0.2
+    step_slack_deg: 10.0
+    yaw_search_deg: [15.0, 30.0, 45.0]
 keynodes:
   spacing_m: 1.0          # short: handheld
   cloud: local_map        # a single Livox scan is too sparse and narrow for place recognition

@@ -10,7 +10,8 @@ constant-velocity guess, adaptive threshold, map update). Then the result is che
 
 A scan that fails either check is registered again from other motion priors: no motion, the constant
 velocity scaled by the actual time step, and a coarse yaw search around the previous pose. Every
-candidate is scored by its inliers against the local map; the best plausible one is kept. Failures,
+candidate is scored by its inliers against the local map; the best plausible one is kept (when none
+passes both checks, KISS-ICP's own result stays unless its motion was implausible). Failures,
 recoveries and the worst step are counted in :class:`OdometryHealth`, which the pipeline reports
 (``metrics.json`` ``odometry_health``; ``trusted`` is false when a failure could not be recovered or the
 trajectory never moved while the scans changed).
@@ -317,11 +318,16 @@ class Odometry:
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
                                         f"for {dt:.3f} s"]
             why += [] if ok_inliers else [f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}"]
+            first, first_motion_ok = (pose, share), ok_motion
             pose, chosen, _ = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
             step = np.linalg.inv(last_pose) @ pose
             ok_motion, ratio = self._plausible(step, bounds)
             share, ok_inliers = inliers(pose)
             ok = ok_motion and ok_inliers
+            if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
+                (pose, share), chosen = first, "velocity"
+                step = np.linalg.inv(last_pose) @ pose
+                ratio = self._plausible(step, bounds)[1]
             health.failures += 1
             if ok:
                 health.recovered += 1

@@ -192,3 +192,16 @@ def test_deterministic_reruns_give_the_same_bytes(tiny_sequence, tmp_path):
     assert len(files) == 4
     for name in [*files, "loop_candidates.json"]:
         assert (tmp_path / "run2" / name).read_bytes() == (tmp_path / "run1" / name).read_bytes(), name
+
+
+def test_voxel_downsample_keeps_the_first_point_of_each_voxel_in_order():
+    from pgat_slam.keynodes import voxel_downsample
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-20, 20, size=(5000, 3))
+    out = voxel_downsample(points, 2.0)
+    keys = [tuple(k) for k in np.floor(points / 2.0).astype(int)]
+    first: dict[tuple, int] = {}
+    for i, k in enumerate(keys):
+        first.setdefault(k, i)
+    assert np.array_equal(out, points[sorted(first.values())])
