@@ -105,6 +105,7 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
     gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[:n]
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
+              "odometry_health": getattr(front, "odometry_health", {}),
               "trajectories": trajectory_rows(gt, trajectories), "loops": {}}
     if front.interrupted:
         result["interrupted_by"] = getattr(front, "stop_signal", None)

@@ -17,10 +17,12 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="P-GAT loop closure for LiDAR SLAM: KISS-ICP odometry, GTSAM pose graph, Rerun views.")
 console = Console(stderr=True)
 
+ODOMETRY_UNTRUSTED_EXIT = 3  # outputs written, but the odometry failed where it could not be recovered
 EXIT_CODES = {  # documented in the README ("Exit codes")
     0: "success",
     1: "unexpected internal error (a bug: please report it with the command line)",
     2: "bad input or an unusable output folder: one line on stderr names the file or option",
+    3: "run finished and wrote its outputs, but the odometry cannot be trusted (summary and metrics.json odometry_health)",
     130: "stopped by Ctrl-C (SIGINT); a run publishes what it has as OUT.partial",
     143: "stopped by SIGTERM; as Ctrl-C",
 }
@@ -124,6 +126,12 @@ def print_summary(metrics: dict) -> None:
     def say(text: str, style: str = "yellow") -> None:
         console.print(text, style=style, highlight=False, soft_wrap=True, markup=False)
 
+    from pipelines.run import odometry_warning
+
+    warning = odometry_warning(metrics)
+    if warning:
+        say(warning, "bold red")
+
     for note in metrics.get("notes", []):
         say(note)
     for name, loops in metrics["loops"].items():
@@ -167,8 +175,14 @@ def run(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output folder"),
     max_scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    deterministic: bool = typer.Option(False, "--deterministic", help="bit-identical reruns: one thread for KISS-ICP, "
+                                       "Open3D, FAISS and torch (odometry.deterministic; slower on multi-core machines)"),
 ) -> None:
-    """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots."""
+    """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots.
+
+    Exit codes: 0 done; 2 bad input or options; 3 done, but the odometry cannot be trusted (see the summary
+    and metrics.json odometry_health); 130 / 143 interrupted (partial results in OUT.partial).
+    """
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
     from pgat_slam.detectors import available_detectors
@@ -183,6 +197,8 @@ def run(
         if keynode_spacing <= 0:
             fail("--keynode-spacing must be positive")
         cfg.keynodes.spacing_m = keynode_spacing
+    if deterministic:
+        cfg.odometry.deterministic = True
     if compare:
         detectors, skipped = compared_detectors(cfg)
         for name, why in skipped.items():
@@ -195,6 +211,8 @@ def run(
     print_summary(metrics)
     if not metrics.get("complete", True):
         raise typer.Exit(code=143 if metrics.get("interrupted_by") == "SIGTERM" else 130)
+    if not metrics.get("odometry_health", {}).get("trusted", True):
+        raise typer.Exit(code=ODOMETRY_UNTRUSTED_EXIT)
 
 
 @app.command()

@@ -55,6 +55,20 @@ def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
     return names, skipped
 
 
+def odometry_warning(metrics: dict) -> str | None:
+    """One line saying why the run's odometry cannot be trusted; None when it can."""
+    h = metrics.get("odometry_health") or {}
+    if h.get("trusted", True):
+        return None
+    if h.get("still"):
+        return (f"odometry UNTRUSTED: the trajectory never moved over {h['scans']} registered scans although the scans "
+                "changed (check units, range limits and the scan frame)")
+    first = next((r for r in h.get("failure_records", []) if not r["recovered"]), None)
+    where = f" (first at scan {first['scan']}: {first['why']})" if first else ""
+    return (f"odometry UNTRUSTED: {h['unrecovered']} of {h['scans']} registrations failed and could not be recovered"
+            f"{where}; {h['recovered']} more were recovered")
+
+
 def decision_records(decisions: list, keynode_scans: list[int], rejected_by_gnc: list,
                      times: np.ndarray | None = None) -> list[dict]:
     """loop_candidates.json's records of one back end: each decision, both keynodes' scan indices and times, and

@@ -65,6 +65,8 @@ def config_file(tmp_path_factory) -> Path:
     cfg.odometry.data.max_range = 60.0
     cfg.odometry.registration.max_num_threads = 1
     cfg.detector.exclude_recent_m = 10.0  # a short drive: let the toy detector propose old keynodes at all
+    cfg.detector.exclude_recent_s = 0.0
+    cfg.detector.exclude_recent_keynodes = 1
     cfg.output.plot = False
     path = tmp_path_factory.mktemp("cfg") / "config.yaml"
     path.write_text(dump_config(cfg))
