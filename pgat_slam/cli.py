@@ -108,11 +108,22 @@ def simulate(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML simulation configuration"),
     tiny: bool = typer.Option(False, "--tiny", help="a small, fast world and route (for tests)"),
     overwrite: bool = typer.Option(False, "--overwrite"),
+    profile: Optional[str] = typer.Option(None, help="sensor and motion profile: livox_handheld, ouster_keyframes or "
+                                          "hdl64_car (takes --seed, --length, --tiny)"),
 ) -> None:
     """Build a procedural world and raycast a spinning LiDAR along a route that revisits places."""
     from pgat_slam.config import load_simulation_config
     from pgat_slam.simulation import simulate as run_simulation
 
+    if profile is not None:
+        from pgat_slam.simulation.profiles import profile_config, simulate_profile
+
+        if config is not None or variant is not None or session != 0:
+            fail("--profile takes only --seed, --length, --tiny and --overwrite (not --config, --variant, --session)")
+        cfg = _guard(profile_config, profile, seed=seed, length=length, tiny=tiny)
+        path = _guard(simulate_profile, out_dir, cfg, overwrite=overwrite)
+        console.print(f"wrote {path}", highlight=False)
+        return
     cfg = _guard(load_simulation_config, config, tiny=tiny, seed=seed, session=session, variant=variant, length=length)
     path = _guard(run_simulation, out_dir, cfg, overwrite=overwrite)
     console.print(f"wrote {path}", highlight=False)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated, Literal, Union
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -140,3 +142,141 @@ class SimulationConfig(BaseModel):
             lidar=LidarConfig(beams=16, columns=256, max_range=60.0),
             route=RouteConfig(length=300.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
         )
+
+
+# -- sensor and motion profiles (see pgat_slam.simulation.profiles) ---------------------------------------
+class RosetteConfig(BaseModel):
+    """A Livox-Avia-like forward-looking LiDAR with a non-repetitive rosette pattern (one keyframe per scan)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rays: int = Field(5400, ge=100, le=200_000, description="Rays per scan (hits, less sky and dropout, are kept).")
+    fov_h_deg: float = Field(70.4, gt=0.0, lt=180.0, description="Horizontal field of view, degrees (full width).")
+    fov_v_deg: float = Field(66.0, gt=0.0, lt=180.0, description="Vertical field of view, degrees (full height).")
+    turns_a: float = Field(29.17, gt=0.0, description="Revolutions per scan of the first prism.")
+    turns_b: float = Field(21.61, gt=0.0, description="Revolutions per scan of the second, counter-rotating prism.")
+    min_range: float = Field(0.5, ge=0.0, description="Returns closer than this (m) are discarded.")
+    max_range: float = Field(120.0, gt=0.0, description="Returns farther than this (m) are discarded.")
+    range_noise_sigma: float = Field(0.02, ge=0.0, description="Std of the Gaussian range noise along each ray, m.")
+    dropout: float = Field(0.02, ge=0.0, lt=1.0, description="Fraction of returns randomly dropped.")
+
+    @model_validator(mode="after")
+    def _check(self) -> RosetteConfig:
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
+        if abs(self.turns_a - self.turns_b) < 1e-6:
+            raise ValueError("turns_a and turns_b must differ (equal rates trace a line, not a rosette)")
+        return self
+
+
+class CampusConfig(BaseModel):
+    """A campus around a closed footpath: buildings, a covered passage through one, walls, hedges, trees, posts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path_width_min: float = Field(2.5, gt=0.5, description="Narrowest footpath, m.")
+    path_width_max: float = Field(5.0, gt=0.5, description="Widest footpath, m.")
+    aspect_max: float = Field(2.0, ge=1.0, description="Largest length/width ratio of the loop's bounding rectangle.")
+    corner_jitter: float = Field(0.12, ge=0.0, lt=0.3, description="Random shift of the loop's corners, share of a side.")
+    building_height_min: float = Field(5.0, gt=0.0, description="Lowest building, m.")
+    building_height_max: float = Field(22.0, gt=0.0, description="Tallest building, m.")
+    passage: bool = Field(True, description="Lead the path through a building once (an indoor stretch).")
+    passage_length_max: float = Field(16.0, gt=2.0, description="Longest covered passage, m.")
+    passage_height: float = Field(3.2, gt=2.0, description="Ceiling height in the passage, m.")
+    margin: float = Field(60.0, ge=10.0, description="Ground and outer buildings around the loop, m.")
+    ground_amplitude: float = Field(0.4, ge=0.0, description="Amplitude of the gentle ground undulation, m.")
+    ground_grade: float = Field(0.01, ge=0.0, le=0.1, description="Largest mean slope of the ground per axis.")
+    roughness: float = Field(0.03, ge=0.0, le=1.0, description="RMS of the short-wave ground roughness, m.")
+
+    @model_validator(mode="after")
+    def _check(self) -> CampusConfig:
+        if self.path_width_max < self.path_width_min:
+            raise ValueError("path_width_max must be >= path_width_min")
+        if self.building_height_max < self.building_height_min:
+            raise ValueError("building_height_max must be >= building_height_min")
+        return self
+
+
+class WalkConfig(BaseModel):
+    """A person walking the campus loop with a hand-held sensor; keyframes every few tenths of a second."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    length: float = Field(100.0, ge=20.0, le=2000.0, description="Walked length, m (the loop plus the overlap).")
+    overlap: float = Field(8.0, ge=0.0, description="How far the walk continues past its start (the revisit), m.")
+    height: float = Field(1.5, gt=0.2, le=3.0, description="Sensor height above the ground, m.")
+    speed_min: float = Field(0.5, gt=0.0, description="Slowest walking speed, m/s.")
+    speed_max: float = Field(1.3, gt=0.0, description="Fastest walking speed, m/s.")
+    keyframe_dt_min: float = Field(0.3, gt=0.0, description="Shortest time between keyframes, s.")
+    keyframe_dt_max: float = Field(0.5, gt=0.0, description="Longest time between keyframes, s.")
+    look_yaw_deg: float = Field(9.0, ge=0.0, description="Amplitude of looking left and right around the heading, deg.")
+    look_period_s: float = Field(2.2, gt=0.1, description="Typical period of looking around, s.")
+    pitch_deg: float = Field(6.0, ge=0.0, description="Amplitude of slow pitching up and down, deg.")
+    sway_deg: float = Field(2.5, ge=0.0, description="Amplitude of the gait's roll and pitch sway, deg.")
+    bob: float = Field(0.03, ge=0.0, description="Amplitude of the gait's vertical bob, m.")
+    step_hz: float = Field(1.8, gt=0.0, description="Step frequency, Hz.")
+    corner_radius: float = Field(1.5, gt=0.1, description="Radius of the walked arcs at the loop's corners, m.")
+
+    @model_validator(mode="after")
+    def _check(self) -> WalkConfig:
+        if self.speed_max < self.speed_min:
+            raise ValueError("speed_max must be >= speed_min")
+        if self.keyframe_dt_max < self.keyframe_dt_min:
+            raise ValueError("keyframe_dt_max must be >= keyframe_dt_min")
+        if self.overlap >= 0.5 * self.length:
+            raise ValueError(f"overlap ({self.overlap} m) must be under half the walked length ({self.length} m)")
+        return self
+
+
+class KeyframeConfig(BaseModel):
+    """Keyframe-only output of a drive, as a LIO system stores it: a scan every few metres, some missing
+    (gaps of tens of metres), and stops at which time runs on but the car barely moves."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    spacing: float = Field(6.0, gt=0.1, description="Median distance between keyframes, m.")
+    spacing_sigma: float = Field(0.3, ge=0.0, description="Std of log(spacing).")
+    gap_probability: float = Field(0.12, ge=0.0, lt=1.0, description="Chance that keyframes are missing after one.")
+    gap_min: float = Field(15.0, gt=0.0, description="Shortest such gap, m.")
+    gap_max: float = Field(60.0, gt=0.0, description="Longest such gap, m.")
+    stop_every: float = Field(500.0, gt=0.0, description="Mean distance between stops, m.")
+    stop_min_s: float = Field(10.0, ge=0.0, description="Shortest stop, s.")
+    stop_max_s: float = Field(25.0, ge=0.0, description="Longest stop, s.")
+
+    @model_validator(mode="after")
+    def _check(self) -> KeyframeConfig:
+        if self.gap_max < self.gap_min or self.stop_max_s < self.stop_min_s:
+            raise ValueError("gap_max must be >= gap_min and stop_max_s >= stop_min_s")
+        return self
+
+
+class CarProfileConfig(BaseModel):
+    """A drive through the town with a spinning LiDAR: every scan at the sensor rate, or keyframes only."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["car"] = "car"
+    profile: str = Field(description="Profile name (pgat_slam.simulation.profiles.PROFILES).")
+    sim: SimulationConfig = Field(description="World, LiDAR and route.")
+    keyframes: KeyframeConfig | None = Field(None, description="Keep keyframes only (None: every scan).")
+
+    @property
+    def seed(self) -> int:
+        return self.sim.seed
+
+
+class WalkProfileConfig(BaseModel):
+    """A hand-held rosette LiDAR carried around a campus loop."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["walk"] = "walk"
+    profile: str = Field(description="Profile name (pgat_slam.simulation.profiles.PROFILES).")
+    seed: int = Field(0, ge=0, description="Campus, route and motion seed.")
+    session: int = Field(0, ge=0, description="Sensor-noise stream.")
+    campus: CampusConfig = Field(default_factory=CampusConfig)
+    walk: WalkConfig = Field(default_factory=WalkConfig)
+    lidar: RosetteConfig = Field(default_factory=RosetteConfig)
+
+
+ProfileConfig = Annotated[Union[CarProfileConfig, WalkProfileConfig], Field(discriminator="kind")]

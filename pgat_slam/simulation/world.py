@@ -271,6 +271,25 @@ def parked_cars(seed: int, session: int, grid: StreetGrid, config: WorldConfig) 
     return np.concatenate([xy, yaw[:, None], cars[:, 2:]], 1)[cars[:, 0] > 0.5]
 
 
+def raycasting_scene(meshes: _Meshes) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray, list[float], int]:
+    """One RaycastingScene of all categories -> (scene, reflectivity per geometry id (G,), bounds xmin ymin zmin
+    xmax ymax zmax, triangle count)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    reflectivity, lo, hi, num_triangles = {}, np.full(3, np.inf), np.full(3, -np.inf), 0
+    for category, value in REFLECTIVITY.items():
+        vertices, triangles = meshes.merged(category)
+        if len(triangles):
+            lo, hi = np.minimum(lo, vertices.min(0)), np.maximum(hi, vertices.max(0))
+            num_triangles += len(triangles)
+            mesh = o3d.t.geometry.TriangleMesh()
+            mesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
+            mesh.triangle.indices = o3d.core.Tensor(triangles.astype(np.int32))
+            reflectivity[scene.add_triangles(mesh)] = value
+    table = np.zeros(max(reflectivity) + 1, np.float32)  # geometry id -> reflectivity
+    table[list(reflectivity)] = list(reflectivity.values())
+    return scene, table, [*lo.tolist(), *hi.tolist()], num_triangles
+
+
 class World:
     """The town of ``seed`` in ``session`` as one open3d RaycastingScene, scanned by a simulated LiDAR."""
 
@@ -304,20 +323,7 @@ class World:
                 z0=z + body,
             )
 
-        self.scene = o3d.t.geometry.RaycastingScene()
-        reflectivity, lo, hi, self.num_triangles = {}, np.full(3, np.inf), np.full(3, -np.inf), 0
-        for category, value in REFLECTIVITY.items():
-            vertices, triangles = builder.meshes.merged(category)
-            if len(triangles):
-                lo, hi = np.minimum(lo, vertices.min(0)), np.maximum(hi, vertices.max(0))
-                self.num_triangles += len(triangles)
-                mesh = o3d.t.geometry.TriangleMesh()
-                mesh.vertex.positions = o3d.core.Tensor(vertices.astype(np.float32))
-                mesh.triangle.indices = o3d.core.Tensor(triangles.astype(np.int32))
-                reflectivity[self.scene.add_triangles(mesh)] = value
-        self._reflectivity = np.zeros(max(reflectivity) + 1, np.float32)  # geometry id -> reflectivity
-        self._reflectivity[list(reflectivity)] = list(reflectivity.values())
-        self.bounds = [*lo.tolist(), *hi.tolist()]  # xmin ymin zmin xmax ymax zmax of the scene
+        self.scene, self._reflectivity, self.bounds, self.num_triangles = raycasting_scene(builder.meshes)
 
     @classmethod
     def from_config(cls, config: SimulationConfig) -> World:

@@ -16,6 +16,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from rich.progress import Progress
@@ -34,19 +35,32 @@ def scan_rng(config: SimulationConfig, index: int) -> np.random.Generator:
     return np.random.default_rng([config.seed, _NOISE_STREAM + config.session, config.route.variant, index])
 
 
-def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
-    """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
-
-    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
-    """
+def check_out_dir(out_dir: Path, overwrite: bool) -> Path:
+    """``out_dir`` as a Path; FileExistsError if it is a file, or a non-empty folder without ``overwrite``."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise FileExistsError(f"{out_dir} exists and is not a directory")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise FileExistsError(f"{out_dir} is not empty (pass overwrite=True to replace it)")
+    return out_dir
+
+
+def write_sequence(
+    out_dir: Path,
+    poses: np.ndarray,
+    times: np.ndarray,
+    scan: Callable[[int, np.ndarray], np.ndarray],
+    meta: dict,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Write scans ``scan(i, poses[i]) -> (M, 4) float32``, ``poses`` (N, 4, 4), ``times`` (N,) and the marker
+    (``meta`` after the format keys, plus scan count and mean points per scan) to ``out_dir``, atomically.
+
+    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
+    """
+    out_dir = check_out_dir(out_dir, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    poses = route_poses(config)  # (N, 4, 4)
-    world = World.from_config(config)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
     try:
         (tmp / "velodyne").mkdir()
@@ -54,26 +68,17 @@ def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, ove
         with Progress(disable=not progress) as bar:
             task = bar.add_task(f"simulating {out_dir.name}", total=len(poses))
             for i, pose in enumerate(poses):
-                points = world.scan(pose, scan_rng(config, i))
+                points = scan(i, pose)
                 points.tofile(tmp / "velodyne" / f"{i:06d}.bin")
                 n_points[i] = len(points)
                 bar.advance(task)
         np.savetxt(tmp / "poses.txt", poses[:, :3, :].reshape(-1, 12), fmt="%.9e")
-        np.savetxt(tmp / "times.txt", np.arange(len(poses)) / config.route.rate_hz, fmt="%.6f")
-        meta = {
-            "format": FORMAT,
-            "version": VERSION,
-            "seed": config.seed,
-            "session": config.session,
-            "route_variant": config.route.variant,
-            "num_scans": len(poses),
-            "points_per_scan_mean": float(n_points.mean()),
-            "route_length_m": float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))),
-            "world_bounds": world.bounds,
-            "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed",
-            "config": config.model_dump(),
-        }
-        (tmp / MARKER).write_text(json.dumps(meta, indent=2))
+        np.savetxt(tmp / "times.txt", times, fmt="%.6f")
+        full = {"format": FORMAT, "version": VERSION, **{k: meta[k] for k in _HEAD_KEYS if k in meta},
+                "num_scans": len(poses), "points_per_scan_mean": float(n_points.mean()),
+                "route_length_m": float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))),
+                **{k: v for k, v in meta.items() if k not in _HEAD_KEYS}}
+        (tmp / MARKER).write_text(json.dumps(full, indent=2))
         if out_dir.exists():  # empty, or replaced with overwrite=True
             shutil.rmtree(out_dir)
         os.rename(tmp, out_dir)
@@ -81,6 +86,29 @@ def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, ove
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+_HEAD_KEYS = ("seed", "session", "route_variant")  # written before the scan statistics
+
+
+def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
+    """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
+
+    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
+    """
+    check_out_dir(out_dir, overwrite)
+    poses = route_poses(config)  # (N, 4, 4)
+    world = World.from_config(config)
+    meta = {
+        "seed": config.seed,
+        "session": config.session,
+        "route_variant": config.route.variant,
+        "world_bounds": world.bounds,
+        "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed",
+        "config": config.model_dump(),
+    }
+    return write_sequence(out_dir, poses, np.arange(len(poses)) / config.route.rate_hz,
+                          lambda i, pose: world.scan(pose, scan_rng(config, i)), meta, progress, overwrite)
 
 
 def is_simulated(seq_dir: Path) -> bool:

@@ -1,0 +1,123 @@
+"""Sensor and motion profiles: simulated sequences shaped like the real recordings of each sensor class.
+
+``profile_config(name, seed, length=None, tiny=False)`` gives the typed configuration of one sequence and
+``simulate_profile(out_dir, config)`` writes it in the layout ``pgat-slam simulate`` always writes (read back
+by ``open_sequence`` with its ground truth). Each profile names the sensor class whose pipeline config it
+is run with (``SENSOR_CLASS``). The statistics quoted below were measured on ../shared/data/real.
+
+livox_handheld
+    Imitates a Livox Avia carried by a walking person, keyframes only (as hku1_livox_loop: 314 keyframes,
+    3.4-5.3k points each, 70 x 64 deg seen (1-99 % of azimuth / elevation), keyframes 0.04-0.41 m apart
+    (median 0.19 m) and 0.2-0.6 s apart, 2.4-11 deg of rotation between keyframes (median 6.9), pitch
+    swinging by +-20 deg, a 63 m loop that returns to its start). Here: a rosette of 5400 rays in a 70.4 x 66
+    deg field of view at 1.5 m height, walking 0.5-1.3 m/s with a keyframe every 0.3-0.5 s (0.15-0.6 m),
+    looking left and right and swaying (about 5-12 deg between keyframes), once around a campus loop with
+    an indoor passage, and 8 m past the start (the revisit). 60-150 m walks; default 100 m.
+ouster_keyframes
+    Imitates an Ouster OS1-64 on a car, keyframes only (as mulran_riverside02_ouster: 281 keyframes, about
+    13k points each after the recording's thinning, 360 deg x +-16 deg, median 6 m apart with 16 % of the
+    gaps over 15 m and up to 63 m, median 0.5 s apart with stops of 16-21 s). Here: 64 beams over +-16.6 deg,
+    1024 columns thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m
+    (log-normal), 12 % of them followed by a 15-60 m gap, a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
+    corner arcs) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km (about 140 keyframes).
+hdl64_car
+    The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
+    KITTI), in the same compact town so that a 0.5-1 km route revisits streets. Default 900 m.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pgat_slam.simulation.campus import Campus
+from pgat_slam.simulation.config import (
+    CampusConfig,
+    CarProfileConfig,
+    KeyframeConfig,
+    LidarConfig,
+    RosetteConfig,
+    RouteConfig,
+    SimulationConfig,
+    WalkConfig,
+    WalkProfileConfig,
+    WorldConfig,
+)
+from pgat_slam.simulation.keyframes import select_keyframes
+from pgat_slam.simulation.route import route_poses
+from pgat_slam.simulation.walk import walk_keyframes
+from pgat_slam.simulation.world import World
+from pgat_slam.simulation.writer import check_out_dir, scan_rng, write_sequence
+
+PROFILES = ("livox_handheld", "ouster_keyframes", "hdl64_car")
+SENSOR_CLASS = {  # profile -> the sensor class (and so the pipeline config) it imitates
+    "livox_handheld": "livox_handheld",
+    "ouster_keyframes": "ouster_keyframes",
+    "hdl64_car": "hdl64_car",
+}
+_WALK_NOISE_STREAM = 2100
+
+
+def _compact_town(tiny: bool) -> WorldConfig:
+    """Blocks of 60-85 m (a lap of the route's figure is about 580 m, so 0.5-1 km routes revisit streets)."""
+    if tiny:
+        return SimulationConfig.tiny().world
+    return WorldConfig(block_min=60.0, block_max=85.0, margin=50.0, building_height_max=25.0)
+
+
+def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: bool = False):
+    """The configuration (CarProfileConfig or WalkProfileConfig) of profile ``name`` for world seed ``seed``;
+    ``length``: route length, m (default: the profile's); ``tiny``: a small world and short route for tests."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile '{name}'; choose one of {', '.join(PROFILES)}")
+    if length is not None and length <= 0:
+        raise ValueError(f"length must be positive, got {length}")
+    if name == "livox_handheld":
+        walk = WalkConfig(length=length or (40.0 if tiny else 100.0), overlap=4.0 if tiny else 8.0)
+        return WalkProfileConfig(profile=name, seed=seed, campus=CampusConfig(), walk=walk, lidar=RosetteConfig())
+    tiny_route = SimulationConfig.tiny().route
+    if name == "ouster_keyframes":
+        lidar = LidarConfig(beams=64, fov_min_deg=-16.6, fov_max_deg=16.6, columns=1024, min_range=0.8,
+                            max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9)
+        route = tiny_route.model_copy(update={"length": length or 300.0}) if tiny else RouteConfig(length=length or 1000.0, cruise_speed=17.0, turn_radius=15.0)
+        sim = SimulationConfig(seed=seed, world=_compact_town(tiny), lidar=lidar, route=route)
+        return CarProfileConfig(profile=name, sim=sim, keyframes=KeyframeConfig())
+    route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 900.0)
+    lidar = SimulationConfig.tiny().lidar if tiny else LidarConfig()
+    return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny), lidar=lidar, route=route))
+
+
+def simulate_profile(out_dir: Path, config: CarProfileConfig | WalkProfileConfig, progress: bool = True,
+                     overwrite: bool = False) -> Path:
+    """Simulate the sequence of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``."""
+    check_out_dir(out_dir, overwrite)
+    meta = {"profile": config.profile, "kind": config.kind}
+    if isinstance(config, WalkProfileConfig):
+        poses, times = walk_keyframes(config)
+        campus = Campus(config)
+
+        def scan(i: int, pose: np.ndarray) -> np.ndarray:
+            rng = np.random.default_rng([config.seed, _WALK_NOISE_STREAM + config.session, i])
+            return campus.scan(pose, rng, i)
+
+        meta |= {"seed": config.seed, "session": config.session, "world_bounds": campus.bounds,
+                 "frame": "poses are T_world_sensor in the campus frame of the seed"}
+    else:
+        sim = config.sim
+        poses = route_poses(sim)  # (N, 4, 4) at the sensor rate
+        times = np.arange(len(poses)) / sim.route.rate_hz
+        index = np.arange(len(poses))
+        if config.keyframes is not None:
+            index, times = select_keyframes(poses, times, config.keyframes, sim.seed, sim.route.variant)
+            poses = poses[index]
+        world = World.from_config(sim)
+
+        def scan(i: int, pose: np.ndarray) -> np.ndarray:
+            return world.scan(pose, scan_rng(sim, int(index[i])))
+
+        meta |= {"seed": sim.seed, "session": sim.session, "route_variant": sim.route.variant,
+                 "world_bounds": world.bounds,
+                 "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed"}
+    meta["config"] = config.model_dump(mode="json")
+    return write_sequence(out_dir, poses, times, scan, meta, progress, overwrite)
