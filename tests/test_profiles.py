@@ -58,6 +58,7 @@ def test_livox_handheld_scans_and_walk(sequences):
         az.append(np.abs(a).max())
         el.append(np.abs(e).max())
     assert 3000 <= np.median(counts) <= 5400 and max(counts) <= 5400
+    assert min(len(seq[i][0]) for i in range(len(seq))) > 1500  # never walled in (no object on the path)
     assert 33.0 < np.max(az) <= 35.3  # a 70.4 deg wide rosette
     assert np.max(el) <= 33.1
     first, second = seq[0][0], seq[1][0]  # non-repetitive: the next scan samples other directions

@@ -15,7 +15,7 @@ import numpy as np
 
 from pgat_slam.simulation.config import CampusConfig, WalkConfig, WalkProfileConfig, WorldConfig
 from pgat_slam.simulation.lidar import RosetteLidar
-from pgat_slam.simulation.world import Ground, _Builder, raycasting_scene
+from pgat_slam.simulation.world import _CYLINDER, _SPHERE, Ground, _Builder, raycasting_scene
 
 _LOOP, _OBJECTS, _MARGIN, _GROUND_STREAM = 101, 102, 103, 104
 _CLEARANCE = 0.4  # m kept free beyond the path's edge
@@ -45,13 +45,14 @@ class CampusLoop:
             yield a, b, u, np.array([-u[1], u[0]]), length, float(self.widths[i])
 
     def samples(self, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-        """Points on the closed centre line (M, 2) and the half path width at each (M,)."""
-        xy, half = [], []
-        for a, _, u, _, length, width in self.sides():
+        """Points on the closed centre line (M, 2), the half path width (M,) and the side (M,) of each."""
+        xy, half, side = [], [], []
+        for k, (a, _, u, _, length, width) in enumerate(self.sides()):
             s = np.arange(0.0, length, step)
             xy.append(a + s[:, None] * u)
             half.append(np.full(len(s), width / 2))
-        return np.concatenate(xy), np.concatenate(half)
+            side.append(np.full(len(s), k))
+        return np.concatenate(xy), np.concatenate(half), np.concatenate(side)
 
 
 def campus_loop(seed: int, campus: CampusConfig, walk: WalkConfig) -> CampusLoop:
@@ -108,7 +109,7 @@ class Campus:
         self.loop = campus_loop(config.seed, cc, config.walk)
         self.ground = ground_of(config.seed, cc)
         self.lidar = RosetteLidar(config.lidar)
-        self._path_xy, self._path_half = self.loop.samples()
+        self._path_xy, self._path_half, self._path_side = self.loop.samples()
         builder = _Builder(self.ground)
         lo, hi = self.loop.vertices.min(0) - cc.margin, self.loop.vertices.max(0) + cc.margin
         self._add_ground(builder, lo, hi)
@@ -121,12 +122,14 @@ class Campus:
         self.scene, self._reflectivity, self.bounds, self.num_triangles = raycasting_scene(builder.meshes)
 
     # -- placement -------------------------------------------------------------------------------------
-    def _blocked(self, origin, u, n, s0, s1, d0, d1) -> bool:
-        """Whether the box s0..s1 along u, d0..d1 along n (from origin) comes within the clearance of the path."""
+    def _blocked(self, origin, u, n, s0, s1, d0, d1, skip_side: int = -1) -> bool:
+        """Whether the box s0..s1 along u, d0..d1 along n (from origin) comes within the clearance of the path
+        (of any side but ``skip_side``)."""
         rel = self._path_xy - origin
         s, d = rel @ np.asarray(u), rel @ np.asarray(n)
         m = self._path_half + _CLEARANCE
-        return bool(np.any((s > s0 - m) & (s < s1 + m) & (d > d0 - m) & (d < d1 + m)))
+        hit = (s > s0 - m) & (s < s1 + m) & (d > d0 - m) & (d < d1 + m) & (self._path_side != skip_side)
+        return bool(np.any(hit))
 
     def _box(self, builder, category, origin, u, n, s0, s1, d0, d1, height, z0=None, check=True) -> bool:
         if check and self._blocked(origin, u, n, s0, s1, d0, d1):
@@ -135,8 +138,17 @@ class Campus:
         return True
 
     def _tree(self, builder, xy, rng) -> None:
-        if np.min(np.linalg.norm(self._path_xy - xy, axis=1) - self._path_half) > 1.0:
-            builder.tree(np.asarray(xy, float), rng)
+        """A tree at least 1 m off the path; its crown may overhang the path but starts above 2 m."""
+        xy = np.asarray(xy, float)
+        if np.min(np.linalg.norm(self._path_xy - xy, axis=1) - self._path_half) <= 1.0:
+            return
+        z = self.ground.height(xy[None])[0]
+        trunk_h, trunk_r, crown_r = rng.uniform(3.0, 5.0), rng.uniform(0.15, 0.3), rng.uniform(1.5, 3.0)
+        v, f = _CYLINDER
+        builder.meshes.add("trunk", v * [trunk_r, trunk_r, trunk_h + 0.5] + [*xy, z + trunk_h / 2 - 0.25], f)
+        v, f = _SPHERE
+        scale = [crown_r, crown_r, crown_r * rng.uniform(0.8, 1.4)]
+        builder.meshes.add("crown", v * scale + [*xy, z + trunk_h + scale[2] * 0.8], f)
 
     def _add_ground(self, builder: _Builder, lo: np.ndarray, hi: np.ndarray) -> None:
         gx = np.linspace(lo[0], hi[0], int(np.ceil(hi[0] - lo[0])) + 1)
@@ -159,7 +171,10 @@ class Campus:
         top = rng.uniform(max(8.0, self.config.campus.building_height_min), self.config.campus.building_height_max)
         for sign in (1.0, -1.0):
             depth = rng.uniform(6.0, 12.0)
-            builder.box("building", a, u, sign * n, s0, s1, hw, hw + depth, top)  # beside the corridor, full height
+            for d in (depth, depth / 2, 1.0):  # beside the corridor, full height, clear of the loop's other sides
+                if not self._blocked(a, u, sign * n, s0, s1, hw, hw + d, skip_side=k):
+                    builder.box("building", a, u, sign * n, s0, s1, hw, hw + d, top)
+                    break
             builder.box("wall", a, u, sign * n, s0, s1, hw, hw + 0.3, ceil + 0.5)  # the inner wall
             for s in np.arange(s0 + rng.uniform(1.0, 3.0), s1 - 0.5, rng.uniform(2.5, 4.5)):
                 builder.box("building", a, u, sign * n, s, s + 0.4, hw - 0.25, hw, ceil, z0=z_floor)
@@ -183,9 +198,11 @@ class Campus:
                 setback = edge + rng.uniform(0.5, 4.0)
                 height = rng.uniform(cc.building_height_min, cc.building_height_max)
                 depth = rng.uniform(8.0, 18.0)
-                if self._box(builder, "building", origin, u, normal, s, s + run, setback, setback + depth, height):
-                    for s_p in np.arange(s + 0.5, s + run - 0.5, rng.uniform(2.5, 5.0)):  # facade relief
-                        builder.box("building", origin, u, normal, s_p, s_p + 0.4, setback - 0.35, setback, height)
+                for d in (depth, depth / 2, 3.0):  # shallower where the loop's other side is near
+                    if self._box(builder, "building", origin, u, normal, s, s + run, setback, setback + d, height):
+                        for s_p in np.arange(s + 0.5, s + run - 0.5, rng.uniform(2.5, 5.0)):  # facade relief
+                            builder.box("building", origin, u, normal, s_p, s_p + 0.4, setback - 0.35, setback, height)
+                        break
             elif kind == "wall":
                 setback = edge + rng.uniform(0.0, 1.5)
                 self._box(builder, "wall", origin, u, normal, s, s + run, setback, setback + 0.3, rng.uniform(1.2, 2.6))

@@ -22,7 +22,8 @@ ouster_keyframes
     corner arcs) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km (about 140 keyframes).
 hdl64_car
     The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
-    KITTI), in the same compact town so that a 0.5-1 km route revisits streets. Default 900 m.
+    KITTI), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then
+    the first street again, same direction). Default 500 m (about 450 scans, 300 MB).
 """
 
 from __future__ import annotations
@@ -57,13 +58,15 @@ SENSOR_CLASS = {  # profile -> the sensor class (and so the pipeline config) it 
     "hdl64_car": "hdl64_car",
 }
 _WALK_NOISE_STREAM = 2100
+VERSION = 1  # bump when a profile's output changes for the same config (caches key on it)
 
 
-def _compact_town(tiny: bool) -> WorldConfig:
-    """Blocks of 60-85 m (a lap of the route's figure is about 580 m, so 0.5-1 km routes revisit streets)."""
+def _compact_town(tiny: bool, block_min: float, block_max: float) -> WorldConfig:
+    """A town of small blocks, so that a 0.5-1 km route revisits streets (a lap of the route's figure is about
+    eight blocks)."""
     if tiny:
         return SimulationConfig.tiny().world
-    return WorldConfig(block_min=60.0, block_max=85.0, margin=50.0, building_height_max=25.0)
+    return WorldConfig(block_min=block_min, block_max=block_max, margin=50.0, building_height_max=25.0)
 
 
 def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: bool = False):
@@ -74,18 +77,20 @@ def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: 
     if length is not None and length <= 0:
         raise ValueError(f"length must be positive, got {length}")
     if name == "livox_handheld":
-        walk = WalkConfig(length=length or (40.0 if tiny else 100.0), overlap=4.0 if tiny else 8.0)
+        walked = length or (40.0 if tiny else 100.0)
+        walk = WalkConfig(length=walked, overlap=min(8.0, 0.12 * walked))  # hku1 walks ~8 m of its 63 m twice
         return WalkProfileConfig(profile=name, seed=seed, campus=CampusConfig(), walk=walk, lidar=RosetteConfig())
     tiny_route = SimulationConfig.tiny().route
     if name == "ouster_keyframes":
         lidar = LidarConfig(beams=64, fov_min_deg=-16.6, fov_max_deg=16.6, columns=1024, min_range=0.8,
                             max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9)
         route = tiny_route.model_copy(update={"length": length or 300.0}) if tiny else RouteConfig(length=length or 1000.0, cruise_speed=17.0, turn_radius=15.0)
-        sim = SimulationConfig(seed=seed, world=_compact_town(tiny), lidar=lidar, route=route)
+        sim = SimulationConfig(seed=seed, world=_compact_town(tiny, 60.0, 85.0), lidar=lidar, route=route)
         return CarProfileConfig(profile=name, sim=sim, keyframes=KeyframeConfig())
-    route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 900.0)
+    route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 500.0)
     lidar = SimulationConfig.tiny().lidar if tiny else LidarConfig()
-    return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny), lidar=lidar, route=route))
+    return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny, 45.0, 60.0), lidar=lidar,
+                                                                     route=route))
 
 
 def simulate_profile(out_dir: Path, config: CarProfileConfig | WalkProfileConfig, progress: bool = True,

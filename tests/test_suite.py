@@ -1,0 +1,80 @@
+"""The development suite's plumbing: rows, configs, flags, caching and one tiny end-to-end row (no timings)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks import suite
+from pgat_slam.config import load_config
+from pgat_slam.simulation.profiles import PROFILES
+
+
+def test_rows_cover_every_profile_with_three_seeds_and_a_config_per_class():
+    rows = suite.suite_rows(quick=False)
+    for profile in PROFILES:
+        assert sorted(r.seed for r in rows if r.profile == profile) == [0, 1, 2]
+    assert {r.sensor for r in rows} <= set(suite.SENSOR_CONFIGS)
+    for sensor, path in suite.SENSOR_CONFIGS.items():
+        load_config(path)  # every class's config exists and validates
+    quick = suite.suite_rows(quick=True)
+    assert len([r for r in quick if r.kind == "sim"]) == len(PROFILES)
+    assert all(r.max_scans == suite.QUICK_REAL_MAX_SCANS for r in quick if r.kind == "real" and r.reference)
+
+
+def test_kiss_slam_settings_follow_the_issue():
+    hand = suite.kiss_slam_config("livox_handheld")
+    assert hand["odometry"]["preprocessing"] == {"max_range": 40.0, "deskew": False}
+    assert hand["local_mapper"]["splitting_distance"] == 10.0
+    assert hand["odometry"]["mapping"]["voxel_size"] == pytest.approx(0.4)  # as KISS-SLAM's own loader fills it
+    car = suite.kiss_slam_config("ouster_keyframes")
+    assert car["odometry"]["mapping"]["voxel_size"] == pytest.approx(1.0) and "local_mapper" not in car
+
+
+def _result(odom_rot=1.0, false=0, ate=(1.0, 0.5, 0.6), kiss=0.8):
+    traj = {name: {"ate_m": a, "are_deg": odom_rot} for name, a in zip(("odometry", "descriptor", "pgat"), ate)}
+    loops = {d: {"kept": 3, "true": 3 - false, "false": false, "recall": 0.5} for d in ("descriptor", "pgat")}
+    return {"name": "x", "sensor": "hdl64_car", "scans": 10, "errors": [],
+            "pgat_slam": {"trajectories": traj, "loops": loops, "fps": 2.0},
+            "kiss_slam": {"trajectory": {"ate_m": kiss}, "loops": {"kept": 0, "true": 0, "false": 0}, "fps": 5.0}}
+
+
+def test_flags():
+    assert suite.flags(_result()) == []
+    assert any("diverged" in f for f in suite.flags(_result(odom_rot=7.0)))
+    assert sum("false closure" in f for f in suite.flags(_result(false=1))) == 2
+    assert suite.flags(_result(kiss=0.55)) == ["ATE > KISS-SLAM (pgat)"]
+    report = {"quick": True, "command": "c", "machine": {"date": "d", "cpu": "c", "logical_cores": 2,
+              "load_average_1_5_15": [1, 1, 1], "git_commit": "abc"}, "wall_s": 60.0, "load_average_end": [1, 1, 1],
+              "rows": [_result(false=1) | {"flags": suite.flags(_result(false=1))}], "notes": [],
+              "definitions": suite.DEFINITIONS}
+    md = suite.to_markdown(report)
+    assert "| x | hdl64_car | 10 | 1.00 | 1.0 | 0.50 | 3/2/1 | 50% |" in md
+
+
+def test_unknown_row_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="unknown row"):
+        suite.run_suite(only=["nope"], out=tmp_path, cache=tmp_path)
+
+
+def test_one_tiny_row_end_to_end(tmp_path, monkeypatch):
+    import pgat_slam.simulation.profiles as profiles
+
+    full = profiles.profile_config
+    monkeypatch.setattr(profiles, "profile_config", lambda name, seed, length=None: full(name, seed, 40.0, tiny=True))
+    report = suite.run_suite(only=["sim_hdl64_car_s0"], kiss_slam_python="/nonexistent/python", out=tmp_path,
+                             cache=tmp_path / "cache")
+    row = report["rows"][0]
+    assert row["errors"] == [] and row["has_reference"]
+    assert set(row["pgat_slam"]["trajectories"]) == {"odometry", "descriptor", "pgat"}
+    assert any("KISS-SLAM skipped" in n for n in report["notes"])
+    saved = json.loads((tmp_path / "suite_only_sim_hdl64_car_s0.json").read_text())
+    assert saved["rows"][0]["name"] == "sim_hdl64_car_s0"
+    assert (tmp_path / "suite_only_sim_hdl64_car_s0.png").stat().st_size > 0
+    sims = list((tmp_path / "cache" / "suite" / "sim").iterdir())
+    assert len(sims) == 1 and sims[0].name.startswith("hdl64_car-s0-")
+    stamp = (sims[0] / "pgat_sim.json").stat().st_mtime_ns  # the cache is reused: same folder, not rewritten
+    row_obj = next(r for r in suite.suite_rows(quick=False) if r.name == "sim_hdl64_car_s0")
+    assert suite.simulated_sequence(row_obj, tmp_path / "cache" / "suite") == sims[0]
+    assert (sims[0] / "pgat_sim.json").stat().st_mtime_ns == stamp
