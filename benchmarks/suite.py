@@ -85,8 +85,8 @@ REAL = (
 SEEDS, QUICK_SEEDS = (0, 1, 2), (0,)
 # Route lengths, m (None: the profile's default). --quick: shorter routes, and real recordings cut short.
 LENGTHS: dict[str, float | None] = {"livox_handheld": 60.0, "ouster_keyframes": None, "hdl64_car": None}
-QUICK_LENGTHS: dict[str, float] = {"livox_handheld": 30.0, "ouster_keyframes": 300.0, "hdl64_car": 120.0}
-QUICK_REAL_MAX_SCANS = 40
+QUICK_LENGTHS: dict[str, float] = {"livox_handheld": 20.0, "ouster_keyframes": 200.0, "hdl64_car": 60.0}
+QUICK_REAL_MAX_SCANS = 30
 DIVERGED_DEG = 5.0
 DETECTORS = ("descriptor", "pgat")
 

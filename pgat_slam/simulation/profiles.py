@@ -10,9 +10,11 @@ livox_handheld
     3.4-5.3k points each, 70 x 64 deg seen (1-99 % of azimuth / elevation), keyframes 0.04-0.41 m apart
     (median 0.19 m) and 0.2-0.6 s apart, 2.4-11 deg of rotation between keyframes (median 6.9), pitch
     swinging by +-20 deg, a 63 m loop that returns to its start). Here: a rosette of 5400 rays in a 70.4 x 66
-    deg field of view at 1.5 m height, walking 0.5-1.3 m/s with a keyframe every 0.3-0.5 s (0.15-0.6 m),
-    looking left and right and swaying (about 5-12 deg between keyframes), once around a campus loop with
-    an indoor passage, and 8 m past the start (the revisit). 60-150 m walks; default 100 m.
+    deg field of view at 1.5 m height, starting from standing still, walking 0.5-1.3 m/s with a keyframe
+    every 0.3-0.5 s (0.2-0.55 m), looking left and right and pitching (2-11 deg between keyframes, 5-95 %,
+    median about 6; the change of that rotation from one keyframe to the next, which a constant-velocity
+    guess misses, has a median of 4.5-6 deg, hku1 5.2), slowing in corners and looking where it turns, once around a campus loop with an indoor passage, and up
+    to 8 m past the start (the revisit). 60-150 m walks; default 100 m.
 ouster_keyframes
     Imitates an Ouster OS1-64 on a car, keyframes only (as mulran_riverside02_ouster: 281 keyframes, about
     13k points each after the recording's thinning, 360 deg x +-16 deg, median 6 m apart with 16 % of the

@@ -1,7 +1,7 @@
 """A person walking the campus loop with a hand-held sensor: keyframe poses and times.
 
-The walker follows the loop's centre line (arcs at the corners) at a smoothly varying speed, slowing in the
-corners, and keeps walking past the start by ``overlap`` metres (the revisit). The sensor looks left and right
+The walker starts from standing still, follows the loop's centre line (arcs at the corners) at a smoothly
+varying speed, slowing in the corners, and keeps walking past the start by ``overlap`` metres (the revisit). The sensor looks left and right
 around the walking direction, pitches slowly up and down, and sways and bobs with the gait. Keyframes come
 every ``keyframe_dt_min..max`` seconds, as a LIO system that stores a keyframe every few tenths of a second.
 """
@@ -15,7 +15,15 @@ from pgat_slam.simulation.config import WalkProfileConfig
 from pgat_slam.simulation.route import _smooth_path
 
 _WALK_STREAM = 105
-_MAX_YAW_RATE = np.deg2rad(20.0)  # walkers slow down in tight corners: rad/s along the path
+_MAX_YAW_RATE = np.deg2rad(15.0)  # walkers slow down in tight corners: rad/s along the path
+
+
+def _ramp(t, duration: float):
+    """0 at t = 0 rising smoothly to 1 at t = duration (the walker starts from standing still)."""
+    if duration <= 0:
+        return np.ones_like(np.asarray(t, float))
+    x = np.clip(np.asarray(t, float) / duration, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
 
 
 def _walk_polyline(loop: CampusLoop, laps: int = 3) -> np.ndarray:
@@ -54,8 +62,8 @@ def walk_keyframes(config: WalkProfileConfig) -> tuple[np.ndarray, np.ndarray]:
     while s_fine[-1] < s[-1]:
         t = t_fine[-1]
         v = mid + amp * (0.6 * np.sin(2 * np.pi * t / periods[0] + phases[0]) + 0.4 * np.sin(2 * np.pi * t / periods[1] + phases[1]))
-        v = min(v, _MAX_YAW_RATE / max(abs(float(np.interp(s_fine[-1], s, curvature))), 1e-9))
-        s_fine.append(s_fine[-1] + max(v, 0.2 * wc.speed_min) * dt)
+        v = min(v, _MAX_YAW_RATE / max(abs(float(np.interp(s_fine[-1], s, curvature))), 1e-9)) * _ramp(t, wc.start_s)
+        s_fine.append(s_fine[-1] + max(v, 0.2 * wc.speed_min * _ramp(t, wc.start_s)) * dt)
         t_fine.append(t + dt)
     t_fine, s_fine = np.array(t_fine), np.minimum(np.array(s_fine), s[-1])
 
@@ -69,14 +77,17 @@ def walk_keyframes(config: WalkProfileConfig) -> tuple[np.ndarray, np.ndarray]:
     # orientation: walking direction + looking around + slow pitch + gait sway
     look_t = wc.look_period_s * rng.uniform(0.8, 1.25)
     ph = rng.uniform(0, 2 * np.pi, 5)
-    look = np.deg2rad(wc.look_yaw_deg) * (0.7 * np.sin(2 * np.pi * times / look_t + ph[0])
-                                          + 0.3 * np.sin(2 * np.pi * times / (0.37 * look_t) + ph[1]))
+    look = np.deg2rad(wc.look_yaw_deg) * _ramp(times, wc.start_s) * (0.7 * np.sin(2 * np.pi * times / look_t + ph[0])
+                                          + 0.3 * np.sin(2 * np.pi * times / (2.3 * look_t) + ph[1]))
     step = 2 * np.pi * wc.step_hz * times
     pitch_t = rng.uniform(6.0, 12.0)
     pitch = np.deg2rad(rng.uniform(-3.0, 3.0) + wc.pitch_deg * np.sin(2 * np.pi * times / pitch_t + ph[2])
                        + wc.sway_deg * np.sin(step + ph[3]))
     roll = np.deg2rad(wc.sway_deg * np.sin(0.5 * step + ph[4]))
-    yaw = np.interp(s_k, s, heading) + look
+    # in corners the walker looks where they turn: the look-around fades as the path's own yaw rate nears the cap
+    speed_k = np.interp(times, t_fine[1:], np.diff(s_fine) / dt)
+    turning = np.minimum(np.abs(np.interp(s_k, s, curvature)) * speed_k / _MAX_YAW_RATE, 1.0)
+    yaw = np.interp(s_k, s, heading) + look * (1.0 - 0.8 * turning)
     poses = np.tile(np.eye(4), (len(times), 1, 1))
     poses[:, :3, :3] = _rotation(yaw, pitch, roll)
     poses[:, :3, 3] = np.concatenate([xy_k, (ground.smooth_height(xy_k) + wc.height + wc.bob * np.sin(step))[:, None]], 1)
