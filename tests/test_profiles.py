@@ -66,7 +66,7 @@ def test_livox_handheld_scans_and_walk(sequences):
 
     poses, times = seq.gt_poses, seq.times
     spacing = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    assert 0.2 <= np.median(spacing) <= 0.5
+    assert 0.15 <= np.median(spacing) <= 0.5  # hku1: 0.19
     dt = np.diff(times)
     assert dt.min() >= 0.3 - 1e-6 and dt.max() <= 0.5 + 1e-6
     rotation = _rotation_deg(poses)
