@@ -201,16 +201,37 @@ def run_kiss_slam(row: Row, sequence: Path, gt_poses: np.ndarray | None, python:
     return out, poses
 
 
-def _odometry_vs(run_dir: Path, other: np.ndarray) -> float | None:
-    """Without a reference: ATE of pgat-slam's odometry against KISS-SLAM's trajectory (a sanity check)."""
-    from pgat_slam.metrics import trajectory_metrics
+def rotation_drift_deg(gt: np.ndarray, est: np.ndarray) -> float | None:
+    """Largest rotation error of ``est`` (N, 4, 4) against ``gt`` with both taken relative to their first pose, deg.
+
+    Unlike the rotation part of the SE(3)-aligned ATE this needs no alignment, whose rotation is undetermined
+    about the direction of travel on short, straight sequences (where it reports tens of degrees for an
+    odometry that is right to a tenth of a degree per scan).
+    """
+    valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
+    if valid.sum() < 2:
+        return None
+    gt, est = gt[valid], est[valid]
+    r_gt = np.einsum("ji,njk->nik", gt[0, :3, :3], gt[:, :3, :3])  # R_gt0^T R_gt_i
+    r_est = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
+    err = np.einsum("nji,njk->nik", r_gt, r_est)
+    cos = np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)).max())
+
+
+def _odometry_poses(run_dir: Path) -> np.ndarray | None:
     from pgat_slam.poses_io import read_poses
 
     files = sorted(run_dir.glob("*_odometry_poses_kitti.txt"))
-    if not files:
-        return None
-    odom, _ = read_poses(files[0])
-    return trajectory_metrics(other, odom)["ate_m"] if len(odom) == len(other) >= 3 else None
+    return read_poses(files[0])[0] if files else None
+
+
+def _odometry_vs(run_dir: Path, other: np.ndarray) -> float | None:
+    """Without a reference: ATE of pgat-slam's odometry against KISS-SLAM's trajectory (a sanity check)."""
+    from pgat_slam.metrics import trajectory_metrics
+
+    odom = _odometry_poses(run_dir)
+    return trajectory_metrics(other, odom)["ate_m"] if odom is not None and len(odom) == len(other) >= 3 else None
 
 
 def _pgat_summary(metrics: dict) -> dict:
@@ -229,9 +250,9 @@ def flags(result: dict) -> list[str]:
     out = []
     pg = result.get("pgat_slam") or {}
     traj = pg.get("trajectories") or {}
-    odom = traj.get("odometry", {})
-    if odom.get("are_deg") is not None and odom["are_deg"] > DIVERGED_DEG:
-        out.append(f"odometry diverged ({odom['are_deg']:.1f} deg)")
+    drift = pg.get("odometry_rotation_drift_deg")
+    if drift is not None and drift > DIVERGED_DEG:
+        out.append(f"odometry diverged ({drift:.1f} deg)")
     for det in DETECTORS:
         loops = (pg.get("loops") or {}).get(det, {})
         if loops.get("false"):
@@ -274,6 +295,9 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
     try:
         metrics = run_pgat_slam(sequence, cache / "runs" / row.name, config, row.reference, row.max_scans, timeout_s)
         result["pgat_slam"] = _pgat_summary(metrics)
+        odom = _odometry_poses(cache / "runs" / row.name)
+        if gt_poses is not None and odom is not None:
+            result["pgat_slam"]["odometry_rotation_drift_deg"] = rotation_drift_deg(gt_poses[: len(odom)], odom)
     except (RuntimeError, subprocess.TimeoutExpired, OSError, ValueError) as e:
         result["errors"].append(f"pgat-slam: {str(e).splitlines()[0]}")
         log(f"{row.name}: {result['errors'][-1]}")
@@ -315,7 +339,7 @@ def table_rows(results: list[dict]) -> list[list[str]]:
         traj, loops = pg.get("trajectories") or {}, pg.get("loops") or {}
         ks = r.get("kiss_slam") or {}
         cells = [r["name"], r["sensor"], _f(r.get("scans"), "d"), _f(traj.get("odometry", {}).get("ate_m")),
-                 _f(traj.get("odometry", {}).get("are_deg"), ".1f")]
+                 _f(pg.get("odometry_rotation_drift_deg"), ".1f")]
         for det in DETECTORS:
             recall = loops.get(det, {}).get("recall")
             cells += [_f(traj.get(det, {}).get("ate_m")), _ktf(loops.get(det)), _f(recall, ".0%")]
@@ -348,7 +372,8 @@ DEFINITIONS = {
                            "`run --compare` pass",
     "ATE": "SE(3)-aligned RMSE of positions against the reference (real recordings: another SLAM system's "
            "poses; simulated: ground truth)",
-    "rot": "rotation error of the aligned odometry (RMSE, deg); over 5 deg is flagged as diverged",
+    "rot": "largest rotation error of the odometry against the reference, both relative to their first pose "
+           "(deg; no alignment, see rotation_drift_deg); over 5 deg is flagged as diverged",
     "k/t/f": "closures kept in the graph / true / false; false = the measured relative pose is off the "
              "reference by more than 1 m or 3 deg (KISS-SLAM: between its local maps)",
     "recall": "share of reference revisit keynodes with a kept closure (pgat-slam's own definition)",

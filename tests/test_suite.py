@@ -33,10 +33,10 @@ def test_kiss_slam_settings_follow_the_issue():
 
 
 def _result(odom_rot=1.0, false=0, ate=(1.0, 0.5, 0.6), kiss=0.8):
-    traj = {name: {"ate_m": a, "are_deg": odom_rot} for name, a in zip(("odometry", "descriptor", "pgat"), ate)}
+    traj = {name: {"ate_m": a, "are_deg": 30.0} for name, a in zip(("odometry", "descriptor", "pgat"), ate)}
     loops = {d: {"kept": 3, "true": 3 - false, "false": false, "recall": 0.5} for d in ("descriptor", "pgat")}
     return {"name": "x", "sensor": "hdl64_car", "scans": 10, "errors": [],
-            "pgat_slam": {"trajectories": traj, "loops": loops, "fps": 2.0},
+            "pgat_slam": {"trajectories": traj, "loops": loops, "fps": 2.0, "odometry_rotation_drift_deg": odom_rot},
             "kiss_slam": {"trajectory": {"ate_m": kiss}, "loops": {"kept": 0, "true": 0, "false": 0}, "fps": 5.0}}
 
 
@@ -51,6 +51,22 @@ def test_flags():
               "definitions": suite.DEFINITIONS}
     md = suite.to_markdown(report)
     assert "| x | hdl64_car | 10 | 1.00 | 1.0 | 0.50 | 3/2/1 | 50% |" in md
+
+
+def test_rotation_drift_needs_no_alignment():
+    import numpy as np
+
+    from pgat_slam.simulation.walk import _rotation
+
+    n = 20
+    yaw = np.linspace(0, 0.5, n)
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    gt[:, :3, :3] = _rotation(yaw, np.full(n, 0.2), np.zeros(n))  # a tilted start: a constant offset cancels
+    gt[:, 0, 3] = np.arange(n)  # a straight line
+    est = np.linalg.inv(gt[0]) @ gt
+    assert suite.rotation_drift_deg(gt, est) < 1e-4
+    est[-1, :3, :3] = est[-1, :3, :3] @ _rotation(np.array([np.deg2rad(7.0)]), np.zeros(1), np.zeros(1))[0]
+    assert suite.rotation_drift_deg(gt, est) == pytest.approx(7.0, abs=1e-4)
 
 
 def test_unknown_row_is_refused(tmp_path):
