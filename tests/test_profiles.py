@@ -92,6 +92,7 @@ def test_ouster_keyframes_spacing_gaps_and_stops(sequences):
     assert 4.0 <= np.median(spacing) <= 8.5
     dt = np.diff(seq.times)
     assert np.max(dt) >= 10.0  # at least one stop: tens of seconds between keyframes
+    assert np.max(_rotation_deg(seq.gt_poses)) < 25.0  # keyframes also on turning (riverside: at most 18 deg)
     speed = spacing / dt
     assert speed.max() <= 17.0 + 1e-6  # never faster than the car drives
 

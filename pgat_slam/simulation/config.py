@@ -237,9 +237,12 @@ class KeyframeConfig(BaseModel):
 
     spacing: float = Field(6.0, gt=0.1, description="Median distance between keyframes, m.")
     spacing_sigma: float = Field(0.3, ge=0.0, description="Std of log(spacing).")
-    gap_probability: float = Field(0.12, ge=0.0, lt=1.0, description="Chance that keyframes are missing after one.")
+    gap_probability: float = Field(0.2, ge=0.0, lt=1.0, description="Chance that keyframes are missing after one.")
     gap_min: float = Field(15.0, gt=0.0, description="Shortest such gap, m.")
     gap_max: float = Field(60.0, gt=0.0, description="Longest such gap, m.")
+    max_rotation_deg: float = Field(
+        15.0, gt=0.0, description="A keyframe is also taken once the sensor has turned this much since the last."
+    )
     stop_every: float = Field(500.0, gt=0.0, description="Mean distance between stops, m.")
     stop_min_s: float = Field(10.0, ge=0.0, description="Shortest stop, s.")
     stop_max_s: float = Field(25.0, ge=0.0, description="Longest stop, s.")

@@ -7,25 +7,27 @@ is run with (``SENSOR_CLASS``). The statistics quoted below were measured on ../
 
 livox_handheld
     Imitates a Livox Avia carried by a walking person, keyframes only (as hku1_livox_loop: 314 keyframes,
-    3.4-5.3k points each, 70 x 64 deg seen (1-99 % of azimuth / elevation), keyframes 0.04-0.41 m apart
-    (median 0.19 m) and 0.2-0.6 s apart, 2.4-11 deg of rotation between keyframes (median 6.9), pitch
-    swinging by +-20 deg, a 63 m loop that returns to its start). Here: a rosette of 5400 rays in a 70.4 x 66
-    deg field of view at 1.5 m height, starting from standing still, walking 0.5-1.3 m/s with a keyframe
-    every 0.3-0.5 s (0.2-0.55 m), looking left and right and pitching (2-11 deg between keyframes, 5-95 %,
-    median about 6; the change of that rotation from one keyframe to the next, which a constant-velocity
-    guess misses, has a median of 4.5-6 deg, hku1 5.2), slowing in corners and looking where it turns, once around a campus loop with an indoor passage, and up
-    to 8 m past the start (the revisit). 60-150 m walks; default 100 m.
+    3.4-5.3k points each, 70 x 64 deg seen (1-99 % of azimuth / elevation), keyframes 0.04-0.41 m apart (median
+    0.19 m) and 0.2-0.6 s apart, 2.4-11 deg of rotation between keyframes (median 6.9), pitch swinging by +-20
+    deg, a 63 m loop that returns to its start). Here: a rosette of 5400 rays in a 70.4 x 66 deg field of view
+    at 1.5 m height, starting from standing still, walking 0.5-1.3 m/s with a keyframe every 0.3-0.5 s (0.2-0.55
+    m), looking left and right and pitching (2-11 deg between keyframes, 5-95 %, median about 6; the change of
+    that rotation from one keyframe to the next, which a constant-velocity guess misses, has a median of 4.5-6
+    deg, hku1 5.2), slowing in corners and looking where it turns, once around a campus loop with an indoor
+    passage, and up to 8 m past the start (the revisit). 60-150 m walks; default 100 m.
 ouster_keyframes
-    Imitates an Ouster OS1-64 on a car, keyframes only (as mulran_riverside02_ouster: 281 keyframes, about
-    13k points each after the recording's thinning, 360 deg x +-16 deg, median 6 m apart with 16 % of the
-    gaps over 15 m and up to 63 m, median 0.5 s apart with stops of 16-21 s). Here: 64 beams over +-16.6 deg,
-    1024 columns thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m
-    (log-normal), 12 % of them followed by a 15-60 m gap, a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
-    corner arcs) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km (about 140 keyframes).
+    Imitates an Ouster OS1-64 on a car, keyframes only (as mulran_riverside02_ouster: 281 keyframes, about 13k
+    points each after the recording's thinning, 360 deg x +-16 deg, median 6 m apart with 16 % of the gaps over
+    15 m and up to 63 m, median 0.5 s apart with stops of 16-21 s). Here: 64 beams over +-16.6 deg, 1024 columns
+    thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m (log-normal) or sooner
+    after 15 deg of turning (so at most about 17 deg between keyframes), 20 % of them followed by a 15-60 m gap
+    (about 10 % of all gaps end up over 15 m), a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
+    corner arcs) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km
+    (about 115 keyframes, 20 MB).
 hdl64_car
     The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
-    KITTI), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then
-    the first street again, same direction). Default 500 m (about 450 scans, 300 MB).
+    KITTI), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then the
+    first street again, same direction). Default 500 m (about 650 scans, 430 MB).
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ SENSOR_CLASS = {  # profile -> the sensor class (and so the pipeline config) it 
     "hdl64_car": "hdl64_car",
 }
 _WALK_NOISE_STREAM = 2100
-VERSION = 1  # bump when a profile's output changes for the same config (caches key on it)
+VERSION = 2  # bump when a profile's output changes for the same config (caches key on it)
 
 
 def _compact_town(tiny: bool, block_min: float, block_max: float) -> WorldConfig:
