@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from rich.progress import Progress
@@ -34,12 +35,11 @@ def scan_rng(config: SimulationConfig, index: int) -> np.random.Generator:
     return np.random.default_rng([config.seed, _NOISE_STREAM + config.session, config.route.variant, index])
 
 
-def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
-    """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
+def check_out_dir(out_dir: Path, overwrite: bool) -> Path:
+    """``out_dir`` as a Path, checked before anything is simulated.
 
-    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``; a folder that is
-    not a simulated sequence is never replaced. The scans are written into a marked staging folder beside
-    ``out_dir`` (see pgat_slam.output_folder), removed on any error or interrupt.
+    FileExistsError if it is a file, or a non-empty folder without ``overwrite``; a folder that is not a
+    simulated sequence is never replaced, and the output may not be the current folder or hold it.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -51,10 +51,27 @@ def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, ove
             raise FileExistsError(f"{out_dir} is not a simulated sequence (no {MARKER} in it), so it is not replaced; "
                                   f"move it away or choose another folder")
     check_output(out_dir, overwrite=True, option="the output folder", marker=MARKER)  # not the current folder, nor above it
+    return out_dir
+
+
+def write_sequence(
+    out_dir: Path,
+    poses: np.ndarray,
+    times: np.ndarray,
+    scan: Callable[[int, np.ndarray], np.ndarray],
+    meta: dict,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Write scans ``scan(i, poses[i]) -> (M, 4) float32``, ``poses`` (N, 4, 4), ``times`` (N,) and the marker
+    (``meta`` after the format keys, plus scan count and mean points per scan) to ``out_dir``, atomically.
+
+    Raises FileExistsError as :func:`check_out_dir`. The scans are written into a marked staging folder beside
+    ``out_dir`` (see pgat_slam.output_folder), removed on any error or interrupt.
+    """
+    out_dir = check_out_dir(out_dir, overwrite)
     for note in clean_stale(out_dir):
         log.warning(note)
-    poses = route_poses(config)  # (N, 4, 4)
-    world = World.from_config(config)
     tmp = make_staging(out_dir)
     try:
         (tmp / "velodyne").mkdir()
@@ -62,31 +79,45 @@ def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, ove
         with Progress(disable=not progress) as bar:
             task = bar.add_task(f"simulating {out_dir.name}", total=len(poses))
             for i, pose in enumerate(poses):
-                points = world.scan(pose, scan_rng(config, i))
+                points = scan(i, pose)
                 points.tofile(tmp / "velodyne" / f"{i:06d}.bin")
                 n_points[i] = len(points)
                 bar.advance(task)
         np.savetxt(tmp / "poses.txt", poses[:, :3, :].reshape(-1, 12), fmt="%.9e")
-        np.savetxt(tmp / "times.txt", np.arange(len(poses)) / config.route.rate_hz, fmt="%.6f")
-        meta = {
-            "format": FORMAT,
-            "version": VERSION,
-            "seed": config.seed,
-            "session": config.session,
-            "route_variant": config.route.variant,
-            "num_scans": len(poses),
-            "points_per_scan_mean": float(n_points.mean()),
-            "route_length_m": float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))),
-            "world_bounds": world.bounds,
-            "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed",
-            "config": config.model_dump(),
-        }
-        (tmp / MARKER).write_text(json.dumps(meta, indent=2))
+        np.savetxt(tmp / "times.txt", times, fmt="%.6f")
+        full = {"format": FORMAT, "version": VERSION, **{k: meta[k] for k in _HEAD_KEYS if k in meta},
+                "num_scans": len(poses), "points_per_scan_mean": float(n_points.mean()),
+                "route_length_m": float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))),
+                **{k: v for k, v in meta.items() if k not in _HEAD_KEYS}}
+        (tmp / MARKER).write_text(json.dumps(full, indent=2))
         publish(tmp, out_dir)  # an old sequence is renamed aside and removed only once the new one is in place
     except BaseException:
         remove_staging(tmp)
         raise
     return out_dir
+
+
+_HEAD_KEYS = ("seed", "session", "route_variant")  # written before the scan statistics
+
+
+def simulate(out_dir: Path, config: SimulationConfig, progress: bool = True, overwrite: bool = False) -> Path:
+    """Simulate the drive of ``config`` and write it to ``out_dir`` (atomically); returns ``out_dir``.
+
+    Raises FileExistsError if ``out_dir`` exists and is not empty, unless ``overwrite``.
+    """
+    check_out_dir(out_dir, overwrite)
+    poses = route_poses(config)  # (N, 4, 4)
+    world = World.from_config(config)
+    meta = {
+        "seed": config.seed,
+        "session": config.session,
+        "route_variant": config.route.variant,
+        "world_bounds": world.bounds,
+        "frame": "poses are T_world_sensor in the world frame shared by all sessions and variants of a seed",
+        "config": config.model_dump(),
+    }
+    return write_sequence(out_dir, poses, np.arange(len(poses)) / config.route.rate_hz,
+                          lambda i, pose: world.scan(pose, scan_rng(config, i)), meta, progress, overwrite)
 
 
 def is_simulated(seq_dir: Path) -> bool:
