@@ -348,7 +348,8 @@ class SlamPipeline:
             t0 = time.perf_counter()
             for k, cloud in self._submaps.add_scan(pose, points):
                 for b in self.backends:
-                    b.closer.set_cloud(k, cloud)
+                    if b.closes_loops:  # the odometry-only back end keeps no keynode clouds
+                        b.closer.set_cloud(k, cloud)
             front.timings["keynode"] += time.perf_counter() - t0
         if is_keynode:
             t0 = time.perf_counter()

@@ -49,3 +49,15 @@ def test_odometry_only_run_computes_no_descriptor(tiny_sequence, monkeypatch):
     calls = _counting(monkeypatch)
     SlamPipeline(open_sequence(tiny_sequence), _config(), ["none"], progress=False).run(max_scans=30)
     assert calls[0] == 0
+
+
+def test_compare_with_submap_clouds_hands_them_only_to_loop_closing_back_ends(tiny_sequence):
+    """Submap keynode clouds complete after their keynode; the odometry-only back end holds no clouds to update."""
+    cfg = _config()
+    cfg.keynodes.cloud, cfg.keynodes.spacing_m = "submap", 2.0
+    cfg.detector.exclude_recent_keynodes = 2 * cfg.keynodes.submap_scans + 1
+    pipeline = SlamPipeline(open_sequence(tiny_sequence), cfg, ["none", "descriptor"], progress=False)
+    front = pipeline.run(max_scans=40)
+    closer = pipeline.backends[1].closer
+    assert len(front.keynode_scans) > 2 and len(closer.db.clouds) == len(front.keynode_scans)
+    assert pipeline.backends[0].closer.db.ids == []
