@@ -10,12 +10,21 @@ Differences from the reference code, on purpose:
 - the inter block updates both subgraphs from the same state (LightGlue-style), so swapping the two inputs
   transposes the score matrix;
 - centroid, spread and attention are masked and guarded: one-node or coincident subgraphs give no NaN;
-- optional yaw canonicalisation (``yaw_invariant``): each subgraph's centred xy positions are rotated into
-  their principal-axis frame, the sign of the major axis chosen so that the third moment along it is
-  positive. Outputs are then invariant to rotating a subgraph about the vertical (z) axis. The frame is
-  ill-defined for near-isotropic xy spreads (eigenvalues almost equal) and the sign for near point-symmetric
-  ones (e.g. evenly spaced nodes on a straight road): there a small change of input can flip the frame by
-  90 or 180 degrees. Train with yaw augmentation so the model copes with either frame.
+- yaw invariance (``yaw_invariant``), by one of two position features (``frame``):
+  "relative" (default): per node, its along-track coordinate (cumulative distance between consecutive
+  valid nodes, centred on the subgraph's mean), its horizontal distance to the centroid and its height,
+  all divided by the spread. These are invariant to any rotation about z and continuous in the input:
+  no frame is chosen, so nothing flips for 1-3 nodes, straight lines or squares. Nodes must be in travel
+  order (as subgraphs are built). "principal_axis" (checkpoints written before ``frame`` existed): the
+  centred xy positions rotated into their principal-axis frame, the sign of the major axis chosen so the
+  third moment along it is positive. That frame is ill-defined for near-isotropic spreads and the sign for
+  near point-symmetric layouts: there a small change of input flips it by 90 or 180 degrees;
+- the score head (``score_head``): "residual" (default) scores a node pair with
+  ``logit_ij = a cos(d_i, d_j) + g cos(f_i, f_j) + b`` (d: the input descriptors, f: P-GAT's final
+  features; a > 0, g and b learned; g starts at ``correction_init``, 0 by default), ``p_ij = sigmoid``:
+  an untrained model ranks every pair exactly as the base descriptor does, and training learns how far to
+  move away from it. "cosine" (the paper, and checkpoints written before ``score_head`` existed):
+  ``p_ij = 0.5 cos(f_i, f_j) + 0.5``.
 Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
 runs in the positions' dtype before the cast to the feature dtype.
 """
@@ -26,6 +35,8 @@ import itertools
 import math
 import pickle
 from pathlib import Path
+
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -54,7 +65,16 @@ class PGATConfig(BaseModel):
     use_positional_encoding: bool = Field(True, description="add the positional MLP output to the descriptors")
     use_intra: bool = Field(True, description="intra-subgraph (self) attention blocks")
     use_inter: bool = Field(True, description="inter-subgraph (cross) attention blocks")
-    yaw_invariant: bool = Field(True, description="rotate each subgraph into its principal-axis frame (xy)")
+    yaw_invariant: bool = Field(True, description="make the position features invariant to yaw (see frame)")
+    frame: Literal["relative", "principal_axis"] = Field(
+        "relative", description="yaw-invariant position features: rotation-free relative features, or the "
+        "principal-axis frame (older checkpoints; flips for small or symmetric subgraphs)"
+    )
+    score_head: Literal["residual", "cosine"] = Field(
+        "residual", description="residual: base cosine + learned correction (starts as the base); cosine: the paper's"
+    )
+    correction_init: float = Field(0.0, description="residual head: initial weight g of P-GAT's correction")
+    base_scale_init: float = Field(10.0, gt=0, description="residual head: initial weight a of the base cosine")
     identity_init: bool = Field(
         False, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
     )
@@ -77,18 +97,34 @@ class PGATConfig(BaseModel):
         return cls(**{"hidden_dim": 128, "num_layers": 4, **overrides})
 
 
-def normalise_positions(
-    pos: torch.Tensor, mask: torch.Tensor, yaw_invariant: bool, min_spread: float
-) -> torch.Tensor:
-    """p = R (t - c) / sigma per subgraph, over valid nodes only; padded rows are 0.
+# Checkpoints written before these model_config keys existed were trained with these values.
+LEGACY_MODEL_CONFIG = {"frame": "principal_axis", "score_head": "cosine"}
 
-    pos (B,N,3), mask (B,N) bool -> (B,N,3). c is the masked centroid, sigma the RMS distance to it
-    (floored at min_spread), R the optional yaw canonicalisation described in the module docstring.
+
+def normalise_positions(
+    pos: torch.Tensor,
+    mask: torch.Tensor,
+    yaw_invariant: bool,
+    min_spread: float,
+    frame: Literal["relative", "principal_axis"] = "principal_axis",
+) -> torch.Tensor:
+    """Position features per subgraph, over valid nodes only; padded rows are 0.
+
+    pos (B,N,3), mask (B,N) bool -> (B,N,3). With t = pos - c (c the masked centroid) and sigma the RMS
+    of |t| (floored at min_spread): without yaw invariance t / sigma; "principal_axis": R t / sigma, R the
+    yaw canonicalisation of the module docstring; "relative": (s, r, z) / sigma with s the centred
+    along-track coordinate, r = |t_xy| and z = t_z (valid nodes must come first, in travel order).
     """
     m = mask[..., None].to(pos.dtype)  # (B,N,1)
     count = m.sum(1, keepdim=True).clamp_min(1.0)  # (B,1,1)
     t = (pos - (pos * m).sum(1, keepdim=True) / count) * m  # (B,N,3) centred, padding zeroed
     sigma = ((t**2).sum((1, 2), keepdim=True) / count).sqrt().clamp_min(min_spread)  # (B,1,1)
+    if yaw_invariant and frame == "relative":
+        step = (pos[:, 1:] - pos[:, :-1]).norm(dim=-1) * (mask[:, 1:] & mask[:, :-1]).to(pos.dtype)  # (B,N-1)
+        s = torch.cat([pos.new_zeros(len(pos), 1), step.cumsum(1)], 1)  # (B,N) travel from the first node
+        s = (s - (s * m[..., 0]).sum(1, keepdim=True) / count[:, 0]) * m[..., 0]  # centred, padding zeroed
+        r = t[..., :2].square().sum(-1).add(1e-30).sqrt() * m[..., 0]  # (B,N); the 1e-30 keeps the gradient finite
+        return torch.stack([s, r, t[..., 2]], dim=-1) / sigma
     if yaw_invariant:
         x, y = t[..., 0], t[..., 1]  # (B,N)
         n = count[:, 0]  # (B,1)
@@ -217,6 +253,10 @@ class PGAT(nn.Module):
         self.pos_mlp = MLP([cfg.pos_dim, *cfg.pos_mlp_hidden, w]) if cfg.use_positional_encoding else None
         self.layers = nn.ModuleList(PGATLayer(cfg) for _ in range(cfg.num_layers))
         self.final_proj = nn.Linear(w, cfg.output_dim or w)
+        if cfg.score_head == "residual":  # logit = exp(log_a) cos(d) + g cos(f) + b, see module docstring
+            self.log_base_scale = nn.Parameter(torch.tensor(math.log(cfg.base_scale_init)))
+            self.correction = nn.Parameter(torch.tensor(float(cfg.correction_init)))
+            self.logit_bias = nn.Parameter(torch.tensor(-0.5 * cfg.base_scale_init))
         if cfg.identity_init:
             self._init_as_identity()
 
@@ -248,13 +288,18 @@ class PGAT(nn.Module):
                 nn.init.orthogonal_(lin.weight) if lin.weight.shape[0] != lin.weight.shape[1] else nn.init.eye_(lin.weight)
                 nn.init.zeros_(lin.bias)
 
+    def logit(self, desc_a: torch.Tensor, desc_b: torch.Tensor, sim: torch.Tensor) -> torch.Tensor:
+        """Residual head: a cos(d_i, d_j) + g sim_ij + b, (B,N,E), (B,M,E), (B,N,M) -> (B,N,M)."""
+        base = base_similarity(desc_a, desc_b)
+        return self.log_base_scale.exp() * base + self.correction * sim + self.logit_bias
+
     def encode(self, pos: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Positional-aware descriptors X = proj(D) + MLP(p): (B,N,3), (B,N,E), (B,N) -> (B,N,W)."""
         desc = torch.where(mask[..., None], desc, 0.0)  # padding may hold anything, even NaN
         x = self.input_proj(desc)
         if self.pos_mlp is not None:
             pos = torch.where(mask[..., None], pos, 0.0)
-            p = normalise_positions(pos, mask, self.cfg.yaw_invariant, self.cfg.min_spread)
+            p = normalise_positions(pos, mask, self.cfg.yaw_invariant, self.cfg.min_spread, self.cfg.frame)
             x = x + self.pos_mlp(p[..., : self.cfg.pos_dim].to(x.dtype))
         return x
 
@@ -292,7 +337,11 @@ class PGAT(nn.Module):
         valid = mask_a[:, :, None] & mask_b[:, None, :]  # (B,N,M)
         sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
         eps = self.cfg.prob_eps
-        prob = torch.where(valid, (0.5 * sim + 0.5).clamp(eps, 1 - eps), 0.0)
+        if self.cfg.score_head == "residual":
+            prob = torch.sigmoid(self.logit(desc_a, desc_b, sim))
+        else:
+            prob = 0.5 * sim + 0.5
+        prob = torch.where(valid, prob.clamp(eps, 1 - eps), 0.0)
         out = {"prob": prob, "sim": sim, "desc_a": fa, "desc_b": fb}
         if return_attention and per_layer:
             if all_layers:
@@ -300,6 +349,13 @@ class PGAT(nn.Module):
             else:
                 out |= per_layer[-1]
         return out
+
+
+def base_similarity(desc_a: torch.Tensor, desc_b: torch.Tensor) -> torch.Tensor:
+    """Cosine similarity of the input descriptors, (B,N,E), (B,M,E) -> (B,N,M) (padding: anything finite)."""
+    da = F.normalize(torch.nan_to_num(desc_a), dim=-1)
+    db = F.normalize(torch.nan_to_num(desc_b), dim=-1)
+    return da @ db.transpose(1, 2)
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -330,7 +386,7 @@ def load_checkpoint(
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a pgat-slam checkpoint (format {CHECKPOINT_FORMAT} expected)")
     try:
-        cfg = PGATConfig(**ckpt["model_config"])
+        cfg = PGATConfig(**{**LEGACY_MODEL_CONFIG, **ckpt["model_config"]})
     except (ValidationError, TypeError) as e:
         raise ValueError(f"{path}: invalid model_config ({str(e).splitlines()[0]})") from None
     if descriptor_dim is not None and descriptor_dim != ckpt["descriptor_dim"]:

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def tiny(**kw) -> PGATConfig:
     """A small random-weight model (identity_init off: the tests below need a model that can fail them)."""
     return PGATConfig(**{"descriptor_dim": 16, "hidden_dim": 16, "num_layers": 2, "num_heads": 2,
-                         "pos_mlp_hidden": [8, 16], "identity_init": False, **kw})
+                         "pos_mlp_hidden": [8, 16], "identity_init": False, "correction_init": 1.0, **kw})
 
 
 def walk(batch: int, n: int, seed: int, step: float = 10.0) -> torch.Tensor:
@@ -64,7 +64,11 @@ def test_shapes_range_and_padding():
     valid = ma[:, :, None] & mb[:, None, :]
     assert (prob[valid] > 0).all() and (prob[valid] < 1).all()
     assert (sim.abs() <= 1 + 1e-6).all()
-    torch.testing.assert_close(prob[valid], 0.5 * sim[valid] + 0.5)
+    net = model()
+    logit = net.logit(da, db, sim)
+    torch.testing.assert_close(prob[valid], torch.sigmoid(logit)[valid])
+    cosine = model(score_head="cosine")(pa, da, ma, pb, db, mb)
+    torch.testing.assert_close(cosine["prob"][valid], 0.5 * cosine["sim"][valid] + 0.5)
     assert (prob[~valid] == 0).all() and (sim[~valid] == 0).all()
 
 
@@ -188,7 +192,7 @@ def test_yaw_canonicalisation_makes_scores_yaw_invariant():
 def test_canonical_frame_is_principal_axes():
     pos = walk(2, 15, seed=11)
     mask = torch.ones(2, 15, dtype=torch.bool)
-    p = normalise_positions(pos, mask, yaw_invariant=True, min_spread=1e-3)
+    p = normalise_positions(pos, mask, yaw_invariant=True, min_spread=1e-3, frame="principal_axis")
     assert torch.allclose(p.mean(1), torch.zeros(2, 3, dtype=p.dtype), atol=1e-9)
     cov = torch.einsum("bni,bnj->bij", p[..., :2], p[..., :2])
     assert cov[:, 0, 1].abs().max() < 1e-9 and (cov[:, 0, 0] >= cov[:, 1, 1]).all()
@@ -197,8 +201,9 @@ def test_canonical_frame_is_principal_axes():
 
 
 def test_permuting_nodes_permutes_scores():
+    """With order-free position features; the default relative features read the travel order."""
     pa, da, ma, pb, db, mb = inputs(pad_a=0, pad_b=0, seed=9)
-    net = model(seed=4)
+    net = model(seed=4, frame="principal_axis")
     ref = net(pa, da, ma, pb, db, mb)["prob"]
     ia, ib = torch.randperm(7), torch.randperm(5)
     out = net(pa[:, ia], da[:, ia], ma[:, ia], pb[:, ib], db[:, ib], mb[:, ib])["prob"]
@@ -230,7 +235,7 @@ def test_gradients_reach_every_parameter():
 
 def test_identity_init_scores_pairs_as_the_base_descriptor():
     pa, da, ma, pb, db, mb = inputs(seed=3)
-    out = model(identity_init=True)(pa, da, ma, pb, db, mb)
+    out = model(identity_init=True, score_head="cosine")(pa, da, ma, pb, db, mb)
     cos = torch.nn.functional.normalize(da, dim=-1) @ torch.nn.functional.normalize(db, dim=-1).transpose(1, 2)
     valid = ma[:, :, None] & mb[:, None, :]
     torch.testing.assert_close(out["prob"][valid], (0.5 * cos + 0.5)[valid], atol=1e-5, rtol=0)
