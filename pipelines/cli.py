@@ -175,6 +175,14 @@ def train(
                                                        f"(default {LEARNING.train.hard_negative_rate:g})"),
     identity_init: Optional[bool] = typer.Option(None, "--identity-init/--no-identity-init",
                                                  help="start the model at the base descriptor's scores (default off)"),
+    selection: Optional[str] = typer.Option(None, help="ar1: keep the model (untrained included) with the best validation "
+                                            f"AR@1; last: the last epoch (default {LEARNING.train.selection})"),
+    select_every: Optional[int] = typer.Option(None, help=f"epochs between validation AR@1 measurements (default {LEARNING.train.select_every})"),
+    val_split: Optional[str] = typer.Option(None, help=f"validation: each run's tail (time) or whole runs (run) (default {LEARNING.train.val_split})"),
+    score_head: Optional[str] = typer.Option(None, help=f"residual (base cosine + learned correction) or cosine (paper) (default {LEARNING.model.score_head})"),
+    frame: Optional[str] = typer.Option(None, help=f"position features: relative or principal_axis (older checkpoints) (default {LEARNING.model.frame})"),
+    correction_init: Optional[float] = typer.Option(None, help=f"residual head: initial correction weight (default {LEARNING.model.correction_init:g}, the base)"),
+    init_from: Optional[Path] = typer.Option(None, help="start the attention layers from this checkpoint (same preset and frame)"),
 ) -> None:
     """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
     from pgat_slam.descriptors import available_encoders
@@ -186,9 +194,11 @@ def train(
         fail(f"unknown encoder '{encoder}'; choose one of {', '.join(available_encoders())}")
     _guard(set_options, settings.data, "data", encoder=encoder, sessions=sessions, variants=variants,
            train_worlds=None if worlds is None else _ints(worlds, "--worlds"))
-    _guard(set_options, settings.model, "model", preset=preset, identity_init=identity_init)
+    _guard(set_options, settings.model, "model", preset=preset, identity_init=identity_init, score_head=score_head,
+           frame=frame, correction_init=correction_init)
     _guard(set_options, settings.train, "train", epochs=epochs, max_travel=max_travel, device=device, resume=resume,
-           seed=seed, threads=threads, lr=lr, balanced_loss=balanced_loss, hard_negative_rate=hard_negative_rate)
+           seed=seed, threads=threads, lr=lr, balanced_loss=balanced_loss, hard_negative_rate=hard_negative_rate,
+           selection=selection, select_every=select_every, val_split=val_split, init_from=init_from)
     history = _guard(train_command, out, settings, data=data or None)
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False)

@@ -52,11 +52,12 @@ def simulated_data(
     )
 
 
-def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False) -> PGATConfig:
+def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False, **head) -> PGATConfig:
+    """The preset's configuration; ``head``: score_head, frame, correction_init (``ModelChoice``)."""
     if preset == "small":
-        return PGATConfig.small(descriptor_dim=descriptor_dim, identity_init=identity_init)
+        return PGATConfig.small(descriptor_dim=descriptor_dim, identity_init=identity_init, **head)
     if preset == "paper":
-        return PGATConfig.paper(descriptor_dim=descriptor_dim, identity_init=identity_init)
+        return PGATConfig.paper(descriptor_dim=descriptor_dim, identity_init=identity_init, **head)
     raise ValueError(f"unknown preset {preset!r}; choose 'small' or 'paper'")
 
 
@@ -111,7 +112,9 @@ def train_command(
         }
     data_seconds = time.perf_counter() - t0
     dim = sequences[0].descriptor_dim
-    model_cfg = model or model_preset(settings.model.preset, dim, settings.model.identity_init)
+    m = settings.model
+    model_cfg = model or model_preset(m.preset, dim, m.identity_init, score_head=m.score_head, frame=m.frame,
+                                      correction_init=m.correction_init)
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1
@@ -130,6 +133,7 @@ def train_command(
         "train_config": train_cfg.model_dump(mode="json"),
         "final_train_loss": history["train_loss"][-1],
         "final_val_loss": history["val_loss"][-1],
+        "selection": history.get("selection"),
         "data_seconds": round(data_seconds, 1),
         "train_seconds": round(train_seconds, 1),
         "recommended_window_m": train_cfg.max_travel,

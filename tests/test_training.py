@@ -28,7 +28,7 @@ def tiny_model(**kw) -> PGATConfig:
 
 def tiny_train(tmp_path, **kw) -> TrainConfig:
     args = {"epochs": 3, "pairs_per_epoch": 64, "batch_size": 32, "lr": 3e-3, "val_pairs": 32,
-            "checkpoint": tmp_path / "pgat.pt", "device": "cpu"}
+            "checkpoint": tmp_path / "pgat.pt", "device": "cpu", "selection": "last"}
     return TrainConfig(**{**args, **kw})
 
 
@@ -127,17 +127,18 @@ def test_splits_share_no_keynode(runs, split):
 
 
 def test_tiny_training_lowers_the_loss_and_writes_checkpoint(tmp_path, runs):
-    hist = train(runs, tiny_model(), tiny_train(tmp_path, epochs=5), progress=False, encoder="toy")
+    hist = train(runs, tiny_model(score_head="cosine"), tiny_train(tmp_path, epochs=5), progress=False, encoder="toy")
     assert hist["epoch"] == [1, 2, 3, 4, 5]
     assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
     assert all(v is not None and np.isfinite(v) for v in hist["val_loss"])
-    start_as_base = train(runs, tiny_model(identity_init=True), tiny_train(tmp_path / "id", epochs=3), progress=False)
+    start_as_base = train(runs, tiny_model(identity_init=True, score_head="cosine"), tiny_train(tmp_path / "id", epochs=3),
+                          progress=False)
     assert start_as_base["train_loss"][-1] < start_as_base["train_loss"][0]
     assert (tmp_path / "pgat.pt").is_file() and (tmp_path / "pgat.png").stat().st_size > 1000
     model, meta = load_checkpoint(tmp_path / "pgat.pt", descriptor_dim=DIM, encoder="toy")
     assert isinstance(model, PGAT) and not model.training
     assert meta["epoch"] == 5 and meta["encoder"] == "toy" and meta["history"] == hist
-    assert meta["train_config"]["epochs"] == 5 and meta["model_config"] == tiny_model().model_dump(mode="json")
+    assert meta["train_config"]["epochs"] == 5 and meta["model_config"] == tiny_model(score_head="cosine").model_dump(mode="json")
     same = PGAT.from_checkpoint(tmp_path / "pgat.pt")  # the model alone, as the live detector loads it
     assert all(torch.equal(x, y) for x, y in zip(model.state_dict().values(), same.state_dict().values()))
 
@@ -202,3 +203,22 @@ def test_end_to_end_eval_base_vs_pgat(tmp_path, runs):
     assert single.base.num_queries > 50 and single.num_pairs > 0
     with pytest.raises(ValueError, match="at least 2 runs"):
         evaluate_multi_session(model, runs[:1])
+
+
+def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, runs):
+    """The untrained residual model retrieves exactly as the base; the checkpoint keeps the best on validation."""
+    cfg = tiny_train(tmp_path, epochs=4, selection="ar1", select_every=2, val_fraction=0.3)
+    hist = train(runs, tiny_model(), cfg, progress=False, encoder="toy")
+    sel = hist["selection"]
+    first = sel["epochs"][0]
+    assert first["epoch"] == 0 and first["model"] == first["base"] == sel["base"]  # untrained = base ranking
+    assert [e["epoch"] for e in sel["epochs"]] == [0, 2, 4]
+    assert sel["chosen"] == max(sel["base"], *(e["model"] for e in sel["epochs"]))
+    model, meta = load_checkpoint(cfg.checkpoint)
+    assert meta["selection"] == sel
+    if sel["chosen_epoch"] == "base":  # nothing beat the base: the shipped model ranks as the base does
+        assert float(model.correction) == 0.0
+    else:
+        assert sel["chosen"] > sel["base"]
+    with pytest.raises(ValueError, match="needs validation data"):
+        train(runs, tiny_model(), tiny_train(tmp_path, selection="ar1", val_fraction=0.0), progress=False)

@@ -46,6 +46,17 @@ class TrainConfig(BaseModel):
     val_fraction: float = Field(0.2, ge=0, lt=1, description="share held out for validation (0 = none)")
     val_split: Literal["time", "run"] = Field("time", description="hold out each run's tail, or whole runs")
     val_pairs: int = Field(512, ge=1, description="fixed validation pairs evaluated after each epoch")
+    selection: Literal["ar1", "last"] = Field(
+        "ar1", description="ar1: keep the model (untrained one included) with the best validation AR@1; last: the last epoch"
+    )
+    select_every: int = Field(5, ge=1, description="epochs between validation AR@1 measurements (and the last epoch)")
+    head_lr_scale: float = Field(
+        20.0, gt=0, description="learning-rate factor of the residual head's three scalars (a, g, b), so g leaves 0 in a short run"
+    )
+    init_from: Path | None = Field(
+        None, description="start the attention layers from this checkpoint's weights (its frame must match; the head is new)"
+    )
+    select_windows: int = Field(8, ge=1, description="database subgraphs per query subgraph in the validation AR@1")
     device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
     checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")
     resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
@@ -90,6 +101,9 @@ class ModelChoice(BaseModel):
 
     preset: Literal["small", "paper"] = Field("small", description="small (CPU, 1.4 M parameters) or paper (~12 M)")
     identity_init: bool = Field(False, description="start the model at the base descriptor's scores")
+    score_head: Literal["residual", "cosine"] = Field("residual", description="base cosine + learned correction, or the paper's")
+    frame: Literal["relative", "principal_axis"] = Field("relative", description="yaw-invariant position features")
+    correction_init: float = Field(0.0, description="residual head: initial weight of P-GAT's correction (0 = the base)")
 
 
 class LearningConfig(BaseModel):

@@ -8,6 +8,15 @@ divided by the number of weighted entries rather than the padded size.
 Validation holds out keynodes by time (the last ``val_fraction`` of each run's travel) or whole runs;
 training and validation subgraphs never share a keynode, and windows crossing the boundary are dropped.
 
+Model selection (``selection="ar1"``): the untrained model and the model every ``select_every`` epochs
+are scored by AR@1 on the held-out keynodes (the mean of single-session and, with two or more held-out
+runs of one world, multi-session AR@1; shortlist of ``select_windows`` subgraphs), and the checkpoint
+keeps the best, the untrained one on ties. With the residual score head the base descriptor is a
+candidate too: the model with its correction weight g set to 0 ranks exactly as the base does, and it is
+what the checkpoint holds when no measured model beats the base on validation, so a run never ships a
+model below its base there. The checkpoint's ``selection`` records the base's, the starting model's and
+every measured epoch's validation AR@1.
+
 Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
 equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files.
 """
@@ -60,6 +69,42 @@ def split_windows(index: SubgraphIndex, cfg: TrainConfig) -> tuple[np.ndarray, n
     return ~first & ~last, first & last
 
 
+def validation_sequences(index: SubgraphIndex, val_win: np.ndarray, names: list[str]) -> list[KeynodeSequence]:
+    """The keynodes of the validation windows, one sequence per run (in travel order), named as their run."""
+    covered = np.zeros(len(index.run), bool)
+    for w in np.flatnonzero(val_win):
+        covered[index.starts[w] : index.ends[w]] = True
+    out = []
+    for r in np.unique(index.run[covered]):
+        rows = np.flatnonzero(covered & (index.run == r))
+        out.append(KeynodeSequence(names[r], index.positions[rows], index.descriptors[rows], run_id=names[r]))
+    return out
+
+
+@torch.no_grad()
+def validation_ar1(model: PGAT, sequences: list[KeynodeSequence], cfg: TrainConfig, device) -> dict:
+    """AR@1 (%) of base and model on held-out sequences: per protocol and their mean ("model", "base")."""
+    from pgat_slam.learning.evaluation import evaluate_sequences, world_groups
+    from pgat_slam.learning.settings import EvalConfig
+
+    ecfg = EvalConfig(max_travel=cfg.max_travel, max_nodes=cfg.max_nodes, shortlist_windows=cfg.select_windows,
+                      device=str(device))
+    model.eval()
+    protocols = ["single-session"] + (["multi-session"] if any(len(g) >= 2 for g in world_groups(sequences)) else [])
+    out: dict = {}
+    for protocol in protocols:
+        rep = evaluate_sequences(model, sequences, protocol, ecfg)
+        if rep.base.num_queries:
+            out[protocol] = {"base": round(100 * rep.base.ar1, 2), "model": round(100 * rep.pgat.ar1, 2),
+                             "queries": rep.base.num_queries}
+    if not out:
+        raise ValueError("validation keynodes hold no query with a true match: cannot select by AR@1 "
+                         "(use a larger val_fraction, val_split='run', or selection='last')")
+    for who in ("base", "model"):
+        out[who] = round(float(np.mean([out[p][who] for p in protocols if p in out])), 2)
+    return out
+
+
 def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
     """'auto' -> cuda:<local_rank> if CUDA is available, else cpu; anything else as torch.device(spec)."""
     if spec == "auto":
@@ -78,7 +123,15 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
 
 
 def save_checkpoint(
-    path: Path, model: PGAT, train_cfg: TrainConfig, optimizer, epoch: int, history: dict, encoder: str
+    path: Path,
+    model: PGAT,
+    train_cfg: TrainConfig,
+    optimizer,
+    epoch: int,
+    history: dict,
+    encoder: str,
+    extra: dict | None = None,
+    state_dict: dict | None = None,
 ) -> None:
     """Write model + training state and the metadata ``pgat_slam.model.load_checkpoint`` checks."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -86,12 +139,13 @@ def save_checkpoint(
         "format": CHECKPOINT_FORMAT,
         "model_config": model.cfg.model_dump(mode="json"),
         "train_config": train_cfg.model_dump(mode="json"),
-        "state_dict": model.state_dict(),
+        "state_dict": model.state_dict() if state_dict is None else state_dict,
         "optimizer": optimizer.state_dict(),
         "epoch": epoch,
         "history": history,
         "descriptor_dim": model.cfg.descriptor_dim,
         "encoder": encoder,
+        **(extra or {}),
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(ckpt, tmp)
@@ -160,10 +214,20 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     if cfg.val_fraction > 0:
         val_sampler = PairSampler(index, *args, allowed=val_win, **kw)
         val = val_sampler.sample(cfg.val_pairs, np.random.default_rng([cfg.seed, 1]))
+    selecting = cfg.selection == "ar1"
+    if selecting and cfg.val_fraction == 0:
+        raise ValueError("selection='ar1' needs validation data (val_fraction > 0), or use selection='last'")
+    val_seqs = validation_sequences(index, val_win, [s.name for s in sequences]) if selecting else []
 
     torch.manual_seed(cfg.seed)
     model = PGAT(model_cfg).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if cfg.init_from is not None:
+        warm_start(model, cfg.init_from, encoder)
+    head = {"log_base_scale", "correction", "logit_bias"}
+    groups = [{"params": [p for n, p in model.named_parameters() if n not in head]}]
+    if model_cfg.score_head == "residual":
+        groups.append({"params": [p for n, p in model.named_parameters() if n in head], "lr": cfg.lr * cfg.head_lr_scale})
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr)
     history = {"epoch": [], "train_loss": [], "val_loss": [], "seconds": []}
     start = 0
     if cfg.resume is not None:
@@ -173,6 +237,14 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         model.load_state_dict(old.state_dict())
         optimizer.load_state_dict(meta["optimizer"])
         start, history = meta["epoch"], meta["history"]
+    selection = None
+    if selecting:
+        # the starting weights (untrained, or those resumed from) compete first
+        first = validation_ar1(model, val_seqs, cfg, device)
+        earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
+        selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
+                     "epochs": [*earlier, {"epoch": start, **first}], "chosen_epoch": start, "chosen": first["model"]}
+        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     net = model
     if world > 1:
         ids = [device.index] if device.type == "cuda" else None
@@ -213,11 +285,42 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             history["epoch"].append(epoch + 1)
             history["train_loss"].append(total / steps)
             history["val_loss"].append(val_loss)
+            if selecting and ((epoch + 1) % cfg.select_every == 0 or epoch + 1 == cfg.epochs):
+                score = validation_ar1(model, val_seqs, cfg, device)
+                selection["epochs"].append({"epoch": epoch + 1, **score})
+                if score["model"] > selection["chosen"]:
+                    selection["chosen_epoch"], selection["chosen"] = epoch + 1, score["model"]
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                bar.update(task, val=f"{val_loss:.4f} AR@1 {score['model']:.1f} (base {score['base']:.1f})"
+                           if val_loss is not None else "-")
             history["seconds"].append(time.perf_counter() - t0)
             if rank == 0:
-                save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder)
+                save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder,
+                                {"selection": selection} if selecting else None)
                 plot_history(history, cfg.checkpoint.with_suffix(".png"))
+    if selecting and model_cfg.score_head == "residual" and selection["chosen"] <= selection["base"]:
+        best_state = {**best_state, "correction": torch.zeros_like(best_state["correction"])}  # = the base ranking
+        selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
+    if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
+        save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history, encoder,
+                        {"selection": selection}, state_dict=best_state)
+    if selecting:
+        history["selection"] = selection
     return history
+
+
+@torch.no_grad()
+def warm_start(model: PGAT, path: Path, encoder: str) -> None:
+    """Copy every weight of checkpoint ``path`` that ``model`` has with the same shape (not the score head)."""
+    old, meta = load_checkpoint(path, descriptor_dim=model.cfg.descriptor_dim, encoder=encoder)
+    if (old.cfg.frame, old.cfg.yaw_invariant) != (model.cfg.frame, model.cfg.yaw_invariant):
+        raise ValueError(f"{path}: trained with position frame {old.cfg.frame!r}, the model uses {model.cfg.frame!r}")
+    own = model.state_dict()
+    body = {k: v for k, v in old.state_dict().items() if k in own and own[k].shape == v.shape
+            and k not in ("log_base_scale", "correction", "logit_bias")}
+    if len(body) < len([k for k in own if k not in ("log_base_scale", "correction", "logit_bias")]):
+        raise ValueError(f"{path}: its weights do not fit the model's layers (another preset or width?)")
+    model.load_state_dict(body, strict=False)
 
 
 @torch.no_grad()
