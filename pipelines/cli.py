@@ -183,6 +183,9 @@ def train(
     frame: Optional[str] = typer.Option(None, help=f"position features: relative or principal_axis (older checkpoints) (default {LEARNING.model.frame})"),
     correction_init: Optional[float] = typer.Option(None, help=f"residual head: initial correction weight (default {LEARNING.model.correction_init:g}, the base)"),
     init_from: Optional[Path] = typer.Option(None, help="start the attention layers from this checkpoint (same preset and frame)"),
+    kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders (imgs/, pose.txt) to train on, each drawn "
+                                                   "into augmented runs (see --kitti-copies); --encoder default bev-polar"),
+    kitti_copies: int = typer.Option(8, min=1, help="augmented runs per KITTI BEV folder (own spacing, offset, drops, drift)"),
 ) -> None:
     """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
     from pgat_slam.descriptors import available_encoders
@@ -192,14 +195,21 @@ def train(
     settings = _guard(load_learning_config, config)
     if encoder is not None and encoder not in available_encoders() and not encoder.startswith("bev"):
         fail(f"unknown encoder '{encoder}'; choose one of {', '.join(available_encoders())}")
-    _guard(set_options, settings.data, "data", encoder=encoder, sessions=sessions, variants=variants,
+    _guard(set_options, settings.data, "data", encoder=None if kitti_bev else encoder, sessions=sessions, variants=variants,
            train_worlds=None if worlds is None else _ints(worlds, "--worlds"))
     _guard(set_options, settings.model, "model", preset=preset, identity_init=identity_init, score_head=score_head,
            frame=frame, correction_init=correction_init)
     _guard(set_options, settings.train, "train", epochs=epochs, max_travel=max_travel, device=device, resume=resume,
            seed=seed, threads=threads, lr=lr, balanced_loss=balanced_loss, hard_negative_rate=hard_negative_rate,
            selection=selection, select_every=select_every, val_split=val_split, init_from=init_from)
-    history = _guard(train_command, out, settings, data=data or None)
+    if kitti_bev:
+        from pipelines.train import kitti_train_command
+
+        if data:
+            fail("give either --data or --kitti-bev, not both")
+        history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or "bev-polar", kitti_copies)
+    else:
+        history = _guard(train_command, out, settings, data=data or None)
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False)
 
@@ -214,6 +224,12 @@ def evaluate(
                                          f"(default {','.join(map(str, LEARNING.data.eval_worlds))})"),
     protocol: str = typer.Option("multi-session", help="multi-session or single-session"),
     calibrate: bool = typer.Option(False, help="also replay the live detector and suggest its min_probability"),
+    kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders to evaluate on (keynodes every --spacing m, "
+                                                   "descriptors of the checkpoint's encoder)"),
+    spacing: float = typer.Option(5.0, min=0.01, help="KITTI BEV keynode spacing, metres"),
+    encoder: Optional[str] = typer.Option(None, help="encoder of the KITTI BEV descriptors (must be the checkpoint's; default: it)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report (base and P-GAT AR@1, AR@1%, "
+                                            "queries, protocol settings) to this JSON file"),
 ) -> None:
     """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
     from pgat_slam.learning.settings import load_learning_config, set_options
@@ -227,7 +243,21 @@ def evaluate(
         fail("no checkpoint given and none ships with this install (train one with `pgat-slam train`)")
     settings = _guard(load_learning_config, config)
     _guard(set_options, settings.data, "data", eval_worlds=None if worlds is None else _ints(worlds, "--worlds"))
-    report = _guard(eval_command, checkpoint, out, settings, data=data or None, protocol=protocol, calibrate=calibrate)
+    sequences = None
+    if kitti_bev:
+        from pipelines.evaluate import kitti_eval_sequences
+
+        if data:
+            fail("give either --data or --kitti-bev, not both")
+        sequences = _guard(kitti_eval_sequences, checkpoint, kitti_bev, encoder, spacing)
+    report = _guard(eval_command, checkpoint, out, settings, data=data or None, protocol=protocol, calibrate=calibrate,
+                    sequences=sequences)
+    if json_out is not None:
+        import json
+
+        from pgat_slam.poses_io import write_text_atomic
+
+        write_text_atomic(json_out, json.dumps(report, indent=2))
     table = Table(title=f"place recognition ({protocol})")
     for col in ("method", "AR@1 [%]", "AR@1% [%]"):
         table.add_column(col)

@@ -27,6 +27,15 @@ from pgat_slam.model import load_checkpoint
 from pgat_slam.simulation import SimulationConfig
 from pipelines.train import default_cache_dir
 
+def kitti_eval_sequences(checkpoint: Path, dirs: list[Path], encoder: str | None, spacing_m: float) -> list[KeynodeSequence]:
+    """Keynodes of KITTI BEV folders every ``spacing_m``, with the checkpoint's encoder (``encoder`` must match it)."""
+    from pgat_slam.learning.bev import kitti_keynodes
+
+    meta = load_checkpoint(checkpoint, encoder=encoder)[1]
+    enc = make_encoder(DescriptorConfig(encoder=meta["encoder"], dim=meta["descriptor_dim"]))
+    return [kitti_keynodes(d, enc, spacing_m=spacing_m) for d in dirs]
+
+
 def eval_command(
     checkpoint: Path,
     out: Path,

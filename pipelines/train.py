@@ -140,3 +140,27 @@ def train_command(
     }
     out.with_suffix(".json").write_text(json.dumps(info, indent=2))
     return history
+
+
+def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
+                        progress: bool = True) -> dict:
+    """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
+
+    The copies of one drive share their frames, so pairs across them would be the same scans: training
+    uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
+    Validation (and AR@1 selection) holds out whole copies (``val_split="run"``): a run's tail rarely holds
+    a revisit. A held-out copy is another keynode draw of a training drive, so its AR@1 measures the fit
+    to that drive, not generalisation; test on another sequence.
+    """
+    from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
+    from pgat_slam.learning.settings import set_options
+
+    aug = KittiAugmentConfig(copies=copies)
+    enc = make_encoder(DescriptorConfig(encoder=encoder))
+    runs = kitti_training_runs(list(dirs), enc, aug)
+    settings = settings.model_copy(deep=True)
+    set_options(settings.data, "data", encoder=encoder)
+    set_options(settings.train, "train", cross_run=False, val_split="run")
+    source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
+    return train_command(out, settings, sequences=runs, source=source, progress=progress)
+

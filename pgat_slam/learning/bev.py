@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pgat_slam.bev_encoders import BEV_CNN_FORMAT, BEVConfig, BEVEncoder, PolarBEVNet, rasterise
 from pgat_slam.learning.keynode_data import KeynodeSequence
-from pgat_slam.learning.sim_keynodes import keynode_indices
+from pgat_slam.learning.sim_keynodes import DriftConfig, drift_error, keynode_indices
 from pgat_slam.poses_io import read_poses
 
 def load_kitti_bev(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -47,6 +47,45 @@ def kitti_keynodes(
     desc = encoder.encode_images(images[idx])
     name = name or f"kitti-{Path(seq_dir).name}"
     return KeynodeSequence(name, poses[idx, :3, 3], desc, idx / 10.0, run_id=name)  # KITTI scans at 10 Hz
+
+
+class KittiAugmentConfig(BaseModel):
+    """How one KITTI BEV sequence is multiplied into several training runs (each a different keynode draw)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    copies: int = Field(8, ge=1, description="runs drawn from each sequence")
+    spacing_m: float = Field(5.0, gt=0, description="mean travel between keynodes, metres (the evaluation's)")
+    spacing_jitter: float = Field(0.3, ge=0, lt=1, description="each run's spacing is spacing_m x U(1 - j, 1 + j)")
+    drop_rate: float = Field(0.1, ge=0, lt=1, description="share of keynodes dropped at random (the first kept)")
+    drift: DriftConfig = Field(default_factory=DriftConfig, description="odometry-like position error per run")
+    seed: int = Field(0, description="seed of spacings, offsets, drops and drift")
+
+
+def kitti_training_runs(
+    seq_dirs: list[str | Path], encoder: BEVEncoder, cfg: KittiAugmentConfig | None = None
+) -> list[KeynodeSequence]:
+    """Augmented keynode runs of KITTI BEV sequences: per sequence ``cfg.copies`` runs, each with its own
+    spacing, random offset in [0, spacing), random drops and smooth drift of the positions (every frame can
+    be a keynode). Yaw augmentation happens in training. Every frame is encoded once per sequence."""
+    cfg = cfg or KittiAugmentConfig()
+    runs = []
+    for k, seq_dir in enumerate(seq_dirs):
+        images, poses = load_kitti_bev(seq_dir)
+        desc = encoder.encode_images(images)  # (N, E), every frame
+        rng = np.random.default_rng([cfg.seed, k])
+        for c in range(cfg.copies):
+            spacing = cfg.spacing_m * rng.uniform(1 - cfg.spacing_jitter, 1 + cfg.spacing_jitter)
+            idx = keynode_indices(poses, spacing, rng.uniform(0, spacing))
+            keep = rng.random(len(idx)) >= cfg.drop_rate
+            keep[0] = True
+            idx = idx[keep]
+            pos = poses[idx, :3, 3]
+            travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+            pos = pos + drift_error(travel, cfg.drift, rng)
+            name = f"kitti-{Path(seq_dir).name}-aug{c}"
+            runs.append(KeynodeSequence(name, pos, desc[idx], idx / 10.0, run_id=name))
+    return runs
 
 
 def save_bev_cnn(path: Path, net: PolarBEVNet, meta: dict) -> None:

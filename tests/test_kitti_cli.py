@@ -1,0 +1,74 @@
+"""`train --kitti-bev` and `eval --kitti-bev --json` on a tiny KITTI-BEV-format folder made on the fly."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
+from pipelines.cli import app
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def fake_kitti(folder, frames: int = 160, radius: float = 40.0):
+    """Two laps of a circle (revisits), 1.7 m per frame; each image: blobs fixed in the world, seen from the pose."""
+    (folder / "imgs").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    blobs = rng.uniform(-90, 90, (60, 2))  # world xy of landmarks
+    lines = []
+    for i in range(frames):
+        a = 2 * np.pi * 2 * i / frames
+        x, y, yaw = radius * np.cos(a), radius * np.sin(a), a + np.pi / 2
+        c, s = np.cos(yaw), np.sin(yaw)
+        lines.append(" ".join(f"{v:.6f}" for v in (c, -s, 0, x, s, c, 0, y, 0, 0, 1, 0)))
+        rel = (blobs - [x, y]) @ np.array([[c, -s], [s, c]])  # sensor frame
+        img = np.zeros((151, 151), np.uint8)
+        px = np.round(rel / 0.4 + 75).astype(int)
+        ok = (px >= 1) & (px < 150)
+        ok = ok.all(1)
+        for r, col in px[ok]:
+            img[r - 1 : r + 2, col - 1 : col + 2] = 200
+        Image.fromarray(img).save(folder / "imgs" / f"{i:06d}.png")
+    (folder / "pose.txt").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_augmented_runs_differ_in_spacing_drops_and_drift(tmp_path):
+    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+
+    seq = fake_kitti(tmp_path / "00")
+    enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
+    runs = kitti_training_runs([seq], enc, KittiAugmentConfig(copies=3, seed=1))
+    assert [r.name for r in runs] == ["kitti-00-aug0", "kitti-00-aug1", "kitti-00-aug2"]
+    assert len({len(r) for r in runs}) > 1  # own spacing / drops per run
+    gt = np.array([[float(v) for v in line.split()] for line in (seq / "pose.txt").read_text().splitlines()])
+    frames = np.round(runs[0].timestamps * 10).astype(int)
+    err = np.linalg.norm(runs[0].positions[:, :2] - gt[frames][:, [3, 7]], axis=1)
+    assert 0.05 < err.mean() < 5.0  # drift-shaped error, metres, bounded
+
+
+def test_train_and_eval_from_kitti_bev_folders(tmp_path):
+    seq = fake_kitti(tmp_path / "00")
+    cfg = tmp_path / "learn.yaml"
+    cfg.write_text("train:\n  pairs_per_epoch: 32\n  batch_size: 16\n  val_pairs: 16\n  select_every: 1\n")
+    ckpt = tmp_path / "k.pt"
+    r = CliRunner().invoke(app, ["train", "--kitti-bev", str(seq), "--kitti-copies", "2", "--epochs", "1",
+                                 "--config", str(cfg), "--device", "cpu", "--out", str(ckpt)])
+    assert r.exit_code == 0, r.output
+    info = json.loads(ckpt.with_suffix(".json").read_text())
+    assert info["encoder"] == "bev-polar" and info["data"]["kind"] == "kitti-bev"
+    assert info["train_config"]["cross_run"] is False and info["selection"]["base"] >= 0
+    out = tmp_path / "report.json"
+    r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--protocol", "single-session",
+                                 "--json", str(out), "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert rep["protocol"] == "single-session" and rep["base"]["num_queries"] > 0
+    assert {"ar1", "ar1_percent", "num_queries"} <= set(rep["pgat"]) and rep["eval_config"]["radius"] == 25.0
+    r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(tmp_path / "missing")])
+    assert r.exit_code != 0 and "not a KITTI BEV folder" in r.output
+    r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--encoder", "scancontext"])
+    assert r.exit_code != 0 and "encoder" in r.output
