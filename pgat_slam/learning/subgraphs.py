@@ -1,11 +1,11 @@
 """Subgraphs of consecutive keynodes by travelled distance, batching, labels, pair sampling, score averaging.
 
 A subgraph (window) starts at keynode i and extends while the travel from i stays <= ``max_travel``
-(the paper: 200 m, about 20 keynodes at 10 m spacing), stride one keynode, so every keynode is in several
+(the paper: 200 m, 8-10 keynodes on average in its Table V), stride one keynode, so every keynode is in several
 subgraphs. Runs are concatenated into one ``SubgraphIndex``; a node's global id is its row there.
 
-Labels of a keynode pair at true distance d (metres): y = 1 if d < pos_radius (paper, training: 10 m);
-weight 0 (ignored) if pos_radius <= d < neg_radius (50 m); y = 0 beyond. Padding has weight 0.
+Labels of a keynode pair at true distance d (metres): y = 1 if d < pos_radius;
+weight 0 (ignored) if pos_radius <= d < neg_radius; y = 0 beyond (the paper gives no distances). Padding has weight 0.
 """
 
 from __future__ import annotations
