@@ -69,7 +69,7 @@ def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encode
     settings.data.encoder = encoder
     set_options(settings.train, "train", epochs=args.epochs, pairs_per_epoch=args.pairs, max_travel=window, device="cpu",
                 balanced_loss=args.balanced_loss, threads=args.threads,
-                **({"cross_run": False, "val_fraction": 0.0} if one_run else {}))
+                **({"cross_run": False, "val_fraction": 0.0, "selection": "last"} if one_run else {}))
     history = train_command(out, settings, sequences=seqs, model=model, progress=False)
     model, _ = load_checkpoint(out)
     info = {"train_s": round(time.perf_counter() - t0, 1), "train_pairs": args.epochs * args.pairs,
