@@ -217,7 +217,7 @@ def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, ru
     model, meta = load_checkpoint(cfg.checkpoint)
     assert meta["selection"] == sel
     if sel["chosen_epoch"] == "base":  # nothing beat the base: the shipped model ranks as the base does
-        assert float(model.correction) == 0.0
+        assert model.correction.item() == 0.0
     else:
         assert sel["chosen"] > sel["base"]
     with pytest.raises(ValueError, match="needs validation data"):
