@@ -84,7 +84,9 @@ class PGATDetector(LoopDetector):
         self.max_candidates = max_candidates
         self.device = torch.device(device)
         self.keep_attention = keep_attention
-        self.cache = cache
+        # the cached path scores through PGAT.match, which has the cosine head only (checkpoints with the
+        # residual head take the plain path: the same probabilities, without the reuse)
+        self.cache = cache and model.cfg.score_head == "cosine"
         self.reset()
 
     @classmethod

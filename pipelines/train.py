@@ -52,11 +52,12 @@ def simulated_data(
     )
 
 
-def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False) -> PGATConfig:
+def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False, **head) -> PGATConfig:
+    """The preset's configuration; ``head``: score_head, frame, correction_init (``ModelChoice``)."""
     if preset == "small":
-        return PGATConfig.small(descriptor_dim=descriptor_dim, identity_init=identity_init)
+        return PGATConfig.small(descriptor_dim=descriptor_dim, identity_init=identity_init, **head)
     if preset == "paper":
-        return PGATConfig.paper(descriptor_dim=descriptor_dim, identity_init=identity_init)
+        return PGATConfig.paper(descriptor_dim=descriptor_dim, identity_init=identity_init, **head)
     raise ValueError(f"unknown preset {preset!r}; choose 'small' or 'paper'")
 
 
@@ -111,7 +112,9 @@ def train_command(
         }
     data_seconds = time.perf_counter() - t0
     dim = sequences[0].descriptor_dim
-    model_cfg = model or model_preset(settings.model.preset, dim, settings.model.identity_init)
+    m = settings.model
+    model_cfg = model or model_preset(m.preset, dim, m.identity_init, score_head=m.score_head, frame=m.frame,
+                                      correction_init=m.correction_init)
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1
@@ -130,9 +133,34 @@ def train_command(
         "train_config": train_cfg.model_dump(mode="json"),
         "final_train_loss": history["train_loss"][-1],
         "final_val_loss": history["val_loss"][-1],
+        "selection": history.get("selection"),
         "data_seconds": round(data_seconds, 1),
         "train_seconds": round(train_seconds, 1),
         "recommended_window_m": train_cfg.max_travel,
     }
     out.with_suffix(".json").write_text(json.dumps(info, indent=2))
     return history
+
+
+def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
+                        progress: bool = True) -> dict:
+    """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
+
+    The copies of one drive share their frames, so pairs across them would be the same scans: training
+    uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
+    Validation (and AR@1 selection) holds out whole copies (``val_split="run"``): a run's tail rarely holds
+    a revisit. A held-out copy is another keynode draw of a training drive, so its AR@1 measures the fit
+    to that drive, not generalisation; test on another sequence.
+    """
+    from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
+    from pgat_slam.learning.settings import set_options
+
+    aug = KittiAugmentConfig(copies=copies)
+    enc = make_encoder(DescriptorConfig(encoder=encoder))
+    runs = kitti_training_runs(list(dirs), enc, aug)
+    settings = settings.model_copy(deep=True)
+    set_options(settings.data, "data", encoder=encoder)
+    set_options(settings.train, "train", cross_run=False, val_split="run")
+    source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
+    return train_command(out, settings, sequences=runs, source=source, progress=progress)
+

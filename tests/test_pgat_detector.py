@@ -93,7 +93,7 @@ def test_cached_path_gives_the_plain_forward_probabilities():
     also after poses move (a loop closure re-optimising the map invalidates kept windows)."""
     db = _database(160)
     torch.manual_seed(0)
-    model = PGAT(TINY).eval()
+    model = PGAT(TINY.model_copy(update={"score_head": "cosine"})).eval()
     plain, cached = (PGATDetector(model, window_m=60.0, exclude_recent_m=80.0, shortlist_k=4, min_probability=0.0,
                                   max_candidates=3, cache=c) for c in (False, True))
     compared = 0
@@ -119,10 +119,24 @@ def test_cached_path_gives_the_plain_forward_probabilities():
     assert 0 < cached.cache_stats["prepared"] < cached.cache_stats["windows"], "no database window was reused"
 
 
+def test_residual_head_models_take_the_plain_path():
+    """PGAT.match has only the cosine head; a residual-head model's detector scores through forward."""
+    torch.manual_seed(0)
+    model = PGAT(TINY.model_copy(update={"score_head": "residual"})).eval()
+    detector = PGATDetector(model, window_m=60.0, exclude_recent_m=80.0, shortlist_k=4, min_probability=0.0,
+                            max_candidates=3, cache=True)
+    assert detector.cache is False
+    x = torch.zeros(1, 3, model.cfg.width)
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    with pytest.raises(ValueError, match="cosine head only"):
+        model.match(x, x, mask, mask)
+
+
 def test_match_equals_forward_with_padding():
     """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side."""
     torch.manual_seed(1)
-    model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8])).eval()
+    model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8],
+                            score_head="cosine")).eval()
     pa, pb = torch.rand(3, 5, 3, dtype=torch.float64) * 50, torch.rand(3, 7, 3, dtype=torch.float64) * 50
     da, db = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
     ma, mb = torch.ones(3, 5, dtype=torch.bool), torch.ones(3, 7, dtype=torch.bool)
