@@ -7,7 +7,7 @@ graph -> output. Unknown keys are rejected by name at every level.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import TYPE_CHECKING, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -79,6 +79,23 @@ class OutputConfig(BaseModel):
     true_closure_radius: float = Field(5.0, gt=0, description="m; keynodes the reference puts this close are a revisit (place-recognition recall, near/far)")
 
 
+class MultisessionConfig(BaseModel):
+    """A new session against a prior map (``pgat-slam run SEQ --map MAP``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    prior: Literal["fixed", "loose"] = Field("fixed", description="the prior map's poses: fixed, or held by loose priors")
+    loose_trans_sigma: float = Field(0.5, gt=0, description="m, sigma of the loose prior on each map keynode position")
+    loose_rot_sigma: float = Field(0.01, gt=0, description="rad, sigma of the loose prior on each map keynode rotation")
+    top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode")
+    max_candidates: int = Field(2, ge=1, description="inter-session candidates verified per keynode")
+    min_agreeing: int = Field(3, ge=1, description="inter-session closures (distinct keynodes) that must agree to localise")
+    min_span_m: float = Field(20.0, ge=0, description="m of session travel the agreeing closures' keynodes must span")
+    agree_m: float = Field(1.5, gt=0, description="m; two closures agree when their implied map-frame poses differ by less")
+    agree_deg: float = Field(3.0, gt=0, description="deg; the same bound on rotation")
+    hypothesis_keynodes: int = Field(30, ge=1, description="unconfirmed closures older than this many keynodes are dropped")
+
+
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -89,6 +106,7 @@ class Config(BaseModel):
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    multisession: MultisessionConfig = Field(default_factory=MultisessionConfig)
 
 
 class ConfigError(ValueError):

@@ -55,6 +55,17 @@ def print_summary(metrics: dict) -> None:
     console.print(f"outputs: {metrics['out_dir']}", highlight=False)
 
 
+def print_multisession(ms: dict) -> None:
+    """One line per back end: localised or not, when, inter-session closures, ATE in the map frame."""
+    for name, r in ms["backends"].items():
+        when = (f" after {r['relocalised_after_keynodes']} keynodes / {r['relocalised_after_m']:.0f} m"
+                if r["localised"] else "")
+        truth = f" ({r['inter_true']} true, {r['inter_false']} false)" if "inter_true" in r else ""
+        ate = f", ATE in the map frame {r['ate_map_frame_m']:.2f} m" if r.get("ate_map_frame_m") is not None else ""
+        console.print(f"{name}: {r['status']}{when}; inter-session closures kept {r['inter_kept']}{truth}{ate}",
+                      highlight=False)
+
+
 @app.command()
 def run(
     sequence: Path = typer.Argument(..., help="a sequence folder or file (any kiss-icp format, or `pgat-slam simulate` output)"),
@@ -75,6 +86,10 @@ def run(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output folder"),
     max_scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    prior_map: Optional[Path] = typer.Option(None, "--map", help="a map saved by --save-map: run this session "
+                                             "against it (relocalise, then one graph holding both sessions)"),
+    save_map: Optional[Path] = typer.Option(None, "--save-map", help="write the session's map (with --map: the merged "
+                                            "map) to this .npz"),
 ) -> None:
     """Run a sequence: odometry, keynodes, loop closure, pose graph; write poses, metrics, plots."""
     from pgat_slam.config import load_config
@@ -97,10 +112,23 @@ def run(
             console.print(f"[yellow]--compare: {name} skipped: {why}[/]", highlight=False)
     else:
         detectors = ["none", cfg.detector.name] if cfg.detector.name != "none" else ["none"]
+    prior = None
+    if (prior_map is not None or save_map is not None) and cfg.detector.name == "none":
+        fail("--map and --save-map need a loop detector (--detector descriptor or pgat), not 'none'")
+    if prior_map is not None:
+        from pgat_slam.multisession import load_map
+
+        prior = _guard(load_map, prior_map, cfg)
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
-                     progress=progress, max_scans=max_scans)
+                     progress=progress, max_scans=max_scans, prior_map=prior, map_path=prior_map, save_map=save_map)
     print_summary(metrics)
+    if "multisession" in metrics:
+        print_multisession(metrics["multisession"])
+    if "saved_map" in metrics:
+        m = metrics["saved_map"]
+        console.print(f"map: {m['path']} ({m['keynodes']} keynodes{', merged' if m['merged'] else ''})"
+                      + (f"; {m['note']}" if m.get("note") else ""), highlight=False)
     if not metrics.get("complete", True):
         raise typer.Exit(code=130)
 

@@ -135,8 +135,13 @@ def _staged(path: Path | None, out_dir: Path, staging: Path) -> Path | None:
 
 def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], overwrite: bool = False,
                  rrd: Path | None = None, spawn_viewer: bool = False, progress: bool = True,
-                 max_scans: int | None = None) -> dict:
-    """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json)."""
+                 max_scans: int | None = None, prior_map=None, map_path: Path | None = None,
+                 save_map: Path | None = None) -> dict:
+    """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json).
+
+    ``prior_map`` (a ``pgat_slam.multisession.PriorMap`` read from ``map_path``): the session is run against
+    it (``pipelines.multisession``); ``save_map``: the run's map (merged with the prior one) is written there.
+    """
     out_dir = Path(out_dir)
     staging = prepare_output(out_dir, overwrite)
     logger = None
@@ -146,12 +151,25 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
 
             logger = PipelineRerunLogger(_staged(rrd, out_dir, staging), spawn=spawn_viewer, config=config)
         pipeline = SlamPipeline(sequence, config, detectors, logger=logger, progress=progress)
+        if prior_map is not None:
+            from pipelines.multisession import attach_prior_map
+
+            attach_prior_map(pipeline, prior_map)
         t0 = time.perf_counter()
         pipeline.run(max_scans=max_scans)
         wall = time.perf_counter() - t0
         metrics = write_outputs(pipeline, staging, wall)
+        if prior_map is not None or save_map is not None:
+            from pipelines.multisession import write_multisession_outputs
+
+            write_multisession_outputs(pipeline, staging, metrics, prior_map, map_path,
+                                       _staged(save_map, out_dir, staging), save_map)
         if logger is not None:
             logger.finish(pipeline)
+            if prior_map is not None:
+                from pipelines.multisession import log_prior_map
+
+                log_prior_map(logger.rr, pipeline, prior_map)
             logger.close()
             logger = None
         publish_output(staging, out_dir)

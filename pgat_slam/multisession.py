@@ -1,0 +1,494 @@
+"""Multi-session SLAM: save a session's map, relocalise a new session in it, merge the two.
+
+A *map* is one ``.npz`` (a superset of what ``LoopCloser.save`` writes, so ``LoopCloser.load`` opens it
+too): the keynode database with the optimised poses (map frame), descriptors, Scan Context matrices
+and the downsampled clouds verification registers, the pose graph's closures, the configuration, the
+encoder name, the P-GAT checkpoint's SHA-256 (when one was resolvable), the keynodes' reference poses
+(when the session had them) and a format version.
+
+A new session against a map (``SessionLocaliser``):
+- it starts in its own odometry frame ("not yet localised"); every keynode is compared with the whole
+  prior map (no recent-travel exclusion: two sessions share no travel) by the base descriptor's
+  shortlist (FAISS, then Scan Context's yaw search), re-scored by P-GAT's multi-session comparison
+  (the session's query subgraph against the map subgraphs around the shortlist) when the P-GAT
+  detector is selected; at most ``max_candidates`` are verified by ICP, so the cost per keynode is
+  bounded by the shortlist, not the map;
+- each verified inter-session closure implies a frame change T_map_session; the session is localised
+  only when ``min_agreeing`` closures from different keynodes, spread over at least ``min_span_m`` of
+  the session's travel, imply the same change (within ``agree_m`` / ``agree_deg``): one look-alike
+  place, or a few neighbouring keynodes registered to one look-alike corridor, cannot relocalise it;
+- from then on its keynodes live in the map frame, later inter-session closures must agree with the
+  joint graph (the same correction bound as intra-session closures), and everything goes into one
+  graph (``JointGraph``) that holds both sessions, the map's poses fixed or loosely held (``prior``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+import numpy as np
+
+from pgat_slam.config import Config, MultisessionConfig
+from pgat_slam.descriptors import yaw_search
+from pgat_slam.detectors import KeynodeDatabase
+from pgat_slam.graph import GraphConfig, X, loop_noise, odometry_noise
+from pgat_slam.lazy import LazyModule
+from pgat_slam.loop_closer import MAP_FORMAT, LoopCloser
+from pgat_slam.metrics import pose_difference
+from pgat_slam.poses_io import save_npz_atomic
+from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision
+from pgat_slam.verification import verify
+
+gtsam = LazyModule("gtsam")
+
+MULTISESSION_VERSION = "pgat-slam-multisession/1"
+AWAITING = "verified, awaiting an agreeing inter-session closure"
+SESSION_TRAVEL_GAP_M = 1.0e5  # travel added between sessions of a merged map: no subgraph window spans two
+
+
+class MapMismatchError(ValueError):
+    """A prior map that the configuration cannot use; the message names the mismatch."""
+
+
+def file_sha256(path: Path | str | None) -> str:
+    if path is None or not Path(path).is_file():
+        return ""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def checkpoint_identity(config: Config) -> str:
+    """SHA-256 of the P-GAT checkpoint the configuration resolves to ('' when none)."""
+    path = config.detector.pgat.checkpoint
+    if path is None:
+        try:
+            from pgat_slam.pgat_detector import default_checkpoint  # torch: only when P-GAT is installed
+        except ImportError:
+            return ""
+        path = default_checkpoint()
+    return file_sha256(path)
+
+
+# -- the map file ------------------------------------------------------------------------------------------
+@dataclass
+class PriorMap:
+    """A loaded map: keynodes in the map frame, their closures, and what they were built with."""
+
+    db: KeynodeDatabase
+    config: Config
+    encoder: str
+    checkpoint_sha256: str
+    closures: np.ndarray  # (C, 2) int64 (query id, match id) of the map's kept closures
+    closure_poses: np.ndarray  # (C, 4, 4) T_match_query of each
+    sessions: np.ndarray  # (K,) int64 session number of each keynode
+    reference: np.ndarray | None  # (K, 4, 4) reference poses of the keynodes (a world frame), or None
+    T_world_map: np.ndarray | None  # (4, 4) the map frame in the reference's world frame, or None
+
+    @property
+    def poses(self) -> np.ndarray:
+        return np.asarray(self.db.poses).reshape(-1, 4, 4)
+
+
+def save_map(path: Path | str, db: KeynodeDatabase, config: Config, encoder: str, *,
+             decisions: list[LoopDecision] = (), closures: list[tuple[int, int, np.ndarray]] = (),
+             sessions: np.ndarray | None = None, reference: np.ndarray | None = None,
+             T_world_map: np.ndarray | None = None, checkpoint_sha256: str | None = None) -> None:
+    """Write a keynode database (its poses the optimised ones, map frame) as a map, atomically.
+
+    The arrays are those of ``LoopCloser.save`` plus: ``closure_ids`` (C, 2) and ``closure_poses``
+    (C, 4, 4) of the pose graph's kept closures (query id, match id, T_match_query), ``sessions`` (K,),
+    ``reference`` (K, 4, 4) reference poses of the keynodes (NaN without), ``T_world_map`` (4, 4) the
+    map frame in the reference's frame (NaN without), the checkpoint's SHA-256 and the version.
+    """
+    n = len(db)
+    arrays = db.to_arrays()
+    arrays.update({
+        "format": np.array(MAP_FORMAT),
+        "config_json": np.array(config.model_dump_json()),
+        "decisions_json": np.array(json.dumps([d.to_dict() for d in decisions])),
+        "encoder": np.array(encoder),
+        "multisession_version": np.array(MULTISESSION_VERSION),
+        "checkpoint_sha256": np.array(checkpoint_identity(config) if checkpoint_sha256 is None else checkpoint_sha256),
+        "closure_ids": np.asarray([(q, m) for q, m, _ in closures], dtype=np.int64).reshape(-1, 2),
+        "closure_poses": np.asarray([T for _, _, T in closures], dtype=np.float64).reshape(-1, 4, 4),
+        "sessions": np.zeros(n, np.int64) if sessions is None else np.asarray(sessions, dtype=np.int64),
+        "reference": np.full((n, 4, 4), np.nan) if reference is None else np.asarray(reference, dtype=np.float64),
+        "T_world_map": np.full((4, 4), np.nan) if T_world_map is None else np.asarray(T_world_map, dtype=np.float64),
+    })
+    save_npz_atomic(Path(path), **arrays)
+
+
+def save_closer_map(path: Path | str, closer: LoopCloser, **kwargs) -> None:
+    """``save_map`` of a ``LoopCloser``'s database, configuration, encoder and decisions."""
+    save_map(path, closer.db, closer.config, closer.encoder.name, decisions=closer.decisions, **kwargs)
+
+
+def merge(prior: PriorMap, session: KeynodeDatabase, session_poses: dict[int, np.ndarray],
+          map_poses: dict[int, np.ndarray]) -> tuple[KeynodeDatabase, dict[int, int]]:
+    """The prior map's keynodes (at ``map_poses``) followed by the session's (at ``session_poses``, map
+    frame), the session's ids offset past the map's and its travel past the map's by a large gap (no
+    subgraph window spans two sessions); returns the database and session id -> merged id."""
+    out = KeynodeDatabase()
+    for k, i in enumerate(prior.db.ids):
+        out.add(i, map_poses[i], prior.db.timestamps[k], prior.db.descriptors[k], prior.db.contexts[k], prior.db.clouds[k])
+    out.travel = list(prior.db.travel)
+    offset = max(prior.db.ids) + 1
+    base = out.travel[-1] + SESSION_TRAVEL_GAP_M
+    ids = {}
+    for k, i in enumerate(session.ids):
+        ids[i] = offset + i
+        out.add(offset + i, session_poses[i], session.timestamps[k], session.descriptors[k], session.contexts[k],
+                session.clouds[k])
+        out.travel[-1] = base + session.travel[k]
+    return out, ids
+
+
+def load_map(path: Path | str, config: Config) -> PriorMap:
+    """Read a map and check it fits ``config``; a mismatch raises MapMismatchError naming it (one line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MapMismatchError(f"map file does not exist: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            a = {k: f[k] for k in f.files}
+    except Exception as e:  # not an npz at all
+        raise MapMismatchError(f"{path} is not a pgat-slam map ({type(e).__name__})") from None
+    if str(a.get("format", "")) != MAP_FORMAT or "multisession_version" not in a:
+        raise MapMismatchError(f"{path} is not a pgat-slam map (format {MAP_FORMAT}, {MULTISESSION_VERSION})")
+    if str(a["multisession_version"]) != MULTISESSION_VERSION:
+        raise MapMismatchError(f"{path}: map version {a['multisession_version']}, this version reads {MULTISESSION_VERSION}")
+    map_config = Config.model_validate_json(str(a["config_json"]))
+    from pgat_slam.descriptors import make_encoder
+
+    encoder = make_encoder(config.descriptor).name
+    if str(a["encoder"]) != encoder:
+        raise MapMismatchError(f"{path}: map built with encoder '{a['encoder']}', this configuration uses '{encoder}'")
+    if map_config.descriptor != config.descriptor:
+        diff = [k for k in type(config.descriptor).model_fields if getattr(map_config.descriptor, k) != getattr(config.descriptor, k)]
+        raise MapMismatchError(f"{path}: map built with other descriptor settings (descriptor.{', descriptor.'.join(diff)})")
+    if not np.isclose(map_config.verification.voxel_size, config.verification.voxel_size):
+        raise MapMismatchError(f"{path}: map clouds downsampled at verification.voxel_size "
+                               f"{map_config.verification.voxel_size:g}, this configuration uses {config.verification.voxel_size:g}")
+    if config.detector.name == "pgat":
+        mine, theirs = checkpoint_identity(config), str(a["checkpoint_sha256"])
+        if theirs and mine != theirs:
+            raise MapMismatchError(f"{path}: map built with P-GAT checkpoint sha256 {theirs[:12]}, this configuration "
+                                   f"resolves to {mine[:12] or 'none'}")
+    db = KeynodeDatabase.from_arrays(a)
+    if len(db) == 0:
+        raise MapMismatchError(f"{path}: the map holds no keynode")
+    reference = a["reference"] if np.all(np.isfinite(a["reference"])) and len(a["reference"]) else None
+    T_world_map = a["T_world_map"] if np.all(np.isfinite(a["T_world_map"])) else None
+    return PriorMap(db, map_config, str(a["encoder"]), str(a["checkpoint_sha256"]), a["closure_ids"],
+                    a["closure_poses"], a["sessions"], reference, T_world_map)
+
+
+# -- detection against the map -------------------------------------------------------------------------------
+class MapDetector:
+    """Inter-session candidates for a session keynode: base-descriptor shortlist over the whole map, Scan
+    Context re-ranking, and (with a P-GAT model) P-GAT's score of the session's query subgraph against
+    the map subgraphs around the shortlist. Only map keynodes are proposed."""
+
+    def __init__(self, prior: PriorMap, config: Config, model=None):
+        import faiss
+
+        self.prior, self.config, self.model = prior, config, model
+        self.ms = config.multisession
+        self._index = faiss.IndexFlatIP(len(prior.db.descriptors[0]))
+        self._index.add(np.stack(prior.db.descriptors).astype(np.float32))
+        self._travel = np.asarray(prior.db.travel)
+
+    def detect(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        d = self.config.detector
+        k = min(self.ms.top_k, len(self.prior.db))
+        sims, idx = self._index.search(session.descriptors[query][None, :].astype(np.float32), k)
+        ranked = []
+        for sim, j in zip(sims[0], idx[0]):
+            if j < 0:
+                continue
+            dist, yaw = yaw_search(session.contexts[query], self.prior.db.contexts[j])
+            if dist <= d.max_descriptor_distance:
+                ranked.append({"j": int(j), "dist": float(dist), "sim": float(sim), "yaw": float(yaw)})
+        if not ranked:
+            return []
+        if self.model is not None:
+            probs = self._pgat_scores(session, query, [r["j"] for r in ranked])
+            for r, p in zip(ranked, probs):
+                r["prob"] = p
+            ranked = [r for r in ranked if r["prob"] >= d.pgat.min_probability]
+            ranked.sort(key=lambda r: (-r["prob"], r["dist"]))
+        else:
+            ranked.sort(key=lambda r: r["dist"])
+        name = "pgat" if self.model is not None else "descriptor"
+        out = []
+        for r in ranked[: self.ms.max_candidates]:
+            extras = {"descriptor_similarity": r["sim"], "scan_context_distance": r["dist"], "inter_session": 1.0}
+            if "prob" in r:
+                extras["pgat_probability"] = r["prob"]
+            out.append(LoopCandidate(session.ids[query], self.prior.db.ids[r["j"]], r.get("prob", 1.0 - r["dist"]),
+                                     name, r["yaw"], extras))
+        return out
+
+    def _pgat_scores(self, session: KeynodeDatabase, query: int, centres: list[int]) -> list[float]:
+        """P-GAT probability of (query keynode, each centre): the session's window ending at the query
+        against the map window of ``window_m`` travel centred on each centre, one batched pass."""
+        import torch
+
+        w = self.config.detector.pgat.window_m
+        travel = np.asarray(session.travel[: query + 1])
+        q_nodes = np.arange(int(np.searchsorted(travel, travel[query] - w, side="left")), query + 1)
+        m_windows = []
+        for c in centres:
+            lo = int(np.searchsorted(self._travel, self._travel[c] - w / 2, side="left"))
+            hi = int(np.searchsorted(self._travel, self._travel[c] + w / 2, side="right"))
+            m_windows.append(np.arange(lo, max(hi, c + 1)))
+
+        def stack(rows, db):
+            size = max(len(r) for r in rows)
+            pos = np.zeros((len(rows), size, 3))
+            desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
+            mask = np.zeros((len(rows), size), bool)
+            for b, r in enumerate(rows):
+                pos[b, : len(r)] = [db.poses[i][:3, 3] for i in r]
+                desc[b, : len(r)] = [db.descriptors[i] for i in r]
+                mask[b, : len(r)] = True
+            dev = next(self.model.parameters()).device
+            return torch.from_numpy(pos).to(dev), torch.from_numpy(desc).to(dev), torch.from_numpy(mask).to(dev)
+
+        with torch.no_grad():
+            pa, da, ma = stack([q_nodes] * len(centres), session)
+            pb, dbd, mb = stack(m_windows, self.prior.db)
+            prob = self.model(pa, da, ma, pb, dbd, mb)["prob"].cpu().numpy()  # (B, N, M)
+        return [float(prob[b, len(q_nodes) - 1, int(np.nonzero(win == c)[0][0])])
+                for b, (c, win) in enumerate(zip(centres, m_windows))]
+
+
+# -- the joint graph ----------------------------------------------------------------------------------------
+def M(i: int) -> int:
+    """The GTSAM key of prior-map keynode ``i``."""
+    return gtsam.symbol("m", i)
+
+
+@dataclass
+class InterClosure:
+    """A verified closure from session keynode ``query_id`` to map keynode ``match_id``."""
+
+    closure: LoopClosure
+    T_map_session: np.ndarray  # (4, 4) the frame change it implies, from the session pose when it was found
+
+
+class JointGraph:
+    """One pose graph over both sessions, solved in batch (Levenberg-Marquardt) after each change.
+
+    Before localisation the session is anchored at its first keynode (its own frame) and is not
+    connected to the map; once localised that anchor is dropped and the inter-session closures hold it
+    in the map frame. Interface of ``pgat_slam.graph.PoseGraph`` for the session's keynodes.
+    """
+
+    def __init__(self, graph_cfg: GraphConfig, ms: MultisessionConfig, prior: PriorMap):
+        self.config, self.ms, self.prior = graph_cfg, ms, prior
+        self._ids: list[int] = []
+        self._odom_pose: dict[int, np.ndarray] = {}
+        self._odometry: list[tuple[int, int, np.ndarray, float]] = []
+        self._loops: list[LoopClosure] = []
+        self.inter: list[LoopClosure] = []
+        self.rejected_by_gnc: list[LoopClosure] = []
+        self.inter_rejected_by_gnc: list[LoopClosure] = []
+        self.localised = False
+        self._estimate: dict[int, np.ndarray] = {}  # session id -> pose (session frame until localised)
+        self._map_estimate = {int(i): p.copy() for i, p in zip(prior.db.ids, prior.db.poses)}
+
+    # PoseGraph's interface -------------------------------------------------------------------------------
+    def add_keynode(self, keynode_id: int, pose: np.ndarray) -> None:
+        pose = np.asarray(pose, dtype=np.float64)
+        if self._ids:
+            prev = self._ids[-1]
+            T = np.linalg.inv(self._odom_pose[prev]) @ pose
+            self._odometry.append((prev, keynode_id, T, float(np.linalg.norm(T[:3, 3]))))
+            self._estimate[keynode_id] = self._estimate[prev] @ T
+        else:
+            self._estimate[keynode_id] = pose.copy()
+        self._odom_pose[keynode_id] = pose.copy()
+        self._ids.append(keynode_id)
+
+    def add_loop_closures(self, closures: list[LoopClosure]) -> None:
+        if closures:
+            self._loops += closures
+            self._solve()
+
+    def add_inter_closures(self, closures: list[LoopClosure], T_map_session: np.ndarray | None = None) -> None:
+        """Add inter-session closures; ``T_map_session`` moves the session into the map frame (localisation)."""
+        if T_map_session is not None and not self.localised:
+            self._estimate = {k: T_map_session @ p for k, p in self._estimate.items()}
+            self.localised = True
+        self.inter += closures
+        self._solve()
+
+    @property
+    def keynode_ids(self) -> list[int]:
+        return list(self._ids)
+
+    @property
+    def loop_closures(self) -> list[LoopClosure]:
+        return [c for c in self._loops if c not in self.rejected_by_gnc]
+
+    @property
+    def inter_closures(self) -> list[LoopClosure]:
+        return [c for c in self.inter if c not in self.inter_rejected_by_gnc]
+
+    def pose(self, keynode_id: int) -> np.ndarray:
+        return self._estimate[keynode_id]
+
+    def poses(self) -> dict[int, np.ndarray]:
+        return {i: self._estimate[i] for i in self._ids}
+
+    def map_poses(self) -> dict[int, np.ndarray]:
+        return dict(self._map_estimate)
+
+    # building and solving ------------------------------------------------------------------------------
+    def _factors(self, loops: list[LoopClosure], inter: list[LoopClosure], robust: bool):
+        """The whole problem: (graph, values, number of known-inlier factors listed first)."""
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        pose3 = lambda T: gtsam.Pose3(np.asarray(T, dtype=np.float64))  # noqa: E731
+        connected = self.localised
+        if connected:
+            sig = (np.array([1e-6] * 6) if self.ms.prior == "fixed"
+                   else np.array([self.ms.loose_rot_sigma] * 3 + [self.ms.loose_trans_sigma] * 3))
+            noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+            for i, p0 in zip(self.prior.db.ids, self.prior.db.poses):
+                graph.add(gtsam.PriorFactorPose3(M(i), pose3(p0), noise))
+                values.insert(M(i), pose3(self._map_estimate[int(i)]))
+        else:
+            first = self._ids[0]
+            graph.add(gtsam.PriorFactorPose3(X(first), pose3(self._estimate[first]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        for k in self._ids:
+            values.insert(X(k), pose3(self._estimate[k]))
+        for a, b, T, d in self._odometry:
+            graph.add(gtsam.BetweenFactorPose3(X(a), X(b), pose3(T), odometry_noise(self.config, d)))
+        n_fixed = graph.size()
+        for c in loops:
+            graph.add(gtsam.BetweenFactorPose3(X(c.match_id), X(c.query_id), pose3(c.T_match_query),
+                                               loop_noise(self.config, c, robust)))
+        for c in inter if connected else []:
+            graph.add(gtsam.BetweenFactorPose3(M(c.match_id), X(c.query_id), pose3(c.T_match_query),
+                                               loop_noise(self.config, c, robust)))
+        return graph, values, n_fixed
+
+    def _read(self, result) -> None:
+        for k in self._ids:
+            self._estimate[k] = result.atPose3(X(k)).matrix()
+        if self.localised:
+            for i in self._map_estimate:
+                self._map_estimate[i] = result.atPose3(M(i)).matrix()
+
+    def _solve(self) -> None:
+        graph, values, _ = self._factors(self.loop_closures, self.inter_closures, robust=True)
+        self._read(gtsam.LevenbergMarquardtOptimizer(graph, values).optimize())
+
+    def finalize(self) -> list[LoopClosure]:
+        """GNC over every intra- and inter-session closure (odometry and priors known inliers), then a robust
+        re-solve with the survivors; returns the intra-session closures it rejected (inter ones are kept in
+        ``inter_rejected_by_gnc``)."""
+        loops, inter = list(self._loops), list(self.inter) if self.localised else []
+        if not self.config.gnc or not (loops or inter):
+            return []
+        graph, values, n_fixed = self._factors(loops, inter, robust=False)
+        params = gtsam.GncLMParams()
+        params.setLossType(gtsam.GncLossType.TLS if self.config.gnc_loss == "tls" else gtsam.GncLossType.GM)
+        params.setKnownInliers(list(range(n_fixed)))
+        optimizer = gtsam.GncLMOptimizer(graph, values, params)
+        optimizer.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
+        optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights())[n_fixed:]
+        self.rejected_by_gnc = [c for c, w in zip(loops, weights[: len(loops)]) if w < 0.5]
+        self.inter_rejected_by_gnc = [c for c, w in zip(inter, weights[len(loops):]) if w < 0.5]
+        self._solve()
+        return list(self.rejected_by_gnc)
+
+
+# -- the relocalisation logic ---------------------------------------------------------------------------------
+@dataclass
+class SessionLocaliser:
+    """Inter-session detection, verification and the evidence rule for the first localisation.
+
+    ``step(session_db, query)`` after the session keynode ``query`` was added to the session's loop
+    closer; returns the inter-session closures to add to the joint graph now and, on localisation, the
+    frame change (else None).
+    """
+
+    prior: PriorMap
+    config: Config
+    graph: JointGraph
+    detector: MapDetector
+    decisions: list[LoopDecision] = field(default_factory=list)  # every verified inter-session candidate
+    pending: list[InterClosure] = field(default_factory=list)  # verified, waiting for agreeing evidence
+    localised_at: int | None = None  # session keynode id at which the session was localised
+    _last_inter_travel: float = 0.0
+
+    def step(self, session: KeynodeDatabase, query: int) -> tuple[list[LoopClosure], np.ndarray | None]:
+        ms, vcfg = self.config.multisession, self.config.verification
+        accepted: list[InterClosure] = []
+        for cand in self.detector.detect(session, query):
+            j = self.prior.db.index_of(cand.match_id)
+            v = verify(session.clouds[query], self.prior.db.clouds[j], vcfg, yaw_guess=cand.yaw_guess)
+            T_session_query = self.graph.pose(cand.query_id)
+            T_map_session = self.prior.db.poses[j] @ v.T_match_query @ np.linalg.inv(T_session_query)
+            reason = v.reason
+            if v.accepted and self.graph.localised:
+                # the same plausibility bound as intra-session closures, against the joint graph
+                T_pred = np.linalg.inv(self.graph.map_poses()[cand.match_id]) @ T_session_query
+                correction = float(np.linalg.norm((np.linalg.inv(T_pred) @ v.T_match_query)[:3, 3]))
+                travel = session.travel[query] - self._last_inter_travel
+                limit = max(vcfg.min_correction_m, vcfg.max_correction_rate * travel)
+                if correction > limit:
+                    v, reason = replace(v, accepted=False), (f"inconsistent with the joint graph: a {correction:.1f} m "
+                                                 f"correction over {travel:.0f} m of travel (> {limit:.1f} m)")
+            elif v.accepted:
+                reason = AWAITING
+            self.decisions.append(LoopDecision(
+                query_id=cand.query_id, match_id=cand.match_id, detector=cand.detector, score=float(cand.score),
+                extras={k: float(x) for k, x in cand.extras.items()}, yaw_init_deg=float(np.degrees(v.yaw_init)),
+                fitness=float(v.fitness), inlier_rmse=float(v.inlier_rmse), overlap=float(v.overlap),
+                accepted=bool(v.accepted), reason=reason, T_match_query=np.asarray(v.T_match_query).round(6),
+                query_time=session.timestamps[query], match_time=self.prior.db.timestamps[j]))
+            if v.accepted:
+                info = np.diag([self.config.graph.loop_rot_sigma**-2] * 3 + [self.config.graph.loop_trans_sigma**-2] * 3)
+                closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, info, cand.score, cand.detector, v)
+                accepted.append(InterClosure(closure, T_map_session))
+                break  # one inter-session closure per keynode, like max_closures_per_keynode
+        if self.graph.localised:
+            if accepted:
+                self._last_inter_travel = session.travel[query]
+            return [a.closure for a in accepted], None
+        # not yet localised: look for min_agreeing closures of distinct keynodes implying the same frame
+        oldest = session.ids[query] - ms.hypothesis_keynodes
+        self.pending = [p for p in self.pending if p.closure.query_id > oldest] + accepted
+        for new in accepted:
+            agreeing = [p for p in self.pending if self._agree(p.T_map_session, new.T_map_session)]
+            travel = [session.travel[session.index_of(p.closure.query_id)] for p in agreeing]
+            if (len({p.closure.query_id for p in agreeing}) >= ms.min_agreeing
+                    and max(travel) - min(travel) >= ms.min_span_m):
+                self.localised_at = session.ids[query]
+                self._last_inter_travel = session.travel[query]
+                self.pending = []
+                chosen = {(p.closure.query_id, p.closure.match_id) for p in agreeing}
+                self._resolve_pending(lambda d: (d.query_id, d.match_id) in chosen,
+                                      "rejected: disagrees with the closures that localised the session")
+                return [p.closure for p in agreeing], new.T_map_session
+        return [], None
+
+    def _agree(self, A: np.ndarray, B: np.ndarray) -> bool:
+        err_m, err_deg = pose_difference(A, B)
+        return err_m <= self.config.multisession.agree_m and err_deg <= self.config.multisession.agree_deg
+
+    def _resolve_pending(self, confirmed, rejection: str) -> None:
+        """Settle the decisions still awaiting evidence: accepted where ``confirmed(decision)``, else rejected."""
+        for n, d in enumerate(self.decisions):
+            if d.reason == AWAITING:
+                ok = confirmed(d)
+                self.decisions[n] = replace(d, accepted=ok, reason="accepted" if ok else rejection)
+
+    def finish(self) -> None:
+        """Closures still waiting when the session ends were never confirmed: recorded as rejected."""
+        self._resolve_pending(lambda d: False, "rejected: no agreeing inter-session closure (session not localised)")

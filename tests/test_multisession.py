@@ -1,0 +1,138 @@
+"""Multi-session: a saved map round-trips, a mismatched map is refused, a new session relocalises in a
+map of the same world (true inter-session closures only) and does not in a map of another world."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgat_slam import Config, LoopCloser, open_sequence
+from pgat_slam.multisession import MapMismatchError, load_map, save_closer_map
+from pgat_slam.metrics import pose_difference
+from pipelines.cli import app
+from pipelines.multisession import MultiSessionBackEnd
+from pipelines.slam import BackEnd
+
+STEP = 7  # every 7th scan is a keynode
+
+
+def _config() -> Config:
+    cfg = Config()
+    cfg.detector.name = "descriptor"
+    cfg.detector.exclude_recent_m = 40.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny_session1(tmp_path_factory):
+    """Session 1 of the tiny world: the same route, parked cars moved, other sensor noise."""
+    from pgat_slam.simulation import SimulationConfig, simulate
+
+    return simulate(tmp_path_factory.mktemp("sim") / "tiny1", SimulationConfig.tiny(session=1), progress=False)
+
+
+@pytest.fixture(scope="module")
+def other_world(tmp_path_factory):
+    from pgat_slam.simulation import SimulationConfig, simulate
+
+    return simulate(tmp_path_factory.mktemp("sim") / "tiny_seed3", SimulationConfig.tiny(seed=3), progress=False)
+
+
+def _map(sequence, path, cfg=None):
+    """A map of keynodes at the reference poses (the map frame is the reference's world frame)."""
+    seq = open_sequence(sequence)
+    closer = LoopCloser(cfg or _config())
+    scans = list(range(0, len(seq), STEP))
+    for k, i in enumerate(scans):
+        closer.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
+    save_closer_map(path, closer, reference=np.asarray(seq.gt_poses)[scans], T_world_map=np.eye(4))
+    return closer
+
+
+def _session(sequence, prior, cfg=None):
+    """Feed a sequence's keynodes, in its own frame (its first keynode at the identity), to a multi-session
+    back end; returns the back end and the keynodes' reference poses (world frame)."""
+    seq = open_sequence(sequence)
+    b = MultiSessionBackEnd.around(BackEnd.create("descriptor", cfg or _config()), prior)
+    gt = np.asarray(seq.gt_poses)[::STEP]
+    own = np.linalg.inv(gt[0]) @ gt  # what its odometry would report, drift-free
+    for k, i in enumerate(range(0, len(seq), STEP)):
+        b.add_keynode(k, own[k], seq[i][0], float(i))
+    b.finish()
+    return b, gt
+
+
+def test_map_round_trip(tiny_sequence, tmp_path):
+    closer = _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    assert prior.db.ids == closer.db.ids and prior.encoder == closer.encoder.name
+    np.testing.assert_array_equal(np.asarray(prior.db.poses), np.asarray(closer.db.poses))
+    np.testing.assert_array_equal(np.asarray(prior.db.descriptors), np.asarray(closer.db.descriptors))
+    assert all(np.array_equal(a, b) for a, b in zip(prior.db.clouds, closer.db.clouds))
+    assert prior.reference is not None and prior.reference.shape == (len(closer.db), 4, 4)
+    assert prior.config == closer.config and np.array_equal(prior.T_world_map, np.eye(4))
+    again = LoopCloser.load(tmp_path / "map.npz")  # a map is also a loop-closer file
+    assert again.db.ids == closer.db.ids
+
+
+def test_mismatched_map_is_refused_with_one_line(tiny_sequence, tmp_path):
+    _map(tiny_sequence, tmp_path / "map.npz")
+    other = _config()
+    other.descriptor.num_rings = other.descriptor.num_rings + 4
+    with pytest.raises(MapMismatchError, match="descriptor.num_rings") as refused:
+        load_map(tmp_path / "map.npz", other)
+    assert "\n" not in str(refused.value)
+    (tmp_path / "bad.yaml").write_text(f"descriptor:\n  num_rings: {other.descriptor.num_rings}\n")
+    result = CliRunner().invoke(app, ["run", str(tiny_sequence), "--out", str(tmp_path / "out"), "--map",
+                                      str(tmp_path / "map.npz"), "--config", str(tmp_path / "bad.yaml")])
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())  # rich wraps long lines at the runner's width
+    assert text.startswith("error:") and text.count("error:") == 1 and "descriptor.num_rings" in text, text
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "junk.npz").write_bytes(b"not a map")
+    with pytest.raises(MapMismatchError, match="not a pgat-slam map"):
+        load_map(tmp_path / "junk.npz", _config())
+
+
+def test_session_relocalises_with_true_inter_session_closures(tiny_sequence, tiny_session1, tmp_path):
+    _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    b, gt = _session(tiny_session1, prior)
+    assert b.graph.localised and b.localiser.localised_at is not None
+    assert len(b.graph.inter_closures) >= 2
+    for c in b.graph.inter_closures:  # every kept inter-session closure agrees with both references
+        T_gt = np.linalg.inv(prior.reference[c.match_id]) @ gt[c.query_id]
+        err_m, err_deg = pose_difference(T_gt, c.T_match_query)
+        assert err_m < 1.0 and err_deg < 3.0
+    # the session now lives in the map frame: its keynodes where the reference puts them
+    est = np.asarray([b.graph.pose(k) for k in b.graph.keynode_ids])
+    assert np.sqrt(np.mean(np.sum((est[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))) < 1.0
+    # before localisation the session stayed in its own frame: unconfirmed closures were not in the graph
+    decided = {d.reason for d in b.localiser.decisions}
+    assert not any(r.startswith("verified, awaiting") for r in decided)
+
+
+def test_session_in_another_world_never_relocalises_and_outputs_are_complete(tiny_sequence, other_world, tmp_path):
+    _map(other_world, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    b, _ = _session(tiny_sequence, prior)
+    assert not b.graph.localised and not b.graph.inter_closures
+    assert all(not d.accepted for d in b.localiser.decisions)
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["run", str(tiny_sequence), "--out", str(out), "--map", str(tmp_path / "map.npz"),
+                                      "--detector", "descriptor", "--max-scans", "80", "--no-progress",
+                                      "--save-map", str(out / "merged.npz")])
+    assert result.exit_code == 0, result.output
+    assert "not yet localised" in result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    row = metrics["multisession"]["backends"]["descriptor"]
+    assert row["status"] == "not yet localised" and row["relocalised_after_m"] is None
+    assert row["inter_kept"] == 0 and row["ate_map_frame_m"] is None
+    for name in ("tiny_descriptor_poses_kitti.txt", "tiny_descriptor_poses_tum.txt", "inter_session_candidates.json",
+                 "loop_candidates.json", "config.yaml"):
+        assert (out / name).is_file(), name
+    assert len((out / "tiny_descriptor_poses_kitti.txt").read_text().splitlines()) == 80
+    assert metrics["saved_map"]["merged"] is False
+    assert load_map(out / "merged.npz", _config()).db.ids == prior.db.ids
