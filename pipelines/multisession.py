@@ -94,15 +94,32 @@ def multisession_metrics(pipeline, prior: PriorMap, trajectories: dict[str, np.n
             row["inter_true"] = sum(true(c) for c in g.inter_closures)
             row["inter_false"] = sum(not true(c) for c in g.inter_closures)
             row["inter_false_before_gnc"] = sum(not true(c) for c in g.inter)
+        row["ate_map_frame_m"] = row["ate_map_frame_raw_m"] = row["map_ate_m"] = None
         if gt_map is not None and g.localised:
             est = trajectories[b.name]
             ok = np.all(np.isfinite(gt_map[:, :3, 3]), axis=1)
-            err = np.linalg.norm(est[ok, :3, 3] - gt_map[ok, :3, 3], axis=1)
-            row["ate_map_frame_m"] = float(np.sqrt(np.mean(err**2)))  # no alignment: the map frame itself
-        else:
-            row["ate_map_frame_m"] = None
+            raw = np.linalg.norm(est[ok, :3, 3] - gt_map[ok, :3, 3], axis=1)
+            row["ate_map_frame_raw_m"] = float(np.sqrt(np.mean(raw**2)))  # the map frame as it is, unaligned
+            if prior.reference is not None:
+                # The map frame fitted once to the reference by the map's own keynodes (rigid, no scale); the
+                # session is judged in that frame with the same transform, never aligned on its own.
+                map_est = np.asarray([g.map_poses()[i][:3, 3] for i in prior.db.ids])
+                map_ref = (np.linalg.inv(prior.T_world_map) @ prior.reference)[:, :3, 3]
+                R, t = rigid_fit(map_est, map_ref)
+                row["map_ate_m"] = float(np.sqrt(np.mean(np.sum((map_est @ R.T + t - map_ref) ** 2, axis=1))))
+                err = np.linalg.norm(est[ok, :3, 3] @ R.T + t - gt_map[ok, :3, 3], axis=1)
+                row["ate_map_frame_m"] = float(np.sqrt(np.mean(err**2)))
         out["backends"][b.name] = row
     return out
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R (3, 3) and translation t (3,) minimising sum |R src_i + t - dst_i|^2 (Kabsch; (N, 3) each)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
 
 
 def inter_session_records(pipeline) -> dict[str, list[dict]]:

@@ -136,3 +136,57 @@ def test_session_in_another_world_never_relocalises_and_outputs_are_complete(tin
     assert len((out / "tiny_descriptor_poses_kitti.txt").read_text().splitlines()) == 80
     assert metrics["saved_map"]["merged"] is False
     assert load_map(out / "merged.npz", _config()).db.ids == prior.db.ids
+
+
+def _line_db(n: int, offset=np.eye(4)) -> "KeynodeDatabase":
+    from pgat_slam.detectors import KeynodeDatabase
+
+    db = KeynodeDatabase()
+    for k in range(n):
+        T = np.eye(4)
+        T[0, 3] = 10.0 * k
+        db.add(k, offset @ T, float(k), np.ones(4, np.float32) / 2, np.zeros((2, 2)), np.zeros((1, 3)))
+    return db
+
+
+@pytest.mark.parametrize("prior_mode", ["fixed", "loose"])
+def test_joint_graph_moves_the_session_into_the_map_frame(prior_mode):
+    """Exact inter-session closures: the session lands on the map; fixed map poses do not move, loose ones
+    stay close; before localisation the session keeps its own frame."""
+    from pgat_slam.multisession import JointGraph, PriorMap
+    from pgat_slam.types import LoopClosure, Verification
+
+    cfg = _config()
+    cfg.multisession.prior = prior_mode
+    db = _line_db(5)
+    prior = PriorMap(db, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(5, np.int64), None, None)
+    g = JointGraph(cfg.graph, cfg.multisession, prior)
+    T_map_session = np.eye(4)
+    T_map_session[:3, 3] = [20.0, 3.0, 0.0]
+    session = _line_db(3)  # the session's own frame: starts at the identity
+    for k in range(3):
+        g.add_keynode(k, session.poses[k])
+    assert np.allclose(g.pose(2), session.poses[2])
+    closures = []
+    for k in range(3):  # session keynode k is map keynode k + 2 (20 m ahead), 3 m to the side
+        T = np.linalg.inv(db.poses[k + 2]) @ T_map_session @ session.poses[k]
+        closures.append(LoopClosure(k, k + 2, T, np.eye(6), 1.0, "test", Verification(True, "accepted", T)))
+    g.add_inter_closures(closures, T_map_session)
+    assert g.localised
+    for k in range(3):
+        assert np.allclose(g.pose(k), T_map_session @ session.poses[k], atol=1e-3)
+    for i, p in g.map_poses().items():
+        assert np.allclose(p, db.poses[i], atol=1e-6 if prior_mode == "fixed" else 1e-2)
+    g.finalize()
+    assert len(g.inter_closures) == 3
+
+
+def test_rigid_fit_recovers_a_rotation_and_translation():
+    from pipelines.multisession import rigid_fit
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20, 3))
+    c, s = np.cos(0.4), np.sin(0.4)
+    R0 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    R, t = rigid_fit(x, x @ R0.T + [1.0, 2.0, 3.0])
+    assert np.allclose(R, R0) and np.allclose(t, [1.0, 2.0, 3.0])
