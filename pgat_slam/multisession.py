@@ -144,8 +144,9 @@ def merge(prior: PriorMap, session: KeynodeDatabase, session_poses: dict[int, np
     return out, ids
 
 
-def load_map(path: Path | str, config: Config) -> PriorMap:
-    """Read a map and check it fits ``config``; a mismatch raises MapMismatchError naming it (one line)."""
+def load_map(path: Path | str, config: Config, detectors: list[str] | None = None) -> PriorMap:
+    """Read a map and check it fits ``config`` (and the P-GAT checkpoint, when ``config.detector.name`` or one of
+    ``detectors`` is pgat); a mismatch raises MapMismatchError naming it (one line)."""
     path = Path(path)
     if not path.is_file():
         raise MapMismatchError(f"map file does not exist: {path}")
@@ -170,7 +171,7 @@ def load_map(path: Path | str, config: Config) -> PriorMap:
     if not np.isclose(map_config.verification.voxel_size, config.verification.voxel_size):
         raise MapMismatchError(f"{path}: map clouds downsampled at verification.voxel_size "
                                f"{map_config.verification.voxel_size:g}, this configuration uses {config.verification.voxel_size:g}")
-    if config.detector.name == "pgat":
+    if config.detector.name == "pgat" or "pgat" in (detectors or []):
         mine, theirs = checkpoint_identity(config), str(a["checkpoint_sha256"])
         if theirs and mine != theirs:
             raise MapMismatchError(f"{path}: map built with P-GAT checkpoint sha256 {theirs[:12]}, this configuration "

@@ -118,7 +118,7 @@ def run(
     if prior_map is not None:
         from pgat_slam.multisession import load_map
 
-        prior = _guard(load_map, prior_map, cfg)
+        prior = _guard(load_map, prior_map, cfg, detectors)
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
                      progress=progress, max_scans=max_scans, prior_map=prior, map_path=prior_map, save_map=save_map)

@@ -143,10 +143,12 @@ def write_map(path: Path, pipeline, prior: PriorMap | None = None) -> dict:
     b.closer.update_poses(b.graph.poses())
     intra = [(c.query_id, c.match_id, c.T_match_query) for c in b.graph.loop_closures]
     if prior is None:
-        gt = pipeline.sequence.gt_poses
+        gt, front = pipeline.sequence.gt_poses, pipeline.front
         T_world_map = None
-        if gt is not None and np.all(np.isfinite(np.asarray(gt[0]))):
-            T_world_map = np.asarray(gt[0])  # the map frame is the odometry frame: scan 0 at the identity
+        s0 = front.keynode_scans[0]
+        if gt is not None and np.all(np.isfinite(np.asarray(gt[s0]))):
+            # the map frame is the odometry frame; the first keynode places it in the reference's frame
+            T_world_map = np.asarray(gt[s0]) @ np.linalg.inv(front.odom_poses[s0])
         save_closer_map(path, b.closer, closures=intra, reference=session_gt, T_world_map=T_world_map)
         return {"path": str(path), "keynodes": len(b.closer.db), "merged": False}
     if not b.graph.localised:  # no common frame: the prior map is written unchanged

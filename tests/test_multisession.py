@@ -190,3 +190,24 @@ def test_rigid_fit_recovers_a_rotation_and_translation():
     R0 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     R, t = rigid_fit(x, x @ R0.T + [1.0, 2.0, 3.0])
     assert np.allclose(R, R0) and np.allclose(t, [1.0, 2.0, 3.0])
+
+
+def test_maps_of_another_encoder_checkpoint_or_version_are_refused(tmp_path):
+    from pgat_slam.descriptors import make_encoder
+    from pgat_slam.multisession import save_map
+
+    cfg = _config()
+    encoder = make_encoder(cfg.descriptor).name
+    save_map(tmp_path / "enc.npz", _line_db(3), cfg, "some-other-encoder")
+    with pytest.raises(MapMismatchError, match="encoder 'some-other-encoder'"):
+        load_map(tmp_path / "enc.npz", cfg)
+    save_map(tmp_path / "ckpt.npz", _line_db(3), cfg, encoder, checkpoint_sha256="0" * 64)
+    assert load_map(tmp_path / "ckpt.npz", cfg).db.ids == [0, 1, 2]  # the descriptor detector needs no checkpoint
+    with pytest.raises(MapMismatchError, match="checkpoint"):
+        load_map(tmp_path / "ckpt.npz", cfg, detectors=["none", "descriptor", "pgat"])
+    with np.load(tmp_path / "enc.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["multisession_version"] = np.array("pgat-slam-multisession/0")
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(MapMismatchError, match="map version"):
+        load_map(tmp_path / "old.npz", cfg)
