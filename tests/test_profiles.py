@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgat_slam.cli import app
+from pipelines.cli import app
 from pgat_slam.datasets import open_sequence
 from pgat_slam.simulation import read_metadata
 from pgat_slam.simulation.config import KeyframeConfig

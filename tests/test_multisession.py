@@ -1,0 +1,213 @@
+"""Multi-session: a saved map round-trips, a mismatched map is refused, a new session relocalises in a
+map of the same world (true inter-session closures only) and does not in a map of another world."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pgat_slam import Config, LoopCloser, open_sequence
+from pgat_slam.multisession import MapMismatchError, load_map, save_closer_map
+from pgat_slam.metrics import pose_difference
+from pipelines.cli import app
+from pipelines.multisession import MultiSessionBackEnd
+from pipelines.slam import BackEnd
+
+STEP = 7  # every 7th scan is a keynode
+
+
+def _config() -> Config:
+    cfg = Config()
+    cfg.detector.name = "descriptor"
+    cfg.detector.exclude_recent_m = 40.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny_session1(tmp_path_factory):
+    """Session 1 of the tiny world: the same route, parked cars moved, other sensor noise."""
+    from pgat_slam.simulation import SimulationConfig, simulate
+
+    return simulate(tmp_path_factory.mktemp("sim") / "tiny1", SimulationConfig.tiny(session=1), progress=False)
+
+
+@pytest.fixture(scope="module")
+def other_world(tmp_path_factory):
+    from pgat_slam.simulation import SimulationConfig, simulate
+
+    return simulate(tmp_path_factory.mktemp("sim") / "tiny_seed3", SimulationConfig.tiny(seed=3), progress=False)
+
+
+def _map(sequence, path, cfg=None):
+    """A map of keynodes at the reference poses (the map frame is the reference's world frame)."""
+    seq = open_sequence(sequence)
+    closer = LoopCloser(cfg or _config())
+    scans = list(range(0, len(seq), STEP))
+    for k, i in enumerate(scans):
+        closer.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
+    save_closer_map(path, closer, reference=np.asarray(seq.gt_poses)[scans], T_world_map=np.eye(4))
+    return closer
+
+
+def _session(sequence, prior, cfg=None):
+    """Feed a sequence's keynodes, in its own frame (its first keynode at the identity), to a multi-session
+    back end; returns the back end and the keynodes' reference poses (world frame)."""
+    seq = open_sequence(sequence)
+    b = MultiSessionBackEnd.around(BackEnd.create("descriptor", cfg or _config()), prior)
+    gt = np.asarray(seq.gt_poses)[::STEP]
+    own = np.linalg.inv(gt[0]) @ gt  # what its odometry would report, drift-free
+    for k, i in enumerate(range(0, len(seq), STEP)):
+        b.add_keynode(k, own[k], seq[i][0], float(i))
+    b.finish()
+    return b, gt
+
+
+def test_map_round_trip(tiny_sequence, tmp_path):
+    closer = _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    assert prior.db.ids == closer.db.ids and prior.encoder == closer.encoder.name
+    np.testing.assert_array_equal(np.asarray(prior.db.poses), np.asarray(closer.db.poses))
+    np.testing.assert_array_equal(np.asarray(prior.db.descriptors), np.asarray(closer.db.descriptors))
+    assert all(np.array_equal(a, b) for a, b in zip(prior.db.clouds, closer.db.clouds))
+    assert prior.reference is not None and prior.reference.shape == (len(closer.db), 4, 4)
+    assert prior.config == closer.config and np.array_equal(prior.T_world_map, np.eye(4))
+    again = LoopCloser.load(tmp_path / "map.npz")  # a map is also a loop-closer file
+    assert again.db.ids == closer.db.ids
+
+
+def test_mismatched_map_is_refused_with_one_line(tiny_sequence, tmp_path):
+    _map(tiny_sequence, tmp_path / "map.npz")
+    other = _config()
+    other.descriptor.num_rings = other.descriptor.num_rings + 4
+    with pytest.raises(MapMismatchError, match="descriptor.num_rings") as refused:
+        load_map(tmp_path / "map.npz", other)
+    assert "\n" not in str(refused.value)
+    (tmp_path / "bad.yaml").write_text(f"descriptor:\n  num_rings: {other.descriptor.num_rings}\n")
+    result = CliRunner().invoke(app, ["run", str(tiny_sequence), "--out", str(tmp_path / "out"), "--map",
+                                      str(tmp_path / "map.npz"), "--config", str(tmp_path / "bad.yaml")])
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())  # rich wraps long lines at the runner's width
+    assert text.startswith("error:") and text.count("error:") == 1 and "descriptor.num_rings" in text, text
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "junk.npz").write_bytes(b"not a map")
+    with pytest.raises(MapMismatchError, match="not a pgat-slam map"):
+        load_map(tmp_path / "junk.npz", _config())
+
+
+def test_session_relocalises_with_true_inter_session_closures(tiny_sequence, tiny_session1, tmp_path):
+    _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    b, gt = _session(tiny_session1, prior)
+    assert b.graph.localised and b.localiser.localised_at is not None
+    assert len(b.graph.inter_closures) >= 2
+    for c in b.graph.inter_closures:  # every kept inter-session closure agrees with both references
+        T_gt = np.linalg.inv(prior.reference[c.match_id]) @ gt[c.query_id]
+        err_m, err_deg = pose_difference(T_gt, c.T_match_query)
+        assert err_m < 1.0 and err_deg < 3.0
+    # the session now lives in the map frame: its keynodes where the reference puts them
+    est = np.asarray([b.graph.pose(k) for k in b.graph.keynode_ids])
+    assert np.sqrt(np.mean(np.sum((est[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))) < 1.0
+    # before localisation the session stayed in its own frame: unconfirmed closures were not in the graph
+    decided = {d.reason for d in b.localiser.decisions}
+    assert not any(r.startswith("verified, awaiting") for r in decided)
+
+
+def test_session_in_another_world_never_relocalises_and_outputs_are_complete(tiny_sequence, other_world, tmp_path):
+    _map(other_world, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    b, _ = _session(tiny_sequence, prior)
+    assert not b.graph.localised and not b.graph.inter_closures
+    assert all(not d.accepted for d in b.localiser.decisions)
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["run", str(tiny_sequence), "--out", str(out), "--map", str(tmp_path / "map.npz"),
+                                      "--detector", "descriptor", "--max-scans", "80", "--no-progress",
+                                      "--save-map", str(out / "merged.npz")])
+    assert result.exit_code == 0, result.output
+    assert "not yet localised" in result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    row = metrics["multisession"]["backends"]["descriptor"]
+    assert row["status"] == "not yet localised" and row["relocalised_after_m"] is None
+    assert row["inter_kept"] == 0 and row["ate_map_frame_m"] is None
+    for name in ("tiny_descriptor_poses_kitti.txt", "tiny_descriptor_poses_tum.txt", "inter_session_candidates.json",
+                 "loop_candidates.json", "config.yaml"):
+        assert (out / name).is_file(), name
+    assert len((out / "tiny_descriptor_poses_kitti.txt").read_text().splitlines()) == 80
+    assert metrics["saved_map"]["merged"] is False
+    assert load_map(out / "merged.npz", _config()).db.ids == prior.db.ids
+
+
+def _line_db(n: int, offset=np.eye(4)) -> "KeynodeDatabase":
+    from pgat_slam.detectors import KeynodeDatabase
+
+    db = KeynodeDatabase()
+    for k in range(n):
+        T = np.eye(4)
+        T[0, 3] = 10.0 * k
+        db.add(k, offset @ T, float(k), np.ones(4, np.float32) / 2, np.zeros((2, 2)), np.zeros((1, 3)))
+    return db
+
+
+@pytest.mark.parametrize("prior_mode", ["fixed", "loose"])
+def test_joint_graph_moves_the_session_into_the_map_frame(prior_mode):
+    """Exact inter-session closures: the session lands on the map; fixed map poses do not move, loose ones
+    stay close; before localisation the session keeps its own frame."""
+    from pgat_slam.multisession import JointGraph, PriorMap
+    from pgat_slam.types import LoopClosure, Verification
+
+    cfg = _config()
+    cfg.multisession.prior = prior_mode
+    db = _line_db(5)
+    prior = PriorMap(db, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(5, np.int64), None, None)
+    g = JointGraph(cfg.graph, cfg.multisession, prior)
+    T_map_session = np.eye(4)
+    T_map_session[:3, 3] = [20.0, 3.0, 0.0]
+    session = _line_db(3)  # the session's own frame: starts at the identity
+    for k in range(3):
+        g.add_keynode(k, session.poses[k])
+    assert np.allclose(g.pose(2), session.poses[2])
+    closures = []
+    for k in range(3):  # session keynode k is map keynode k + 2 (20 m ahead), 3 m to the side
+        T = np.linalg.inv(db.poses[k + 2]) @ T_map_session @ session.poses[k]
+        closures.append(LoopClosure(k, k + 2, T, np.eye(6), 1.0, "test", Verification(True, "accepted", T)))
+    g.add_inter_closures(closures, T_map_session)
+    assert g.localised
+    for k in range(3):
+        assert np.allclose(g.pose(k), T_map_session @ session.poses[k], atol=1e-3)
+    for i, p in g.map_poses().items():
+        assert np.allclose(p, db.poses[i], atol=1e-6 if prior_mode == "fixed" else 1e-2)
+    g.finalize()
+    assert len(g.inter_closures) == 3
+
+
+def test_rigid_fit_recovers_a_rotation_and_translation():
+    from pipelines.multisession import rigid_fit
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20, 3))
+    c, s = np.cos(0.4), np.sin(0.4)
+    R0 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    R, t = rigid_fit(x, x @ R0.T + [1.0, 2.0, 3.0])
+    assert np.allclose(R, R0) and np.allclose(t, [1.0, 2.0, 3.0])
+
+
+def test_maps_of_another_encoder_checkpoint_or_version_are_refused(tmp_path):
+    from pgat_slam.descriptors import make_encoder
+    from pgat_slam.multisession import save_map
+
+    cfg = _config()
+    encoder = make_encoder(cfg.descriptor).name
+    save_map(tmp_path / "enc.npz", _line_db(3), cfg, "some-other-encoder")
+    with pytest.raises(MapMismatchError, match="encoder 'some-other-encoder'"):
+        load_map(tmp_path / "enc.npz", cfg)
+    save_map(tmp_path / "ckpt.npz", _line_db(3), cfg, encoder, checkpoint_sha256="0" * 64)
+    assert load_map(tmp_path / "ckpt.npz", cfg).db.ids == [0, 1, 2]  # the descriptor detector needs no checkpoint
+    with pytest.raises(MapMismatchError, match="checkpoint"):
+        load_map(tmp_path / "ckpt.npz", cfg, detectors=["none", "descriptor", "pgat"])
+    with np.load(tmp_path / "enc.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["multisession_version"] = np.array("pgat-slam-multisession/0")
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(MapMismatchError, match="map version"):
+        load_map(tmp_path / "old.npz", cfg)
