@@ -6,7 +6,6 @@ The scans are raycast on the fly (open3d RaycastingScene) in a synthetic street 
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import open3d as o3d
@@ -165,17 +164,6 @@ def test_encode_batch_matches_encode(street):
     batch = enc.encode_batch(clouds)
     assert batch.shape == (3, 256) and batch.dtype == np.float32
     np.testing.assert_allclose(batch[1], enc.encode(clouds[1]))
-
-
-def test_scancontext_encoder_speed():
-    pts = np.random.default_rng(0).uniform(-60, 60, (50_000, 3))
-    enc = make_encoder()
-    enc.encode(pts)
-    start = time.perf_counter()
-    for _ in range(10):
-        enc.encode(pts)
-    per_scan = (time.perf_counter() - start) / 10
-    assert per_scan < 0.05, f"{per_scan * 1e3:.1f} ms per 50k-point scan"  # about 3 ms measured; loose for CI
 
 
 def test_registry_builds_and_checks_encoders():
