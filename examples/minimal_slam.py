@@ -35,7 +35,7 @@ def main(sequence_dir: Path) -> dict:
 
     isam = gtsam.ISAM2()
     odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.005] * 3 + [0.05] * 3))
-    keynode_poses, last_position, travel, closures = [], None, 0.0, []
+    keynode_poses, keynode_scans, last_position, travel, closures = [], [], None, 0.0, []
     for i in range(len(seq)):
         points, _ = seq[i]
         odometry.register_frame(points, np.array([]))
@@ -55,6 +55,7 @@ def main(sequence_dir: Path) -> dict:
             graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(step), odom_noise))
             values.insert(X(k), isam.calculateEstimate().atPose3(X(k - 1)).compose(gtsam.Pose3(step)))
         keynode_poses.append(pose)
+        keynode_scans.append(i)
 
         # pgat-slam: hand over the keynode, get verified closures and ready factors back.
         estimate = values.atPose3(X(k)).matrix()
@@ -73,7 +74,7 @@ def main(sequence_dir: Path) -> dict:
     print(f"{len(keynode_poses)} keynodes, {len(closures)} loop closures:",
           [(c.query_id, c.match_id, round(c.verification.fitness, 2)) for c in closures])
     return {"keynodes": len(keynode_poses), "closures": closures, "optimised": optimised,
-            "odometry": np.array(keynode_poses)}
+            "odometry": np.array(keynode_poses), "scans": np.array(keynode_scans)}
 
 
 if __name__ == "__main__":

@@ -98,6 +98,11 @@ class RouteConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     variant: int = Field(0, ge=0, description="Route seed: picks where on the grid and in which orientation to drive.")
+    figure: Literal["town", "block"] = Field(
+        "town",
+        description="What is driven: 'town' = a lap of 2x2 blocks, then its middle streets, both directions and "
+        "both lanes; 'block' = laps around one block in the kerb lane (the first revisit after one perimeter).",
+    )
     length: float = Field(2000.0, gt=10.0, description="Total driven length, m.")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="Scan rate, Hz.")
     cruise_speed: float = Field(15.0, gt=0.0, le=40.0, description="Speed on straights, m/s.")
@@ -124,7 +129,8 @@ class SimulationConfig(BaseModel):
 
     @classmethod
     def tiny(cls, seed: int = 0, session: int = 0) -> SimulationConfig:
-        """A ~300 m drive around a small town with one revisit and a sparse LiDAR, for tests (a few seconds)."""
+        """A ~300 m drive of laps around one built-up block (revisits from ~130 m on) with a sparse LiDAR, for
+        tests (a few seconds). No open fields or long walls: KISS-ICP holds to a few metres on the sparse scans."""
         return cls(
             seed=seed,
             session=session,
@@ -138,9 +144,11 @@ class SimulationConfig(BaseModel):
                 parking_width=2.0,
                 sidewalk_width=2.0,
                 building_height_max=15.0,
+                open_band=False,
+                walled_fraction=0.0,
             ),
             lidar=LidarConfig(beams=16, columns=256, max_range=60.0),
-            route=RouteConfig(length=300.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
+            route=RouteConfig(figure="block", length=300.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
         )
 
 

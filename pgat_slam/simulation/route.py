@@ -14,6 +14,11 @@ from pgat_slam.simulation.world import URBAN, Ground, StreetGrid, street_grid
 _NODES = [(0, 0), (1, 0), (2, 0), (2, 1), (2, 2), (1, 2), (0, 2), (0, 1),
           (0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (2, 1), (1, 1), (0, 1), (0, 0)]  # fmt: skip
 _LANES = [0] * 15 + [1]  # lane of the edge _NODES[k] -> _NODES[k + 1]
+# The "block" figure: one lap around a single block in the kerb lane, repeated. Its first revisit comes after
+# one block's perimeter, so a short drive holds a loop closure early and then keeps driving known streets.
+_BLOCK_NODES = [(0, 0), (1, 0), (1, 1), (0, 1), (0, 0)]
+_BLOCK_LANES = [0] * 4
+_FIGURES = {"town": (_NODES, _LANES), "block": (_BLOCK_NODES, _BLOCK_LANES)}
 _ROUTE_STREAM = 77
 
 
@@ -25,21 +30,22 @@ def _urban_sides(grid: StreetGrid, a: np.ndarray, b: np.ndarray) -> int:
     return sum(0 <= i < nx and 0 <= j < ny and grid.kind[i, j] == URBAN for i, j in beside)
 
 
-def _placed_nodes(grid: StreetGrid, variant: int, seed: int) -> np.ndarray:
+def _placed_nodes(grid: StreetGrid, variant: int, seed: int, figure: list[tuple[int, int]] = _NODES) -> np.ndarray:
     """The cycle's nodes as world xy (K, 2): one of 8 symmetries of the figure at some place on the grid, drawn
     by the route seed among those whose first street is most built-up (odometry starts from rest there)."""
     rng = np.random.default_rng([seed, _ROUTE_STREAM, variant])
-    shifts = [(ox, oy) for ox in range(len(grid.xs) - 2) for oy in range(len(grid.ys) - 2)]
+    size = int(np.max(figure))  # the figure spans size x size blocks
+    shifts = [(ox, oy) for ox in range(len(grid.xs) - size) for oy in range(len(grid.ys) - size)]
     places = [(turns, mirror, *shift) for turns in range(4) for mirror in (False, True) for shift in shifts]
     best, best_score = None, -1
     for k in rng.permutation(len(places)):
         turns, mirror, ox, oy = places[k]
-        c = np.array(_NODES, float) - 1.0  # (K, 2) centred on the middle node
+        c = np.array(figure, float) - 0.5 * size  # (K, 2) centred on the figure's middle
         if mirror:
             c[:, 1] *= -1
         for _ in range(turns):
             c = np.stack([-c[:, 1], c[:, 0]], 1)
-        ij = np.rint(c + 1.0).astype(int) + [ox, oy]
+        ij = np.rint(c + 0.5 * size).astype(int) + [ox, oy]
         if (score := _urban_sides(grid, ij[0], ij[1])) > best_score:
             best, best_score = ij, score
     return np.stack([grid.xs[best[:, 0]], grid.ys[best[:, 1]]], 1)
@@ -133,12 +139,13 @@ def route_poses(config: SimulationConfig) -> np.ndarray:
     """Ground-truth sensor poses (N, 4, 4) of the route, one per scan at config.route.rate_hz (no meshes built)."""
     wc, rc = config.world, config.route
     grid = street_grid(config.seed, wc)
-    cycle = _placed_nodes(grid, rc.variant, config.seed)
+    figure, lanes = _FIGURES[rc.figure]
+    cycle = _placed_nodes(grid, rc.variant, config.seed, figure)
     cycle_length = np.sum(np.linalg.norm(np.diff(cycle, axis=0), axis=1))
     repeats = int(np.ceil(rc.length / cycle_length)) + 1
     nodes = np.concatenate([cycle[:-1]] * repeats + [cycle[-1:]])
     offsets = [(wc.lanes_per_direction - 0.5 - min(k, wc.lanes_per_direction - 1)) * wc.lane_width for k in range(2)]
-    vertices = _lane_polyline(nodes, _LANES * repeats, offsets)
+    vertices = _lane_polyline(nodes, lanes * repeats, offsets)
     xy, heading, curvature = _smooth_path(vertices, rc.turn_radius)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     v = _speed_profile(s, curvature, config)
