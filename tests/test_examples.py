@@ -1,9 +1,13 @@
 """The examples run as written (in a subprocess, on the tiny simulated world)."""
 
+import importlib.util
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+
+from pgat_slam import open_sequence
 
 from conftest import REPO
 
@@ -15,9 +19,19 @@ def _run(script: str, *args: str) -> str:
     return out.stdout
 
 
-def test_minimal_slam_example(tiny_sequence):
-    stdout = _run("minimal_slam.py", str(tiny_sequence))
-    assert "keynodes" in stdout and "loop closures" in stdout
+def test_minimal_slam_example(tiny_sequence, capsys):
+    """The example keeps true loop closures on the tiny world, the first within the first half of the drive."""
+    spec = importlib.util.spec_from_file_location("minimal_slam", REPO / "examples" / "minimal_slam.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    result = example.main(tiny_sequence)
+    assert "keynodes" in capsys.readouterr().out
+    gt = open_sequence(tiny_sequence).gt_poses[result["scans"]]  # (K, 4, 4) truth at the keynodes
+    closures = result["closures"]
+    assert len(closures) >= 2
+    gaps = [np.linalg.norm(gt[c.query_id, :3, 3] - gt[c.match_id, :3, 3]) for c in closures]
+    assert max(gaps) < 5.0, gaps  # every kept closure joins places that are truly close
+    assert result["scans"][min(c.query_id for c in closures)] < len(open_sequence(tiny_sequence)) / 2
 
 
 def test_custom_encoder_example(tiny_sequence):
