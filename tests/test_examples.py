@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pgat_slam import open_sequence
+from pgat_slam.metrics import trajectory_metrics
 
 from conftest import REPO
 
@@ -20,7 +21,8 @@ def _run(script: str, *args: str) -> str:
 
 
 def test_minimal_slam_example(tiny_sequence, capsys):
-    """The example keeps true loop closures on the tiny world, the first within the first half of the drive."""
+    """The example keeps true loop closures on the tiny world, the first within the first half of the drive,
+    and they reduce the odometry's drift."""
     spec = importlib.util.spec_from_file_location("minimal_slam", REPO / "examples" / "minimal_slam.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
@@ -32,6 +34,7 @@ def test_minimal_slam_example(tiny_sequence, capsys):
     gaps = [np.linalg.norm(gt[c.query_id, :3, 3] - gt[c.match_id, :3, 3]) for c in closures]
     assert max(gaps) < 5.0, gaps  # every kept closure joins places that are truly close
     assert result["scans"][min(c.query_id for c in closures)] < len(open_sequence(tiny_sequence)) / 2
+    assert trajectory_metrics(gt, result["optimised"])["ate_m"] < trajectory_metrics(gt, result["odometry"])["ate_m"]
 
 
 def test_custom_encoder_example(tiny_sequence):

@@ -130,7 +130,7 @@ class SimulationConfig(BaseModel):
     @classmethod
     def tiny(cls, seed: int = 0, session: int = 0) -> SimulationConfig:
         """A ~300 m drive of laps around one built-up block (revisits from ~130 m on) with a sparse LiDAR, for
-        tests (a few seconds). No open fields or long walls: KISS-ICP holds to a few metres on the sparse scans."""
+        tests (a few seconds). No long walls: KISS-ICP holds to a few metres on the sparse scans."""
         return cls(
             seed=seed,
             session=session,
@@ -144,7 +144,6 @@ class SimulationConfig(BaseModel):
                 parking_width=2.0,
                 sidewalk_width=2.0,
                 building_height_max=15.0,
-                open_band=False,
                 walled_fraction=0.0,
             ),
             lidar=LidarConfig(beams=16, columns=256, max_range=60.0),
