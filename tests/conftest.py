@@ -24,7 +24,7 @@ def shared_data(relative: str) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_sequence(tmp_path_factory) -> Path:
-    """The simulator's tiny preset written to disk (a ~300 m drive with a revisit)."""
+    """The simulator's tiny preset written to disk (a ~360 m drive: laps around one block)."""
     from pgat_slam.simulation import SimulationConfig, simulate
 
     return simulate(tmp_path_factory.mktemp("sim") / "tiny", SimulationConfig.tiny(), progress=False)

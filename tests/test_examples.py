@@ -46,3 +46,22 @@ def test_custom_encoder_example(tiny_sequence):
 def test_train_and_evaluate_example():
     stdout = _run("train_and_evaluate.py", "--quick")
     assert "base" in stdout and "pgat" in stdout
+
+
+def test_demo_pipeline_on_the_tiny_world_keeps_true_closures(tiny_sequence, tmp_path):
+    """`demo --tiny` and `examples/open_in_rerun.py` run this pipeline: it keeps only true closures, the first
+    accepted within the first half of the drive, and loop closing lowers the ATE below the odometry's."""
+    import json
+
+    from pgat_slam.simulation import SimulationConfig
+    from pipelines.demo import demo_config
+    from pipelines.run import run_sequence
+
+    metrics = run_sequence(open_sequence(tiny_sequence), tmp_path / "out", demo_config(SimulationConfig.tiny()),
+                           ["none", "descriptor"], progress=False)
+    loops, traj = metrics["loops"]["descriptor"], metrics["trajectories"]
+    assert loops["kept"] >= 2 and loops["true"] == loops["kept"] and loops["false"] == 0, loops
+    assert traj["descriptor"]["ate_m"] < traj["odometry"]["ate_m"], traj
+    candidates = json.loads((tmp_path / "out" / "loop_candidates.json").read_text())["descriptor"]
+    first = min(c["query_scan"] for c in candidates if c["accepted"])
+    assert first < len(open_sequence(tiny_sequence)) / 2

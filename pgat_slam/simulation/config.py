@@ -129,7 +129,7 @@ class SimulationConfig(BaseModel):
 
     @classmethod
     def tiny(cls, seed: int = 0, session: int = 0) -> SimulationConfig:
-        """A ~300 m drive of laps around one built-up block (revisits from ~130 m on) with a sparse LiDAR, for
+        """A ~360 m drive of laps around one built-up block (revisits from ~140 m on) with a sparse LiDAR, for
         tests (a few seconds). No long walls: KISS-ICP holds to a few metres on the sparse scans."""
         return cls(
             seed=seed,
@@ -147,7 +147,7 @@ class SimulationConfig(BaseModel):
                 walled_fraction=0.0,
             ),
             lidar=LidarConfig(beams=16, columns=256, max_range=60.0),
-            route=RouteConfig(figure="block", length=300.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
+            route=RouteConfig(figure="block", length=360.0, turn_radius=7.0, accel=3.0, lateral_accel=4.0),
         )
 
 
