@@ -39,7 +39,7 @@ def test_closures_factors_and_decisions(tiny_sequence):
         assert c.match_id < c.query_id and c.verification.accepted
         T_gt = np.linalg.inv(seq.gt_poses[c.match_id * STEP]) @ seq.gt_poses[c.query_id * STEP]
         assert np.linalg.norm(T_gt[:3, 3]) < 10.0  # a revisit (keynodes up to ~7 m apart overlap)
-        assert np.linalg.norm((np.linalg.inv(T_gt) @ c.T_match_query)[:3, 3]) < 0.3  # measured correctly
+        assert np.linalg.norm((np.linalg.inv(T_gt) @ c.T_match_query)[:3, 3]) < 0.5  # measured correctly (16-beam scans, keynodes up to ~7 m apart)
     factors = closer.factors(closures, key=lambda i: gtsam.symbol("y", i))
     assert len(factors) == len(closures)
     assert factors[0].keys() == [gtsam.symbol("y", closures[0].match_id), gtsam.symbol("y", closures[0].query_id)]
