@@ -84,7 +84,7 @@ def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: 
         walked = length or (40.0 if tiny else 100.0)
         walk = WalkConfig(length=walked, overlap=min(8.0, 0.12 * walked))  # hku1 walks ~8 m of its 63 m twice
         return WalkProfileConfig(profile=name, seed=seed, campus=CampusConfig(), walk=walk, lidar=RosetteConfig())
-    tiny_route = SimulationConfig.tiny().route
+    tiny_route = SimulationConfig.tiny().route.model_copy(update={"figure": "town"})  # profiles drive the town figure
     if name == "ouster_keyframes":
         lidar = LidarConfig(beams=64, fov_min_deg=-16.6, fov_max_deg=16.6, columns=1024, min_range=0.8,
                             max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9)
