@@ -229,3 +229,18 @@ def test_bad_config_is_rejected(make):
 def test_writer_marker_constant_matches_layout(tiny_seq):
     assert (tiny_seq / writer.MARKER).is_file() and (tiny_seq / "velodyne" / "000000.bin").is_file()
     assert not any(p.name.startswith(".") for p in tiny_seq.parent.iterdir())  # no temporary folder left
+
+
+def test_tiny_route_revisits_its_start_within_the_first_half():
+    """The tiny preset laps one block: it is back within 5 m of its start (driven 60+ m earlier) before half
+    of its scans, and keeps revisiting for 30+ m so that two consistent closures can be kept."""
+    from pgat_slam.simulation.config import SimulationConfig
+    from pgat_slam.simulation.route import route_poses
+
+    xy = route_poses(SimulationConfig.tiny())[:, :2, 3]  # (N, 2)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    back = [i for i in range(len(xy)) if s[i] > 60.0 and np.linalg.norm(xy[i] - xy[0]) < 5.0]
+    assert back and back[0] < len(xy) / 2
+    revisiting = [i for i in range(len(xy)) if s[i] > 60.0
+                  and np.min(np.linalg.norm(xy[: np.searchsorted(s, s[i] - 60.0)] - xy[i], axis=1)) < 3.0]
+    assert s[revisiting[-1]] - s[revisiting[0]] > 30.0
