@@ -114,12 +114,14 @@ def multisession_metrics(pipeline, prior: PriorMap, trajectories: dict[str, np.n
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R (3, 3) and translation t (3,) minimising sum |R src_i + t - dst_i|^2 (Kabsch; (N, 3) each)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
+    """Rotation R (3, 3) and translation t (3,) minimising sum |R src_i + t - dst_i|^2, (N, 3) each: open3d's
+    point-to-point estimate with the identity correspondences (the closed-form Umeyama fit, no scale)."""
+    import open3d as o3d
+
+    a, b = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(p, dtype=np.float64))) for p in (src, dst))
+    pairs = o3d.utility.Vector2iVector(np.repeat(np.arange(len(src), dtype=np.int32)[:, None], 2, axis=1))
+    T = o3d.pipelines.registration.TransformationEstimationPointToPoint(False).compute_transformation(a, b, pairs)
+    return np.asarray(T)[:3, :3], np.asarray(T)[:3, 3]
 
 
 def inter_session_records(pipeline) -> dict[str, list[dict]]:
