@@ -236,6 +236,8 @@ class MapDetector:
         against the map window of ``window_m`` travel centred on each centre, one batched pass."""
         import torch
 
+        from pgat_slam.pgat_detector import stack_subgraphs
+
         w = self.config.detector.pgat.window_m
         travel = np.asarray(session.travel[: query + 1])
         q_nodes = np.arange(int(np.searchsorted(travel, travel[query] - w, side="left")), query + 1)
@@ -245,21 +247,10 @@ class MapDetector:
             hi = int(np.searchsorted(self._travel, self._travel[c] + w / 2, side="right"))
             m_windows.append(np.arange(lo, max(hi, c + 1)))
 
-        def stack(rows, db):
-            size = max(len(r) for r in rows)
-            pos = np.zeros((len(rows), size, 3))
-            desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
-            mask = np.zeros((len(rows), size), bool)
-            for b, r in enumerate(rows):
-                pos[b, : len(r)] = [db.poses[i][:3, 3] for i in r]
-                desc[b, : len(r)] = [db.descriptors[i] for i in r]
-                mask[b, : len(r)] = True
-            dev = next(self.model.parameters()).device
-            return torch.from_numpy(pos).to(dev), torch.from_numpy(desc).to(dev), torch.from_numpy(mask).to(dev)
-
         with torch.no_grad():
-            pa, da, ma = stack([q_nodes] * len(centres), session)
-            pb, dbd, mb = stack(m_windows, self.prior.db)
+            dev = next(self.model.parameters()).device
+            pa, da, ma = stack_subgraphs(session, [q_nodes] * len(centres), dev)
+            pb, dbd, mb = stack_subgraphs(self.prior.db, m_windows, dev)
             prob = self.model(pa, da, ma, pb, dbd, mb)["prob"].cpu().numpy()  # (B, N, M)
         return [float(prob[b, len(q_nodes) - 1, int(np.nonzero(win == c)[0][0])])
                 for b, (c, win) in enumerate(zip(centres, m_windows))]

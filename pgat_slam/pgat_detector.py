@@ -48,6 +48,20 @@ CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small.pt"
 
 
+def stack_subgraphs(db: KeynodeDatabase, rows: list[np.ndarray], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Subgraphs of ``db`` (one array of keynode positions per row) as P-GAT's padded batch:
+    positions (B, N, 3), descriptors (B, N, E), mask (B, N), N = the longest row."""
+    size = max(len(r) for r in rows)
+    pos = np.zeros((len(rows), size, 3))
+    desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
+    mask = np.zeros((len(rows), size), bool)
+    for b, r in enumerate(rows):
+        pos[b, : len(r)] = [db.poses[i][:3, 3] for i in r]
+        desc[b, : len(r)] = [db.descriptors[i] for i in r]
+        mask[b, : len(r)] = True
+    return torch.from_numpy(pos).to(device), torch.from_numpy(desc).to(device), torch.from_numpy(mask).to(device)
+
+
 def default_checkpoint() -> Path | None:
     """The checkpoint shipped with the package (trained on simulated sessions), if present."""
     return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
@@ -278,20 +292,8 @@ class PGATDetector(LoopDetector):
     @torch.no_grad()
     def _score(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
         """One batched forward pass: the query window against every database window -> list of (N, M_l)."""
-        def stack(rows: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            size = max(len(r) for r in rows)
-            pos = np.zeros((len(rows), size, 3))
-            desc = np.zeros((len(rows), size, len(db.descriptors[0])), np.float32)
-            mask = np.zeros((len(rows), size), bool)
-            for b, r in enumerate(rows):
-                pos[b, : len(r)] = [db.poses[i][:3, 3] for i in r]
-                desc[b, : len(r)] = [db.descriptors[i] for i in r]
-                mask[b, : len(r)] = True
-            return (torch.from_numpy(pos).to(self.device), torch.from_numpy(desc).to(self.device),
-                    torch.from_numpy(mask).to(self.device))
-
-        pa, da, ma = stack([window] * len(windows))
-        pb, dbd, mb = stack([np.arange(lo, hi) for lo, hi in windows])
+        pa, da, ma = stack_subgraphs(db, [window] * len(windows), self.device)
+        pb, dbd, mb = stack_subgraphs(db, [np.arange(lo, hi) for lo, hi in windows], self.device)
         out = self.model(pa, da, ma, pb, dbd, mb, return_attention=self.keep_attention)
         prob = out["prob"].cpu().numpy()
         probs = [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
