@@ -28,11 +28,14 @@ console = Console(stderr=True)
 TARGET_PEAK_MB, TARGET_FLAT = 2048.0, 1.2
 
 
-def long_simulation(km: float):
+def long_simulation(km: float, rate_hz: float | None = None):
+    """The demo's world and lidar on a ``km`` route; ``rate_hz`` (default: the demo's 10 Hz) sets how often it scans."""
     from pipelines.demo import demo_simulation
 
     sim = demo_simulation()
     sim.route.length = km * 1000.0
+    if rate_hz is not None:
+        sim.route.rate_hz = rate_hz
     return sim
 
 
@@ -45,6 +48,7 @@ def pipeline_worker(spec: dict) -> dict:
 
     seq = open_sequence(Path(spec["path"]))
     cfg = demo_config(SimulationConfig.model_validate(spec["simulation"]))
+    cfg.odometry.deterministic = bool(spec.get("deterministic", False))
     pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
     seconds, cpu, rss = [], [], []
     scan = pipeline._scan
@@ -78,22 +82,25 @@ def tenth_ratio(seconds: list[float]) -> tuple[float, float, float]:
     return first, last, last / first
 
 
-def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans: int | None) -> dict:
+def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans: int | None,
+             rate_hz: float | None = None, deterministic: bool = False) -> dict:
     from pgat_slam.poses_io import write_json_atomic, write_text_atomic
     from pipelines.demo import simulated_sequence
 
-    sim = long_simulation(km)
+    sim = long_simulation(km, rate_hz)
     machine = machine_info()  # the load average before the run
     t0 = time.perf_counter()
     path = simulated_sequence(sim, cache, progress=True)
     simulate_s = time.perf_counter() - t0
     console.print(f"sequence {path} ({simulate_s:.0f} s); running the pipeline ...", highlight=False)
     r = run_worker({"worker": "long_run", "path": str(path), "simulation": sim.model_dump(mode="json"),
-                    "detector": detector, "max_scans": max_scans})
+                    "detector": detector, "max_scans": max_scans,
+                    "deterministic": deterministic})
     first, last, ratio = tenth_ratio(r["cpu_seconds"])
     n = max(1, len(r["cpu_seconds"]) // 10)
     tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]
-    report = {"machine": machine, "km": km, "detector": detector, "simulate_s": simulate_s, **r,
+    report = {"machine": machine, "km": km, "rate_hz": sim.route.rate_hz, "deterministic": deterministic,
+              "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
               "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
               "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
@@ -111,7 +118,9 @@ def to_markdown(r: dict) -> str:
         "# Long run: memory and time per scan", "",
         f"{m['date']}; {m['cpu']}, {m['logical_cores']} logical cores, load average at start "
         f"{', '.join(map(str, m['load_average_1_5_15']))}; commit {m['git_commit']}. The demo world, a "
-        f"{r['km']:g} km route ({r['scans']} scans), detector `{r['detector']}`, the demo's configuration.", "",
+        f"{r['km']:g} km route at {r.get('rate_hz', 10.0):g} Hz ({r['scans']} scans), detector `{r['detector']}`, the demo's "
+        f"configuration" + (" with KISS-ICP on one thread (`odometry.deterministic`)" if r.get("deterministic") else "")
+        + ".", "",
         "| scans | keynodes | closures | total wall [s] | median CPU s/scan, first tenth | last tenth | last / first "
         "(wall) | peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
         f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
@@ -162,12 +171,16 @@ def main(
     detector: str = typer.Option("descriptor", help="back end: descriptor, pgat or none"),
     cache: Optional[Path] = typer.Option(None, help="simulation cache folder (default: the demo's)"),
     max_scans: Optional[int] = typer.Option(None, min=10, help="stop after this many scans"),
+    rate_hz: Optional[float] = typer.Option(None, min=0.5, max=100.0,
+                                            help="scan rate of the simulated lidar, Hz (default: the demo's 10)"),
+    deterministic: bool = typer.Option(False, "--deterministic", help="KISS-ICP on one thread (odometry.deterministic): "
+                                       "CPU time per scan then counts work, not worker threads waiting"),
 ) -> None:
     """Peak memory and time per scan over a long simulated run."""
     if detector not in ("descriptor", "pgat", "none"):
         console.print(f"[bold red]error:[/] --detector must be descriptor, pgat or none, got '{detector}'")
         raise typer.Exit(code=2)
-    r = run_long(out, km, detector, cache, max_scans)
+    r = run_long(out, km, detector, cache, max_scans, rate_hz, deterministic)
     console.print(f"{r['scans']} scans: peak RSS {r['peak_rss_mb']:.0f} MB ({'met' if r['peak_met'] else 'NOT met'}); "
                   f"median CPU s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
                   f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'}); wrote {out / 'long_run.md'}",

@@ -366,15 +366,15 @@ class PGAT(nn.Module):
         """
         x = self.encode(pos, desc, mask)
         if self.prepares_first_intra:
-            x, _ = _block(self.layers[0].intra, x, x, *_masks(mask, x.dtype))
+            x, _ = _block(self.layers[0].intra, x, False, *_masks(mask, x.dtype))
         return x
 
     def match(self, xa: torch.Tensor, xb: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor,
-              return_attention: bool = False) -> dict[str, torch.Tensor]:
+              return_attention: bool = False, base: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """``forward`` from two prepared states: xa (B,N,W), xb (B,M,W) from ``prepare``; same outputs.
 
-        Only for the cosine score head: the residual head also needs the input descriptors, which the
-        prepared states no longer hold (callers use ``forward`` for such models).
+        The residual score head also needs the input descriptors' cosine similarity, which the prepared
+        states no longer hold: pass it as ``base`` (B,N,M), ``base_similarity(desc_a, desc_b)``.
 
         Both subgraphs go through each block in one call: they are padded to P = max(N, M) nodes and stacked
         on the batch axis, A then B, (2B,P,W). An intra block then attends within each half, an inter block
@@ -382,8 +382,9 @@ class PGAT(nn.Module):
         changes a valid output (masked attention and normalisation), so this equals two separate calls.
         Attention weights, when asked for, are those of the last layer only (``forward``'s default).
         """
-        if self.cfg.score_head != "cosine":
-            raise ValueError(f"PGAT.match scores with the cosine head only; this model's head is '{self.cfg.score_head}'")
+        if self.cfg.score_head != "cosine" and base is None:
+            raise ValueError(f"PGAT.match with the '{self.cfg.score_head}' score head needs base (the input "
+                             "descriptors' cosine similarity)")
         B, N, M = xa.shape[0], xa.shape[1], xb.shape[1]
         P = max(N, M)
         x = torch.cat([F.pad(xa, (0, 0, 0, P - N)), F.pad(xb, (0, 0, 0, P - M))])  # (2B,P,W)
@@ -395,11 +396,11 @@ class PGAT(nn.Module):
         for i, layer in enumerate(self.layers):
             weights = return_attention and i == last
             if layer.intra is not None and not (i == 0 and self.prepares_first_intra):
-                x, w = _block(layer.intra, x, x, valid, count, bias)
+                x, w = _block(layer.intra, x, False, valid, count, bias)
                 if weights:
                     att |= {"intra_a": w[:B, :, :N, :N], "intra_b": w[B:, :, :M, :M]}
             if layer.inter is not None:
-                x, w = _block(layer.inter, x, torch.cat([x[B:], x[:B]]), valid, count, swapped_bias)
+                x, w = _block(layer.inter, x, True, valid, count, swapped_bias)
                 if weights:
                     att |= {"inter_ab": w[:B, :, :N, :M], "inter_ba": w[B:, :, :M, :N]}
         fa = F.normalize(self.final_proj(x[:B, :N]), dim=-1)  # (B,N,O)
@@ -407,7 +408,11 @@ class PGAT(nn.Module):
         valid = mask_a[:, :, None] & mask_b[:, None, :]  # (B,N,M)
         sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
         eps = self.cfg.prob_eps
-        prob = torch.where(valid, (0.5 * sim + 0.5).clamp(eps, 1 - eps), 0.0)
+        if self.cfg.score_head == "residual":
+            prob = torch.sigmoid(self.log_base_scale.exp() * base + self.correction * sim + self.logit_bias)
+        else:
+            prob = 0.5 * sim + 0.5
+        prob = torch.where(valid, prob.clamp(eps, 1 - eps), 0.0)
         return {"prob": prob, "sim": sim, "desc_a": fa, "desc_b": fb} | att
 
 
@@ -426,31 +431,60 @@ def _masks(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.
     return valid, valid.sum(1, keepdim=True).clamp_min(1.0), bias[:, None, None]
 
 
-def _block(block: AttentionalBlock, x: torch.Tensor, s: torch.Tensor, valid_x: torch.Tensor, count_x: torch.Tensor,
-           bias_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``AttentionalBlock.forward`` written out, for ``PGAT.prepare`` and ``PGAT.match``.
+def _fused_weights(block: AttentionalBlock) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The block's linear maps merged for ``_block``: (W_qkv (3D,D), b_qkv (3D,), W_1 (F,2D), b_1 (F,)).
 
-    x (B,N,D) receivers, s (B,M,D) senders, valid_x (B,N,1) and count_x (B,1,1) from ``_masks`` of the
-    receivers, bias_s (B,1,1,M) that of the senders -> (B,N,D), weights (B,H,N,M). Same result; faster on
-    CPU for subgraphs of a few dozen nodes, where torch's softmax kernel (and the fused attention built on
-    it) costs several times the exp-and-sum written here, and the masked normalisation reuses the masks.
+    q, k and v become one map of the receivers (an inter block's senders are a row permutation of its
+    receivers, so their k, v are the same rows permuted), and the attention's output projection is folded
+    into the first update layer: fc1([x || out(z)]) = [W1x | W1m Wout] [x || z] + (W1m b_out + b1). Kept on
+    the block and rebuilt whenever a parameter changes (its version counter moves), so training stays exact.
     """
-    a = block.attn
+    a, fc1 = block.attn, block.fc1
+    params = (a.q.weight, a.q.bias, a.kv.weight, a.kv.bias, a.out.weight, a.out.bias, fc1.weight, fc1.bias)
+    key = tuple((p.data_ptr(), p._version) for p in params)
+    kept = block.__dict__.get("_fused")
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    with torch.no_grad():
+        D = a.q.weight.shape[0]
+        w1x, w1m = fc1.weight[:, :D], fc1.weight[:, D:]  # (F,D) each
+        fused = (torch.cat([a.q.weight, a.kv.weight]).contiguous(), torch.cat([a.q.bias, a.kv.bias]).contiguous(),
+                 torch.cat([w1x, w1m @ a.out.weight], 1).contiguous(), (fc1.bias + w1m @ a.out.bias).contiguous())
+    block.__dict__["_fused"] = (key, fused)  # outside nn.Module's registries: not a parameter, not saved
+    return fused
+
+
+def _block(block: AttentionalBlock, x: torch.Tensor, swap: bool, valid_x: torch.Tensor, count_x: torch.Tensor,
+           bias_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``AttentionalBlock.forward`` written out, for ``PGAT.prepare`` and ``PGAT.match`` (inference).
+
+    x (B,N,D) receivers; the senders are x itself (an intra block) or, with ``swap``, x with its two
+    batch halves exchanged (``match``'s inter block: each subgraph attends to its partner). valid_x (B,N,1)
+    and count_x (B,1,1) from ``_masks`` of the receivers, bias_s (B,1,1,N) that of the senders -> (B,N,D),
+    weights (B,H,N,N). The same result up to float rounding, in fewer and cheaper calls: q, k, v in one
+    matrix product and the output projection folded into the update MLP (``_fused_weights``); and on CPU,
+    for subgraphs of a few dozen nodes, torch's softmax kernel (and the fused attention built on it) costs
+    several times the exp-and-sum written here, and the masked normalisation reuses the masks.
+    """
+    w_qkv, b_qkv, w1, b1 = _fused_weights(block)
     B, N, D = x.shape
-    M, H = s.shape[1], a.num_heads
-    q = a.q(x).view(B, N, H, D // H).transpose(1, 2).reshape(B * H, N, D // H)
-    k, v = a.kv(s).view(B, M, 2, H, D // H).permute(2, 0, 3, 1, 4).reshape(2, B * H, M, D // H)
-    logits = torch.baddbmm(bias_s.expand(B, H, N, M).reshape(B * H, N, M), q, k.transpose(1, 2),
-                           alpha=1 / math.sqrt(D // H))  # (BH,N,M)
+    H = block.attn.num_heads
+    qkv = torch.addmm(b_qkv, x.reshape(B * N, D), w_qkv.t()).view(B, N, 3, H, D // H).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv[0], qkv[1], qkv[2]  # (B,H,N,d) each
+    if swap:  # the senders' keys and values: the other half's rows
+        k, v = torch.cat([k[B // 2:], k[: B // 2]]), torch.cat([v[B // 2:], v[: B // 2]])
+    q, k, v = (t.reshape(B * H, N, D // H) for t in (q, k, v))
+    logits = torch.baddbmm(bias_s.expand(B, H, N, N).reshape(B * H, N, N), q, k.transpose(1, 2),
+                           alpha=1 / math.sqrt(D // H))  # (BH,N,N)
     e = (logits - logits.amax(-1, keepdim=True)).exp_()  # every row has a valid sender: the max is finite
-    w = e.div_(e.sum(-1, keepdim=True))  # (BH,N,M)
-    m = a.out((w @ v).view(B, H, N, D // H).transpose(1, 2).reshape(B, N, D))
-    h = block.fc1(torch.cat([x, m], -1))  # (B,N,F), then MaskedNorm over the valid nodes
-    norm, count = block.norm, count_x * h.shape[-1]
+    w = e.div_(e.sum(-1, keepdim=True))  # (BH,N,N)
+    z = (w @ v).view(B, H, N, D // H).transpose(1, 2).reshape(B, N, D)  # messages before the output projection
+    h = torch.addmm(b1, torch.cat([x, z], -1).view(B * N, 2 * D), w1.t()).view(B, N, -1)  # (B,N,F)
+    norm, count = block.norm, count_x * h.shape[-1]  # MaskedNorm over the valid nodes
     d = h - (h * valid_x).sum((1, 2), keepdim=True) / count
     var = (d * d * valid_x).sum((1, 2), keepdim=True) / count
     h = torch.relu(torch.addcmul(norm.bias, d * torch.rsqrt(var + norm.eps), norm.weight))
-    return x + block.fc2(h), w.view(B, H, N, M)
+    return x + block.fc2(h), w.view(B, H, N, N)
 
 
 def count_parameters(model: nn.Module) -> int:

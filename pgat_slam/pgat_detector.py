@@ -26,6 +26,7 @@ outputs are the same (within float rounding; tests/test_pgat_detector.py compare
   query window instead of once per pair, and is kept for each database window while its members and
   their positions are unchanged (an optimised pose invalidates it); the pairs then go through
   ``PGAT.match``, which runs both subgraphs of every pair through each block in one call.
+Both score heads take the cached path (the residual head's base cosine is computed from the descriptors).
 ``cache=False`` is the plain path (one ``PGAT.forward`` per query, FAISS over the whole window), kept as
 the baseline of ``benchmarks/pgat_latency.py --no-cache``.
 """
@@ -41,7 +42,7 @@ import torch
 from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import DescriptorIndex, KeynodeDatabase, LoopDetector
-from pgat_slam.model import PGAT, load_checkpoint
+from pgat_slam.model import PGAT, base_similarity, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
@@ -98,9 +99,7 @@ class PGATDetector(LoopDetector):
         self.max_candidates = max_candidates
         self.device = torch.device(device)
         self.keep_attention = keep_attention
-        # the cached path scores through PGAT.match, which has the cosine head only (checkpoints with the
-        # residual head take the plain path: the same probabilities, without the reuse)
-        self.cache = cache and model.cfg.score_head == "cosine"
+        self.cache = cache
         self.reset()
 
     @classmethod
@@ -241,7 +240,7 @@ class PGATDetector(LoopDetector):
             sims[r], idx[r] = s[:k], j[:k]
         return sims, idx
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def _score_cached(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
         """``_score`` through ``PGAT.prepare`` (query window once, database windows kept) and ``PGAT.match``."""
         def tensors(rows: list[np.ndarray], positions: list[np.ndarray]):
@@ -259,7 +258,6 @@ class PGATDetector(LoopDetector):
         def positions(lo: int, hi: int) -> np.ndarray:  # (M, 3) current positions of keynodes lo..hi-1
             return np.array([db.poses[i][:3, 3] for i in range(lo, hi)])
 
-        xa = self.model.prepare(*tensors([window], [positions(window[0], window[-1] + 1)]))  # (1,N,W)
         kept, todo = {}, []
         for lo, hi in windows:
             ids, pos = db.ids[lo:hi], positions(lo, hi)
@@ -268,10 +266,12 @@ class PGATDetector(LoopDetector):
                 kept[(lo, hi)] = entry
             else:
                 todo.append((lo, hi, ids, pos))
-        if todo:  # prepare the new (or moved) database windows in one batch
-            x = self.model.prepare(*tensors([np.arange(lo, hi) for lo, hi, _, _ in todo], [p for *_, p in todo]))
-            for b, (lo, hi, ids, pos) in enumerate(todo):
-                kept[(lo, hi)] = (ids, pos, x[b, : hi - lo])
+        # one prepare call for the query window and the new (or moved) database windows: row 0 is the query
+        rows = [window] + [np.arange(lo, hi) for lo, hi, _, _ in todo]
+        x = self.model.prepare(*tensors(rows, [positions(window[0], window[-1] + 1)] + [p for *_, p in todo]))
+        xa = x[:1, : len(window)]  # (1,N,W)
+        for b, (lo, hi, ids, pos) in enumerate(todo, start=1):
+            kept[(lo, hi)] = (ids, pos, x[b, : hi - lo])
         self._prepared = kept  # only this query's windows: the next query shares most of them
         self.cache_stats["windows"] += len(windows)
         self.cache_stats["prepared"] += len(todo)
@@ -283,7 +283,13 @@ class PGATDetector(LoopDetector):
             xb[b, : hi - lo] = kept[(lo, hi)][2]
             mb[b, : hi - lo] = True
         ma = torch.ones(len(windows), len(window), dtype=torch.bool, device=self.device)
-        out = self.model.match(xa.expand(len(windows), -1, -1), xb, ma, mb, return_attention=self.keep_attention)
+        base = None
+        if self.model.cfg.score_head != "cosine":  # the residual head adds the input descriptors' cosine
+            da = tensors([window], [np.zeros((len(window), 3))])[1]  # (1,N,E)
+            dbd = tensors([np.arange(lo, hi) for lo, hi in windows], [np.zeros((hi - lo, 3)) for lo, hi in windows])[1]
+            base = base_similarity(da.expand(len(windows), -1, -1), dbd)  # (B,N,M)
+        out = self.model.match(xa.expand(len(windows), -1, -1), xb, ma, mb, return_attention=self.keep_attention,
+                               base=base)
         prob = out["prob"].cpu().numpy()
         probs = [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
         attention = {k: v.cpu().numpy() for k, v in out.items() if k.startswith(("intra", "inter"))}

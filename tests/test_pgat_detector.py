@@ -8,7 +8,7 @@ from conftest import chunks
 from pgat_slam.config import Config
 from pgat_slam.detectors import KeynodeDatabase
 from pgat_slam.learning.training import TrainConfig, save_checkpoint
-from pgat_slam.model import PGAT, PGATConfig
+from pgat_slam.model import PGAT, PGATConfig, base_similarity
 from pgat_slam.pgat_detector import PGATDetector
 
 TINY = PGATConfig(descriptor_dim=256, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16])
@@ -87,13 +87,14 @@ def test_cost_is_bounded_by_window_and_shortlist():
     assert len(det._sums) <= window * det.shortlist_k * max_db_window  # the accumulator is pruned
 
 
-def test_cached_path_gives_the_plain_forward_probabilities():
+@pytest.mark.parametrize("head", ["cosine", "residual"])
+def test_cached_path_gives_the_plain_forward_probabilities(head):
     """cache=True (incremental shortlist, kept database windows, PGAT.prepare + match) against cache=False
     (one PGAT.forward per query): the same windows, probabilities, attention and running sums within 1e-5,
-    also after poses move (a loop closure re-optimising the map invalidates kept windows)."""
+    also after poses move (a loop closure re-optimising the map invalidates kept windows); both score heads."""
     db = _database(160)
     torch.manual_seed(0)
-    model = PGAT(TINY.model_copy(update={"score_head": "cosine"})).eval()
+    model = PGAT(TINY.model_copy(update={"score_head": head, "correction_init": 1.0})).eval()
     plain, cached = (PGATDetector(model, window_m=60.0, exclude_recent_m=80.0, shortlist_k=4, min_probability=0.0,
                                   max_candidates=3, cache=c) for c in (False, True))
     compared = 0
@@ -119,36 +120,42 @@ def test_cached_path_gives_the_plain_forward_probabilities():
     assert 0 < cached.cache_stats["prepared"] < cached.cache_stats["windows"], "no database window was reused"
 
 
-def test_residual_head_models_take_the_plain_path():
-    """PGAT.match has only the cosine head; a residual-head model's detector scores through forward."""
+def test_match_of_the_residual_head_needs_the_base_similarity():
+    """PGAT.match cannot recover the input descriptors from prepared states: the residual head refuses without them."""
     torch.manual_seed(0)
     model = PGAT(TINY.model_copy(update={"score_head": "residual"})).eval()
-    detector = PGATDetector(model, window_m=60.0, exclude_recent_m=80.0, shortlist_k=4, min_probability=0.0,
-                            max_candidates=3, cache=True)
-    assert detector.cache is False
     x = torch.zeros(1, 3, model.cfg.width)
     mask = torch.ones(1, 3, dtype=torch.bool)
-    with pytest.raises(ValueError, match="cosine head only"):
+    with pytest.raises(ValueError, match="needs base"):
         model.match(x, x, mask, mask)
 
 
-def test_match_equals_forward_with_padding():
-    """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side."""
+@pytest.mark.parametrize("head", ["cosine", "residual"])
+def test_match_equals_forward_with_padding(head):
+    """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side,
+    also after the weights change in place (the merged weights ``match`` keeps are rebuilt)."""
     torch.manual_seed(1)
     model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8],
-                            score_head="cosine")).eval()
+                            score_head=head, correction_init=1.0)).eval()
     pa, pb = torch.rand(3, 5, 3, dtype=torch.float64) * 50, torch.rand(3, 7, 3, dtype=torch.float64) * 50
     da, db = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
     ma, mb = torch.ones(3, 5, dtype=torch.bool), torch.ones(3, 7, dtype=torch.bool)
     ma[1, 3:] = False
     mb[2, 1:] = False
-    with torch.no_grad():
-        ref = model(pa, da, ma, pb, db, mb, return_attention=True)
-        out = model.match(model.prepare(pa, da, ma), model.prepare(pb, db, mb), ma, mb, return_attention=True)
-    assert ref.keys() == out.keys()
-    for k in ref:
-        valid = torch.isfinite(ref[k])
-        torch.testing.assert_close(out[k][valid], ref[k][valid], atol=1e-5, rtol=0)
+    for step in range(2):
+        if step:  # an optimiser step changes every weight in place
+            with torch.no_grad():
+                for p in model.parameters():
+                    p.add_(0.1 * torch.randn_like(p))
+        with torch.no_grad():
+            ref = model(pa, da, ma, pb, db, mb, return_attention=True)
+            base = base_similarity(da, db) if head == "residual" else None
+            out = model.match(model.prepare(pa, da, ma), model.prepare(pb, db, mb), ma, mb, return_attention=True,
+                              base=base)
+        assert ref.keys() == out.keys()
+        for k in ref:
+            valid = torch.isfinite(ref[k])
+            torch.testing.assert_close(out[k][valid], ref[k][valid], atol=1e-5, rtol=0)
 
 
 def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
