@@ -431,25 +431,29 @@ def _masks(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.
     return valid, valid.sum(1, keepdim=True).clamp_min(1.0), bias[:, None, None]
 
 
-def _fused_weights(block: AttentionalBlock) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The block's linear maps merged for ``_block``: (W_qkv (3D,D), b_qkv (3D,), W_1 (F,2D), b_1 (F,)).
+def _fused_weights(block: AttentionalBlock) -> tuple[torch.Tensor, ...]:
+    """The block's linear maps merged and transposed for ``_block``: W_qkv^T (D,3D), b_qkv (3D,), W_1^T (2D,F),
+    b_1 (F,), W_2^T (F,D), b_2 (D,).
 
     q, k and v become one map of the receivers (an inter block's senders are a row permutation of its
     receivers, so their k, v are the same rows permuted), and the attention's output projection is folded
-    into the first update layer: fc1([x || out(z)]) = [W1x | W1m Wout] [x || z] + (W1m b_out + b1). Kept on
-    the block and rebuilt whenever a parameter changes (its version counter moves), so training stays exact.
+    into the first update layer: fc1([x || out(z)]) = [W1x | W1m Wout] [x || z] + (W1m b_out + b1); the
+    weights are stored transposed, which multiplies faster. Kept on the block and rebuilt whenever a
+    parameter changes (it is replaced, moves or its version counter moves), so training stays exact.
     """
-    a, fc1 = block.attn, block.fc1
-    params = (a.q.weight, a.q.bias, a.kv.weight, a.kv.bias, a.out.weight, a.out.bias, fc1.weight, fc1.bias)
-    key = tuple((p.data_ptr(), p._version) for p in params)
-    kept = block.__dict__.get("_fused")
+    a, fc1, fc2 = block.attn, block.fc1, block.fc2
+    params = (a.q.weight, a.q.bias, a.kv.weight, a.kv.bias, a.out.weight, a.out.bias, fc1.weight, fc1.bias,
+              fc2.weight, fc2.bias)
+    key = [(id(p), p.data_ptr(), p._version) for p in params]
+    kept = block.__dict__.get("_fused")  # (key, fused) of the last call
     if kept is not None and kept[0] == key:
         return kept[1]
     with torch.no_grad():
         D = a.q.weight.shape[0]
         w1x, w1m = fc1.weight[:, :D], fc1.weight[:, D:]  # (F,D) each
-        fused = (torch.cat([a.q.weight, a.kv.weight]).contiguous(), torch.cat([a.q.bias, a.kv.bias]).contiguous(),
-                 torch.cat([w1x, w1m @ a.out.weight], 1).contiguous(), (fc1.bias + w1m @ a.out.bias).contiguous())
+        fused = tuple(t.contiguous() for t in (
+            torch.cat([a.q.weight, a.kv.weight]).t(), torch.cat([a.q.bias, a.kv.bias]),
+            torch.cat([w1x, w1m @ a.out.weight], 1).t(), fc1.bias + w1m @ a.out.bias, fc2.weight.t(), fc2.bias))
     block.__dict__["_fused"] = (key, fused)  # outside nn.Module's registries: not a parameter, not saved
     return fused
 
@@ -466,25 +470,25 @@ def _block(block: AttentionalBlock, x: torch.Tensor, swap: bool, valid_x: torch.
     for subgraphs of a few dozen nodes, torch's softmax kernel (and the fused attention built on it) costs
     several times the exp-and-sum written here, and the masked normalisation reuses the masks.
     """
-    w_qkv, b_qkv, w1, b1 = _fused_weights(block)
+    w_qkv, b_qkv, w1, b1, w2, b2 = _fused_weights(block)
     B, N, D = x.shape
     H = block.attn.num_heads
-    qkv = torch.addmm(b_qkv, x.reshape(B * N, D), w_qkv.t()).view(B, N, 3, H, D // H).permute(2, 0, 3, 1, 4)
-    q, k, v = qkv[0], qkv[1], qkv[2]  # (B,H,N,d) each
+    qkv = torch.addmm(b_qkv, x.reshape(B * N, D), w_qkv).view(B, N, 3, H, D // H).permute(2, 0, 3, 1, 4)  # (3,B,H,N,d)
+    q, kv = qkv[0].reshape(B * H, N, D // H), qkv[1:]
     if swap:  # the senders' keys and values: the other half's rows
-        k, v = torch.cat([k[B // 2:], k[: B // 2]]), torch.cat([v[B // 2:], v[: B // 2]])
-    q, k, v = (t.reshape(B * H, N, D // H) for t in (q, k, v))
+        kv = torch.cat([kv[:, B // 2:], kv[:, : B // 2]], 1)
+    k, v = kv.reshape(2, B * H, N, D // H)
     logits = torch.baddbmm(bias_s.expand(B, H, N, N).reshape(B * H, N, N), q, k.transpose(1, 2),
                            alpha=1 / math.sqrt(D // H))  # (BH,N,N)
     e = (logits - logits.amax(-1, keepdim=True)).exp_()  # every row has a valid sender: the max is finite
     w = e.div_(e.sum(-1, keepdim=True))  # (BH,N,N)
     z = (w @ v).view(B, H, N, D // H).transpose(1, 2).reshape(B, N, D)  # messages before the output projection
-    h = torch.addmm(b1, torch.cat([x, z], -1).view(B * N, 2 * D), w1.t()).view(B, N, -1)  # (B,N,F)
+    h = torch.addmm(b1, torch.cat([x, z], -1).view(B * N, 2 * D), w1).view(B, N, -1)  # (B,N,F)
     norm, count = block.norm, count_x * h.shape[-1]  # MaskedNorm over the valid nodes
     d = h - (h * valid_x).sum((1, 2), keepdim=True) / count
     var = (d * d * valid_x).sum((1, 2), keepdim=True) / count
     h = torch.relu(torch.addcmul(norm.bias, d * torch.rsqrt(var + norm.eps), norm.weight))
-    return x + block.fc2(h), w.view(B, H, N, N)
+    return x + torch.addmm(b2, h.view(B * N, -1), w2).view(B, N, D), w.view(B, H, N, N)
 
 
 def count_parameters(model: nn.Module) -> int:

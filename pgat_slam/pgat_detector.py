@@ -229,14 +229,20 @@ class PGATDetector(LoopDetector):
             s, j = self._index.search(np.stack([db.descriptors[i] for i in fresh]), k)
             self._hits |= {i: (n, s[r], j[r]) for r, i in enumerate(fresh)}
         sims, idx = np.empty((len(window), k), np.float32), np.empty((len(window), k), np.int64)
-        for r, i in enumerate(window.tolist()):
-            done, s, j = self._hits[i]
-            if done < n:  # score the keynodes indexed since, keep the best k
-                new = np.stack(db.descriptors[done:n]) @ db.descriptors[i]  # (n - done,)
-                s, j = np.concatenate([s, new]), np.concatenate([j, np.arange(done, n)])
+        nodes = window.tolist()
+        behind: dict[int, list[int]] = {}  # indexed count when last searched -> window nodes that lag behind n
+        for i in nodes:
+            if self._hits[i][0] < n:
+                behind.setdefault(self._hits[i][0], []).append(i)
+        for done, group in behind.items():  # score the keynodes indexed since (one product per group), keep the best k
+            new = np.stack([db.descriptors[i] for i in group]) @ np.stack(db.descriptors[done:n]).T  # (G, n - done)
+            for i, row in zip(group, new):
+                _, s, j = self._hits[i]
+                s, j = np.concatenate([s, row]), np.concatenate([j, np.arange(done, n)])
                 top = np.argsort(-s, kind="stable")[:k]
-                s, j = s[top], j[top]
-                self._hits[i] = (n, s, j)
+                self._hits[i] = (n, s[top], j[top])
+        for r, i in enumerate(nodes):
+            _, s, j = self._hits[i]
             sims[r], idx[r] = s[:k], j[:k]
         return sims, idx
 
