@@ -139,6 +139,7 @@ class DescriptorIndex:
         self.exclude_recent_s = exclude_recent_s
         self.exclude_recent_keynodes = exclude_recent_keynodes
         self._index: faiss.IndexFlatIP | None = None
+        import faiss  # noqa: F401  (loaded with the detector, before the scan loop, not at the first keynode)
 
     def sync(self, db: KeynodeDatabase, query: int, eligible: int | None = None) -> int:
         """Index every keynode outside the recent band of ``query`` (KeynodeDatabase.eligible); returns how many.

@@ -188,6 +188,12 @@ def step_size(T: np.ndarray) -> tuple[float, float]:
     return pose_difference(_IDENTITY, T)
 
 
+def _tree(points: np.ndarray) -> "spatial.cKDTree":
+    """A KD-tree of ``points`` (N, 3) for the inlier counts, built for one query pass: sliding-midpoint splits
+    and uncompacted nodes build about twice as fast as scipy's defaults and find the same neighbours."""
+    return spatial.cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def _inlier_share(tree: "spatial.cKDTree", points: np.ndarray, tol: float) -> float:
     if len(points) == 0 or tree.n == 0:
         return 0.0
@@ -264,7 +270,7 @@ class Odometry:
         if self.config.health.enabled and len(source):
             if not kiss.local_map.empty():
                 pose = self._check_and_recover(source, pose, last_pose, last_delta, sigma, dt)
-            self._prev_tree = spatial.cKDTree(source @ pose[:3, :3].T + pose[:3, 3])
+            self._prev_tree = _tree(source @ pose[:3, :3].T + pose[:3, 3])
 
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(prior) @ pose)
         kiss.local_map.update(frame_downsample, pose)
@@ -358,7 +364,7 @@ class Odometry:
                 priors[f"yaw{sign * y:+g}"] = last_pose @ _yaw(sign * y)
         map_points = kiss.local_map.point_cloud()
         near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
-        tree = spatial.cKDTree(map_points[near])
+        tree = _tree(map_points[near])
         tol = self._voxel
 
         def score(pose):

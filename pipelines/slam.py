@@ -130,9 +130,10 @@ class FrontEnd:
 
 def clean_scan(points: np.ndarray) -> tuple[np.ndarray, str | None]:
     """Drop non-finite points; returns the points and a note about what was wrong (None if nothing)."""
+    if np.isfinite(points).all():  # the usual case: one pass, no copy
+        return points, None
     finite = np.all(np.isfinite(points), axis=1)
-    note = None if finite.all() else f"{int((~finite).sum())} non-finite points dropped"
-    return points[finite], note
+    return points[finite], f"{int((~finite).sum())} non-finite points dropped"
 
 
 class PlainProgress:
@@ -284,7 +285,7 @@ class SlamPipeline:
                 self.front.events[-1]["gap_s"] = dt
         if len(points) < MIN_SCAN_POINTS:
             return "too_few_points", f"{len(points)} valid points (< {MIN_SCAN_POINTS})"
-        ranges = np.linalg.norm(points, axis=1)
+        ranges = np.sqrt(np.einsum("ij,ij->i", points, points))  # (N,) m; a third of np.linalg.norm's time
         median = float(np.median(ranges))
         if median > MILLIMETRE_MEDIAN_RANGE:
             if self._registered == 0:  # from the start: the whole sequence is in another unit
@@ -309,7 +310,7 @@ class SlamPipeline:
             return "out_of_range", (f"{in_range} points within odometry.data range limits [{data.min_range:g}, "
                                     f"{data.max_range:g}] m (< {MIN_SCAN_POINTS})")
         self._out_of_range = 0
-        centroid = points.mean(axis=0)
+        centroid = np.ones(len(points)) @ points / len(points)  # (3,); a matrix product: faster than mean(axis=0)
         if self._first_scan is None:
             self._first_scan = (median, centroid)
         self._scan_change = max(self._scan_change, abs(median - self._first_scan[0]),
