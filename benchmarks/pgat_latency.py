@@ -65,13 +65,17 @@ def synthetic_database(size: int, seed: int = 0, dim: int = DIM, rings: int = 20
     return db
 
 
+SCORE_HEAD = "cosine"  # the shipped checkpoint's head; an untrained residual head scores random descriptors near 0
+
+
 def make_model(preset: str, device: str = "cpu", seed: int = 0):
+    """A randomly initialised model of ``preset`` with the shipped checkpoint's score head (SCORE_HEAD)."""
     import torch
 
     from pgat_slam.model import PGAT, PGATConfig
 
     torch.manual_seed(seed)
-    cfg = {"small": PGATConfig.small, "paper": PGATConfig.paper}[preset]()
+    cfg = {"small": PGATConfig.small, "paper": PGATConfig.paper}[preset](score_head=SCORE_HEAD)
     return PGAT(cfg).to(device).eval()
 
 
@@ -110,13 +114,13 @@ def forward_throughput(preset: str, device: str, iters: int, warmup: int = 2) ->
 
 
 def _timed(fn, totals: dict, key: str):
-    """Wrap ``fn`` so that its wall time is added to ``totals[key]``."""
+    """Wrap ``fn`` so that its CPU time (the process's, one thread) is added to ``totals[key]``."""
     def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         try:
             return fn(*args, **kwargs)
         finally:
-            totals[key] += time.perf_counter() - t0
+            totals[key] += time.process_time() - t0
     return wrapper
 
 
@@ -124,7 +128,7 @@ def query_latency(db, model, device: str, queries: int, warmup: int, cache: bool
     """Time ``PGATDetector.detect`` for each of the last ``queries`` keynodes of ``db``.
 
     Returns per-query wall and CPU seconds (CPU time is what a query costs on an idle core: on a loaded
-    machine wall time also counts waiting for one) and the mean wall time of its parts: the P-GAT forward
+    machine wall time also counts waiting for one) and the mean CPU time of its parts: the P-GAT forward
     (``PGAT.forward``, or ``prepare`` + ``match`` on the cached path),
     the rest of ``_score`` (stacking the subgraphs into tensors and back), the FAISS shortlist search,
     ``_candidates`` (averaged scores, yaw search) and the rest of ``detect`` (windows, score accumulation).
@@ -178,7 +182,7 @@ def query_latency(db, model, device: str, queries: int, warmup: int, cache: bool
     n = len(wall)
     breakdown = {"forward": parts["forward"], "score_other": parts["score"] - parts["forward"],
                  "faiss_search": parts["faiss_search"], "candidates": parts["candidates"]}
-    breakdown["detect_other"] = sum(wall) - sum(breakdown.values())
+    breakdown["detect_other"] = sum(cpu) - sum(breakdown.values())
     stats = detector.cache_stats
     return {"wall_s": wall, "cpu_s": cpu, "parts_ms": {k: v / n * 1e3 for k, v in breakdown.items()},
             "prepared_fraction": stats["prepared"] / stats["windows"] if cache and stats["windows"] else None,
@@ -249,7 +253,7 @@ def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZE
     memory = [run_worker({"worker": "pgat_memory", "db_size": max(sizes), "preset": p, "device": d,
                           "queries": queries}) for d in devices for p in ("small", "paper")]
 
-    report = {"machine": machine, "default_threads": default_threads, "batch": BATCH, "nodes": NODES,
+    report = {"machine": machine, "default_threads": default_threads, "score_head": SCORE_HEAD, "batch": BATCH, "nodes": NODES,
               "descriptor_dim": DIM, "forward": forward, "latency": latency, "memory": memory,
               "targets": {"latency_ms_at_5000": TARGET_MS, "p95_ms_at_5000": TARGET_P95_MS,
                           "added_memory_mb": TARGET_MB},
@@ -283,6 +287,7 @@ def verdict(latency: list[dict], memory: list[dict]) -> dict:
             "speedup_vs_plain": (plain[largest]["median_ms"] / best["median_ms"]
                                  if path != "plain" and largest in plain else None),
             "latency_target_met": best["median_ms"] <= TARGET_MS and best["p95_ms"] <= TARGET_P95_MS,
+            "cpu_latency_target_met": best["cpu_median_ms"] <= TARGET_MS and best["cpu_p95_ms"] <= TARGET_P95_MS,
             "added_mb_small": mem[0] if mem else None,
             "memory_target_met": bool(mem) and mem[0] <= TARGET_MB}
 
@@ -323,13 +328,14 @@ def to_markdown(report: dict) -> str:
         "# P-GAT latency", "",
         f"{m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average at start "
         f"{', '.join(map(str, m['load_average_1_5_15']))}; torch {m['versions']['torch']} (default threads "
-        f"{report['default_threads']}); commit {m['git_commit']}. Randomly initialised models.", "",
+        f"{report['default_threads']}); commit {m['git_commit']}. Randomly initialised models with the shipped "
+        f"checkpoint's score head ({report.get('score_head', SCORE_HEAD)}).", "",
         f"## Forward throughput ({report['batch']} pairs of {report['nodes']}-node subgraphs)", "", table(FWD_COLS, fwd), "",
         "## Live detector: latency per keynode (small preset)", "",
         f"Synthetic drive, a keynode every {report['setup']['spacing_m']:.0f} m; min_probability "
         f"{report['setup']['min_probability']} so candidates and their yaw search are produced; "
         f"{report['setup']['queries']} timed queries after {report['setup']['warmup']} warm-up ones. Wall time on a "
-        "loaded machine includes waiting for a core; CPU time is the query's own cost. The parts are mean wall ms: "
+        "loaded machine includes waiting for a core; CPU time is the query's own cost. The parts are mean CPU ms: "
         "the P-GAT forward, building its input tensors and reading the output back, the FAISS shortlist search, "
         "_candidates (averaging, yaw search) and the rest of detect (windows, score accumulation). Path `cached` is "
         "the default detector, `plain` the baseline without caches (`PGATDetector(cache=False)`), measured in the "
@@ -346,7 +352,8 @@ def to_markdown(report: dict) -> str:
                                                      f"; {v['speedup_vs_plain']:.2f}x faster than the plain path"),
         f"- CPU time per query at {v['largest_db']} keynodes (the query's own cost, without the waiting for a "
         f"core): {v['cpu_median_ms_at_largest']:.2f} ms median, {v['cpu_p95_ms_at_largest']:.2f} ms p95"
-        + ("" if v["cpu_speedup_vs_plain"] is None else f"; {v['cpu_speedup_vs_plain']:.2f}x less than the plain path"),
+        + ("" if v["cpu_speedup_vs_plain"] is None else f"; {v['cpu_speedup_vs_plain']:.2f}x less than the plain path")
+        + f" (targets <= {TARGET_MS:.0f} / {TARGET_P95_MS:.0f} ms: {'met' if v.get('cpu_latency_target_met') else 'NOT met'})",
         f"- memory added: {_fmt_mb(v['added_mb_small'])} (target <= {TARGET_MB:.0f} MB): "
         f"{'met' if v['memory_target_met'] else 'NOT met'}", ""])
 

@@ -205,3 +205,22 @@ def test_voxel_downsample_keeps_the_first_point_of_each_voxel_in_order():
     for i, k in enumerate(keys):
         first.setdefault(k, i)
     assert np.array_equal(out, points[sorted(first.values())])
+
+
+def test_health_check_tree_finds_the_default_trees_neighbours():
+    """The one-pass KD-tree of the inlier counts (sliding midpoint, uncompacted) answers as scipy's default one."""
+    from scipy.spatial import cKDTree
+
+    from pgat_slam.odometry import _inlier_share, _tree
+
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-30, 30, (3000, 3))
+    cloud[:1000, 2] = 0.0  # a flat ground patch: degenerate splits for the midpoint rule
+    query = cloud[::3] + rng.normal(0, 0.4, (1000, 3))
+    fast, ref = _tree(cloud), cKDTree(cloud)
+    d_fast, i_fast = fast.query(query, k=1, distance_upper_bound=0.5)
+    d_ref, i_ref = ref.query(query, k=1, distance_upper_bound=0.5)
+    np.testing.assert_array_equal(d_fast, d_ref)
+    np.testing.assert_array_equal(i_fast, i_ref)
+    assert _inlier_share(fast, query, 0.5) == _inlier_share(ref, query, 0.5)
+    assert 0.2 < _inlier_share(fast, query, 0.5) < 0.95

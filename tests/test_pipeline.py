@@ -267,3 +267,14 @@ def test_same_input_gives_the_same_bytes(short_seq, tmp_path):
         assert (tmp_path / "run2" / name).read_bytes() == first, name
         assert (tmp_path / "run3" / name).read_bytes() == first, name
 
+
+
+def test_clean_scan_drops_non_finite_rows_and_keeps_finite_scans_as_they_are():
+    from pipelines.slam import clean_scan
+
+    points = np.arange(30, dtype=np.float64).reshape(10, 3)
+    kept, note = clean_scan(points)
+    assert kept is points and note is None  # nothing to drop: no copy
+    points[[2, 7], [0, 2]] = [np.nan, np.inf]
+    kept, note = clean_scan(points)
+    assert len(kept) == 8 and np.isfinite(kept).all() and note == "2 non-finite points dropped"
