@@ -425,9 +425,12 @@ def base_similarity(desc_a: torch.Tensor, desc_b: torch.Tensor) -> torch.Tensor:
 
 def _masks(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """mask (B,N) bool -> what ``_block`` uses: valid (B,N,1) 0/1, count (B,1,1) valid nodes (at least 1),
-    bias (B,1,1,N) additive attention mask, 0 for a valid sender and -inf for padding."""
-    valid = mask[..., None].to(dtype)
+    bias (B,1,1,N) additive attention mask, 0 for a valid sender and -inf for padding. Without padding (every
+    node valid) valid and count are None: the normalisation then needs no mask."""
     bias = torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, float("-inf"))
+    if bool(mask.all()):
+        return None, None, bias[:, None, None]
+    valid = mask[..., None].to(dtype)
     return valid, valid.sum(1, keepdim=True).clamp_min(1.0), bias[:, None, None]
 
 
@@ -464,7 +467,8 @@ def _block(block: AttentionalBlock, x: torch.Tensor, swap: bool, valid_x: torch.
 
     x (B,N,D) receivers; the senders are x itself (an intra block) or, with ``swap``, x with its two
     batch halves exchanged (``match``'s inter block: each subgraph attends to its partner). valid_x (B,N,1)
-    and count_x (B,1,1) from ``_masks`` of the receivers, bias_s (B,1,1,N) that of the senders -> (B,N,D),
+    and count_x (B,1,1) from ``_masks`` of the receivers (None: no padding), bias_s (B,1,1,N) that of the
+    senders -> (B,N,D),
     weights (B,H,N,N). The same result up to float rounding, in fewer and cheaper calls: q, k, v in one
     matrix product and the output projection folded into the update MLP (``_fused_weights``); and on CPU,
     for subgraphs of a few dozen nodes, torch's softmax kernel (and the fused attention built on it) costs
@@ -484,9 +488,14 @@ def _block(block: AttentionalBlock, x: torch.Tensor, swap: bool, valid_x: torch.
     w = e.div_(e.sum(-1, keepdim=True))  # (BH,N,N)
     z = (w @ v).view(B, H, N, D // H).transpose(1, 2).reshape(B, N, D)  # messages before the output projection
     h = torch.addmm(b1, torch.cat([x, z], -1).view(B * N, 2 * D), w1).view(B, N, -1)  # (B,N,F)
-    norm, count = block.norm, count_x * h.shape[-1]  # MaskedNorm over the valid nodes
-    d = h - (h * valid_x).sum((1, 2), keepdim=True) / count
-    var = (d * d * valid_x).sum((1, 2), keepdim=True) / count
+    norm = block.norm  # MaskedNorm over the valid nodes
+    if valid_x is None:  # no padding
+        d = h - h.mean((1, 2), keepdim=True)
+        var = (d * d).mean((1, 2), keepdim=True)
+    else:
+        count = count_x * h.shape[-1]
+        d = h - (h * valid_x).sum((1, 2), keepdim=True) / count
+        var = (d * d * valid_x).sum((1, 2), keepdim=True) / count
     h = torch.relu(torch.addcmul(norm.bias, d * torch.rsqrt(var + norm.eps), norm.weight))
     return x + torch.addmm(b2, h.view(B * N, -1), w2).view(B, N, D), w.view(B, H, N, N)
 

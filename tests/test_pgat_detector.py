@@ -158,6 +158,21 @@ def test_match_equals_forward_with_padding(head):
             torch.testing.assert_close(out[k][valid], ref[k][valid], atol=1e-5, rtol=0)
 
 
+def test_match_equals_forward_without_padding():
+    """The unpadded case (every node valid: the normalisation skips its mask) gives forward's outputs too."""
+    torch.manual_seed(2)
+    model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=2, num_heads=2, pos_mlp_hidden=[8],
+                            score_head="cosine")).eval()
+    pa, pb = torch.rand(2, 6, 3, dtype=torch.float64) * 50, torch.rand(2, 6, 3, dtype=torch.float64) * 50
+    da, db = torch.randn(2, 6, 16), torch.randn(2, 6, 16)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    with torch.no_grad():
+        ref = model(pa, da, mask, pb, db, mask)
+        out = model.match(model.prepare(pa, da, mask), model.prepare(pb, db, mask), mask, mask)
+    for k in ref:
+        torch.testing.assert_close(out[k], ref[k], atol=1e-5, rtol=0)
+
+
 def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
     """Keynodes of the tiny world (at their reference poses) through the pgat back end, logged as the
     pipeline logs them; the .rrd is then read back with the rerun CLI."""
