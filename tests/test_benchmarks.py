@@ -56,6 +56,9 @@ def test_query_latency_reports_every_part():
     assert len(out["wall_s"]) == 3 and len(out["cpu_s"]) == 3
     assert set(out["parts_ms"]) == {"forward", "score_other", "faiss_search", "candidates", "detect_other"}
     assert out["mean_forward_shape"][0] >= 1
+    assert out["prepared_fraction"] is not None  # the cached path was measured, not the plain one twice
+    plain = query_latency(db, make_model("small"), "cpu", queries=3, warmup=2, cache=False)
+    assert plain["prepared_fraction"] is None
 
 
 def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
