@@ -72,7 +72,9 @@ def pipeline_worker(spec: dict) -> dict:
             "context_mb": sum(c.nbytes for c in db.contexts) / 2**20,
             "graph_factors": int(backend.graph._isam.getFactorsUnsafe().size())}
     return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
-            "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept}
+            "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept,
+            "interrupted": bool(front.interrupted), "sequence_scans": len(seq),
+            "odometry_health": {k: front.odometry_health.get(k) for k in ("failures", "recovered", "unrecovered")}}
 
 
 def tenth_ratio(seconds: list[float]) -> tuple[float, float, float]:
@@ -120,7 +122,9 @@ def to_markdown(r: dict) -> str:
         f"{', '.join(map(str, m['load_average_1_5_15']))}; commit {m['git_commit']}. The demo world, a "
         f"{r['km']:g} km route at {r.get('rate_hz', 10.0):g} Hz ({r['scans']} scans), detector `{r['detector']}`, the demo's "
         f"configuration" + (" with KISS-ICP on one thread (`odometry.deterministic`)" if r.get("deterministic") else "")
-        + ".", "",
+        + "." + (f" **Stopped (SIGTERM) after {r['scans']} of the sequence's {r['sequence_scans']} scans, about "
+                 f"{r['km'] * r['scans'] / r['sequence_scans']:.1f} km**: what is below covers that part only."
+                 if r.get("interrupted") else ""), "",
         "| scans | keynodes | closures | total wall [s] | median CPU s/scan, first tenth | last tenth | last / first "
         "(wall) | peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
         f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
