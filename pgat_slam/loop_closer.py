@@ -38,7 +38,7 @@ from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
-from pgat_slam.verification import information_from_icp, verify
+from pgat_slam.verification import information_from_icp, refine_on_scans, verify
 
 if TYPE_CHECKING:
     import gtsam
@@ -58,6 +58,7 @@ class LoopCloser:
         self.consistency = ConsistencyChecker(self.config.consistency)  # PCM over the verified closures
         self.decisions: list[LoopDecision] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
+        self._scans: dict[int, np.ndarray] = {}  # db index -> the keynode's own scan (N, 3), where its cloud is a submap
 
     # -- the stream -------------------------------------------------------------------------------------
     def add_keynode(
@@ -67,8 +68,14 @@ class LoopCloser:
         points: np.ndarray,
         timestamp: float = 0.0,
         descriptor: np.ndarray | None = None,
+        scan: np.ndarray | None = None,
     ) -> list[LoopClosure]:
-        """Add a keynode (pose T_world_sensor, points (N, 3) in its sensor frame); returns accepted closures."""
+        """Add a keynode (pose T_world_sensor, points (N, 3) in its sensor frame); returns accepted closures.
+
+        ``scan``: the keynode's own scan (N, 3), where ``points`` is a submap composed around it with the
+        odometry; a closure between submaps is then cross-checked against the bare scans (verification.
+        cross_check), since a submap warped by bad short-range odometry registers to a wrong rotation.
+        """
         pose = np.asarray(pose, dtype=np.float64)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise ValueError(f"keynode {keynode_id}: pose must be a finite 4x4 matrix, got shape {pose.shape}")
@@ -84,6 +91,10 @@ class LoopCloser:
         self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))
         cloud = voxel_downsample(points, self.config.verification.voxel_size)
         query = self.db.add(keynode_id, pose, timestamp, descriptor, context, cloud)
+        if scan is not None:
+            scan = np.asarray(scan, dtype=np.float64).reshape(-1, 3)
+            scan = scan[np.all(np.isfinite(scan), axis=1)]
+            self._scans[query] = voxel_downsample(scan, self.config.verification.voxel_size).astype(np.float32)
         self.timings["descriptor"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -113,6 +124,11 @@ class LoopCloser:
             if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
                 continue
             v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
+            if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
+                v = refine_on_scans(self._scans[q], self._scans[match], v.T_match_query, self.config.verification,
+                                    v.margin, v.yaw_init)
+                if not v.accepted:
+                    v = replace(v, reason=f"keynode scans: {v.reason}")
             if v.accepted:
                 v = self._check_consistency(q, match, v)
             self.decisions.append(

@@ -125,6 +125,9 @@ class VerificationConfig(BaseModel):
         description="min shared occupied voxels / occupied voxels of the smaller cloud, after alignment",
     )
     max_translation: float = Field(30.0, gt=0, description="metres; reject alignments that move the query farther")
+    refine_on_scans: bool = Field(
+        True, description="where keynode clouds are submaps, re-register an accepted closure on the two keynodes' own "
+        "scans (undistorted by the odometry that composed the submaps); it must pass the same tests")
     sigma_translation: float = Field(
         0.1,
         gt=0,
@@ -360,6 +363,13 @@ def verify(
         return _rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
                          fitness=coarse_fitness)
     T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
+    return _final_checks(query, match, T, T_init, margin, yaw_init, config)
+
+
+def _final_checks(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, T: np.ndarray, T_init: np.ndarray,
+                  margin: float, yaw_init: float, config: VerificationConfig) -> Verification:
+    """Steps 4-5 of :func:`verify` for a fine ICP result ``T`` that started from the estimate ``T_init``:
+    one more iteration (convergence), the structure-point metrics and the acceptance tests."""
     if not np.isfinite(T).all():
         return _rejected("icp did not converge (non-finite transform)", yaw_init=yaw_init)
 
@@ -401,6 +411,31 @@ def verify(
             return _rejected(reason, T, yaw_init, **metrics)
     return Verification(True, "accepted", T, yaw_init=yaw_init, **metrics)
 
+
+def refine_on_scans(query_scan: np.ndarray, match_scan: np.ndarray, T_submaps: np.ndarray,
+                    config: VerificationConfig | None = None, margin: float = 1.0, yaw_init: float = 0.0) -> Verification:
+    """Re-register the two keynodes' own scans ((N, 3) each, sensor frames) from a submap registration.
+
+    A keynode submap is composed with the short-range odometry around the keynode; where that odometry
+    is off by a few degrees (jittery handheld motion) the submap is warped, and two warped submaps
+    register with a high fitness to a relative pose several degrees wrong, which agrees with the
+    (equally wrong) odometry, so neither PCM nor the acceptance tests can see it. The bare scans are
+    undistorted by construction: fine ICP between them, started from ``T_submaps`` (the submaps'
+    wide view gives the coarse alignment), gives the closure's pose, and must pass the same tests as
+    :func:`verify` (convergence, moved at most ``max_refinement_m`` / ``_deg`` from ``T_submaps``,
+    fitness, RMSE, overlap on structure points).
+    """
+    config = config or VerificationConfig()
+    query = _downsample(check_points(query_scan, "query_scan"), config.voxel_size)
+    match = _with_normals(_downsample(check_points(match_scan, "match_scan"), config.voxel_size), config.voxel_size)
+    nq, nm = len(query.points), len(match.points)
+    if min(nq, nm) < config.min_points:
+        return _rejected(f"too few points in the keynode scans (query {nq}, match {nm} < {config.min_points})",
+                         np.asarray(T_submaps), yaw_init)
+    T = np.asarray(T_submaps, dtype=np.float64)
+    for distance in config.icp_distances[-2:]:
+        T = np.asarray(_icp(query, match, T, distance, config.icp_max_iterations).transformation)
+    return _final_checks(query, match, T, np.asarray(T_submaps, dtype=np.float64), margin, yaw_init, config)
 
 def information_from_icp(
     query_points: np.ndarray,

@@ -35,8 +35,9 @@ class MultiSessionBackEnd(BackEnd):
         localiser = SessionLocaliser(prior, cfg, graph, MapDetector(prior, cfg, model))
         return cls(backend.name, backend.closer, graph, shared=backend.shared, localiser=localiser)
 
-    def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float):
-        closures = super().add_keynode(keynode_id, pose, cloud, timestamp)  # odometry, intra-session closures
+    def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float,
+                    scan: np.ndarray | None = None):
+        closures = super().add_keynode(keynode_id, pose, cloud, timestamp, scan=scan)  # odometry, intra-session closures
         inter, T_map_session = self.localiser.step(self.closer.db, len(self.closer.db) - 1)
         if inter:
             self.graph.add_inter_closures(inter, T_map_session)

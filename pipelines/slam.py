@@ -78,14 +78,17 @@ class BackEnd:
         """False for the odometry-only back end, which needs no descriptor and asks no loop closer."""
         return self.name != "none"
 
-    def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float) -> list[LoopClosure]:
+    def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float,
+                    scan: np.ndarray | None = None) -> list[LoopClosure]:
+        """``scan``: the keynode's own scan (sensor frame) where ``cloud`` is a submap built around it."""
         t0 = time.perf_counter()
         self.graph.add_keynode(keynode_id, pose)
         self.graph_time += time.perf_counter() - t0
         if not self.closes_loops:
             return []
         descriptor = None if self.shared is None else self.shared.get(self.closer.config.descriptor, keynode_id)
-        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp, descriptor)
+        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp, descriptor,
+                                           scan=scan)
         if self.shared is not None and descriptor is None:
             self.shared.put(self.closer.config.descriptor, keynode_id, self.closer.db.descriptors[-1])
         if closures:
@@ -362,8 +365,9 @@ class SlamPipeline:
                 cloud = keynode_cloud(cfg.keynodes, pose, points, local_map)
             front.timings["keynode"] += time.perf_counter() - t0
             stamp = float(times[i]) if times is not None else float(i)
+            scan = points if self._submaps is not None else None  # the submap cross-check's own evidence
             for b in self.backends:
-                closures = b.add_keynode(k, pose, cloud, stamp)
+                closures = b.add_keynode(k, pose, cloud, stamp, scan=scan)
                 if self.logger is not None:
                     self.logger.log_closures(b, closures)
         front.scan_keynode.append(len(front.keynode_scans) - 1)
