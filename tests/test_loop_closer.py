@@ -136,3 +136,25 @@ def test_closures_measure_the_place_not_the_drifted_odometry(tiny_sequence):
     for d in closer.decisions:
         if d.accepted:
             assert d.odometry_difference_m > 1.0, d  # not the odometry's relative pose
+
+
+def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence):
+    """With ``scan=`` (the keynode's own scan, its cloud being a submap) every accepted closure is re-registered on
+    the scans: scans of another place turn a closure the clouds support into a rejection that names the scans."""
+    seq = open_sequence(tiny_sequence)
+    n = len(range(0, len(seq), STEP))
+    plain, checked = LoopCloser(_config()), LoopCloser(_config())
+    for k in range(n):
+        i = k * STEP
+        far = seq[i][0] + np.array([1000.0 * (k + 1), 0.0, 0.0])  # its own scan far away: overlaps no other scan
+        plain.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
+        checked.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i), scan=seq[i][0] if k % 2 else far)
+    accepted = {(d.query_id, d.match_id) for d in plain.decisions if d.accepted}
+    assert accepted, "the tiny world's revisit must be closed"
+    for d in checked.decisions:
+        mixed = (d.query_id % 2 == 0) or (d.match_id % 2 == 0)
+        if mixed and (d.query_id, d.match_id) in accepted:
+            assert not d.accepted and d.reason.startswith("keynode scans:"), d.reason
+        if not mixed and d.accepted:
+            T_gt = np.linalg.inv(seq.gt_poses[d.match_id * STEP]) @ seq.gt_poses[d.query_id * STEP]
+            assert np.linalg.norm((np.linalg.inv(T_gt) @ d.T_match_query)[:3, 3]) < 0.5

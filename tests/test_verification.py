@@ -271,3 +271,31 @@ def test_real_kitti_loop_pairs_from_no_guess():
             assert t_err <= 0.3 and r_err <= 1.0, (a, b, t_err, r_err)
         else:
             assert not v.accepted, (a, b, v.reason)
+
+
+def _perturbed(T: np.ndarray, roll_deg: float, pitch_deg: float, shift: float) -> np.ndarray:
+    """T followed by a small roll, pitch and sideways shift: what a warped submap registers to."""
+    E = gtsam.Pose3(gtsam.Rot3.RzRyRx(np.radians(roll_deg), np.radians(pitch_deg), 0.0), np.array([0.0, shift, 0.0]))
+    return T @ E.matrix()
+
+
+def test_refine_on_scans_corrects_a_submap_pose_off_by_degrees(street, match_cloud):
+    """A submap registration a few degrees off (warped submaps) is corrected by the keynodes' own scans."""
+    from pgat_slam.verification import refine_on_scans
+
+    query = (5.0, 0.5, np.radians(20))
+    T_true = relative_pose(query)
+    T_submaps = _perturbed(T_true, 4.0, -3.0, 0.3)
+    assert pose_error(T_true, T_submaps)[1] > 4.0
+    v = refine_on_scans(raycast(street, *query), match_cloud, T_submaps)
+    assert v.accepted, v.reason
+    t_err, r_err = pose_error(T_true, v.T_match_query)
+    assert t_err < 0.1 and r_err < 0.5, (t_err, r_err)
+
+
+def test_refine_on_scans_rejects_scans_of_another_place(street, match_cloud):
+    """Submaps that matched do not make two scans of different places match."""
+    from pgat_slam.verification import refine_on_scans
+
+    v = refine_on_scans(raycast(street_scene(7), 0.0, 0.0, 0.0), match_cloud, np.eye(4))
+    assert not v.accepted
