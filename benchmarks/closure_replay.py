@@ -92,12 +92,16 @@ def replay_backend(rec: dict, cfg, name: str):
     """Feed the recorded stream to a fresh back end ``name``; returns it (finished) and the scan poses."""
     from pipelines.slam import BackEnd, FrontEnd
 
+    import inspect
+
     b = BackEnd.create(name, cfg)
+    takes_scan = "scan" in inspect.signature(b.add_keynode).parameters  # older back ends (a baseline checkout) do not
     for j, kind in enumerate(rec["kinds"]):
         if kind == "k":
             k = int(rec["ids"][j])
             scan = rec[f"scan_{k}"].astype(np.float64) if f"scan_{k}" in rec else None
-            b.add_keynode(k, rec["poses"][j], rec[f"cloud_{j}"].astype(np.float64), float(rec["stamps"][j]), scan=scan)
+            extra = {"scan": scan} if takes_scan else {}
+            b.add_keynode(k, rec["poses"][j], rec[f"cloud_{j}"].astype(np.float64), float(rec["stamps"][j]), **extra)
         else:
             b.closer.set_cloud(int(rec["ids"][j]), rec[f"cloud_{j}"])
     b.finish()

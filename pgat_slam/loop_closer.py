@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -38,12 +38,15 @@ from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
-from pgat_slam.verification import information_from_icp, refine_on_scans, verify
+from pgat_slam.verification import PreparedCloud, information_from_icp, prepare, refine_on_scans, verify
 
 if TYPE_CHECKING:
     import gtsam
 
 MAP_FORMAT = "pgat-slam-map/1"
+# Keynode clouds kept prepared for verification (downsampled, normals, FPFH when used; a few MB each for dense
+# scans), least recently used dropped first: a revisit keeps hitting the same few old keynodes.
+PREPARED_CLOUDS = 64
 
 
 class LoopCloser:
@@ -59,6 +62,7 @@ class LoopCloser:
         self.decisions: list[LoopDecision] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
         self._scans: dict[int, np.ndarray] = {}  # db index -> the keynode's own scan (N, 3), where its cloud is a submap
+        self._prepared: OrderedDict[tuple[str, int], PreparedCloud] = OrderedDict()  # ("cloud" | "scan", db index)
 
     # -- the stream -------------------------------------------------------------------------------------
     def add_keynode(
@@ -110,7 +114,21 @@ class LoopCloser:
         """Replace a keynode's cloud ((N, 3), its sensor frame), e.g. once the scans after it completed its submap."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         points = points[np.all(np.isfinite(points), axis=1)]
-        self.db.clouds[self.db.index_of(keynode_id)] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
+        index = self.db.index_of(keynode_id)
+        self.db.clouds[index] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
+        self._prepared.pop(("cloud", index), None)
+
+    def _ready(self, kind: str, index: int) -> PreparedCloud:
+        """Keynode ``index``'s cloud or scan prepared for verification, computed once (LRU of PREPARED_CLOUDS)."""
+        key = (kind, index)
+        if key in self._prepared:
+            self._prepared.move_to_end(key)
+            return self._prepared[key]
+        points = self.db.clouds[index] if kind == "cloud" else self._scans[index]
+        ready = self._prepared[key] = prepare(points.astype(np.float64), self.config.verification)
+        if len(self._prepared) > PREPARED_CLOUDS:
+            self._prepared.popitem(last=False)
+        return ready
 
     def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
@@ -123,10 +141,11 @@ class LoopCloser:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
             if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
                 continue
-            v = verify(self.db.clouds[q], self.db.clouds[match], self.config.verification, yaw_guess=cand.yaw_guess)
+            v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
+                       yaw_guess=cand.yaw_guess)
             if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
-                v = refine_on_scans(self._scans[q], self._scans[match], v.T_match_query, self.config.verification,
-                                    v.margin, v.yaw_init)
+                v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), v.T_match_query,
+                                    self.config.verification, v.margin, v.yaw_init)
                 if not v.accepted:
                     v = replace(v, reason=f"keynode scans: {v.reason}")
             if v.accepted:
@@ -212,7 +231,8 @@ class LoopCloser:
         """The closure's 6x6 information: the registration's (``graph.loop_information: icp``) or the fixed sigmas'."""
         g = self.config.graph
         if g.loop_information == "icp":
-            return information_from_icp(self.db.clouds[q], self.db.clouds[match], v.T_match_query, self.config.verification)
+            return information_from_icp(self._ready("cloud", q), self._ready("cloud", match), v.T_match_query,
+                                        self.config.verification)
         return np.diag([g.loop_rot_sigma**-2] * 3 + [g.loop_trans_sigma**-2] * 3)
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:

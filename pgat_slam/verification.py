@@ -159,12 +159,69 @@ def _with_normals(pcd: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.Po
     return pcd
 
 
-def yaw_hypotheses(query_points: np.ndarray, match_points: np.ndarray, config: VerificationConfig) -> list[float]:
+class PreparedCloud:
+    """One keynode cloud made ready for verification, so that each keynode's share is computed once however
+    many candidates it takes part in (as query or as match): the ``voxel_size`` and ``coarse_voxel_size``
+    clouds with normals, the structure (non-ground) mask and count, and, when first asked for, the
+    Scan Context of the yaw search, the coarse cloud's FPFH features and a k-d tree of the structure points.
+    """
+
+    def __init__(self, points: np.ndarray, config: VerificationConfig, name: str = "points"):
+        self.voxels = (config.voxel_size, config.coarse_voxel_size, config.ground_cell, config.ground_height)
+        self.fine = _with_normals(_downsample(check_points(points, name), config.voxel_size), config.voxel_size)
+        self.xyz = np.asarray(self.fine.points)  # (n, 3)
+        self.coarse = _with_normals(self.fine.voxel_down_sample(config.coarse_voxel_size), config.coarse_voxel_size)
+        self.structure = structure_mask(self.xyz, config.ground_cell, config.ground_height)  # (n,) bool
+        self.n_structure = int(self.structure.sum())
+        self._context: np.ndarray | None = None
+        self._fpfh = None
+        self._tree = None
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def fits(self, config: VerificationConfig) -> bool:
+        return self.voxels == (config.voxel_size, config.coarse_voxel_size, config.ground_cell, config.ground_height)
+
+    def context(self, config: VerificationConfig) -> np.ndarray:
+        """(rings, sectors) Scan Context of the fine cloud for the yaw search."""
+        if self._context is None:
+            self._context = scan_context(self.xyz, config.yaw_num_rings, config.yaw_num_sectors, config.yaw_max_range, None)
+        return self._context
+
+    def fpfh(self, config: VerificationConfig):
+        """open3d FPFH features of the coarse cloud (33 x n_coarse)."""
+        if self._fpfh is None:
+            radius = 5 * config.coarse_voxel_size
+            self._fpfh = reg.compute_fpfh_feature(
+                self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.fpfh_max_nn))
+        return self._fpfh
+
+    def structure_tree(self):
+        """scipy k-d tree of the structure points (match side of the fitness test)."""
+        if self._tree is None:
+            self._tree = spatial.cKDTree(self.xyz[self.structure])
+        return self._tree
+
+
+def prepare(points: np.ndarray | PreparedCloud, config: VerificationConfig, name: str = "points") -> PreparedCloud:
+    """``points`` (N, 3) made ready for verification; a PreparedCloud made with the same voxel sizes is returned as is."""
+    if isinstance(points, PreparedCloud) and points.fits(config):
+        return points
+    if isinstance(points, PreparedCloud):
+        raise ValueError("a PreparedCloud made with other voxel sizes than this verification config")
+    return PreparedCloud(points, config, name)
+
+
+def yaw_hypotheses(query_points: np.ndarray | PreparedCloud, match_points: np.ndarray | PreparedCloud,
+                   config: VerificationConfig) -> list[float]:
     """The yaws (rad) of the ``num_yaw_hypotheses`` lowest local minima of the Scan Context shift distance.
 
     Heights are measured from each cloud's lowest point (no sensor height needed); best first.
     """
-    def context(points: np.ndarray) -> np.ndarray:
+    def context(points: np.ndarray | PreparedCloud) -> np.ndarray:
+        if isinstance(points, PreparedCloud):
+            return points.context(config)
         return scan_context(points, config.yaw_num_rings, config.yaw_num_sectors, config.yaw_max_range, None)
 
     d = shift_distances(context(query_points), context(match_points))  # (S,)
@@ -201,22 +258,15 @@ def bev_translation(query_xy: np.ndarray, match_xy: np.ndarray, cell: float, rad
     return np.array([shifts[i], shifts[j]]) * cell
 
 
-def _fpfh_ransac(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, voxel: float,
-                 config: "VerificationConfig") -> np.ndarray:
-    """(4, 4) T_match_query from FPFH feature matching + RANSAC on ``voxel``-downsampled clouds."""
+def _fpfh_ransac(query: PreparedCloud, match: PreparedCloud, config: "VerificationConfig") -> np.ndarray:
+    """(4, 4) T_match_query from FPFH feature matching + RANSAC on the coarse clouds."""
     o3d.utility.random.seed(config.fpfh_seed)  # open3d's global generator: reproducible RANSAC
-    max_iterations = config.fpfh_max_iterations
-    feats = [
-        reg.compute_fpfh_feature(
-            _with_normals(pcd, voxel), o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=config.fpfh_max_nn)
-        )
-        for pcd in (query, match)
-    ]
+    voxel = config.coarse_voxel_size
     result = reg.registration_ransac_based_on_feature_matching(
-        query, match, feats[0], feats[1], config.fpfh_mutual, 1.5 * voxel,
+        query.coarse, match.coarse, query.fpfh(config), match.fpfh(config), config.fpfh_mutual, 1.5 * voxel,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        reg.RANSACConvergenceCriteria(max_iterations, 0.999),
+        reg.RANSACConvergenceCriteria(config.fpfh_max_iterations, 0.999),
     )
     return np.asarray(result.transformation)
 
@@ -298,20 +348,16 @@ def verify(
     match frame (identity when no registration was attempted).
     """
     config = config or VerificationConfig()
-    q_pts = check_points(query_points, "query_points")
-    m_pts = check_points(match_points, "match_points")
-    query = _downsample(q_pts, config.voxel_size)
-    match = _downsample(m_pts, config.voxel_size)
-    nq, nm = len(query.points), len(match.points)
+    prepared_query = prepare(query_points, config, "query_points")
+    prepared_match = prepare(match_points, config, "match_points")
+    query, match = prepared_query.fine, prepared_match.fine
+    query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
+    nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
         return _rejected(f"too few points (query {nq}, match {nm} < {config.min_points} after downsampling)")
-    _with_normals(match, config.voxel_size)
-    query_coarse = query.voxel_down_sample(config.coarse_voxel_size)
-    match_coarse = _with_normals(match.voxel_down_sample(config.coarse_voxel_size), config.coarse_voxel_size)
 
     # Cheap test first: both clouds need structure above the ground (the ground alone aligns anywhere).
-    nsq, nsm = (int(structure_mask(np.asarray(c.points), config.ground_cell, config.ground_height).sum())
-                for c in (query, match))
+    nsq, nsm = prepared_query.n_structure, prepared_match.n_structure
     if min(nsq, nsm) < config.min_structure_points:
         return _rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
                          f"{config.min_structure_points} points)")
@@ -331,7 +377,7 @@ def verify(
     if config.initial_alignment in ("scancontext_yaw", "both", "auto"):
         yaws = [] if yaw_guess is None else [float(yaw_guess)]
         if yaw_guess is None or config.initial_alignment == "auto":
-            yaws += yaw_hypotheses(np.asarray(query.points), np.asarray(match.points), config)
+            yaws += yaw_hypotheses(prepared_query, prepared_match, config)
         if config.try_opposite_yaw:
             yaws.append(yaws[0] + np.pi)
         xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
@@ -350,7 +396,7 @@ def verify(
         used_global = best is None or best[3] < config.min_fitness or (
             second is not None and second[3] > (1 - config.min_margin) * best[3])
     if used_global:
-        T_g = _fpfh_ransac(query_coarse, match_coarse, config.coarse_voxel_size, config)
+        T_g = _fpfh_ransac(prepared_query, prepared_match, config)
         try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
 
     best, second = _best_and_rival(hypotheses, config)
@@ -363,13 +409,14 @@ def verify(
         return _rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
                          fitness=coarse_fitness)
     T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
-    return _final_checks(query, match, T, T_init, margin, yaw_init, config)
+    return _final_checks(prepared_query, prepared_match, T, T_init, margin, yaw_init, config)
 
 
-def _final_checks(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud, T: np.ndarray, T_init: np.ndarray,
+def _final_checks(prepared_query: PreparedCloud, prepared_match: PreparedCloud, T: np.ndarray, T_init: np.ndarray,
                   margin: float, yaw_init: float, config: VerificationConfig) -> Verification:
     """Steps 4-5 of :func:`verify` for a fine ICP result ``T`` that started from the estimate ``T_init``:
     one more iteration (convergence), the structure-point metrics and the acceptance tests."""
+    query, match = prepared_query.fine, prepared_match.fine
     if not np.isfinite(T).all():
         return _rejected("icp did not converge (non-finite transform)", yaw_init=yaw_init)
 
@@ -379,11 +426,10 @@ def _final_checks(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud
     T = np.asarray(final.transformation)
     # Fitness and overlap are measured on structure (non-ground) points only: the road surface alone
     # lines up for any two places and would pass any threshold.
-    aligned = np.asarray(query.points) @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame
-    match_xyz = np.asarray(match.points)
-    sq = aligned[structure_mask(np.asarray(query.points), config.ground_cell, config.ground_height)]
-    sm = match_xyz[structure_mask(match_xyz, config.ground_cell, config.ground_height)]
-    near, _ = spatial.cKDTree(sm).query(sq, distance_upper_bound=config.icp_distances[-1])
+    aligned = prepared_query.xyz @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame
+    sq = aligned[prepared_query.structure]
+    sm = prepared_match.xyz[prepared_match.structure]
+    near, _ = prepared_match.structure_tree().query(sq, distance_upper_bound=config.icp_distances[-1])
     inliers = np.isfinite(near)
     metrics = {
         "fitness": float(inliers.mean()),
@@ -412,7 +458,7 @@ def _final_checks(query: o3d.geometry.PointCloud, match: o3d.geometry.PointCloud
     return Verification(True, "accepted", T, yaw_init=yaw_init, **metrics)
 
 
-def refine_on_scans(query_scan: np.ndarray, match_scan: np.ndarray, T_submaps: np.ndarray,
+def refine_on_scans(query_scan: np.ndarray | PreparedCloud, match_scan: np.ndarray | PreparedCloud, T_submaps: np.ndarray,
                     config: VerificationConfig | None = None, margin: float = 1.0, yaw_init: float = 0.0) -> Verification:
     """Re-register the two keynodes' own scans ((N, 3) each, sensor frames) from a submap registration.
 
@@ -426,20 +472,21 @@ def refine_on_scans(query_scan: np.ndarray, match_scan: np.ndarray, T_submaps: n
     fitness, RMSE, overlap on structure points).
     """
     config = config or VerificationConfig()
-    query = _downsample(check_points(query_scan, "query_scan"), config.voxel_size)
-    match = _with_normals(_downsample(check_points(match_scan, "match_scan"), config.voxel_size), config.voxel_size)
-    nq, nm = len(query.points), len(match.points)
+    prepared_query, prepared_match = prepare(query_scan, config, "query_scan"), prepare(match_scan, config, "match_scan")
+    query, match = prepared_query.fine, prepared_match.fine
+    nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
         return _rejected(f"too few points in the keynode scans (query {nq}, match {nm} < {config.min_points})",
                          np.asarray(T_submaps), yaw_init)
     T = np.asarray(T_submaps, dtype=np.float64)
     for distance in config.icp_distances[-2:]:
         T = np.asarray(_icp(query, match, T, distance, config.icp_max_iterations).transformation)
-    return _final_checks(query, match, T, np.asarray(T_submaps, dtype=np.float64), margin, yaw_init, config)
+    return _final_checks(prepared_query, prepared_match, T, np.asarray(T_submaps, dtype=np.float64), margin, yaw_init,
+                         config)
 
 def information_from_icp(
-    query_points: np.ndarray,
-    match_points: np.ndarray,
+    query_points: np.ndarray | PreparedCloud,
+    match_points: np.ndarray | PreparedCloud,
     T_match_query: np.ndarray,
     config: VerificationConfig | None = None,
 ) -> np.ndarray:
@@ -458,8 +505,8 @@ def information_from_icp(
     but is point-to-point, about the match-frame (left) perturbation, and sums over points.)
     """
     config = config or VerificationConfig()
-    query = _downsample(check_points(query_points, "query_points"), config.voxel_size)
-    match = _with_normals(_downsample(check_points(match_points, "match_points"), config.voxel_size), config.voxel_size)
+    query = prepare(query_points, config, "query_points").fine
+    match = prepare(match_points, config, "match_points").fine
     T = np.asarray(T_match_query, dtype=np.float64)
     result = reg.evaluate_registration(query, match, config.icp_distances[-1], T)
     corr = np.asarray(result.correspondence_set)  # (K, 2) query index, match index

@@ -158,3 +158,26 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence):
         if not mixed and d.accepted:
             T_gt = np.linalg.inv(seq.gt_poses[d.match_id * STEP]) @ seq.gt_poses[d.query_id * STEP]
             assert np.linalg.norm((np.linalg.inv(T_gt) @ d.T_match_query)[:3, 3]) < 0.5
+
+
+def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
+    """Verification prepares (downsamples, normals, features) a keynode's cloud once, however many candidates it
+    is part of, as long as it stays in the cache."""
+    from pgat_slam import loop_closer, verification
+
+    made = []
+    original = verification.PreparedCloud.__init__
+
+    def counting(self, points, config, name="points"):
+        made.append(len(points))
+        original(self, points, config, name)
+
+    monkeypatch.setattr(verification.PreparedCloud, "__init__", counting)
+    monkeypatch.setattr(loop_closer, "PREPARED_CLOUDS", 10_000)
+    seq = open_sequence(tiny_sequence)
+    closer = LoopCloser(_config())
+    for k in range(len(range(0, len(seq), STEP))):
+        closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k))
+    involved = {d.query_id for d in closer.decisions} | {d.match_id for d in closer.decisions}
+    assert len(closer.decisions) > len(involved) / 2  # keynodes take part in several candidates
+    assert len(made) == len(involved)

@@ -299,3 +299,22 @@ def test_refine_on_scans_rejects_scans_of_another_place(street, match_cloud):
 
     v = refine_on_scans(raycast(street_scene(7), 0.0, 0.0, 0.0), match_cloud, np.eye(4))
     assert not v.accepted
+
+
+def test_prepared_cloud_is_reused_and_checked(street, match_cloud):
+    """A PreparedCloud keeps its FPFH features across verifications; one made for other voxel sizes is refused."""
+    from pgat_slam.verification import prepare
+
+    cfg = VerificationConfig(initial_alignment="fpfh_ransac")
+    query = prepare(raycast(street, 6.0, -1.0, np.radians(30)), cfg)
+    match = prepare(match_cloud, cfg)
+    first = verify(query, match, cfg)
+    features = match.fpfh(cfg)
+    second = verify(query, match, cfg)
+    assert match.fpfh(cfg) is features
+    assert first.accepted and second.accepted
+    assert np.allclose(first.T_match_query, second.T_match_query, atol=1e-9)
+    assert np.allclose(first.T_match_query, verify(raycast(street, 6.0, -1.0, np.radians(30)), match_cloud, cfg).T_match_query,
+                       atol=1e-6)
+    with pytest.raises(ValueError, match="voxel sizes"):
+        verify(query, match, VerificationConfig(voxel_size=0.3))
