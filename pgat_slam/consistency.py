@@ -16,7 +16,9 @@ Decision, live and monotone: the closures already handed to the graph ("committe
 consistent set. A new closure that passes the unary test is kept "pending"; the largest set of
 pending closures that are pairwise consistent with each other and with every committed closure
 (a maximum clique, exact: these graphs hold tens of closures) is committed as soon as the committed
-set plus it holds ``min_support`` closures. So a first, lone closure waits until a second closure
+set plus it holds ``min_support`` closures, counted by distinct query and distinct match keynodes
+(``distinct_support``): two closures to the same match keynode agree whenever that keynode's cloud
+aliases, and the cycle they form tests the odometry on the query side only. So a first, lone closure waits until a second closure
 agrees with it (the cycle through both and the odometry closes); a false closure, which is alone
 in its disagreement, is never committed. A group of false closures that agree with each other but
 not with the odometry fails the unary test. A closure that never finds support stays out.
@@ -47,6 +49,10 @@ class ConsistencyConfig(BaseModel):
     enabled: bool = Field(True, description="check closures for consistency before they enter the graph")
     min_support: int = Field(
         2, ge=1, description="closures a consistent set must hold before it enters the graph (1: no waiting)")
+    distinct_support: bool = Field(
+        True, description="the min_support closures must reach as many distinct query and distinct match keynodes: "
+        "closures to one match keynode agree whenever that keynode's cloud aliases, and their cycle tests only the "
+        "odometry on the query side")
     probability: float = Field(0.99, gt=0, lt=1, description="chi-square probability of the consistency bound (6 dof)")
     loop_trans_sigma: float = Field(0.2, gt=0, description="m, registration noise of one closure, per axis")
     loop_rot_sigma_deg: float = Field(0.5, gt=0, description="deg, registration noise of one closure, per axis")
@@ -164,12 +170,19 @@ class ConsistencyChecker:
         if len(self.pending) > self.config.max_pending:
             self.pending.pop(0)
         clique = self._max_clique(self.pending)
-        if closure in clique and len(self.committed) + len(clique) >= self.config.min_support:
+        if closure in clique and self._support(self.committed + clique) >= self.config.min_support:
             self.committed += clique
             self.pending = [p for p in self.pending if p not in clique
                             and all(self.consistent(p, c) for c in clique)]
             return "committed", clique
         return "pending", []
+
+    def _support(self, closures: list[Closure]) -> int:
+        """How many closures a set counts as support: all of them, or (distinct_support) the smaller of its numbers
+        of distinct query keynodes and distinct match keynodes."""
+        if not self.config.distinct_support:
+            return len(closures)
+        return min(len({c.query for c in closures}), len({c.match for c in closures}))
 
     def _max_clique(self, nodes: list[Closure]) -> list[Closure]:
         """The largest pairwise-consistent subset of ``nodes`` (Bron-Kerbosch with pivoting), in order.

@@ -122,3 +122,24 @@ def test_state_round_trips_through_arrays():
     assert [x.key for x in back.committed] == [x.key for x in c.committed]
     assert [x.key for x in back.pending] == [x.key for x in c.pending]
     assert back.unary_distance(back.committed[1]) == pytest.approx(c.unary_distance(c.committed[1]))
+
+
+def test_support_must_come_from_distinct_keynodes():
+    """Two closures to one match keynode are not support for each other (they agree whenever that keynode's
+    cloud aliases): with distinct_support they wait, and a later pair to distinct keynodes that contradicts them
+    through the odometry is committed instead; without it the first pair is committed and the second refused."""
+    rng = np.random.default_rng(4)
+    c, gt = checker(rng)
+    # the first pair: both queries register to keynode 0, 2.5 m and 3 deg off in the same way (an alias)
+    alias = pose(2.5, 0.5, np.radians(3.0))
+    same_match = [Closure(("alias", q), q, 0, np.linalg.inv(gt[0]) @ gt[q] @ alias) for q in (100, 101)]
+    distinct = [true_closure(gt, q, q - 100, rng, 0.01) for q in (102, 103)]
+    assert c.consistent(*same_match) and c.consistent(*distinct) and not c.consistent(same_match[1], distinct[0])
+
+    statuses = [c.add(cl)[0] for cl in same_match + distinct]
+    assert statuses == ["pending", "pending", "pending", "committed"]
+    assert [cl.key for cl in c.committed] == [cl.key for cl in distinct]
+
+    plain, _ = checker(np.random.default_rng(4), ConsistencyConfig(distinct_support=False))
+    statuses = [plain.add(cl)[0] for cl in same_match + distinct]
+    assert statuses[:2] == ["pending", "committed"] and set(statuses[2:]) == {"inconsistent with committed closures"}
