@@ -142,9 +142,10 @@ def replay(recording: Path, config: Optional[Path] = typer.Option(None, "--confi
            detector: list[str] = typer.Option(["descriptor"], "--detector"),
            overrides: Optional[str] = typer.Option(None, "--set", help="JSON of config sections to merge, e.g. "
                                                    "'{\"graph\": {\"loop_trans_sigma\": 0.5}}'"),
-           verbose: bool = typer.Option(False, "--verbose", help="every verified candidate's decision too")) -> None:
+           verbose: bool = typer.Option(False, "--verbose", help="every verified candidate's decision too"),
+           summary: bool = typer.Option(False, "--summary", help="one line per back end")) -> None:
     """Replay the loop-closing back ends on a recorded keynode stream; ATE and closures judged by the reference."""
-    from pgat_slam.assessment import annotate_decisions
+    from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M, annotate_decisions
     from pgat_slam.config import Config, load_config
     from pgat_slam.metrics import trajectory_metrics
 
@@ -165,11 +166,14 @@ def replay(recording: Path, config: Optional[Path] = typer.Option(None, "--confi
         typer.echo(f"odometry: ATE {trajectory_metrics(gt, rec['odom_poses'])['ate_m']:.3f} m")
     for name in detector:
         b, poses = replay_backend(rec, cfg, name)
+        rows = closure_report(b, rec)
         line = f"{name}: {len(b.graph.loop_closures)} kept, {len(b.rejected_by_gnc)} rejected by GNC"
         if gt is not None:
-            line += f", ATE {trajectory_metrics(gt, poses)['ate_m']:.3f} m"
+            false = sum(r["kept"] and not (r["err_m"] <= POSE_CONSISTENT_M and r["err_deg"] <= POSE_CONSISTENT_DEG)
+                        for r in rows)
+            line += f", {false} false, ATE {trajectory_metrics(gt, poses)['ate_m']:.3f} m"
         typer.echo(line + f"; timings {({k: round(v, 2) for k, v in b.timings.items()})}")
-        for row in closure_report(b, rec):
+        for row in rows if not summary else []:
             typer.echo("  " + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}))
         if verbose and gt is not None:
             keynode_gt = gt[rec["keynode_scans"]]

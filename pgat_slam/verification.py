@@ -30,6 +30,12 @@ odometry's relative pose. Steps:
    |translation| <= max_translation; fitness >= min_fitness; inlier RMSE <= max_inlier_rmse;
    overlap >= min_overlap. The first failed test is the rejection reason.
 
+:func:`refine_on_scans` re-registers an accepted submap closure on the two keynodes' own scans (a
+submap composed with bad short-range odometry is warped; the bare scans are not) under the same tests.
+:class:`PreparedCloud` holds what one cloud contributes (downsampled clouds, normals, ground mask,
+Scan Context, FPFH features, k-d tree), so a caller that keeps it computes each keynode's share once;
+every function here takes (N, 3) points or a PreparedCloud.
+
 :func:`information_from_icp` gives the 6x6 information matrix of an accepted registration in
 GTSAM's tangent order.
 """
