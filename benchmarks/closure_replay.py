@@ -88,6 +88,19 @@ def record(sequence: Path, out: Path = typer.Option(..., "--out"), gt: Optional[
     typer.echo(f"{out}: {len(front.odom_poses)} scans, {len(front.keynode_scans)} keynodes, {len(rec.events)} events")
 
 
+def _known_keys(model, data: dict) -> dict:
+    """``data`` without the keys ``model`` (a pydantic class) does not know, at every level: a recording made by a
+    newer checkout replayed by an older one (a baseline) keeps every setting both know."""
+    out = {}
+    for key, value in data.items():
+        field = model.model_fields.get(key)
+        if field is None:
+            continue
+        sub = field.annotation
+        out[key] = _known_keys(sub, value) if isinstance(value, dict) and hasattr(sub, "model_fields") else value
+    return out
+
+
 def replay_backend(rec: dict, cfg, name: str):
     """Feed the recorded stream to a fresh back end ``name``; returns it (finished) and the scan poses."""
     from pipelines.slam import BackEnd, FrontEnd
@@ -151,7 +164,8 @@ def replay(recording: Path, config: Optional[Path] = typer.Option(None, "--confi
 
     with np.load(recording, allow_pickle=False) as f:
         rec = {k: f[k] for k in f.files}
-    cfg = load_config(config) if config is not None else Config.model_validate_json(str(rec["config_json"]))
+    cfg = load_config(config) if config is not None else Config.model_validate(
+        _known_keys(Config, json.loads(str(rec["config_json"]))))
     if overrides:
         data = cfg.model_dump()
         for section, values in json.loads(overrides).items():
