@@ -193,10 +193,10 @@ def test_ctrl_c_stops_after_the_current_scan(short_seq, tmp_path):
 def test_interrupt_half_way_through_a_scan_writes_nothing(short_seq, tmp_path, monkeypatch):
     add = BackEnd.add_keynode
 
-    def add_then_interrupt(self, *args):
+    def add_then_interrupt(self, *args, **kwargs):
         if self.name == "descriptor":  # "none" already holds the keynode: the state is torn
             raise KeyboardInterrupt
-        return add(self, *args)
+        return add(self, *args, **kwargs)
 
     monkeypatch.setattr(BackEnd, "add_keynode", add_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
