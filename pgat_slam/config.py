@@ -98,10 +98,9 @@ class MultisessionConfig(BaseModel):
     loose_rot_sigma: float = Field(0.01, gt=0, description="rad, sigma of the loose prior on each map keynode rotation")
     top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode")
     max_candidates: int = Field(2, ge=1, description="inter-session candidates verified per keynode")
-    min_agreeing: int = Field(3, ge=1, description="inter-session closures (distinct keynodes) that must agree to localise")
+    min_agreeing: int = Field(3, ge=1, description="mutually consistent inter-session closures (PCM, distinct keynodes) "
+                              "that localise the session")
     min_span_m: float = Field(20.0, ge=0, description="m of session travel the agreeing closures' keynodes must span")
-    agree_m: float = Field(1.5, gt=0, description="m; two closures agree when their implied map-frame poses differ by less")
-    agree_deg: float = Field(3.0, gt=0, description="deg; the same bound on rotation")
     hypothesis_keynodes: int = Field(30, ge=1, description="unconfirmed closures older than this many keynodes are dropped")
 
 

@@ -164,12 +164,16 @@ class ConsistencyChecker:
         if len(self.pending) > self.config.max_pending:
             self.pending.pop(0)
         clique = self._max_clique(self.pending)
-        if closure in clique and len(self.committed) + len(clique) >= self.config.min_support:
+        if closure in clique and self._enough(clique):
             self.committed += clique
             self.pending = [p for p in self.pending if p not in clique
                             and all(self.consistent(p, c) for c in clique)]
             return "committed", clique
         return "pending", []
+
+    def _enough(self, clique: list[Closure]) -> bool:
+        """Whether the committed closures plus ``clique`` hold enough support to commit it."""
+        return len(self.committed) + len(clique) >= self.config.min_support
 
     def _max_clique(self, nodes: list[Closure]) -> list[Closure]:
         """The largest pairwise-consistent subset of ``nodes`` (Bron-Kerbosch with pivoting), in order.

@@ -13,10 +13,11 @@ A new session against a map (``SessionLocaliser``):
   (the session's query subgraph against the map subgraphs around the shortlist) when the P-GAT
   detector is selected; at most ``max_candidates`` are verified by ICP, so the cost per keynode is
   bounded by the shortlist, not the map;
-- each verified inter-session closure implies a frame change T_map_session; the session is localised
-  only when ``min_agreeing`` closures from different keynodes, spread over at least ``min_span_m`` of
-  the session's travel, imply the same change (within ``agree_m`` / ``agree_deg``): one look-alike
-  place, or a few neighbouring keynodes registered to one look-alike corridor, cannot relocalise it;
+- each verified inter-session closure goes through the same consistency check as intra-session ones
+  (PCM, ``pgat_slam.consistency``; ``InterSessionConsistency`` uses the prior map as the second chain):
+  the session is localised only when ``min_agreeing`` mutually consistent closures from different
+  keynodes, spread over at least ``min_span_m`` of the session's travel, exist: one look-alike place, or
+  a few neighbouring keynodes registered to one look-alike corridor, cannot relocalise it;
 - from then on its keynodes live in the map frame, later inter-session closures must agree with the
   joint graph (the same correction bound as intra-session closures), and everything goes into one
   graph (``JointGraph``) that holds both sessions, the map's poses fixed or loosely held (``prior``).
@@ -31,12 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from pgat_slam.config import Config, MultisessionConfig
+from pgat_slam.consistency import Closure, ConsistencyChecker, _log as tangent
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import KeynodeDatabase
 from pgat_slam.graph import GraphConfig, X, loop_noise, odometry_noise
 from pgat_slam.lazy import LazyModule
 from pgat_slam.loop_closer import MAP_FORMAT, LoopCloser
-from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision
 from pgat_slam.verification import verify
@@ -187,9 +188,21 @@ def load_map(path: Path | str, config: Config, detectors: list[str] | None = Non
 
 # -- detection against the map -------------------------------------------------------------------------------
 class MapDetector:
-    """Inter-session candidates for a session keynode: base-descriptor shortlist over the whole map, Scan
-    Context re-ranking, and (with a P-GAT model) P-GAT's score of the session's query subgraph against
-    the map subgraphs around the shortlist. Only map keynodes are proposed."""
+    """Inter-session candidates for a session keynode; only map keynodes are proposed.
+
+    Descriptor path: the base-descriptor shortlist of the query over the whole map (FAISS), re-ranked by
+    Scan Context's yaw search (neighbours beyond ``detector.max_descriptor_distance`` dropped).
+
+    P-GAT path (with a model): the live detector's scheme, with the prior map as the database. The query
+    subgraph is the session's keynodes within ``detector.pgat.window_m`` of travel before the query; the
+    shortlist is every query-window node's ``top_k`` nearest map keynodes (base descriptor), best ``top_k``
+    overall; the map subgraphs are the travel windows centred on them; one batched pass scores the query
+    subgraph against each. Every (session node, map node) probability is averaged over all the query
+    windows that contained the session node (the paper's average scheme, causal), and each query-window
+    node's best map node becomes a candidate when its average reaches ``detector.pgat.min_probability``
+    and it was not proposed before; the best ``max_candidates``, highest first. A candidate's session
+    keynode may therefore be an earlier one than the query. Cost per keynode: window x shortlist.
+    """
 
     def __init__(self, prior: PriorMap, config: Config, model=None):
         import faiss
@@ -199,61 +212,141 @@ class MapDetector:
         self._index = faiss.IndexFlatIP(len(prior.db.descriptors[0]))
         self._index.add(np.stack(prior.db.descriptors).astype(np.float32))
         self._travel = np.asarray(prior.db.travel)
+        self._hits: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # session pos -> (sims (k,), map pos (k,))
+        self._sums: dict[tuple[int, int], list[float]] = {}  # (session pos, map pos) -> [sum, count]
+        self._proposed: set[tuple[int, int]] = set()
+
+    @property
+    def name(self) -> str:
+        return "pgat" if self.model is not None else "descriptor"
 
     def detect(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
-        d = self.config.detector
-        k = min(self.ms.top_k, len(self.prior.db))
-        sims, idx = self._index.search(session.descriptors[query][None, :].astype(np.float32), k)
+        return self._detect_pgat(session, query) if self.model is not None else self._detect_descriptor(session, query)
+
+    def _nearest(self, session: KeynodeDatabase, pos: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``top_k`` nearest map keynodes of session keynode ``pos``: similarities (k,), map positions (k,)."""
+        if pos not in self._hits:
+            k = min(self.ms.top_k, len(self.prior.db))
+            sims, idx = self._index.search(session.descriptors[pos][None, :].astype(np.float32), k)
+            keep = idx[0] >= 0
+            self._hits[pos] = (sims[0][keep], idx[0][keep])
+        return self._hits[pos]
+
+    def _detect_descriptor(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         ranked = []
-        for sim, j in zip(sims[0], idx[0]):
-            if j < 0:
-                continue
+        for sim, j in zip(*self._nearest(session, query)):
             dist, yaw = yaw_search(session.contexts[query], self.prior.db.contexts[j])
-            if dist <= d.max_descriptor_distance:
-                ranked.append({"j": int(j), "dist": float(dist), "sim": float(sim), "yaw": float(yaw)})
-        if not ranked:
-            return []
-        if self.model is not None:
-            probs = self._pgat_scores(session, query, [r["j"] for r in ranked])
-            for r, p in zip(ranked, probs):
-                r["prob"] = p
-            ranked = [r for r in ranked if r["prob"] >= d.pgat.min_probability]
-            ranked.sort(key=lambda r: (-r["prob"], r["dist"]))
-        else:
-            ranked.sort(key=lambda r: r["dist"])
-        name = "pgat" if self.model is not None else "descriptor"
+            if dist <= self.config.detector.max_descriptor_distance:
+                ranked.append((float(dist), int(j), float(sim), float(yaw)))
+        ranked.sort()
+        return [LoopCandidate(session.ids[query], self.prior.db.ids[j], 1.0 - dist, self.name, yaw,
+                              {"descriptor_similarity": sim, "scan_context_distance": dist, "inter_session": 1.0})
+                for dist, j, sim, yaw in ranked[: self.ms.max_candidates]]
+
+    def _detect_pgat(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        w = self.config.detector.pgat.window_m
+        travel = np.asarray(session.travel[: query + 1])
+        window = np.arange(int(np.searchsorted(travel, travel[query] - w, side="left")), query + 1)
+        alive = set(window.tolist())
+        self._sums = {key: v for key, v in self._sums.items() if key[0] in alive}
+        self._hits = {i: h for i, h in self._hits.items() if i in alive}
+        best: dict[int, float] = {}
+        for i in window.tolist():
+            for sim, j in zip(*self._nearest(session, i)):
+                best[int(j)] = max(best.get(int(j), -np.inf), float(sim))
+        centres = sorted(best, key=lambda j: (-best[j], j))[: self.ms.top_k]
+        windows = sorted({self._map_window(c) for c in centres})
+        for (lo, hi), p in zip(windows, self._pgat_scores(session, window, windows)):
+            for a, i in enumerate(window.tolist()):
+                for b, j in enumerate(range(lo, hi)):
+                    acc = self._sums.setdefault((i, j), [0.0, 0])
+                    acc[0] += float(p[a, b])
+                    acc[1] += 1
+        per_node: dict[int, tuple[float, int]] = {}
+        for (i, j), (total, count) in self._sums.items():
+            mean = total / count
+            if ((i, j) not in self._proposed and mean >= self.config.detector.pgat.min_probability
+                    and mean > per_node.get(i, (-1.0, -1))[0]):
+                per_node[i] = (mean, j)
+        ranked = sorted(((m, i, j) for i, (m, j) in per_node.items()), key=lambda t: (-t[0], -t[1], t[2]))
         out = []
-        for r in ranked[: self.ms.max_candidates]:
-            extras = {"descriptor_similarity": r["sim"], "scan_context_distance": r["dist"], "inter_session": 1.0}
-            if "prob" in r:
-                extras["pgat_probability"] = r["prob"]
-            out.append(LoopCandidate(session.ids[query], self.prior.db.ids[r["j"]], r.get("prob", 1.0 - r["dist"]),
-                                     name, r["yaw"], extras))
+        for mean, i, j in ranked[: self.ms.max_candidates]:
+            self._proposed.add((i, j))
+            dist, yaw = yaw_search(session.contexts[i], self.prior.db.contexts[j])
+            out.append(LoopCandidate(session.ids[i], self.prior.db.ids[j], mean, self.name, yaw,
+                                     {"pgat_probability": mean, "pgat_count": float(self._sums[(i, j)][1]),
+                                      "scan_context_distance": dist, "inter_session": 1.0}))
         return out
 
-    def _pgat_scores(self, session: KeynodeDatabase, query: int, centres: list[int]) -> list[float]:
-        """P-GAT probability of (query keynode, each centre): the session's window ending at the query
-        against the map window of ``window_m`` travel centred on each centre, one batched pass."""
+    def _map_window(self, centre: int) -> tuple[int, int]:
+        """Map positions [lo, hi) within ``window_m / 2`` of travel of ``centre`` (sessions of a merged map are
+        ``SESSION_TRAVEL_GAP_M`` apart in travel, so no window spans two)."""
+        half = self.config.detector.pgat.window_m / 2
+        lo = int(np.searchsorted(self._travel, self._travel[centre] - half, side="left"))
+        hi = int(np.searchsorted(self._travel, self._travel[centre] + half, side="right"))
+        return lo, max(hi, centre + 1)
+
+    def _pgat_scores(self, session: KeynodeDatabase, window: np.ndarray,
+                     windows: list[tuple[int, int]]) -> list[np.ndarray]:
+        """P-GAT probabilities of the session's query window against each map window, one batched pass:
+        a list of (len(window), hi - lo) arrays."""
         import torch
 
         from pgat_slam.pgat_detector import stack_subgraphs
 
-        w = self.config.detector.pgat.window_m
-        travel = np.asarray(session.travel[: query + 1])
-        q_nodes = np.arange(int(np.searchsorted(travel, travel[query] - w, side="left")), query + 1)
-        m_windows = []
-        for c in centres:
-            lo = int(np.searchsorted(self._travel, self._travel[c] - w / 2, side="left"))
-            hi = int(np.searchsorted(self._travel, self._travel[c] + w / 2, side="right"))
-            m_windows.append(np.arange(lo, max(hi, c + 1)))
-
         with torch.no_grad():
             dev = next(self.model.parameters()).device
-            pa, da, ma = stack_subgraphs(session, [q_nodes] * len(centres), dev)
-            pb, dbd, mb = stack_subgraphs(self.prior.db, m_windows, dev)
+            pa, da, ma = stack_subgraphs(session, [window] * len(windows), dev)
+            pb, dbd, mb = stack_subgraphs(self.prior.db, [np.arange(lo, hi) for lo, hi in windows], dev)
             prob = self.model(pa, da, ma, pb, dbd, mb)["prob"].cpu().numpy()  # (B, N, M)
-        return [float(prob[b, len(q_nodes) - 1, int(np.nonzero(win == c)[0][0])])
-                for b, (c, win) in enumerate(zip(centres, m_windows))]
+        return [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
+
+
+class InterSessionConsistency(ConsistencyChecker):
+    """PCM (``pgat_slam.consistency``) over inter-session closures, with the prior map as the second chain.
+
+    A closure's ``query`` is a position in the session's odometry chain (``add_keynode`` as in the parent),
+    its ``match`` a position in the prior map. Two closures a, b and the session's odometry between their
+    queries and the map's relative pose between their matches form the cycle
+    ``T_ma_qa @ O_qa_qb @ inv(T_mb_qb) @ inv(P_ma) @ P_mb`` (identity when both are right), weighted as
+    intra-session cycles are: twice the registration noise plus odometry drift over the session travel
+    between the queries and over the straight-line distance between the matches (the map is loop-closed:
+    its error between two keynodes grows with their distance, not with the path between them).
+
+    There is no unary test: nothing relates the two sessions' frames before the first closure (once
+    localised, ``SessionLocaliser`` bounds each closure's correction against the joint graph). The first
+    commit needs ``min_support`` (``multisession.min_agreeing``) mutually consistent closures whose
+    session keynodes span ``min_span_m`` of travel; after that one consistent closure is enough.
+    """
+
+    def __init__(self, config: Config, prior: PriorMap):
+        ms = config.multisession
+        super().__init__(config.consistency.model_copy(update={"min_support": ms.min_agreeing, "enabled": True}))
+        self.map_poses = prior.poses  # (K, 4, 4)
+        self.min_span_m = ms.min_span_m
+
+    def unary_distance(self, c: Closure) -> float:
+        return 0.0
+
+    def pair_distance(self, a: Closure, b: Closure) -> float:
+        P_a, P_b = self.map_poses[a.match], self.map_poses[b.match]
+        cycle = a.T_match_query @ self.relative(a.query, b.query) @ np.linalg.inv(b.T_match_query) \
+            @ np.linalg.inv(P_a) @ P_b  # maps match_a into itself
+        travel = abs(self.travel[a.query] - self.travel[b.query]) + float(np.linalg.norm(P_a[:3, 3] - P_b[:3, 3]))
+        return float(np.sum(tangent(cycle) ** 2 / self._sigmas2(travel, 2)))
+
+    def _enough(self, clique: list[Closure]) -> bool:
+        if self.committed:
+            return True
+        span = [self.travel[c.query] for c in clique]
+        return (len({c.query for c in clique}) >= self.config.min_support
+                and max(span) - min(span) >= self.min_span_m)
+
+    def drop_older_than(self, query: int) -> list[Closure]:
+        """Forget pending closures whose session keynode precedes position ``query``; returns them."""
+        old = [c for c in self.pending if c.query < query]
+        self.pending = [c for c in self.pending if c.query >= query]
+        return old
 
 
 # -- the joint graph ----------------------------------------------------------------------------------------
@@ -316,6 +409,11 @@ class JointGraph:
             self.localised = True
         self.inter += closures
         self._solve()
+
+    def odometry_step(self, keynode_id: int) -> np.ndarray:
+        """(4, 4) the odometry's T_prev_this of a session keynode (the identity for the first)."""
+        k = self._ids.index(keynode_id)
+        return np.eye(4) if k == 0 else np.linalg.inv(self._odom_pose[self._ids[k - 1]]) @ self._odom_pose[keynode_id]
 
     @property
     def keynode_ids(self) -> list[int]:
@@ -402,11 +500,16 @@ class JointGraph:
 # -- the relocalisation logic ---------------------------------------------------------------------------------
 @dataclass
 class SessionLocaliser:
-    """Inter-session detection, verification and the evidence rule for the first localisation.
+    """Inter-session detection, verification, consistency (PCM) and the first localisation.
 
     ``step(session_db, query)`` after the session keynode ``query`` was added to the session's loop
     closer; returns the inter-session closures to add to the joint graph now and, on localisation, the
-    frame change (else None).
+    frame change (else None). Each verified closure is offered to ``InterSessionConsistency``: before
+    localisation it waits ("pending") until ``min_agreeing`` mutually consistent closures of distinct
+    session keynodes spanning ``min_span_m`` of travel exist, which then localise the session together;
+    pending closures older than ``hypothesis_keynodes`` keynodes are dropped. Once localised, a closure
+    must bound its correction against the joint graph (the intra-session plausibility bound) and be
+    consistent with every committed inter-session closure.
     """
 
     prior: PriorMap
@@ -414,18 +517,28 @@ class SessionLocaliser:
     graph: JointGraph
     detector: MapDetector
     decisions: list[LoopDecision] = field(default_factory=list)  # every verified inter-session candidate
-    pending: list[InterClosure] = field(default_factory=list)  # verified, waiting for agreeing evidence
     localised_at: int | None = None  # session keynode id at which the session was localised
+    pcm: InterSessionConsistency | None = None
     _last_inter_travel: float = 0.0
+    _awaiting: set[int] = field(default_factory=set)  # decisions whose closure PCM holds as pending
+
+    def __post_init__(self) -> None:
+        if self.pcm is None:
+            self.pcm = InterSessionConsistency(self.config, self.prior)
 
     def step(self, session: KeynodeDatabase, query: int) -> tuple[list[LoopClosure], np.ndarray | None]:
         ms, vcfg = self.config.multisession, self.config.verification
-        accepted: list[InterClosure] = []
+        self.pcm.add_keynode(self.graph.odometry_step(session.ids[query]))
+        if not self.graph.localised:
+            for old in self.pcm.drop_older_than(query - ms.hypothesis_keynodes + 1):
+                self._settle(old, False, f"rejected: no consistent set of {ms.min_agreeing} inter-session closures "
+                                         f"within {ms.hypothesis_keynodes} keynodes")
+        out: list[LoopClosure] = []
+        T_frame = None
         for cand in self.detector.detect(session, query):
-            j = self.prior.db.index_of(cand.match_id)
-            v = verify(session.clouds[query], self.prior.db.clouds[j], vcfg, yaw_guess=cand.yaw_guess)
+            q, j = session.index_of(cand.query_id), self.prior.db.index_of(cand.match_id)
+            v = verify(session.clouds[q], self.prior.db.clouds[j], vcfg, yaw_guess=cand.yaw_guess)
             T_session_query = self.graph.pose(cand.query_id)
-            T_map_session = self.prior.db.poses[j] @ v.T_match_query @ np.linalg.inv(T_session_query)
             reason = v.reason
             if v.accepted and self.graph.localised:
                 # the same plausibility bound as intra-session closures, against the joint graph
@@ -436,51 +549,50 @@ class SessionLocaliser:
                 if correction > limit:
                     v, reason = replace(v, accepted=False), (f"inconsistent with the joint graph: a {correction:.1f} m "
                                                  f"correction over {travel:.0f} m of travel (> {limit:.1f} m)")
-            elif v.accepted:
-                reason = AWAITING
             self.decisions.append(LoopDecision(
                 query_id=cand.query_id, match_id=cand.match_id, detector=cand.detector, score=float(cand.score),
                 extras={k: float(x) for k, x in cand.extras.items()}, yaw_init_deg=float(np.degrees(v.yaw_init)),
                 fitness=float(v.fitness), inlier_rmse=float(v.inlier_rmse), overlap=float(v.overlap),
-                accepted=bool(v.accepted), reason=reason, T_match_query=np.asarray(v.T_match_query).round(6),
-                query_time=session.timestamps[query], match_time=self.prior.db.timestamps[j]))
-            if v.accepted:
-                info = np.diag([self.config.graph.loop_rot_sigma**-2] * 3 + [self.config.graph.loop_trans_sigma**-2] * 3)
-                closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, info, cand.score, cand.detector, v)
-                accepted.append(InterClosure(closure, T_map_session))
-                break  # one inter-session closure per keynode, like max_closures_per_keynode
-        if self.graph.localised:
-            if accepted:
+                accepted=False, reason=reason, T_match_query=np.asarray(v.T_match_query).round(6),
+                query_time=session.timestamps[q], match_time=self.prior.db.timestamps[j]))
+            if not v.accepted:
+                continue
+            info = np.diag([self.config.graph.loop_rot_sigma**-2] * 3 + [self.config.graph.loop_trans_sigma**-2] * 3)
+            closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, info, cand.score, cand.detector, v)
+            T_map_session = self.prior.db.poses[j] @ v.T_match_query @ np.linalg.inv(T_session_query)
+            status, committed = self.pcm.add(Closure((len(self.decisions) - 1, closure, T_map_session), q, j,
+                                                     v.T_match_query))
+            if status == "pending":
+                self._set(len(self.decisions) - 1, False, AWAITING)
+            elif not committed:
+                self._set(len(self.decisions) - 1, False, f"rejected: {status} (inter-session)")
+            for c in committed:
+                self._settle(c, True, "accepted")
+                out.append(c.key[1])
+            waiting = {c.key[0] for c in self.pcm.pending}
+            for n in [n for n in self._awaiting if n not in waiting]:  # dropped by PCM as inconsistent with a commit
+                if self.decisions[n].reason == AWAITING:
+                    self._set(n, False, "rejected: inconsistent with the committed inter-session closures")
+            self._awaiting = waiting
+            if committed:
+                if not self.graph.localised and T_frame is None:
+                    T_frame = committed[-1].key[2]  # the newest closure's frame change; the graph refines it
+                    self.localised_at = session.ids[query]
                 self._last_inter_travel = session.travel[query]
-            return [a.closure for a in accepted], None
-        # not yet localised: look for min_agreeing closures of distinct keynodes implying the same frame
-        oldest = session.ids[query] - ms.hypothesis_keynodes
-        self.pending = [p for p in self.pending if p.closure.query_id > oldest] + accepted
-        for new in accepted:
-            agreeing = [p for p in self.pending if self._agree(p.T_map_session, new.T_map_session)]
-            travel = [session.travel[session.index_of(p.closure.query_id)] for p in agreeing]
-            if (len({p.closure.query_id for p in agreeing}) >= ms.min_agreeing
-                    and max(travel) - min(travel) >= ms.min_span_m):
-                self.localised_at = session.ids[query]
-                self._last_inter_travel = session.travel[query]
-                self.pending = []
-                chosen = {(p.closure.query_id, p.closure.match_id) for p in agreeing}
-                self._resolve_pending(lambda d: (d.query_id, d.match_id) in chosen,
-                                      "rejected: disagrees with the closures that localised the session")
-                return [p.closure for p in agreeing], new.T_map_session
-        return [], None
+                break  # one committed inter-session step per keynode, like max_closures_per_keynode
+        if T_frame is not None:
+            return out, T_frame
+        return (out if self.graph.localised else []), None
 
-    def _agree(self, A: np.ndarray, B: np.ndarray) -> bool:
-        err_m, err_deg = pose_difference(A, B)
-        return err_m <= self.config.multisession.agree_m and err_deg <= self.config.multisession.agree_deg
+    def _set(self, n: int, accepted: bool, reason: str) -> None:
+        self.decisions[n] = replace(self.decisions[n], accepted=accepted, reason=reason)
 
-    def _resolve_pending(self, confirmed, rejection: str) -> None:
-        """Settle the decisions still awaiting evidence: accepted where ``confirmed(decision)``, else rejected."""
-        for n, d in enumerate(self.decisions):
-            if d.reason == AWAITING:
-                ok = confirmed(d)
-                self.decisions[n] = replace(d, accepted=ok, reason="accepted" if ok else rejection)
+    def _settle(self, c: Closure, accepted: bool, reason: str) -> None:
+        self._set(c.key[0], accepted, reason)
 
     def finish(self) -> None:
         """Closures still waiting when the session ends were never confirmed: recorded as rejected."""
-        self._resolve_pending(lambda d: False, "rejected: no agreeing inter-session closure (session not localised)")
+        for c in self.pcm.pending:
+            if self.decisions[c.key[0]].reason == AWAITING:
+                self._settle(c, False, "rejected: no consistent set of inter-session closures (session not localised)"
+                             if not self.graph.localised else "rejected: never consistent with enough closures")
