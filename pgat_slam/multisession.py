@@ -308,7 +308,7 @@ class InterSessionConsistency(ConsistencyChecker):
     A closure's ``query`` is a position in the session's odometry chain (``add_keynode`` as in the parent),
     its ``match`` a position in the prior map. Two closures a, b and the session's odometry between their
     queries and the map's relative pose between their matches form the cycle
-    ``T_ma_qa @ O_qa_qb @ inv(T_mb_qb) @ inv(P_ma) @ P_mb`` (identity when both are right), weighted as
+    ``T_ma_qa @ O_qa_qb @ inv(T_mb_qb) @ inv(P_mb) @ P_ma`` (identity when both are right), weighted as
     intra-session cycles are: twice the registration noise plus odometry drift over the session travel
     between the queries and over the straight-line distance between the matches (the map is loop-closed:
     its error between two keynodes grows with their distance, not with the path between them).
@@ -331,7 +331,7 @@ class InterSessionConsistency(ConsistencyChecker):
     def pair_distance(self, a: Closure, b: Closure) -> float:
         P_a, P_b = self.map_poses[a.match], self.map_poses[b.match]
         cycle = a.T_match_query @ self.relative(a.query, b.query) @ np.linalg.inv(b.T_match_query) \
-            @ np.linalg.inv(P_a) @ P_b  # maps match_a into itself
+            @ np.linalg.inv(P_b) @ P_a  # maps match_a into itself
         travel = abs(self.travel[a.query] - self.travel[b.query]) + float(np.linalg.norm(P_a[:3, 3] - P_b[:3, 3]))
         return float(np.sum(tangent(cycle) ** 2 / self._sigmas2(travel, 2)))
 
@@ -551,7 +551,9 @@ class SessionLocaliser:
                                                  f"correction over {travel:.0f} m of travel (> {limit:.1f} m)")
             self.decisions.append(LoopDecision(
                 query_id=cand.query_id, match_id=cand.match_id, detector=cand.detector, score=float(cand.score),
-                extras={k: float(x) for k, x in cand.extras.items()}, yaw_init_deg=float(np.degrees(v.yaw_init)),
+                extras={**{k: float(x) for k, x in cand.extras.items()}, "icp_accepted": float(v.accepted),
+                        "query_travel_m": float(session.travel[q]),
+                        "step_keynode": float(session.ids[query]), "step_travel_m": float(session.travel[query])}, yaw_init_deg=float(np.degrees(v.yaw_init)),
                 fitness=float(v.fitness), inlier_rmse=float(v.inlier_rmse), overlap=float(v.overlap),
                 accepted=False, reason=reason, T_match_query=np.asarray(v.T_match_query).round(6),
                 query_time=session.timestamps[q], match_time=self.prior.db.timestamps[j]))
@@ -596,3 +598,35 @@ class SessionLocaliser:
             if self.decisions[c.key[0]].reason == AWAITING:
                 self._settle(c, False, "rejected: no consistent set of inter-session closures (session not localised)"
                              if not self.graph.localised else "rejected: never consistent with enough closures")
+
+
+def replay_localisation(records: list[dict], odometry: np.ndarray, prior: PriorMap, config: Config) -> dict:
+    """The first localisation ``SessionLocaliser``'s rule makes under ``config.multisession`` on a run's recorded
+    inter-session candidates (``inter_session_candidates.json`` of one back end, in order), so other
+    thresholds can be judged on the same verified closures without re-running the session.
+
+    ``odometry`` (S, 4, 4): the session's odometry poses per scan (its ``odometry`` trajectory file); the
+    records give each closure's query scan, keynode travel, ICP verdict and the keynode of the step it was
+    found at. Exact up to localisation (verification does not depend on the rule); returns
+    ``{"at_keynode", "travel_m", "closures"}`` (the records that localised it), or None values and [].
+    """
+    ms = config.multisession
+    pcm = InterSessionConsistency(config, prior)
+    chain: dict[int, int] = {}  # session keynode id -> position in the replayed chain
+    for r in sorted(records, key=lambda r: r["query_id"]):
+        if r["query_id"] not in chain:
+            chain[r["query_id"]] = len(chain)
+            pcm.odometry.append(np.asarray(odometry[r["query_scan"]], dtype=np.float64))
+            pcm.travel.append(float(r["query_travel_m"]))
+    for n, r in enumerate(records):
+        if not r.get("icp_accepted"):
+            continue
+        step = int(r["step_keynode"])
+        oldest = step - ms.hypothesis_keynodes + 1
+        pcm.pending = [c for c in pcm.pending if records[c.key]["query_id"] >= oldest]
+        closure = Closure(n, chain[r["query_id"]], prior.db.index_of(r["match_id"]), np.asarray(r["T_match_query"]))
+        _, committed = pcm.add(closure)
+        if committed:
+            return {"at_keynode": step, "travel_m": float(r["step_travel_m"]),
+                    "closures": [records[c.key] for c in committed]}
+    return {"at_keynode": None, "travel_m": None, "closures": []}

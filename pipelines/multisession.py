@@ -49,9 +49,21 @@ class MultiSessionBackEnd(BackEnd):
         self.closer.update_poses(self.graph.poses())
 
 
-def attach_prior_map(pipeline, prior: PriorMap) -> None:
-    """Turn every loop-closing back end of ``pipeline`` into a multi-session one against ``prior``."""
-    pipeline.backends = [MultiSessionBackEnd.around(b, prior) if b.closes_loops else b for b in pipeline.backends]
+ALONE = "_alone"  # suffix of the single-session twins of ``attach_prior_map(..., single_session_too=True)``
+
+
+def attach_prior_map(pipeline, prior: PriorMap, single_session_too: bool = False) -> None:
+    """Turn every loop-closing back end of ``pipeline`` into a multi-session one against ``prior``; with
+    ``single_session_too`` each also keeps a single-session twin named ``<name>_alone`` on the same keynode
+    stream (the same odometry), so one pass measures the session with and without the map."""
+    twins = []
+    if single_session_too:
+        for b in pipeline.backends:
+            if b.closes_loops:
+                twin = BackEnd.create(b.name, pipeline.config, shared=b.shared)
+                twin.name = b.name + ALONE
+                twins.append(twin)
+    pipeline.backends = [MultiSessionBackEnd.around(b, prior) if b.closes_loops else b for b in pipeline.backends] + twins
 
 
 def _map_frame_reference(pipeline, prior: PriorMap) -> np.ndarray | None:

@@ -15,7 +15,7 @@ COLORS = {"reference": (160, 160, 160), "odometry": detector_spec("none").color}
 
 def color(name: str) -> tuple[int, int, int]:
     """The colour of a trajectory: the reference, odometry, or a registered detector's."""
-    return COLORS[name] if name in COLORS else detector_spec(name).color
+    return COLORS[name] if name in COLORS else detector_spec(name.removesuffix("_alone")).color  # twins: see multisession
 
 
 class PipelineRerunLogger:

@@ -173,11 +173,12 @@ def _staged(path: Path | None, out_dir: Path, staging: Path) -> Path | None:
 def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], overwrite: bool = False,
                  rrd: Path | None = None, spawn_viewer: bool = False, progress: bool = True,
                  max_scans: int | None = None, prior_map=None, map_path: Path | None = None,
-                 save_map: Path | None = None) -> dict:
+                 save_map: Path | None = None, single_session_too: bool = False) -> dict:
     """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json).
 
     ``prior_map`` (a ``pgat_slam.multisession.PriorMap`` read from ``map_path``): the session is run against
-    it (``pipelines.multisession``); ``save_map``: the run's map (merged with the prior one) is written there.
+    it (``pipelines.multisession``); ``save_map``: the run's map (merged with the prior one) is written there;
+    ``single_session_too``: with a prior map, every loop-closing back end also runs without it (``<name>_alone``).
 
     A run stopped by Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.output_folder);
     ``metrics["out_dir"]`` says where the files went.
@@ -196,7 +197,7 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
         if prior_map is not None:
             from pipelines.multisession import attach_prior_map
 
-            attach_prior_map(pipeline, prior_map)
+            attach_prior_map(pipeline, prior_map, single_session_too)
         t0 = time.perf_counter()
         pipeline.run(max_scans=max_scans)
         wall = time.perf_counter() - t0

@@ -211,3 +211,121 @@ def test_maps_of_another_encoder_checkpoint_or_version_are_refused(tmp_path):
     np.savez(tmp_path / "old.npz", **arrays)
     with pytest.raises(MapMismatchError, match="map version"):
         load_map(tmp_path / "old.npz", cfg)
+
+
+# -- inter-session consistency (PCM), the P-GAT map detector, replay, single-session twins ----------------------
+def _pcm_case(min_span_m: float = 20.0):
+    """A prior map on a line (10 m apart) and a session on the same line, 3 m to the side, in its own frame
+    (starting at the identity); returns (checker, exact closure of session keynode k to map keynode k + 2)."""
+    from pgat_slam.consistency import Closure
+    from pgat_slam.multisession import InterSessionConsistency, PriorMap
+
+    cfg = _config()
+    cfg.multisession.min_span_m = min_span_m
+    db = _line_db(8)
+    prior = PriorMap(db, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(8, np.int64), None, None)
+    T_map_session = np.eye(4)
+    T_map_session[:3, 3] = [20.0, 3.0, 0.0]
+    session = _line_db(6)
+    pcm = InterSessionConsistency(cfg, prior)
+    for k in range(6):
+        pcm.add_keynode(np.eye(4) if k == 0 else np.linalg.inv(session.poses[k - 1]) @ session.poses[k])
+
+    def closure(k: int, error_m: float = 0.0) -> Closure:
+        T = np.linalg.inv(db.poses[k + 2]) @ T_map_session @ session.poses[k]
+        T[1, 3] += error_m
+        return Closure(k, k, k + 2, T)
+
+    return pcm, closure
+
+
+def test_inter_session_closures_commit_only_as_a_consistent_spread_set():
+    pcm, closure = _pcm_case()
+    assert pcm.add(closure(0))[0] == "pending"
+    assert pcm.add(closure(1, error_m=6.0))[0] == "pending"  # a false one: alone in its disagreement
+    assert pcm.add(closure(2))[0] == "pending"  # two true closures: not yet min_agreeing (3)
+    status, committed = pcm.add(closure(3))
+    assert status == "committed" and sorted(c.key for c in committed) == [0, 2, 3]
+    assert pcm.add(closure(4, error_m=6.0))[0] == "inconsistent with committed closures"
+    assert pcm.add(closure(5))[0] == "committed"  # once localised one consistent closure is enough
+
+
+def test_agreeing_closures_within_the_span_do_not_localise():
+    pcm, closure = _pcm_case(min_span_m=40.0)
+    for k in range(4):  # 4 exact closures, 30 m of session travel
+        assert pcm.add(closure(k))[0] == "pending"
+    assert pcm.add(closure(4))[0] == "committed"  # 40 m
+
+
+def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
+    import torch
+
+    from pgat_slam.model import PGAT, PGATConfig
+    from pgat_slam.multisession import MapDetector, PriorMap
+
+    torch.manual_seed(0)
+    model = PGAT(PGATConfig(descriptor_dim=4, hidden_dim=8, num_layers=1, num_heads=2, pos_mlp_hidden=[8])).eval()
+    cfg = _config()
+    cfg.detector.pgat.min_probability = 0.01
+    cfg.detector.pgat.window_m = 30.0
+    cfg.multisession.top_k, cfg.multisession.max_candidates = 3, 2
+    rng = np.random.default_rng(0)
+
+    def db_of(n, offset):
+        db = _line_db(n)
+        for k in range(n):
+            d = rng.normal(size=4).astype(np.float32)
+            db.descriptors[k] = d / np.linalg.norm(d)
+            db.contexts[k] = rng.random((4, 8)).astype(np.float32)
+            db.poses[k][1, 3] = offset
+        return db
+
+    mdb = db_of(12, 0.0)
+    prior = PriorMap(mdb, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(12, np.int64), None, None)
+    det = MapDetector(prior, cfg, model)
+    session, seen = db_of(10, 3.0), set()
+    for q in range(10):
+        cands = det.detect(session, q)
+        assert len(cands) <= 2
+        for c in cands:
+            assert c.match_id in mdb.ids and c.detector == "pgat"
+            assert q - 3 <= c.query_id <= q  # within the 30 m query window
+            assert (c.query_id, c.match_id) not in seen
+            seen.add((c.query_id, c.match_id))
+    assert seen  # with a threshold this low, something is proposed
+
+
+def test_replay_reproduces_the_live_localisation(tiny_sequence, tiny_session1, tmp_path):
+    from pgat_slam.multisession import replay_localisation
+
+    _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    b, gt = _session(tiny_session1, prior)
+    assert b.localiser.localised_at is not None
+    own = np.linalg.inv(gt[0]) @ gt
+    odometry = np.repeat(own, STEP, axis=0)  # per scan; keynode k is scan k * STEP
+    records = [d.to_dict() | {"query_scan": d.query_id * STEP} for d in b.localiser.decisions]
+    got = replay_localisation(records, odometry, prior, _config())
+    assert got["at_keynode"] == b.localiser.localised_at
+    assert {(r["query_id"], r["match_id"]) for r in got["closures"]} <= {(d.query_id, d.match_id)
+                                                                            for d in b.localiser.decisions if d.accepted}
+    stricter = _config()
+    stricter.multisession.min_agreeing = 10**6
+    assert replay_localisation(records, odometry, prior, stricter)["at_keynode"] is None
+
+
+def test_single_session_twins_run_beside_the_multisession_back_ends(tiny_sequence, tmp_path):
+    from types import SimpleNamespace
+
+    from pipelines.multisession import attach_prior_map
+
+    _map(tiny_sequence, tmp_path / "map.npz")
+    prior = load_map(tmp_path / "map.npz", _config())
+    cfg = _config()
+    pipeline = SimpleNamespace(config=cfg, backends=[BackEnd.create(n, cfg) for n in ("none", "descriptor")])
+    attach_prior_map(pipeline, prior, single_session_too=True)
+    names = [b.name for b in pipeline.backends]
+    assert names == ["none", "descriptor", "descriptor_alone"]
+    assert isinstance(pipeline.backends[1], MultiSessionBackEnd)
+    assert not isinstance(pipeline.backends[2], MultiSessionBackEnd)
+    assert pipeline.backends[2].closer.config.detector.name == "descriptor"
