@@ -224,7 +224,8 @@ class MapDetector:
         return self._detect_pgat(session, query) if self.model is not None else self._detect_descriptor(session, query)
 
     def _nearest(self, session: KeynodeDatabase, pos: int) -> tuple[np.ndarray, np.ndarray]:
-        """The ``top_k`` nearest map keynodes of session keynode ``pos``: similarities (k,), map positions (k,)."""
+        """The ``top_k`` nearest map keynodes of session keynode ``pos``: similarities (k,), map positions (k,);
+        kept while ``pos`` is in the query window."""
         if pos not in self._hits:
             k = min(self.ms.top_k, len(self.prior.db))
             sims, idx = self._index.search(session.descriptors[pos][None, :].astype(np.float32), k)
@@ -234,7 +235,11 @@ class MapDetector:
 
     def _detect_descriptor(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         ranked = []
-        for sim, j in zip(*self._nearest(session, query)):
+        k = min(self.ms.top_k, len(self.prior.db))
+        sims, idx = self._index.search(session.descriptors[query][None, :].astype(np.float32), k)
+        for sim, j in zip(sims[0], idx[0]):
+            if j < 0:
+                continue
             dist, yaw = yaw_search(session.contexts[query], self.prior.db.contexts[j])
             if dist <= self.config.detector.max_descriptor_distance:
                 ranked.append((float(dist), int(j), float(sim), float(yaw)))

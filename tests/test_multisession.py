@@ -329,3 +329,25 @@ def test_single_session_twins_run_beside_the_multisession_back_ends(tiny_sequenc
     assert isinstance(pipeline.backends[1], MultiSessionBackEnd)
     assert not isinstance(pipeline.backends[2], MultiSessionBackEnd)
     assert pipeline.backends[2].closer.config.detector.name == "descriptor"
+
+
+def test_benchmark_checks_judge_each_done_when_line():
+    from benchmarks.multisession import checks, markdown
+
+    base = {"backend": "descriptor", "status": "localised", "relocalised_after_keynodes": 3, "relocalised_after_m": 25.0,
+            "inter_verified": 60, "inter_kept": 40, "inter_true": 40, "inter_false": 0, "inter_false_before_gnc": 0,
+            "ate_map_frame_m": 0.3, "map_ate_m": 0.3, "single_session_ate_m": 0.35, "odometry_ate_m": 0.35}
+    rows = [base | {"case": "world 0 session 1"},
+            base | {"case": "world 9 session 1", "relocalised_after_m": 140.0, "inter_false": 1, "ate_map_frame_m": 0.5},
+            base | {"case": "world 9 session 2", "status": "not yet localised", "relocalised_after_m": None,
+                    "relocalised_after_keynodes": None, "ate_map_frame_m": None, "inter_kept": 0},
+            base | {"case": "hku1 second half", "backend": "pgat"}]
+    lines = checks(rows)
+    assert lines[0].startswith("simulated: relocalised within 100 m in 1 of 3")
+    assert "in 1 of 3 runs (world 9 session 1 descriptor)" in lines[1]
+    assert "in 1 of 3 runs (not:" in lines[2] and "0.50 > 0.35" in lines[2]
+    assert lines[3].startswith("hku1 halves, pgat: localised after 25 m")
+    text = markdown({"command": "python -m benchmarks.multisession", "wall_s": 60.0, "rows": rows, "checks": lines,
+                     "replay": [], "machine": {"date": "d", "cpu": "c", "logical_cores": 2, "load_average_1_5_15": [1, 1, 1],
+                                               "git_commit": "abc"}})
+    assert "commit abc" in text and text.count("\n| world") == 3
