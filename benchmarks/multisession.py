@@ -36,6 +36,7 @@ WORLDS = "0,9,10"
 HKU1 = REPO.parent / "shared" / "data" / "real" / "hku1_livox_loop"
 LIVOX_CONFIG = REPO / "configs" / "livox_handheld.yaml"
 SWEEP_AGREEING = (2, 3, 4)
+REUSE = False  # --reuse: complete runs already in --work are read back (set in each worker process)
 SWEEP_SPAN_M = (0.0, 10.0, 20.0, 40.0)
 
 app = typer.Typer(add_completion=False)
@@ -80,16 +81,20 @@ def hku1_halves(work: Path) -> tuple[Path, Path] | None:
 def run(seq_path: Path, out: Path, config, detectors: list[str], *, gt: Path | None = None, prior=None,
         map_path: Path | None = None, save_map: Path | None = None, rrd: Path | None = None,
         single_session_too: bool = False) -> dict:
-    """One ``pgat-slam run`` in this process; returns its metrics."""
+    """One ``pgat-slam run`` in this process; returns its metrics. With ``REUSE`` set (``--reuse``), a complete
+    earlier run in ``out`` (and its saved map) is read back instead (marked ``reused`` with its date)."""
     from pgat_slam.datasets import open_sequence
     from pipelines.run import run_sequence
 
+    done = out / "metrics.json"
+    if REUSE and done.is_file() and (save_map is None or save_map.is_file()):
+        m = json.loads(done.read_text())
+        if m.get("complete", True):
+            m["reused"] = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(done.stat().st_mtime))
+            return m
     seq = open_sequence(seq_path, gt=gt)
-    t0 = time.perf_counter()
-    m = run_sequence(seq, out, config, detectors, overwrite=True, rrd=rrd, progress=False, prior_map=prior,
-                     map_path=map_path, save_map=save_map, single_session_too=single_session_too)
-    m["benchmark_wall_s"] = time.perf_counter() - t0
-    return m
+    return run_sequence(seq, out, config, detectors, overwrite=True, rrd=rrd, progress=False, prior_map=prior,
+                        map_path=map_path, save_map=save_map, single_session_too=single_session_too)
 
 
 def ate(metrics: dict, name: str) -> float | None:
@@ -111,7 +116,7 @@ def session_rows(case: str, metrics: dict, map_metrics: dict | None) -> list[dic
             "ate_map_frame_m": r["ate_map_frame_m"], "map_ate_m": r["map_ate_m"],
             "single_session_ate_m": ate(metrics, name + "_alone"), "odometry_ate_m": ate(metrics, "odometry"),
             "map_keynodes": ms["map_keynodes"], "keynodes": metrics.get("keynodes"),
-            "wall_s": round(metrics["benchmark_wall_s"], 1),
+            "wall_s": round(metrics["timing_s"]["wall"], 1), "reused": metrics.get("reused"),
         })
     return rows
 
@@ -164,6 +169,9 @@ def markdown(result: dict) -> str:
     lines = ["# Multi-session (issue 16)", "",
              f"`{result['command']}`: {m['date']}, {result['wall_s'] / 60:.1f} min; {m['cpu']}, {m['logical_cores']} "
              f"logical cores; load average {m['load_average_1_5_15']} at the start; commit {m['git_commit']}.", "",
+             *([f"Runs read back from earlier invocations of the same code (`--reuse`): "
+                + ", ".join(sorted({f"{r['case']} ({r['reused']} UTC)" for r in result["rows"] if r.get("reused")})), ""]
+               if any(r.get("reused") for r in result["rows"]) else []),
              "| case | back end | status | relocalised after | inter-session kept / true / false (false before GNC) "
              "| ATE in the map frame [m] (map's own) | single-session loop-closed ATE [m] | odometry ATE [m] |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -259,12 +267,13 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
     plt.close(fig)
 
 
-def world_case(work: Path, world: int, sessions: list[int], length: float, threads: int) -> tuple[list[dict], list]:
+def world_case(work: Path, world: int, sessions: list[int], length: float, threads: int,
+               reuse: bool = False) -> tuple[list[dict], list]:
     """Session 0 of one world mapped, each of ``sessions`` run against the map: (rows, cases)."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
 
-    _threads(threads)
+    _setup(threads, reuse)
     cfg, both = load_config(None), ["none", "descriptor", "pgat"]
     d0 = work / "runs" / f"w{world}" / "s0"
     map_path = work / "runs" / f"w{world}" / "s0_map.npz"
@@ -282,12 +291,12 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
     return rows, cases
 
 
-def hku1_case(work: Path, threads: int) -> tuple[list[dict], list]:
+def hku1_case(work: Path, threads: int, reuse: bool = False) -> tuple[list[dict], list]:
     """hku1's first half mapped, its second half run against the map: (rows, cases); empty without the data."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
 
-    _threads(threads)
+    _setup(threads, reuse)
     halves = hku1_halves(work)
     if halves is None:
         print(f"skipping hku1: no scans under {HKU1}", flush=True)
@@ -304,7 +313,10 @@ def hku1_case(work: Path, threads: int) -> tuple[list[dict], list]:
     return session_rows("hku1 second half", m, None), [("hku1 second half", d, m["sequence"], map_path, LIVOX_CONFIG)]
 
 
-def _threads(n: int) -> None:
+def _setup(n: int, reuse: bool) -> None:
+    """In a worker process: ``n`` OMP / torch threads, and whether complete runs are reused."""
+    global REUSE
+    REUSE = reuse
     os.environ["OMP_NUM_THREADS"] = str(n)
     import torch
 
@@ -321,6 +333,8 @@ def main(
     out: Path = typer.Option(REPO / "benchmarks" / "results", help="where multisession.json / .md / .png go"),
     threads: int = typer.Option(1, help="OMP / torch threads per process (the machine is shared)"),
     jobs: int = typer.Option(1, help="worlds (and hku1) run in this many processes at once"),
+    reuse: bool = typer.Option(False, help="read back complete runs already in --work instead of running them again "
+                               "(the table marks them; only for runs of the same code)"),
 ) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -331,9 +345,9 @@ def main(
     machine = machine_info()
     out.mkdir(parents=True, exist_ok=True)
     session_list = [int(x) for x in sessions.split(",") if x]
-    tasks = [(world_case, (work, int(w), session_list, length, threads)) for w in worlds.split(",") if w]
+    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse)) for w in worlds.split(",") if w]
     if hku1:
-        tasks.append((hku1_case, (work, threads)))
+        tasks.append((hku1_case, (work, threads, reuse)))
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         results = [f.result() for f in [pool.submit(fn, *args) for fn, args in tasks]]
     rows = [r for rs, _ in results for r in rs]
@@ -344,7 +358,8 @@ def main(
         replay += replay_rows(case, d, name, map_path, cfg)
         if case == "world 0 session 1":
             plot_case(out / "multisession_w0s1.png", d, name, map_path, "descriptor", cfg)
-    result = {"command": "python -m benchmarks.multisession", "machine": machine, "worlds": worlds, "sessions": sessions,
+    command = "python -m benchmarks.multisession" + (" --reuse" if reuse else "")
+    result = {"command": command, "machine": machine, "worlds": worlds, "sessions": sessions,
               "length_m": length, "rows": rows, "checks": checks(rows), "replay": replay,
               "wall_s": time.perf_counter() - t0}
     (out / "multisession.json").write_text(json.dumps(result, indent=1, default=str))
