@@ -231,7 +231,7 @@ def checks(rows: list[dict]) -> list[str]:
     return out
 
 
-def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: str, config) -> None:
+def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: str, config, label: str) -> None:
     """Top-down plot of a run against a map, from its outputs: the prior map's keynode path greyed, the new
     session's trajectory in the map frame, the kept inter-session edges in their own colour."""
     import matplotlib
@@ -247,7 +247,8 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
     poses, _ = read_poses(run_dir / f"{seq_name}_{backend}_poses_kitti.txt")
     records = json.loads((run_dir / "inter_session_candidates.json").read_text())[backend]
     map_xy = prior.poses[:, :2, 3]
-    fig, ax = plt.subplots(figsize=(7, 7))
+    span = np.ptp(np.concatenate([map_xy, poses[:, :2, 3]]), axis=0) + 1.0
+    fig, ax = plt.subplots(figsize=(8, float(np.clip(8 * span[1] / span[0], 3, 9)) + 1))
     ax.plot(map_xy[:, 0], map_xy[:, 1], "-o", color=np.array(PRIOR_COLOR) / 255, ms=3, lw=3, alpha=0.6,
             label=f"prior map (session 0, {len(prior.db)} keynodes)")
     ax.plot(poses[:, 0, 3], poses[:, 1, 3], color="tab:blue", lw=1.2, label="new session (map frame)")
@@ -257,11 +258,14 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
         b = poses[r["query_scan"]][:2, 3]
         ax.plot([a[0], b[0]], [a[1], b[1]], color=np.array(INTER_COLOR) / 255, lw=1.5,
                 label=f"inter-session closures ({len(kept)})" if n == 0 else None)
+    if kept:
+        first = poses[kept[0]["query_scan"]][:2, 3]
+        ax.plot(*first, "*", color="black", ms=12, label="first inter-session closure kept")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{seq_name} against the session-0 map ({backend}); plot of the run's outputs", fontsize=9)
+    ax.set_title(f"{label} against its prior map ({backend} back end): a plot of the run's outputs", fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
@@ -356,8 +360,9 @@ def main(
     for case, d, name, map_path, config_file in cases:
         cfg = load_config(config_file)
         replay += replay_rows(case, d, name, map_path, cfg)
-        if case == "world 0 session 1":
-            plot_case(out / "multisession_w0s1.png", d, name, map_path, "descriptor", cfg)
+        png = {"world 0 session 1": "multisession_w0s1.png", "hku1 second half": "multisession_hku1.png"}.get(case)
+        if png:
+            plot_case(out / png, d, name, map_path, "descriptor", cfg, case)
     command = "python -m benchmarks.multisession" + (" --reuse" if reuse else "")
     result = {"command": command, "machine": machine, "worlds": worlds, "sessions": sessions,
               "length_m": length, "rows": rows, "checks": checks(rows), "replay": replay,
