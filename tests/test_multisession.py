@@ -351,3 +351,25 @@ def test_benchmark_checks_judge_each_done_when_line():
                      "replay": [], "machine": {"date": "d", "cpu": "c", "logical_cores": 2, "load_average_1_5_15": [1, 1, 1],
                                                "git_commit": "abc"}})
     assert "commit abc" in text and text.count("\n| world") == 3
+
+
+def test_merged_map_round_trips_with_both_sessions(tmp_path):
+    """merge() then save_map / load_map: the session's keynodes after the map's, their sessions, the closures,
+    and a travel gap so that no subgraph window spans the two sessions."""
+    from pgat_slam.multisession import SESSION_TRAVEL_GAP_M, PriorMap, merge, save_map
+
+    cfg = _config()
+    mdb, sdb = _line_db(4), _line_db(3)
+    prior = PriorMap(mdb, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(4, np.int64), None, None)
+    db, ids = merge(prior, sdb, dict(zip(sdb.ids, sdb.poses)), dict(zip(mdb.ids, mdb.poses)))
+    assert ids == {0: 4, 1: 5, 2: 6} and db.ids == list(range(7))
+    assert db.travel[4] - db.travel[3] >= SESSION_TRAVEL_GAP_M
+    closures = [(ids[0], 2, np.eye(4))]
+    from pgat_slam.descriptors import make_encoder
+
+    save_map(tmp_path / "merged.npz", db, cfg, make_encoder(cfg.descriptor).name, closures=closures,
+             sessions=np.array([0, 0, 0, 0, 1, 1, 1]), checkpoint_sha256="")
+    back = load_map(tmp_path / "merged.npz", cfg)
+    assert back.db.ids == db.ids and back.sessions.tolist() == [0, 0, 0, 0, 1, 1, 1]
+    np.testing.assert_allclose(np.asarray(back.db.travel), np.asarray(db.travel))
+    assert back.closures.tolist() == [[4, 2]] and back.reference is None
