@@ -180,9 +180,9 @@ def markdown(result: dict) -> str:
                  else f"{r['relocalised_after_keynodes']} keynodes / {r['relocalised_after_m']:.0f} m")
         closures = (f"{r['inter_kept']} / {_fmt(r['inter_true'])} / {_fmt(r['inter_false'])} "
                     f"({_fmt(r['inter_false_before_gnc'])})")
-        ate_map = "-" if r["ate_map_frame_m"] is None else f"{r['ate_map_frame_m']:.2f} ({_fmt(r['map_ate_m'])})"
+        ate_map = "-" if r["ate_map_frame_m"] is None else f"{r['ate_map_frame_m']:.3f} ({_fmt(r['map_ate_m'], 3)})"
         lines.append(f"| {r['case']} | {r['backend']} | {r['status']} | {reloc} | {closures} | {ate_map} "
-                     f"| {_fmt(r['single_session_ate_m'])} | {_fmt(r['odometry_ate_m'])} |")
+                     f"| {_fmt(r['single_session_ate_m'], 3)} | {_fmt(r['odometry_ate_m'], 3)} |")
     lines += ["", "## Done-when checks", ""]
     for c in result["checks"]:
         lines.append(f"- {c}")
@@ -221,7 +221,7 @@ def checks(rows: list[dict]) -> list[str]:
                    + ("" if not false else f" ({', '.join(r['case'] + ' ' + r['backend'] for r in false)})"))
         out.append(f"simulated: map-frame ATE at most the single-session loop-closed ATE in {len(sim) - len(worse)} of "
                    f"{len(sim)} runs" + ("" if not worse else " (not: " + ", ".join(
-                       f"{r['case']} {r['backend']} {_fmt(r['ate_map_frame_m'])} > {_fmt(r['single_session_ate_m'])}"
+                       f"{r['case']} {r['backend']} {_fmt(r['ate_map_frame_m'], 3)} > {_fmt(r['single_session_ate_m'], 3)}"
                        for r in worse) + ")"))
     for r in rows:
         if r["case"].startswith("hku1"):

@@ -345,7 +345,7 @@ def test_benchmark_checks_judge_each_done_when_line():
     lines = checks(rows)
     assert lines[0].startswith("simulated: relocalised within 100 m in 1 of 3")
     assert "in 1 of 3 runs (world 9 session 1 descriptor)" in lines[1]
-    assert "in 1 of 3 runs (not:" in lines[2] and "0.50 > 0.35" in lines[2]
+    assert "in 1 of 3 runs (not:" in lines[2] and "0.500 > 0.350" in lines[2]
     assert lines[3].startswith("hku1 halves, pgat: localised after 25 m")
     text = markdown({"command": "python -m benchmarks.multisession", "wall_s": 60.0, "rows": rows, "checks": lines,
                      "replay": [], "machine": {"date": "d", "cpu": "c", "logical_cores": 2, "load_average_1_5_15": [1, 1, 1],
