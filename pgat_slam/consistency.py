@@ -170,12 +170,16 @@ class ConsistencyChecker:
         if len(self.pending) > self.config.max_pending:
             self.pending.pop(0)
         clique = self._max_clique(self.pending)
-        if closure in clique and self._support(self.committed + clique) >= self.config.min_support:
+        if closure in clique and self._enough(clique):
             self.committed += clique
             self.pending = [p for p in self.pending if p not in clique
                             and all(self.consistent(p, c) for c in clique)]
             return "committed", clique
         return "pending", []
+
+    def _enough(self, clique: list[Closure]) -> bool:
+        """Whether the committed closures plus ``clique`` hold enough support to commit it."""
+        return self._support(self.committed + clique) >= self.config.min_support
 
     def _support(self, closures: list[Closure]) -> int:
         """How many closures a set counts as support: all of them, or (distinct_support) the smaller of its numbers
