@@ -44,6 +44,9 @@ class PGATDetectorConfig(BaseModel):
     window_m: float = Field(100.0, gt=0, description="m of travel spanned by the query and database subgraphs")
     shortlist_k: int = Field(8, ge=1, description="base-descriptor nearest keynodes whose subgraphs P-GAT scores")
     min_probability: float = Field(0.8, gt=0, lt=1, description="averaged P-GAT probability needed to become a candidate")
+    candidates: Literal["union", "pgat"] = Field(
+        "union", description="union: the base descriptor detector's candidates (as `descriptor` proposes them) and "
+        "P-GAT's own, so P-GAT never sends fewer revisits to verification than its base; pgat: P-GAT's own only (the paper)")
     device: str = Field("cpu", description="torch device for P-GAT")
     threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); 1 is fastest for small batches")
 

@@ -103,10 +103,10 @@ class LoopCloser:
 
     def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
-        verified = 0
+        verified: dict[int, int] = defaultdict(int)  # query keynode -> accepted closures (a detector may propose for several)
         for cand in candidates:
-            if verified >= self.config.detector.max_closures_per_keynode:
-                break
+            if verified[cand.query_id] >= self.config.detector.max_closures_per_keynode:
+                continue
             q, match = self.db.index_of(cand.query_id), self.db.index_of(cand.match_id)
             if match >= q:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
@@ -135,7 +135,7 @@ class LoopCloser:
                 )
             )
             if v.accepted:
-                verified += 1
+                verified[cand.query_id] += 1
                 closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v),
                                       cand.score, cand.detector, v)
                 closures += self._check_pcm(q, match, closure)

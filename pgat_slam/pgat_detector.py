@@ -14,6 +14,11 @@ When keynode q arrives:
    query window, so memory stays bounded.
 5. Candidates: for each query-window node, its best database node by averaged probability, if at least
    ``min_probability`` and not yet verified; the best ``max_candidates`` of those, highest first.
+6. With a ``base`` detector (``detector.pgat.candidates: union``, the default): the base descriptor
+   detector's candidates for the query, exactly as ``--detector descriptor`` proposes them and in its
+   order, come first (annotated with P-GAT's averaged probability where P-GAT scored the pair), then
+   P-GAT's own candidates that the base did not propose. Verification decides. So P-GAT never sends
+   fewer revisits to verification than its base, and adds the ones only the subgraph comparison finds.
 Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
 
 With ``cache`` (the default) nothing that a query shares with the previous one is recomputed, and the
@@ -40,7 +45,7 @@ import torch
 
 from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
-from pgat_slam.detectors import DescriptorIndex, KeynodeDatabase, LoopDetector
+from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
 from pgat_slam.model import PGAT, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
@@ -89,8 +94,9 @@ class PGATDetector(LoopDetector):
 
     def __init__(self, model: PGAT, *, window_m: float = 100.0, exclude_recent_m: float = 60.0, shortlist_k: int = 8,
                  min_probability: float = 0.8, max_candidates: int = 3, device: str = "cpu", keep_attention: bool = True,
-                 cache: bool = True):
+                 cache: bool = True, base: DescriptorDetector | None = None):
         self.model = model.to(device).eval()
+        self.base = base  # the base descriptor detector whose candidates are kept (union), or None
         self.window_m = window_m
         self.exclude_recent_m = exclude_recent_m
         self.shortlist_k = shortlist_k
@@ -112,11 +118,17 @@ class PGATDetector(LoopDetector):
             if d.pgat.threads > 0:
                 torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
             model = load_detector_model(config)
+        base = None
+        if d.pgat.candidates == "union":
+            base = DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance,
+                                      d.exclude_recent_s, d.exclude_recent_keynodes)
         return cls(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
                    min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
-                   keep_attention=keep_attention, cache=cache)
+                   keep_attention=keep_attention, cache=cache, base=base)
 
     def reset(self) -> None:
+        if self.base is not None:
+            self.base.reset()
         self._index = DescriptorIndex(self.exclude_recent_m)
         self._sums: dict[tuple[int, int], list[float]] = {}  # (query pos, db pos) -> [sum, count]
         self._verified: set[tuple[int, int]] = set()
@@ -158,6 +170,24 @@ class PGATDetector(LoopDetector):
 
     # -- detection -------------------------------------------------------------------------------------
     def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        if self.base is None:
+            return self._detect_pgat(db, query)
+        base = self.base.detect(db, query)  # best first, as the descriptor detector proposes them
+        keys = [(query, db.index_of(c.match_id)) for c in base]
+        self._verified.update(keys)  # P-GAT does not propose these pairs again
+        own = self._detect_pgat(db, query)
+        kept = []
+        for c, key in zip(base, keys):
+            acc = self._sums.get(key)
+            extras = dict(c.extras, base_candidate=1.0)
+            if acc is not None:
+                extras["pgat_probability"] = acc[0] / acc[1]
+            kept.append(LoopCandidate(query_id=c.query_id, match_id=c.match_id, score=c.score, detector=self.name,
+                                      yaw_guess=c.yaw_guess, extras=extras))
+        return kept + own
+
+    def _detect_pgat(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        """P-GAT's own candidates (steps 1-5 of the module docstring)."""
         travel = self._travel_array(db)
         window = self._query_window(travel, query)
         alive = set(window.tolist())

@@ -136,3 +136,29 @@ def test_closures_measure_the_place_not_the_drifted_odometry(tiny_sequence):
     for d in closer.decisions:
         if d.accepted:
             assert d.odometry_difference_m > 1.0, d  # not the odometry's relative pose
+
+
+def test_closures_per_keynode_count_per_query_keynode(monkeypatch):
+    """max_closures_per_keynode limits each query keynode of a detector's list, not the whole list: a detector
+    that proposes for several keynodes (P-GAT's query window) gets each of them verified."""
+    from pgat_slam import loop_closer as lc
+    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.types import LoopCandidate, Verification
+
+    class Proposer(LoopDetector):
+        name = "proposer"
+
+        def detect(self, db, query):
+            if query != 5:
+                return []
+            return [LoopCandidate(query_id=5, match_id=m, score=1.0, detector=self.name) for m in (0, 1)] + \
+                   [LoopCandidate(query_id=4, match_id=m, score=1.0, detector=self.name) for m in (2, 1)]
+
+    monkeypatch.setattr(lc, "verify", lambda *a, **k: Verification(True, "accepted", np.eye(4), 1.0, 0.0, 1.0))
+    cfg = Config()
+    cfg.detector.exclude_recent_m, cfg.detector.exclude_recent_s, cfg.detector.exclude_recent_keynodes = 0.0, 0.0, 1
+    closer = LoopCloser(cfg, detector=Proposer())
+    points = np.random.default_rng(0).normal(size=(500, 3)) * 10
+    for k in range(6):
+        closer.add_keynode(k, np.eye(4), points, float(k))
+    assert [(d.query_id, d.match_id) for d in closer.decisions] == [(5, 0), (4, 2)]

@@ -199,3 +199,41 @@ def test_detector_refuses_a_checkpoint_trained_for_another_config(tmp_path, chan
     change(cfg)
     with pytest.raises(ValueError, match=named):
         PGATDetector.from_config(cfg)
+
+
+def test_union_keeps_every_base_candidate_first_and_in_order():
+    """detector.pgat.candidates: union: the base descriptor detector's candidates, exactly as it proposes
+    them, lead every keynode's list; P-GAT adds only pairs the base did not propose."""
+    from pgat_slam.detectors import DescriptorDetector
+
+    def base():
+        return DescriptorDetector(80.0, top_k=5, max_candidates=3, max_distance=1.0)
+
+    db = _database(150)
+    alone = base()
+    union = _detector(min_probability=0.0)
+    union.base = base()
+    union.reset()
+    added = 0
+    for q in range(len(db)):
+        want = [(c.query_id, c.match_id) for c in alone.detect(db, q)]
+        got = union.detect(db, q)
+        pairs = [(c.query_id, c.match_id) for c in got]
+        assert pairs[: len(want)] == want
+        assert all(c.extras["base_candidate"] == 1.0 for c in got[: len(want)])
+        assert len(set(pairs)) == len(pairs)  # no pair twice
+        added += len(pairs) - len(want)
+        for c in got:
+            assert db.travel[c.query_id] - db.travel[c.match_id] > union.exclude_recent_m
+    assert added > 0, "P-GAT added no candidate of its own"
+
+
+def test_from_config_builds_the_union_by_default_and_the_paper_detector_on_request(tmp_path):
+    model = PGAT(TINY)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, model, TrainConfig(max_travel=100.0), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")
+    cfg = Config()
+    cfg.detector.pgat.checkpoint = ckpt
+    assert PGATDetector.from_config(cfg).base is not None
+    cfg.detector.pgat.candidates = "pgat"
+    assert PGATDetector.from_config(cfg).base is None
