@@ -136,6 +136,7 @@ class LoopCloser:
             )
             if v.accepted:
                 verified[cand.query_id] += 1
+                self.detector.verified(cand.query_id, cand.match_id)
                 closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v),
                                       cand.score, cand.detector, v)
                 closures += self._check_pcm(q, match, closure)

@@ -17,8 +17,10 @@ When keynode q arrives:
 6. With a ``base`` detector (``detector.pgat.candidates: union``, the default): the base descriptor
    detector's candidates for the query, exactly as ``--detector descriptor`` proposes them and in its
    order, come first (annotated with P-GAT's averaged probability where P-GAT scored the pair), then
-   P-GAT's own candidates that the base did not propose. Verification decides. So P-GAT never sends
-   fewer revisits to verification than its base, and adds the ones only the subgraph comparison finds.
+   P-GAT's own candidates that the base did not propose, for query-window nodes that have no verified
+   closure yet (a second closure of a found revisit adds no recall, only the risk of a wrong one).
+   Verification decides. So P-GAT never sends fewer revisits to verification than its base, and adds
+   the ones only the subgraph comparison finds.
 Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
 
 With ``cache`` (the default) nothing that a query shares with the previous one is recomputed, and the
@@ -132,6 +134,7 @@ class PGATDetector(LoopDetector):
         self._index = DescriptorIndex(self.exclude_recent_m)
         self._sums: dict[tuple[int, int], list[float]] = {}  # (query pos, db pos) -> [sum, count]
         self._verified: set[tuple[int, int]] = set()
+        self._closed: set[int] = set()  # keynode ids with a verified closure (union: P-GAT adds none for them)
         self.last: dict | None = None  # what the last forward pass saw, for visualisation
         self.used_positions: list[tuple[int, int]] = []  # (query, newest db position used): causality audit
         self._travel = np.zeros(0)  # (capacity,) m, db.travel copied as it grows; valid up to _travel_n
@@ -185,6 +188,9 @@ class PGATDetector(LoopDetector):
             kept.append(LoopCandidate(query_id=c.query_id, match_id=c.match_id, score=c.score, detector=self.name,
                                       yaw_guess=c.yaw_guess, extras=extras))
         return kept + own
+
+    def verified(self, query_id: int, match_id: int) -> None:
+        self._closed.add(int(query_id))
 
     def _detect_pgat(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         """P-GAT's own candidates (steps 1-5 of the module docstring)."""
@@ -332,8 +338,11 @@ class PGATDetector(LoopDetector):
 
     def _candidates(self, db: KeynodeDatabase, window: np.ndarray) -> list[LoopCandidate]:
         best: dict[int, tuple[float, int]] = {}
+        closed = self._closed if self.base is not None else set()
         for (i, j), (total, count) in self._sums.items():
             mean = total / count
+            if db.ids[i] in closed:
+                continue
             if (i, j) not in self._verified and mean >= self.min_probability and mean > best.get(i, (-1.0, -1))[0]:
                 best[i] = (mean, j)
         ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))
