@@ -222,3 +222,21 @@ def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, ru
         assert sel["chosen"] > sel["base"]
     with pytest.raises(ValueError, match="needs validation data"):
         train(runs, tiny_model(), tiny_train(tmp_path, selection="ar1", val_fraction=0.0), progress=False)
+
+
+@pytest.mark.parametrize("feature_loss", [0.0, 1.0])
+def test_the_residual_head_trains_the_network_only_with_the_feature_loss(runs, feature_loss):
+    """At the start (correction g = 0) the residual head's loss passes no gradient into P-GAT's layers;
+    the paper's loss on P-GAT's own score (``feature_loss``) does, so the network learns from the first step."""
+    from pgat_slam.learning.training import _pair_loss
+
+    torch.manual_seed(0)
+    model = PGAT(tiny_model())
+    cfg = TrainConfig(feature_loss=feature_loss, device="cpu")
+    index = SubgraphIndex.build(runs, cfg.max_travel)
+    wa, wb = np.arange(0, 8), np.arange(len(index.starts) - 8, len(index.starts))  # run 0 against the last run
+    loss, _ = _pair_loss(model, index, wa, wb, cfg, np.random.default_rng(0), torch.device("cpu"))
+    loss.backward()
+    body = max(float(p.grad.abs().max()) for n, p in model.named_parameters()
+               if n.startswith("layers.") and p.grad is not None)
+    assert (body > 1e-6) == (feature_loss > 0), body

@@ -49,6 +49,10 @@ class TrainConfig(BaseModel):
     selection: Literal["ar1", "last"] = Field(
         "ar1", description="ar1: keep the model (untrained one included) with the best validation AR@1; last: the last epoch"
     )
+    feature_loss: float = Field(
+        1.0, ge=0, description="residual head: weight of the paper's loss on P-GAT's own score 0.5 s_ij + 0.5, added to "
+        "the head's loss (0 = the head's loss only: its gradient into the network is scaled by the correction weight, "
+        "which starts at 0, and the final features collapse to one direction)")
     select_every: int = Field(5, ge=1, description="epochs between validation AR@1 measurements (and the last epoch)")
     head_lr_scale: float = Field(
         20.0, gt=0, description="learning-rate factor of the residual head's three scalars (a, g, b), so g leaves 0 in a short run"

@@ -122,7 +122,17 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
     y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
     a, b = a.to(device), b.to(device)
     out = model(a.pos, a.desc, a.mask, b.pos, b.desc, b.mask)
-    return weighted_bce(out["prob"], y.to(device), w.to(device), cfg.balanced_loss), float(w.sum())
+    y, w = y.to(device), w.to(device)
+    loss = weighted_bce(out["prob"], y, w, cfg.balanced_loss)
+    net = getattr(model, "module", model)  # DDP wraps the model
+    if net.cfg.score_head == "residual" and cfg.feature_loss > 0:
+        # The head's logit a cos(d) + g cos(f) + b passes g times the gradient into the network, and g starts
+        # at 0: alone it leaves the features untrained (measured: all cos(f) = 1). The paper's loss on P-GAT's
+        # own score trains the network as the cosine head does; the head learns how much of it to use.
+        eps = net.cfg.prob_eps
+        own = (0.5 * out["sim"] + 0.5).clamp(eps, 1 - eps)
+        loss = loss + cfg.feature_loss * weighted_bce(own, y, w, cfg.balanced_loss)
+    return loss, float(w.sum())
 
 
 def save_checkpoint(
