@@ -121,8 +121,9 @@ class LoopDetector(ABC):
     def reset(self) -> None:
         """Forget cached state (called after a database is loaded)."""
 
-    def verified(self, query_id: int, match_id: int) -> None:
-        """Told by the loop closer when a candidate of this detector passed verification (default: ignored)."""
+    def closed(self, query_id: int, match_id: int) -> None:
+        """Told by the loop closer when a closure of this detector entered the graph (verified and consistent;
+        default: ignored)."""
 
 
 class NoDetector(LoopDetector):

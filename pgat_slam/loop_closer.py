@@ -136,7 +136,6 @@ class LoopCloser:
             )
             if v.accepted:
                 verified[cand.query_id] += 1
-                self.detector.verified(cand.query_id, cand.match_id)
                 closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, self._information(q, match, v),
                                       cand.score, cand.detector, v)
                 closures += self._check_pcm(q, match, closure)
@@ -172,6 +171,7 @@ class LoopCloser:
             if index != len(self.decisions) - 1:  # a pending closure that this one supports
                 update["committed_with"] = closure.query_id
             self.decisions[index] = replace(self.decisions[index], **update)
+            self.detector.closed(lc.query_id, lc.match_id)
             out.append(lc)
         return out
 

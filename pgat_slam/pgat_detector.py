@@ -17,8 +17,9 @@ When keynode q arrives:
 6. With a ``base`` detector (``detector.pgat.candidates: union``, the default): the base descriptor
    detector's candidates for the query, exactly as ``--detector descriptor`` proposes them and in its
    order, come first (annotated with P-GAT's averaged probability where P-GAT scored the pair), then
-   P-GAT's own candidates that the base did not propose, for query-window nodes that have no verified
-   closure yet (a second closure of a found revisit adds no recall, only the risk of a wrong one).
+   P-GAT's own candidates that the base did not propose, for query-window nodes that have no closure in
+   the graph yet (a second closure of a found revisit adds no recall, only the risk of a wrong one; a
+   closure that waits for consistent support still gets it from P-GAT's candidates).
    Verification decides. So P-GAT never sends fewer revisits to verification than its base, and adds
    the ones only the subgraph comparison finds.
 Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
@@ -134,7 +135,7 @@ class PGATDetector(LoopDetector):
         self._index = DescriptorIndex(self.exclude_recent_m)
         self._sums: dict[tuple[int, int], list[float]] = {}  # (query pos, db pos) -> [sum, count]
         self._verified: set[tuple[int, int]] = set()
-        self._closed: set[int] = set()  # keynode ids with a verified closure (union: P-GAT adds none for them)
+        self._closed: set[int] = set()  # keynode ids with a closure in the graph (union: P-GAT adds none for them)
         self.last: dict | None = None  # what the last forward pass saw, for visualisation
         self.used_positions: list[tuple[int, int]] = []  # (query, newest db position used): causality audit
         self._travel = np.zeros(0)  # (capacity,) m, db.travel copied as it grows; valid up to _travel_n
@@ -189,7 +190,7 @@ class PGATDetector(LoopDetector):
                                       yaw_guess=c.yaw_guess, extras=extras))
         return kept + own
 
-    def verified(self, query_id: int, match_id: int) -> None:
+    def closed(self, query_id: int, match_id: int) -> None:
         self._closed.add(int(query_id))
 
     def _detect_pgat(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:

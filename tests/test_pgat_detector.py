@@ -239,8 +239,8 @@ def test_from_config_builds_the_union_by_default_and_the_paper_detector_on_reque
     assert PGATDetector.from_config(cfg).base is None
 
 
-def test_union_adds_no_candidate_for_a_keynode_with_a_verified_closure():
-    """Once the loop closer reports a verified closure of keynode i, P-GAT's own candidates skip i."""
+def test_union_adds_no_candidate_for_a_keynode_with_a_closure_in_the_graph():
+    """Once the loop closer reports a committed closure of keynode i, P-GAT's own candidates skip i."""
     from pgat_slam.detectors import DescriptorDetector
 
     db = _database(150)
@@ -253,6 +253,6 @@ def test_union_adds_no_candidate_for_a_keynode_with_a_verified_closure():
             if c.extras.get("base_candidate") != 1.0:
                 assert c.query_id not in closed
                 if c.query_id % 2 == 0:
-                    union.verified(c.query_id, c.match_id)
+                    union.closed(c.query_id, c.match_id)
                     closed.add(c.query_id)
     assert closed, "P-GAT proposed nothing of its own"
