@@ -14,6 +14,14 @@ When keynode q arrives:
    query window, so memory stays bounded.
 5. Candidates: for each query-window node, its best database node by averaged probability, if at least
    ``min_probability`` and not yet verified; the best ``max_candidates`` of those, highest first.
+6. With a ``base`` detector (``detector.pgat.candidates: union``, the default): the base descriptor
+   detector's candidates for the query, exactly as ``--detector descriptor`` proposes them and in its
+   order, come first (annotated with P-GAT's averaged probability where P-GAT scored the pair), then
+   P-GAT's own candidates that the base did not propose, for query-window nodes that have no closure in
+   the graph yet (a second closure of a found revisit adds no recall, only the risk of a wrong one; a
+   closure that waits for consistent support still gets it from P-GAT's candidates).
+   Verification decides. So P-GAT never sends fewer revisits to verification than its base, and adds
+   the ones only the subgraph comparison finds.
 Cost per keynode is O(window x shortlist), independent of the map size except for the FAISS search.
 
 With ``cache`` (the default) nothing that a query shares with the previous one is recomputed, and the
@@ -41,7 +49,7 @@ import torch
 
 from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
-from pgat_slam.detectors import DescriptorIndex, KeynodeDatabase, LoopDetector
+from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
 from pgat_slam.model import PGAT, base_similarity, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
@@ -90,8 +98,9 @@ class PGATDetector(LoopDetector):
 
     def __init__(self, model: PGAT, *, window_m: float = 100.0, exclude_recent_m: float = 60.0, shortlist_k: int = 8,
                  min_probability: float = 0.8, max_candidates: int = 3, device: str = "cpu", keep_attention: bool = True,
-                 cache: bool = True):
+                 cache: bool = True, base: DescriptorDetector | None = None):
         self.model = model.to(device).eval()
+        self.base = base  # the base descriptor detector whose candidates are kept (union), or None
         self.window_m = window_m
         self.exclude_recent_m = exclude_recent_m
         self.shortlist_k = shortlist_k
@@ -111,14 +120,21 @@ class PGATDetector(LoopDetector):
             if d.pgat.threads > 0:
                 torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
             model = load_detector_model(config)
+        base = None
+        if d.pgat.candidates == "union":
+            base = DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance,
+                                      d.exclude_recent_s, d.exclude_recent_keynodes)
         return cls(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
                    min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
-                   keep_attention=keep_attention, cache=cache)
+                   keep_attention=keep_attention, cache=cache, base=base)
 
     def reset(self) -> None:
+        if self.base is not None:
+            self.base.reset()
         self._index = DescriptorIndex(self.exclude_recent_m)
         self._sums: dict[tuple[int, int], list[float]] = {}  # (query pos, db pos) -> [sum, count]
         self._verified: set[tuple[int, int]] = set()
+        self._closed: set[int] = set()  # keynode ids with a closure in the graph (union: P-GAT adds none for them)
         self.last: dict | None = None  # what the last forward pass saw, for visualisation
         self.used_positions: list[tuple[int, int]] = []  # (query, newest db position used): causality audit
         self._travel = np.zeros(0)  # (capacity,) m, db.travel copied as it grows; valid up to _travel_n
@@ -157,6 +173,27 @@ class PGATDetector(LoopDetector):
 
     # -- detection -------------------------------------------------------------------------------------
     def detect(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        if self.base is None:
+            return self._detect_pgat(db, query)
+        base = self.base.detect(db, query)  # best first, as the descriptor detector proposes them
+        keys = [(query, db.index_of(c.match_id)) for c in base]
+        self._verified.update(keys)  # P-GAT does not propose these pairs again
+        own = self._detect_pgat(db, query)
+        kept = []
+        for c, key in zip(base, keys):
+            acc = self._sums.get(key)
+            extras = dict(c.extras, base_candidate=1.0)
+            if acc is not None:
+                extras["pgat_probability"] = acc[0] / acc[1]
+            kept.append(LoopCandidate(query_id=c.query_id, match_id=c.match_id, score=c.score, detector=self.name,
+                                      yaw_guess=c.yaw_guess, extras=extras))
+        return kept + own
+
+    def closed(self, query_id: int, match_id: int) -> None:
+        self._closed.add(int(query_id))
+
+    def _detect_pgat(self, db: KeynodeDatabase, query: int) -> list[LoopCandidate]:
+        """P-GAT's own candidates (steps 1-5 of the module docstring)."""
         travel = self._travel_array(db)
         window = self._query_window(travel, query)
         alive = set(window.tolist())
@@ -314,8 +351,11 @@ class PGATDetector(LoopDetector):
 
     def _candidates(self, db: KeynodeDatabase, window: np.ndarray) -> list[LoopCandidate]:
         best: dict[int, tuple[float, int]] = {}
+        closed = self._closed if self.base is not None else set()
         for (i, j), (total, count) in self._sums.items():
             mean = total / count
+            if db.ids[i] in closed:
+                continue
             if (i, j) not in self._verified and mean >= self.min_probability and mean > best.get(i, (-1.0, -1))[0]:
                 best[i] = (mean, j)
         ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))
