@@ -12,6 +12,8 @@ odometry:
     step_slack_m: 2.0
     step_slack_deg: 5.0
     yaw_search_deg: [15.0, 30.0]
+  priors:
+    mode: always          # keyframes: every step may be a gap or a turn the constant velocity misses
 keynodes:
   spacing_m: 10.0
   cloud: scan             # one 360 deg scan of ~13k points is enough, and it is the keynode's own evidence

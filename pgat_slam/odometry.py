@@ -20,7 +20,7 @@ trajectory never moved while the scans changed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
@@ -109,6 +109,38 @@ class OdometryHealthConfig(BaseModel):
         return self
 
 
+class OdometryPriorsConfig(BaseModel):
+    """First guesses for a registration besides KISS-ICP's constant velocity (tried before the health check).
+
+    KISS-ICP predicts each scan at the previous pose times the previous step. On keyframe data the time step
+    varies (gaps of tens of metres, stops) and the sensor turns between keyframes, so that guess can be
+    metres and degrees off; point-to-point ICP along a street then stays where it starts. When ``mode``
+    says so, the scan is also registered from (a) the previous step scaled by the actual time step and
+    (b) a coarse alignment to the previous scan that needs no motion model (Scan Context yaw
+    hypotheses, then the bird's-eye-view correlation shift for each, as loop verification does); the
+    result with the most inliers against the local map is kept.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["off", "gaps", "always"] = Field(
+        "gaps", description="off: constant velocity only (KISS-ICP); gaps: the other guesses too when the time "
+        "step is a gap or the motion is unknown (second scan); always: on every scan (keyframe data)")
+    gap_ratio: float = Field(1.5, gt=1, description="a time step this many times longer or shorter than the "
+                             "previous one (or the scan period) is a gap")
+    max_velocity_scale: float = Field(5.0, gt=1, description="most the previous step is stretched by (stops)")
+    coarse: bool = Field(True, description="include the coarse alignment to the previous scan")
+    coarse_cell_m: float = Field(1.0, gt=0, description="m; cell of the bird's-eye-view structure images")
+    coarse_radius_m: Optional[float] = Field(None, gt=0, description="m; range of the coarse alignment's images "
+                                             "and Scan Context; None = data.max_range (long gaps need the far overlap)")
+    coarse_max_shift_m: float = Field(30.0, gt=0, description="m; largest shift the coarse alignment searches")
+    coarse_yaw_range_deg: float = Field(30.0, ge=0, le=180, description="deg; yaws searched either side of none")
+    coarse_yaw_step_deg: float = Field(2.0, gt=0, description="deg; step of the yaw grid")
+    coarse_candidates: int = Field(2, ge=1, description="distinct coarse alignments registered with ICP")
+    switch_margin: float = Field(0.02, ge=0, description="inlier share another guess needs over the constant "
+                                 "velocity's to replace it")
+
+
 class OdometryConfig(BaseModel):
     """KISS-ICP's own configuration sections; voxel_size None means max_range / 100 as in kiss-icp."""
 
@@ -119,6 +151,7 @@ class OdometryConfig(BaseModel):
     registration: OdometryRegistration = Field(default_factory=OdometryRegistration)
     adaptive_threshold: OdometryThreshold = Field(default_factory=OdometryThreshold)
     health: OdometryHealthConfig = Field(default_factory=OdometryHealthConfig)
+    priors: OdometryPriorsConfig = Field(default_factory=OdometryPriorsConfig)
     deterministic: bool = Field(False, description="bit-identical reruns: one thread for KISS-ICP, Open3D, FAISS and "
                                 "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
 
@@ -195,6 +228,69 @@ def _inlier_share(tree: "spatial.cKDTree", points: np.ndarray, tol: float) -> fl
     return float(np.mean(np.isfinite(dist)))
 
 
+def voxel_centroids(points: np.ndarray, cell: float, radius: float) -> np.ndarray:
+    """(M, 3) centroids of the ``cell``-voxels occupied by ``points`` (N, 3) within ``radius`` (m, horizontal)."""
+    points = points[np.einsum("ij,ij->i", points[:, :2], points[:, :2]) <= radius * radius]
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    _, inverse, counts = np.unique(np.floor(points / cell).astype(np.int64), axis=0, return_inverse=True,
+                                   return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None]
+
+
+def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPriorsConfig,
+                      yaws: list[float] = (), centers: list[np.ndarray] = ()) -> list[np.ndarray]:
+    """Candidate T_match_query (4, 4) of two scans (N, 3) and (M, 3), each in its own sensor frame, from no motion
+    model, best first: a grid of yaws (``coarse_yaw_range_deg`` in ``coarse_yaw_step_deg`` steps, plus ``yaws``,
+    rad, and the Scan Context hypotheses), each with the shift of the bird's-eye-view correlation of structure
+    above the ground (pgat_slam.verification's bev_translation) within ``coarse_max_shift_m`` of no shift and of
+    each of ``centers`` ((2,) predicted xy shifts, m: a long gap); ranked by the share of the query's structure
+    voxels that land within a cell of the match's, ``coarse_candidates`` distinct ones returned.
+
+    A grid and not Scan Context alone: between consecutive scans metres apart, near structure moves between
+    Scan Context sectors and its best shift was measured 9 deg off on a straight road."""
+    from pgat_slam.verification import VerificationConfig, bev_translation, structure_mask, yaw_hypotheses
+
+    cell, radius = config.coarse_cell_m, config.coarse_radius_m or 100.0
+    q, m = voxel_centroids(query, cell, radius), voxel_centroids(match, cell, radius)
+    qs = q[structure_mask(q, 2.0 * cell, 0.3)]
+    ms = m[structure_mask(m, 2.0 * cell, 0.3)]
+    if min(len(qs), len(ms)) < 10:
+        return []
+    grid = np.radians(np.arange(-config.coarse_yaw_range_deg, config.coarse_yaw_range_deg + 1e-9,
+                                config.coarse_yaw_step_deg))
+    sc = VerificationConfig(yaw_max_range=radius, num_yaw_hypotheses=2)
+    tree = spatial.cKDTree(ms[:, :2])
+    scored = []
+    for yaw in [*grid, *yaws, *yaw_hypotheses(q, m, sc)]:
+        for c in [np.zeros(2), *centers]:
+            T = np.eye(4)
+            T[:3, :3] = transform.Rotation.from_euler("z", yaw).as_matrix()
+            T[:2, 3] = c + bev_translation(q[:, :2] @ T[:2, :2].T + c, m[:, :2], cell, radius, config.coarse_max_shift_m)
+            xy = qs[:, :2] @ T[:2, :2].T + T[:2, 3]
+            scored.append((_inlier_share(tree, xy, cell), T))
+    scored.sort(key=lambda c: -c[0])
+    out: list[np.ndarray] = []
+    for _, T in scored:
+        if all(max(pose_difference(T, U)[0] / 2.0, pose_difference(T, U)[1] / 5.0) > 1.0 for U in out):
+            out.append(T)  # distinct: more than 2 m or 5 deg from every one kept
+        if len(out) == config.coarse_candidates:
+            break
+    return out
+
+
+def _structure_points(points: np.ndarray) -> np.ndarray:
+    """The points (N, 3) above the ground (all of them when fewer than 20 are): what candidate poses are scored
+    on, since the ground alone fits anywhere on a road, and best where the map is densest (no motion)."""
+    from pgat_slam.verification import structure_mask
+
+    keep = structure_mask(points, 2.0, 0.3)
+    return points[keep] if keep.sum() >= 20 else points
+
+
 @dataclass
 class OdometryHealth:
     """How far a run's odometry can be trusted; ``as_dict`` is what metrics.json holds."""
@@ -232,6 +328,8 @@ class Odometry:
         self._period: float | None = None  # the sensor's scan period, s (for deskewing across gaps)
         self._prev_tree = None  # scipy cKDTree of the previous scan's registration points, world frame
         self._inliers: list[float] = []  # recent inlier shares
+        self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
+        self.last_prior = "velocity"  # the first guess the last registration started from
 
     def set_scan_period(self, period: float | None) -> None:
         """The sensor's nominal scan period (median time step); deskewing uses it across time gaps."""
@@ -258,9 +356,7 @@ class Odometry:
         frame = kiss.preprocessor.preprocess(np.ascontiguousarray(points, dtype=np.float64), stamps, deskew_delta)
         source, frame_downsample = kiss.voxelize(frame)
         sigma = kiss.adaptive_threshold.get_threshold()
-        prior = last_pose @ last_delta
-        pose = kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
-                                                     max_correspondance_distance=3 * sigma, kernel=sigma)
+        prior, pose = self._register_from_priors(frame, source, last_pose, last_delta, sigma, dt)
         if self.config.health.enabled and len(source):
             if not kiss.local_map.empty():
                 pose = self._check_and_recover(source, pose, last_pose, last_delta, sigma, dt)
@@ -278,6 +374,66 @@ class Odometry:
             self._last_dt = dt if dt is not None else self._last_dt
             self._last_time = float(time)
         return pose.copy()
+
+    # -- first guesses -------------------------------------------------------------------------------------
+    def _is_gap(self, dt: float | None) -> bool:
+        """Whether the time step ``dt`` breaks the constant-velocity assumption (or the motion is unknown)."""
+        if self.health.scans == 1:
+            return True  # the second scan: no previous step to extrapolate
+        r = self.config.priors.gap_ratio
+        refs = [x for x in (self._last_dt, self._period) if x]
+        return dt is not None and any(not ref / r <= dt <= ref * r for ref in refs)
+
+    def _first_guesses(self, frame: np.ndarray, last_pose: np.ndarray, last_delta: np.ndarray,
+                       dt: float | None) -> list[tuple[str, np.ndarray]]:
+        """Named first guesses (4, 4), world frame; the constant-velocity one first."""
+        c = self.config.priors
+        guesses = [("velocity", last_pose @ last_delta)]
+        if c.mode == "off" or self._kiss.local_map.empty():
+            return guesses
+        if c.mode == "gaps" and not self._is_gap(dt):
+            return guesses
+        if dt is not None and self._last_dt and self.health.scans > 1:
+            s = float(np.clip(dt / self._last_dt, 1.0 / c.max_velocity_scale, c.max_velocity_scale))
+            if abs(s - 1.0) > 0.05:
+                guesses.append(("velocity_x_dt", last_pose @ scale_motion(last_delta, s)))
+        if c.coarse and self._prev_points is not None:
+            yaw_v = float(transform.Rotation.from_matrix(last_delta[:3, :3]).as_euler("zyx")[0])
+            step = guesses[-1][1] if guesses[-1][0] == "velocity_x_dt" else None  # a long gap: search around it too
+            centers = [] if step is None else [(np.linalg.inv(last_pose) @ step)[:2, 3]]
+            centers = [x for x in centers if np.linalg.norm(x) > c.coarse_max_shift_m / 2]
+            if c.coarse_radius_m is None:
+                c = c.model_copy(update={"coarse_radius_m": self.config.data.max_range})
+            for k, T in enumerate(coarse_alignments(frame, self._prev_points, c, yaws=[yaw_v], centers=centers)):
+                guesses.append((f"coarse{k}", last_pose @ T))
+        return guesses
+
+    def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
+        """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
+        kiss = self._kiss
+        guesses = self._first_guesses(frame, last_pose, last_delta, dt)
+        self._prev_points = frame
+
+        def align(prior):
+            return kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
+                                                         max_correspondance_distance=3 * sigma, kernel=sigma)
+
+        self.last_prior = "velocity"
+        if len(guesses) == 1 or not len(source):
+            return guesses[0][1], align(guesses[0][1])
+        map_points = kiss.local_map.point_cloud()
+        near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
+        tree = spatial.cKDTree(map_points[near])
+        scored = _structure_points(source)
+        best = None
+        for name, prior in guesses:
+            pose = align(prior)
+            share = _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
+            margin = 0.0 if best is None or best[0] != "velocity" else self.config.priors.switch_margin
+            if best is None or share > best[3] + margin:
+                best = (name, prior, pose, share)
+        self.last_prior = best[0]
+        return best[1], best[2]
 
     # -- the failure check ---------------------------------------------------------------------------------
     def _bounds(self, dt: float | None) -> tuple[float, float] | None:
@@ -360,9 +516,10 @@ class Odometry:
         near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
         tree = spatial.cKDTree(map_points[near])
         tol = self._voxel
+        scored = _structure_points(source)
 
         def score(pose):
-            return _inlier_share(tree, source @ pose[:3, :3].T + pose[:3, 3], tol)
+            return _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], tol)
 
         def ratio(pose):
             return self._plausible(np.linalg.inv(last_pose) @ pose, bounds)[1]

@@ -1,0 +1,116 @@
+"""``python -m benchmarks.odometry_trace SEQUENCE [--config C] [--gt G]``: where and why the odometry breaks.
+
+Runs only the odometry (pgat_slam.odometry.Odometry, the pipeline's front end, with the config's
+``odometry`` section) on a sequence and prints, per scan: the time step, the reference's step (m, deg),
+the odometry's step error against it (m, deg: the relative pose of consecutive scans, so an error shows at
+the scan where it happens, not carried on), the accumulated rotation error (both trajectories relative to
+their first pose, as the suite's ``rot`` column), the prior the health check kept and the inlier share.
+``--worst K`` lists only the K scans with the largest step rotation error (and the first scan past 5 deg
+of accumulated error); ``--csv`` writes every row.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from pgat_slam.metrics import pose_difference
+
+app = typer.Typer(add_completion=False)
+
+
+def rotation_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """Per pose (N,), deg: the rotation of ``est`` (N, 4, 4) relative to its first pose against ``gt``'s."""
+    r_gt = np.einsum("ji,njk->nik", gt[0, :3, :3], gt[:, :3, :3])
+    r_est = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
+    err = np.einsum("nji,njk->nik", r_gt, r_est)
+    cos = np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
+def step_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """(N, 4): per scan i >= 1 the reference step (m, deg) and the odometry step's error against it (m, deg)."""
+    out = np.zeros((len(gt), 4))
+    for i in range(1, len(gt)):
+        g = np.linalg.inv(gt[i - 1]) @ gt[i]
+        e = np.linalg.inv(est[i - 1]) @ est[i]
+        out[i, :2] = pose_difference(np.eye(4), g)
+        out[i, 2:] = pose_difference(g, e)
+    return out
+
+
+def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
+    """Run the odometry over ``sequence`` (a ScanSequence) and return one row per scan."""
+    from pgat_slam.odometry import Odometry
+
+    odo = Odometry(config.odometry)
+    times = sequence.times
+    n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
+    if times is not None and len(times) > 1:
+        steps = np.diff(np.asarray(times, dtype=np.float64))
+        odo.set_scan_period(float(np.median(steps[steps > 0])) if np.any(steps > 0) else None)
+    rows, poses = [], []
+    for i in range(n):
+        points, stamps = sequence[i]
+        failures = odo.health.failures
+        pose = odo.register(np.asarray(points, dtype=np.float64), stamps,
+                            time=None if times is None else float(times[i]))
+        poses.append(pose)
+        rec = odo.health.records[-1] if odo.health.failures > failures and odo.health.records else None
+        rows.append({"scan": i, "points": len(points), "dt": float(times[i] - times[i - 1]) if times is not None and i else 0.0,
+                     "failed": odo.health.failures > failures, "first_guess": odo.last_prior,
+                     "prior": rec["prior"] if rec else "",
+                     "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan")})
+    est = np.asarray(poses)
+    gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[:n]
+    if gt is not None and np.all(np.isfinite(gt)):
+        rot = rotation_errors(gt, est)
+        steps = step_errors(gt, est)
+        for r, a, s in zip(rows, rot, steps):
+            r.update(rot_err=float(a), gt_step_m=float(s[0]), gt_step_deg=float(s[1]), step_err_m=float(s[2]),
+                     step_err_deg=float(s[3]))
+    return rows
+
+
+@app.command()
+def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config"),
+         gt: Optional[Path] = typer.Option(None, "--gt"), max_scans: Optional[int] = typer.Option(None, "--max-scans"),
+         worst: int = typer.Option(0, "--worst", help="print only the K worst steps (0: every scan)"),
+         csv_out: Optional[Path] = typer.Option(None, "--csv")):
+    from pgat_slam.config import load_config
+    from pgat_slam.datasets import open_sequence
+
+    rows = trace(open_sequence(sequence, gt=gt), load_config(config), max_scans)
+    if csv_out is not None:
+        with open(csv_out, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[-1]))
+            w.writeheader()
+            w.writerows(rows)
+    has_gt = "rot_err" in rows[-1]
+    show = rows
+    if worst and has_gt:
+        show = sorted(rows, key=lambda r: -r["step_err_deg"])[:worst]
+        first = next((r for r in rows if r["rot_err"] > 5.0), None)
+        if first is not None and first not in show:
+            show.append(first)
+        show = sorted(show, key=lambda r: r["scan"])
+    for r in show:
+        line = f"{r['scan']:5d} pts {r['points']:6d} dt {r['dt']:6.2f}"
+        if has_gt:
+            line += (f" gt {r['gt_step_m']:6.2f} m {r['gt_step_deg']:5.1f} deg | err {r['step_err_m']:6.2f} m "
+                     f"{r['step_err_deg']:6.2f} deg | rot {r['rot_err']:6.1f}")
+        line += f" | inl {r['inliers']:.2f} {r['first_guess']} {r['prior']} {r['why']}"
+        print(line)
+    if has_gt:
+        rot = np.array([r["rot_err"] for r in rows])
+        first = next((r["scan"] for r in rows if r["rot_err"] > 5.0), None)
+        print(f"max rot err {rot.max():.1f} deg; first scan past 5 deg: {first}; "
+              f"failures {sum(r['failed'] for r in rows)}")
+
+
+if __name__ == "__main__":
+    app()
