@@ -399,14 +399,25 @@ class Odometry:
                 guesses.append(("velocity_x_dt", last_pose @ scale_motion(last_delta, s)))
         if c.coarse and self._prev_points is not None:
             yaw_v = float(transform.Rotation.from_matrix(last_delta[:3, :3]).as_euler("zyx")[0])
-            step = guesses[-1][1] if guesses[-1][0] == "velocity_x_dt" else None  # a long gap: search around it too
-            centers = [] if step is None else [(np.linalg.inv(last_pose) @ step)[:2, 3]]
-            centers = [x for x in centers if np.linalg.norm(x) > c.coarse_max_shift_m / 2]
+            centers = self._gap_centers(last_delta, dt)
             if c.coarse_radius_m is None:
                 c = c.model_copy(update={"coarse_radius_m": self.config.data.max_range})
             for k, T in enumerate(coarse_alignments(frame, self._prev_points, c, yaws=[yaw_v], centers=centers)):
                 guesses.append((f"coarse{k}", last_pose @ T))
         return guesses
+
+    def _gap_centers(self, last_delta: np.ndarray, dt: float | None) -> list[np.ndarray]:
+        """(2,) xy shifts, m, around which the coarse alignment also searches: every ``coarse_max_shift_m`` along the
+        previous step's direction, out to where the previous speed would carry the sensor in ``dt`` (at most
+        max_range). Along a straight line, not the previous step's arc: after a gap the turn is unknown."""
+        c = self.config.priors
+        t = last_delta[:2, 3]
+        norm = float(np.linalg.norm(t))
+        if dt is None or not self._last_dt or norm < 0.1:
+            return []
+        reach = min(norm * dt / self._last_dt, self.config.data.max_range)
+        return [t / norm * d for d in np.arange(c.coarse_max_shift_m, reach + c.coarse_max_shift_m / 2,
+                                                 c.coarse_max_shift_m)]
 
     def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
         """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
