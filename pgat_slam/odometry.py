@@ -264,12 +264,15 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
                                 config.coarse_yaw_step_deg))
     sc = VerificationConfig(yaw_max_range=radius, num_yaw_hypotheses=2)
     tree = spatial.cKDTree(ms[:, :2])
+    # bev_translation's image counts voxels per column minus one (the ground); structure columns given twice
+    # make it their binary occupancy, what the ranking below counts, so tall walls do not outweigh the rest
+    q2, m2 = (np.repeat(np.unique(np.floor(x[:, :2] / cell), axis=0) * cell + cell / 2, 2, axis=0) for x in (qs, ms))
     scored = []
     for yaw in [*grid, *yaws, *yaw_hypotheses(q, m, sc)]:
         for c in [np.zeros(2), *centers]:
             T = np.eye(4)
             T[:3, :3] = transform.Rotation.from_euler("z", yaw).as_matrix()
-            T[:2, 3] = c + bev_translation(q[:, :2] @ T[:2, :2].T + c, m[:, :2], cell, radius, config.coarse_max_shift_m)
+            T[:2, 3] = c + bev_translation(q2 @ T[:2, :2].T + c, m2, cell, radius, config.coarse_max_shift_m)
             xy = qs[:, :2] @ T[:2, :2].T + T[:2, 3]
             scored.append((_inlier_share(tree, xy, cell), T))
     scored.sort(key=lambda c: -c[0])
