@@ -68,6 +68,9 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
     est = np.asarray(poses)
     gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[:n]
     if gt is not None and np.all(np.isfinite(gt)):
+        from pgat_slam.metrics import trajectory_metrics
+
+        rows[-1]["ate_m"] = float(trajectory_metrics(gt, est)["ate_m"])
         rot = rotation_errors(gt, est)
         steps = step_errors(gt, est)
         for r, a, s in zip(rows, rot, steps):
@@ -87,7 +90,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
     rows = trace(open_sequence(sequence, gt=gt), load_config(config), max_scans)
     if csv_out is not None:
         with open(csv_out, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[-1]))
+            w = csv.DictWriter(f, fieldnames=list(rows[-1]), restval="")
             w.writeheader()
             w.writerows(rows)
     has_gt = "rot_err" in rows[-1]
@@ -108,7 +111,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
     if has_gt:
         rot = np.array([r["rot_err"] for r in rows])
         first = next((r["scan"] for r in rows if r["rot_err"] > 5.0), None)
-        print(f"max rot err {rot.max():.1f} deg; first scan past 5 deg: {first}; "
+        print(f"ATE {rows[-1]['ate_m']:.2f} m; max rot err {rot.max():.1f} deg; first scan past 5 deg: {first}; "
               f"failures {sum(r['failed'] for r in rows)}")
 
 

@@ -137,6 +137,10 @@ class OdometryPriorsConfig(BaseModel):
     coarse_yaw_range_deg: float = Field(30.0, ge=0, le=180, description="deg; yaws searched either side of none")
     coarse_yaw_step_deg: float = Field(2.0, gt=0, description="deg; step of the yaw grid")
     coarse_candidates: int = Field(2, ge=1, description="distinct coarse alignments registered with ICP")
+    max_reverse_mps: Optional[float] = Field(5.0, gt=0, description="m/s; a guess whose step runs backwards along "
+                                             "the previous step's direction faster than this (plus 1 m) is dropped: "
+                                             "after a gap, a place behind the sensor that it has mapped densely fits "
+                                             "better than the right one ahead, whose far part is new; None: no bound")
     switch_margin: float = Field(0.02, ge=0, description="inlier share another guess needs over the constant "
                                  "velocity's to replace it")
 
@@ -422,6 +426,14 @@ class Odometry:
         return [t / norm * d for d in np.arange(c.coarse_max_shift_m, reach + c.coarse_max_shift_m / 2,
                                                  c.coarse_max_shift_m)]
 
+    def _reverses(self, step: np.ndarray, last_delta: np.ndarray, dt: float | None) -> bool:
+        """Whether ``step`` (4, 4) runs backwards along the previous step's direction beyond ``max_reverse_mps``."""
+        bound = self.config.priors.max_reverse_mps
+        t = last_delta[:3, 3]
+        if bound is None or dt is None or np.linalg.norm(t) < 0.5:
+            return False
+        return float(-step[:3, 3] @ t / np.linalg.norm(t)) > bound * dt + 1.0
+
     def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
         """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
         kiss = self._kiss
@@ -442,6 +454,8 @@ class Odometry:
         best = None
         for name, prior in guesses:
             pose = align(prior)
+            if name != "velocity" and self._reverses(np.linalg.inv(last_pose) @ pose, last_delta, dt):
+                continue
             share = _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
             margin = 0.0 if best is None or best[0] != "velocity" else self.config.priors.switch_margin
             if best is None or share > best[3] + margin:
