@@ -137,7 +137,7 @@ class OdometryPriorsConfig(BaseModel):
     coarse_yaw_range_deg: float = Field(30.0, ge=0, le=180, description="deg; yaws searched either side of none")
     coarse_yaw_step_deg: float = Field(2.0, gt=0, description="deg; step of the yaw grid")
     coarse_candidates: int = Field(2, ge=1, description="distinct coarse alignments registered with ICP")
-    max_reverse_mps: Optional[float] = Field(5.0, gt=0, description="m/s; a guess whose step runs backwards along "
+    max_reverse_mps: Optional[float] = Field(2.0, gt=0, description="m/s; a guess whose step runs backwards along "
                                              "the previous step's direction faster than this (plus 1 m) is dropped: "
                                              "after a gap, a place behind the sensor that it has mapped densely fits "
                                              "better than the right one ahead, whose far part is new; None: no bound")

@@ -123,4 +123,4 @@ def test_a_guess_that_reverses_fast_is_dropped():
     back[0, 3], forward[0, 3] = -20.0, 30.0
     assert odo._reverses(back, last, dt=1.0)
     assert not odo._reverses(forward, last, dt=1.0)
-    assert not odo._reverses(back, last, dt=10.0), "20 m back in 10 s is within 5 m/s"
+    assert not odo._reverses(back, last, dt=10.0), "20 m back in 10 s is within 2 m/s (+1 m)"
