@@ -1,7 +1,11 @@
 """LiDAR odometry: KISS-ICP's own components, with a failure check and recovery around each registration.
 
 Each scan is registered as KISS-ICP does (deskew, voxelise, ICP against the local map from the
-constant-velocity guess, adaptive threshold, map update). Then the result is checked:
+constant-velocity guess, adaptive threshold, map update); where ``priors.mode`` says so (keyframe data:
+every scan; otherwise the second scan and time gaps) it is also registered from guesses that need no
+constant velocity (that velocity stretched to the actual time step, and a coarse yaw-grid + bird's-eye-view
+alignment to the previous scan) and the result whose structure fits the local map best is kept
+(:class:`OdometryPriorsConfig`). Then the result is checked:
 
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
   bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``);
