@@ -15,7 +15,7 @@ odometry:
     step_slack_deg: 10.0
     yaw_search_deg: [15.0, 30.0, 45.0]
   priors:
-    mode: off             # keyframe steps vary 0.2-0.6 s: not yet measured with the gap priors
+    mode: "off"           # keyframe steps vary 0.2-0.6 s: not yet measured with the gap priors
 keynodes:
   spacing_m: 1.0          # short: handheld
   cloud: submap           # a single Livox scan is too sparse and narrow: the keynode's own neighbouring scans
