@@ -29,7 +29,7 @@ from typing import Literal, Optional
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 from kiss_icp.config.parser import KISSConfig
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pgat_slam.lazy import LazyModule
 from pgat_slam.metrics import pose_difference
@@ -147,6 +147,11 @@ class OdometryPriorsConfig(BaseModel):
                                              "better than the right one ahead, whose far part is new; None: no bound")
     switch_margin: float = Field(0.02, ge=0, description="inlier share another guess needs over the constant "
                                  "velocity's to replace it")
+
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _yaml_off(cls, v):
+        return "off" if v is False else v  # YAML reads a bare `off` as false
 
 
 class OdometryConfig(BaseModel):

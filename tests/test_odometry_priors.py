@@ -124,3 +124,11 @@ def test_a_guess_that_reverses_fast_is_dropped():
     assert odo._reverses(back, last, dt=1.0)
     assert not odo._reverses(forward, last, dt=1.0)
     assert not odo._reverses(back, last, dt=10.0), "20 m back in 10 s is within 2 m/s (+1 m)"
+
+
+def test_a_bare_yaml_off_switches_the_guesses_off(tmp_path):
+    from pgat_slam.config import load_config
+
+    path = tmp_path / "c.yaml"
+    path.write_text("odometry:\n  priors:\n    mode: off\n")
+    assert load_config(path).odometry.priors.mode == "off"
