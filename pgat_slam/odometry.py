@@ -129,7 +129,7 @@ class OdometryPriorsConfig(BaseModel):
 
     mode: Literal["off", "gaps", "always"] = Field(
         "gaps", description="off: constant velocity only (KISS-ICP); gaps: the other guesses too when the time "
-        "step is a gap or the motion is unknown (second scan); always: on every scan (keyframe data)")
+        "step is a gap; always: on every scan (keyframe data)")
     gap_ratio: float = Field(1.5, gt=1, description="a time step this many times longer or shorter than the "
                              "previous one (or the scan period) is a gap")
     max_velocity_scale: float = Field(5.0, gt=1, description="most the previous step is stretched by (stops)")
@@ -393,9 +393,8 @@ class Odometry:
 
     # -- first guesses -------------------------------------------------------------------------------------
     def _is_gap(self, dt: float | None) -> bool:
-        """Whether the time step ``dt`` breaks the constant-velocity assumption (or the motion is unknown)."""
-        if self.health.scans == 1:
-            return True  # the second scan: no previous step to extrapolate
+        """Whether the time step ``dt`` breaks the constant-velocity assumption (a sensor at a constant rate never
+        does: its registrations are KISS-ICP's own)."""
         r = self.config.priors.gap_ratio
         refs = [x for x in (self._last_dt, self._period) if x]
         return dt is not None and any(not ref / r <= dt <= ref * r for ref in refs)

@@ -111,8 +111,7 @@ def test_gap_detection_follows_the_time_step():
     odo.health.scans = 10
     assert not odo._is_gap(0.1) and not odo._is_gap(0.12)
     assert odo._is_gap(0.5) and odo._is_gap(0.02)
-    odo.health.scans = 1
-    assert odo._is_gap(0.1), "the second scan: no previous step to extrapolate"
+    assert not odo._is_gap(None), "no time stamps: KISS-ICP's own guess"
 
 
 def test_a_guess_that_reverses_fast_is_dropped():
