@@ -506,12 +506,15 @@ class Odometry:
         step = np.linalg.inv(last_pose) @ pose
         ok_motion, ratio = self._plausible(step, bounds)
         recent = float(np.median(self._inliers)) if len(self._inliers) >= MIN_INLIER_HISTORY else None
+        # after a time gap the scan overlaps the previous one less however right its pose is, so a low share there
+        # is no sign of failure; the step bounds still apply
+        gap = self._is_gap(dt)
 
         def inliers(pose) -> tuple[float | None, bool]:
             if self._prev_tree is None:
                 return None, True
             share = _inlier_share(self._prev_tree, sample @ pose[:3, :3].T + pose[:3, 3], tol)
-            return share, recent is None or share >= h.inlier_collapse_ratio * recent
+            return share, recent is None or gap or share >= h.inlier_collapse_ratio * recent
 
         share, ok_inliers = inliers(pose)
         if not (ok_motion and ok_inliers):
@@ -541,7 +544,7 @@ class Odometry:
             m, deg = step_size(step)
             health.worst_step = {"scan": health.scans, "step_m": m, "step_deg": deg, "dt_s": dt,
                                  "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
-        if share is not None:
+        if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
         return pose
 

@@ -131,3 +131,31 @@ def test_a_bare_yaml_off_switches_the_guesses_off(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("odometry:\n  priors:\n    mode: off\n")
     assert load_config(path).odometry.priors.mode == "off"
+
+
+def _gap_health(judge_gaps: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, Odometry]:
+    """Scans every 3 m one second apart, then one 27 m on after 9 s (same speed, a keyframe gap), 30 m range, health
+    on; returns (truth, estimate, the odometry)."""
+    world = scene(2)
+    cfg = OdometryConfig()
+    cfg.data.max_range, cfg.data.deskew = 30.0, False
+    cfg.mapping.voxel_size = 0.5
+    cfg.priors.mode = "always"
+    odo = Odometry(cfg)
+    if not judge_gaps:  # the health check as if it could not tell a gap from a constant-rate step
+        monkeypatch.setattr(odo, "_is_gap", lambda dt: False)
+    times = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 15.0]
+    truth = np.stack([pose(3.0 * t) for t in times])
+    est = np.stack([odo.register(scan(world, T, max_range=30.0), time=t) for t, T in zip(times, truth)])
+    return truth, est, odo
+
+
+def test_a_right_registration_after_a_gap_is_not_reported_as_a_failure(monkeypatch):
+    """The scan after a gap overlaps the previous scan less however right its pose is: the inlier-collapse check
+    must not call it a failure (the step bounds still apply)."""
+    truth, est, odo = _gap_health(True, monkeypatch)
+    assert pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0] < 0.5
+    assert odo.health.failures == 0, odo.health.records
+    _, est, odo = _gap_health(False, monkeypatch)  # the same right pose, judged like a constant-rate step
+    assert pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0] < 0.5
+    assert odo.health.failures == 1 and "inlier share" in odo.health.records[0]["why"]
