@@ -54,7 +54,7 @@ class PGATDetectorConfig(BaseModel):
 class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field("descriptor", description="loop detector: a registered name (pgat_slam.detectors.available_detectors())")
+    name: str = Field("pgat", description="loop detector: a registered name (pgat_slam.detectors.available_detectors())")
     exclude_recent_m: float = Field(60.0, ge=0, description="m of most recent travel that is never a loop candidate")
     exclude_recent_s: float = Field(20.0, ge=0, description="s; keynodes this recent are never loop candidates (travel "
                                     "alone is overstated by jittery odometry)")
