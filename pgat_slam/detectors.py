@@ -182,6 +182,12 @@ class DescriptorDetector(LoopDetector):
         self.max_distance = max_distance
         self.reset()
 
+    @classmethod
+    def from_config(cls, config: Config) -> "DescriptorDetector":
+        d = config.detector
+        return cls(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance, d.exclude_recent_s,
+                   d.exclude_recent_keynodes)
+
     def reset(self) -> None:
         self._index = DescriptorIndex(self.exclude_recent_m, self.exclude_recent_s, self.exclude_recent_keynodes)
 
@@ -261,9 +267,7 @@ def make_detector(config: Config) -> LoopDetector:
 
 
 def _descriptor_detector(config: Config) -> DescriptorDetector:
-    d = config.detector
-    return DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance,
-                              d.exclude_recent_s, d.exclude_recent_keynodes)
+    return DescriptorDetector.from_config(config)
 
 
 def _pgat_detector(config: Config) -> LoopDetector:

@@ -120,10 +120,7 @@ class PGATDetector(LoopDetector):
             if d.pgat.threads > 0:
                 torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
             model = load_detector_model(config)
-        base = None
-        if d.pgat.candidates == "union":
-            base = DescriptorDetector(d.exclude_recent_m, d.top_k, d.max_candidates, d.max_descriptor_distance,
-                                      d.exclude_recent_s, d.exclude_recent_keynodes)
+        base = DescriptorDetector.from_config(config) if d.pgat.candidates == "union" else None
         return cls(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
                    min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
                    keep_attention=keep_attention, cache=cache, base=base)
