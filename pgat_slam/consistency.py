@@ -63,7 +63,7 @@ class ConsistencyConfig(BaseModel):
     max_pending: int = Field(200, ge=1, description="pending closures kept (the oldest are dropped first)")
 
 
-def _log(T: np.ndarray) -> np.ndarray:
+def tangent(T: np.ndarray) -> np.ndarray:
     """(6,) tangent vector [rx ry rz tx ty tz] of a 4x4 pose (GTSAM's Pose3 logmap)."""
     return gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(T, dtype=np.float64)))
 
@@ -138,7 +138,7 @@ class ConsistencyChecker:
 
     def unary_distance(self, c: Closure) -> float:
         """Squared Mahalanobis distance of the closure's correction to the odometry."""
-        e = _log(np.linalg.inv(self.relative(c.match, c.query)) @ c.T_match_query)
+        e = tangent(np.linalg.inv(self.relative(c.match, c.query)) @ c.T_match_query)
         travel = abs(self.travel[c.query] - self.travel[c.match])
         return float(np.sum(e**2 / self._sigmas2(travel, 1)))
 
@@ -147,7 +147,7 @@ class ConsistencyChecker:
         cycle = a.T_match_query @ self.relative(a.query, b.query) @ np.linalg.inv(b.T_match_query) \
             @ self.relative(b.match, a.match)  # maps match_a into itself: identity if both are right
         travel = abs(self.travel[a.query] - self.travel[b.query]) + abs(self.travel[a.match] - self.travel[b.match])
-        return float(np.sum(_log(cycle) ** 2 / self._sigmas2(travel, 2)))
+        return float(np.sum(tangent(cycle) ** 2 / self._sigmas2(travel, 2)))
 
     def consistent(self, a: Closure, b: Closure) -> bool:
         return self.pair_distance(a, b) <= self.bound

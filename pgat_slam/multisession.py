@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from pgat_slam.config import Config, MultisessionConfig
-from pgat_slam.consistency import Closure, ConsistencyChecker, _log as tangent
+from pgat_slam.consistency import Closure, ConsistencyChecker, tangent
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import KeynodeDatabase
 from pgat_slam.graph import GraphConfig, X, loop_noise, odometry_noise
@@ -267,15 +267,11 @@ class MapDetector:
                     acc = self._sums.setdefault((i, j), [0.0, 0])
                     acc[0] += float(p[a, b])
                     acc[1] += 1
-        per_node: dict[int, tuple[float, int]] = {}
-        for (i, j), (total, count) in self._sums.items():
-            mean = total / count
-            if ((i, j) not in self._proposed and mean >= self.config.detector.pgat.min_probability
-                    and mean > per_node.get(i, (-1.0, -1))[0]):
-                per_node[i] = (mean, j)
-        ranked = sorted(((m, i, j) for i, (m, j) in per_node.items()), key=lambda t: (-t[0], -t[1], t[2]))
+        from pgat_slam.pgat_detector import best_by_average
+
         out = []
-        for mean, i, j in ranked[: self.ms.max_candidates]:
+        for mean, i, j in best_by_average(self._sums, self._proposed, self.config.detector.pgat.min_probability,
+                                          self.ms.max_candidates):
             self._proposed.add((i, j))
             dist, yaw = yaw_search(session.contexts[i], self.prior.db.contexts[j])
             out.append(LoopCandidate(session.ids[i], self.prior.db.ids[j], mean, self.name, yaw,

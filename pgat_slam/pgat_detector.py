@@ -93,6 +93,23 @@ def load_detector_model(config: Config) -> PGAT:
     return model
 
 
+def best_by_average(sums: dict[tuple[int, int], list[float]], done: set[tuple[int, int]], min_probability: float,
+                    max_candidates: int, skip_query=None) -> list[tuple[float, int, int]]:
+    """The candidates of the average scheme: for each query position i, its database position j of highest mean
+    probability (``sums[(i, j)]`` = [sum, count] over the query windows that held both), if at least
+    ``min_probability`` and (i, j) not in ``done``; the best ``max_candidates`` as (mean, i, j), highest first
+    (ties: newer query first). ``skip_query(i)``: leave query position i out."""
+    best: dict[int, tuple[float, int]] = {}
+    for (i, j), (total, count) in sums.items():
+        mean = total / count
+        if (i, j) in done or mean < min_probability or (skip_query is not None and skip_query(i)):
+            continue
+        if mean > best.get(i, (-1.0, -1))[0]:
+            best[i] = (mean, j)
+    ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))
+    return ranked[:max_candidates]
+
+
 class PGATDetector(LoopDetector):
     name = "pgat"
 
@@ -347,17 +364,10 @@ class PGATDetector(LoopDetector):
         return probs, attention
 
     def _candidates(self, db: KeynodeDatabase, window: np.ndarray) -> list[LoopCandidate]:
-        best: dict[int, tuple[float, int]] = {}
         closed = self._closed if self.base is not None else set()
-        for (i, j), (total, count) in self._sums.items():
-            mean = total / count
-            if db.ids[i] in closed:
-                continue
-            if (i, j) not in self._verified and mean >= self.min_probability and mean > best.get(i, (-1.0, -1))[0]:
-                best[i] = (mean, j)
-        ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))
         out = []
-        for mean, i, j in ranked[: self.max_candidates]:
+        for mean, i, j in best_by_average(self._sums, self._verified, self.min_probability, self.max_candidates,
+                                          skip_query=lambda i: db.ids[i] in closed):
             self._verified.add((i, j))
             dist, yaw = yaw_search(db.contexts[i], db.contexts[j])
             out.append(LoopCandidate(query_id=db.ids[i], match_id=db.ids[j], score=mean, detector=self.name,
