@@ -145,19 +145,25 @@ def describe_error(error: ValidationError) -> str:
     return f"bad value for '{key}': {first['msg']}"
 
 
+def read_sections(path: Path | str | None) -> dict:
+    """The mapping of sections in YAML file ``path`` ({} for None); a ConfigError names what is wrong with it."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file does not exist: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of sections")
+    return data
+
+
 def load_config(path: Path | str | None = None, **overrides) -> Config:
     """Defaults, updated by a YAML file, then by keyword overrides of whole sections."""
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file does not exist: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"config file {path} must hold a mapping of sections")
+    data = read_sections(path)
     data.update(overrides)
     try:
         return Config.model_validate(data)

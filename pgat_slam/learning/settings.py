@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 DEFAULT_TRAIN_WORLDS = (1, 2, 3, 4, 5, 6)
@@ -123,19 +122,9 @@ class LearningConfig(BaseModel):
 
 def load_learning_config(path: Path | str | None = None) -> LearningConfig:
     """Defaults, updated by a YAML file of sections; errors name the key (``pgat_slam.config.ConfigError``)."""
-    from pgat_slam.config import ConfigError, describe_error
+    from pgat_slam.config import ConfigError, describe_error, read_sections
 
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file does not exist: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"config file {path} must hold a mapping of sections")
+    data = read_sections(path)
     try:
         return LearningConfig.model_validate(data)
     except ValidationError as e:
