@@ -75,36 +75,53 @@ def one_torch_thread():
     torch.set_num_threads(n)
 
 
-@pytest.fixture(scope="session")
-def small_seq(tiny_sequence, tmp_path_factory) -> Path:
-    """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
+def write_subsequence(src: Path, dst: Path, n: int) -> Path:
+    """The first ``n`` scans of the simulated sequence ``src`` written to ``dst``, in the simulator's layout."""
     import shutil
 
     from pgat_slam.datasets import SIM_MARKER
 
-    dst = tmp_path_factory.mktemp("small") / "seq"
     (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
+    shutil.copy(src / SIM_MARKER, dst / SIM_MARKER)
     for name in ("poses.txt", "times.txt"):
-        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:30]))
-    for f in sorted((tiny_sequence / "velodyne").iterdir())[:30]:
+        (dst / name).write_text("".join((src / name).read_text().splitlines(keepends=True)[:n]))
+    for f in sorted((src / "velodyne").iterdir())[:n]:
         shutil.copy(f, dst / "velodyne" / f.name)
     return dst
 
 
-@pytest.fixture(scope="session")
-def fast_config(tmp_path_factory) -> Path:
-    """A configuration for simulated scans: no deskewing, one ICP thread, no plot."""
-    from pgat_slam.config import Config, dump_config
+def sim_config():
+    """A Config for simulated scans: no deskewing, 60 m range, one KISS-ICP thread (TBB reductions are
+    order-dependent otherwise), no plot."""
+    from pgat_slam.config import Config
 
     cfg = Config()
     cfg.odometry.data.deskew = False
     cfg.odometry.data.max_range = 60.0
     cfg.odometry.registration.max_num_threads = 1
     cfg.output.plot = False
-    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
+    return cfg
+
+
+def write_config(cfg, folder: Path) -> Path:
+    """``cfg`` written as YAML to ``folder``/config.yaml."""
+    from pgat_slam.config import dump_config
+
+    path = folder / "config.yaml"
     path.write_text(dump_config(cfg))
     return path
+
+
+@pytest.fixture(scope="session")
+def small_seq(tiny_sequence, tmp_path_factory) -> Path:
+    """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
+    return write_subsequence(tiny_sequence, tmp_path_factory.mktemp("small") / "seq", 30)
+
+
+@pytest.fixture(scope="session")
+def fast_config(tmp_path_factory) -> Path:
+    """A configuration file for simulated scans (:func:`sim_config`)."""
+    return write_config(sim_config(), tmp_path_factory.mktemp("cfg"))
 
 
 def pytest_configure(config):

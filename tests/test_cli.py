@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgat_slam.config import Config, dump_config
-from pgat_slam.datasets import SIM_MARKER
 from pipelines.cli import app
+
+from conftest import sim_config, write_config, write_subsequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,26 +23,12 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def seq(tiny_sequence, tmp_path_factory) -> Path:
     """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
-    dst = tmp_path_factory.mktemp("cli") / "seq"
-    (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
-    for name in ("poses.txt", "times.txt"):
-        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:30]))
-    for f in sorted((tiny_sequence / "velodyne").iterdir())[:30]:
-        shutil.copy(f, dst / "velodyne" / f.name)
-    return dst
+    return write_subsequence(tiny_sequence, tmp_path_factory.mktemp("cli") / "seq", 30)
 
 
 @pytest.fixture(scope="module")
 def config_file(tmp_path_factory) -> Path:
-    cfg = Config()
-    cfg.odometry.data.deskew = False
-    cfg.odometry.data.max_range = 60.0
-    cfg.odometry.registration.max_num_threads = 1
-    cfg.output.plot = False
-    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
-    path.write_text(dump_config(cfg))
-    return path
+    return write_config(sim_config(), tmp_path_factory.mktemp("cfg"))
 
 
 def invoke(*args) -> tuple[int, str]:

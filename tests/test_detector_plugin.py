@@ -4,18 +4,17 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgat_slam.config import Config, dump_config
-from pgat_slam.datasets import SIM_MARKER
 from pgat_slam.detectors import KeynodeDatabase, LoopDetector, available_detectors, register_detector
 from pgat_slam.types import LoopCandidate
 from pipelines.cli import app
+
+from conftest import sim_config, write_config, write_subsequence
 
 
 class ToyDetector(LoopDetector):
@@ -48,29 +47,16 @@ def toy_registered():
 @pytest.fixture(scope="module")
 def seq(tiny_sequence, tmp_path_factory) -> Path:
     """The first 80 scans of the tiny simulated sequence."""
-    dst = tmp_path_factory.mktemp("plugin") / "seq"
-    (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
-    for name in ("poses.txt", "times.txt"):
-        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:80]))
-    for f in sorted((tiny_sequence / "velodyne").iterdir())[:80]:
-        shutil.copy(f, dst / "velodyne" / f.name)
-    return dst
+    return write_subsequence(tiny_sequence, tmp_path_factory.mktemp("plugin") / "seq", 80)
 
 
 @pytest.fixture(scope="module")
 def config_file(tmp_path_factory) -> Path:
-    cfg = Config()
-    cfg.odometry.data.deskew = False
-    cfg.odometry.data.max_range = 60.0
-    cfg.odometry.registration.max_num_threads = 1
+    cfg = sim_config()
     cfg.detector.exclude_recent_m = 10.0  # a short drive: let the toy detector propose old keynodes at all
     cfg.detector.exclude_recent_s = 0.0
     cfg.detector.exclude_recent_keynodes = 1
-    cfg.output.plot = False
-    path = tmp_path_factory.mktemp("cfg") / "config.yaml"
-    path.write_text(dump_config(cfg))
-    return path
+    return write_config(cfg, tmp_path_factory.mktemp("cfg"))
 
 
 def run(*args) -> dict:

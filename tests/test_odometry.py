@@ -3,7 +3,6 @@ registrations are detected and recovered, and ``--deterministic`` reruns give th
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +13,11 @@ from typer.testing import CliRunner
 
 from pipelines.cli import ODOMETRY_UNTRUSTED_EXIT, app
 from pgat_slam.config import Config, ConfigError, dump_config, load_config
-from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.datasets import open_sequence
 from pgat_slam.metrics import pose_difference
 from pgat_slam.odometry import Odometry, OdometryConfig, scale_motion
+
+from conftest import write_subsequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,14 +33,7 @@ def sim_config() -> Config:
 @pytest.fixture(scope="module")
 def short_seq(tiny_sequence, tmp_path_factory) -> Path:
     """The first 40 scans of the tiny simulated sequence, in the simulator's layout."""
-    dst = tmp_path_factory.mktemp("odo") / "seq"
-    (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(tiny_sequence / SIM_MARKER, dst / SIM_MARKER)
-    for name in ("poses.txt", "times.txt"):
-        (dst / name).write_text("".join((tiny_sequence / name).read_text().splitlines(keepends=True)[:40]))
-    for f in sorted((tiny_sequence / "velodyne").iterdir())[:40]:
-        shutil.copy(f, dst / "velodyne" / f.name)
-    return dst
+    return write_subsequence(tiny_sequence, tmp_path_factory.mktemp("odo") / "seq", 40)
 
 
 def invoke(*args) -> tuple[int, str]:

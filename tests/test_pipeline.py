@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -17,35 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pgat_slam.config import Config, dump_config
-from pgat_slam.datasets import SIM_MARKER, open_sequence
+from pgat_slam.config import dump_config
+from pgat_slam.datasets import open_sequence
 from pgat_slam.output_folder import MARKER
 from pipelines.run import run_sequence
 from pipelines.slam import BackEnd
 
+from conftest import sim_config as fast_config, write_subsequence
+
 REPO = Path(__file__).resolve().parents[1]
 DETECTORS = ["none", "descriptor"]
-
-
-def fast_config() -> Config:
-    """The simulated sensor's settings; one KISS-ICP thread (TBB reductions are order-dependent otherwise)."""
-    cfg = Config()
-    cfg.odometry.data.deskew = False
-    cfg.odometry.data.max_range = 60.0
-    cfg.odometry.registration.max_num_threads = 1
-    cfg.output.plot = False
-    return cfg
-
-
-def write_subsequence(src: Path, dst: Path, n: int) -> Path:
-    """The first ``n`` scans of a simulated sequence, in the same layout."""
-    (dst / "velodyne").mkdir(parents=True)
-    shutil.copy(src / SIM_MARKER, dst / SIM_MARKER)
-    for name in ("poses.txt", "times.txt"):
-        (dst / name).write_text("".join((src / name).read_text().splitlines(keepends=True)[:n]))
-    for f in sorted((src / "velodyne").iterdir())[:n]:
-        shutil.copy(f, dst / "velodyne" / f.name)
-    return dst
 
 
 class FaultySequence:
