@@ -352,6 +352,7 @@ class Odometry:
         self._inliers: list[float] = []  # recent inlier shares
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
+        self._map_tree = None  # (scan count, KD-tree of the local map near the sensor, structure points) of one scan
 
     def set_scan_period(self, period: float | None) -> None:
         """The sensor's nominal scan period (median time step); deskewing uses it across time gaps."""
@@ -448,29 +449,37 @@ class Odometry:
             return False
         return float(-step[:3, 3] @ t / np.linalg.norm(t)) > bound * dt + 1.0
 
+    def _align(self, source: np.ndarray, prior: np.ndarray, sigma: float) -> np.ndarray:
+        """KISS-ICP's registration of ``source`` (N, 3) against the local map from ``prior`` (4, 4)."""
+        kiss = self._kiss
+        return kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
+                                                     max_correspondance_distance=3 * sigma, kernel=sigma)
+
+    def _map_score(self, source: np.ndarray, last_pose: np.ndarray):
+        """pose -> share of ``source``'s structure points within a voxel of the local map near ``last_pose``: how
+        candidate poses of one scan are compared (first guesses and recovery alike). The local map's tree is built
+        once per scan and shared by both."""
+        if self._map_tree is None or self._map_tree[0] != self.health.scans:
+            map_points = self._kiss.local_map.point_cloud()
+            near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
+            self._map_tree = (self.health.scans, _tree(map_points[near]), _structure_points(source))
+        _, tree, scored = self._map_tree
+        return lambda pose: _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
+
     def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
         """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
-        kiss = self._kiss
         guesses = self._first_guesses(frame, last_pose, last_delta, dt)
         self._prev_points = frame
-
-        def align(prior):
-            return kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
-                                                         max_correspondance_distance=3 * sigma, kernel=sigma)
-
         self.last_prior = "velocity"
         if len(guesses) == 1 or not len(source):
-            return guesses[0][1], align(guesses[0][1])
-        map_points = kiss.local_map.point_cloud()
-        near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
-        tree = spatial.cKDTree(map_points[near])
-        scored = _structure_points(source)
+            return guesses[0][1], self._align(source, guesses[0][1], sigma)
+        score = self._map_score(source, last_pose)
         best = None
         for name, prior in guesses:
-            pose = align(prior)
+            pose = self._align(source, prior, sigma)
             if name != "velocity" and self._reverses(np.linalg.inv(last_pose) @ pose, last_delta, dt):
                 continue
-            share = _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
+            share = score(pose)
             margin = 0.0 if best is None or best[0] != "velocity" else self.config.priors.switch_margin
             if best is None or share > best[3] + margin:
                 best = (name, prior, pose, share)
@@ -550,29 +559,21 @@ class Odometry:
 
     def _recover(self, source, first, last_pose, last_delta, sigma, dt, bounds) -> tuple[np.ndarray, str, bool]:
         """Register ``source`` from every other motion prior; returns (pose, prior name, plausible)."""
-        kiss, h = self._kiss, self.config.health
+        h = self.config.health
         priors = {"identity": last_pose}
         if dt is not None and self._last_dt:
             priors["velocity_x_dt"] = last_pose @ scale_motion(last_delta, min(dt / self._last_dt, 10.0))
         for y in h.yaw_search_deg:
             for sign in (1, -1):
                 priors[f"yaw{sign * y:+g}"] = last_pose @ _yaw(sign * y)
-        map_points = kiss.local_map.point_cloud()
-        near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
-        tree = _tree(map_points[near])
-        tol = self._voxel
-        scored = _structure_points(source)
-
-        def score(pose):
-            return _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], tol)
+        score = self._map_score(source, last_pose)
 
         def ratio(pose):
             return self._plausible(np.linalg.inv(last_pose) @ pose, bounds)[1]
 
         candidates = [("velocity", first, score(first), ratio(first))]
         for name, prior in priors.items():
-            pose = kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map, initial_guess=prior,
-                                                         max_correspondance_distance=3 * sigma, kernel=sigma)
+            pose = self._align(source, prior, sigma)
             candidates.append((name, pose, score(pose), ratio(pose)))
         plausible = [c for c in candidates if c[3] <= 1.0]
         if not plausible:  # nothing fits the motion bounds: the least implausible step
