@@ -112,6 +112,31 @@ def write_config(cfg, folder: Path) -> Path:
     return path
 
 
+def interrupt_at(monkeypatch, scan: int) -> None:
+    """Make every sequence ``open_sequence`` returns raise KeyboardInterrupt (Ctrl-C) when scan ``scan`` is read."""
+    import pgat_slam.datasets
+
+    opened = pgat_slam.datasets.open_sequence
+
+    def interrupting(*args, **kwargs):
+        sequence = opened(*args, **kwargs)
+        inner = sequence.dataset
+
+        class Dataset:  # the kiss-icp dataset, with Ctrl-C at scan ``scan``
+            def __len__(self):
+                return len(inner)
+
+            def __getitem__(self, i):
+                if i == scan:
+                    raise KeyboardInterrupt
+                return inner[i]
+
+        sequence.dataset = Dataset()
+        return sequence
+
+    monkeypatch.setattr(pgat_slam.datasets, "open_sequence", interrupting)
+
+
 @pytest.fixture(scope="session")
 def small_seq(tiny_sequence, tmp_path_factory) -> Path:
     """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""

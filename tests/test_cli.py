@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from pipelines.cli import app
 
-from conftest import sim_config, write_config, write_subsequence
+from conftest import interrupt_at, sim_config, write_config, write_subsequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -147,27 +147,7 @@ def test_corrupt_scan_file_is_reported(tmp_path, seq, config_file):
 
 
 def test_interrupted_run_exits_130(tmp_path, seq, config_file, monkeypatch):
-    import pgat_slam.datasets
-
-    opened = pgat_slam.datasets.open_sequence
-
-    def interrupting(*args, **kwargs):
-        sequence = opened(*args, **kwargs)
-        inner = sequence.dataset
-
-        class Dataset:  # the kiss-icp dataset, with Ctrl-C at scan 10
-            def __len__(self):
-                return len(inner)
-
-            def __getitem__(self, i):
-                if i == 10:
-                    raise KeyboardInterrupt
-                return inner[i]
-
-        sequence.dataset = Dataset()
-        return sequence
-
-    monkeypatch.setattr(pgat_slam.datasets, "open_sequence", interrupting)
+    interrupt_at(monkeypatch, 10)
     code, output = invoke(seq, "-o", tmp_path / "out", "-c", config_file)
     assert code == 130, output
     assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output

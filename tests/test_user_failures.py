@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import REPO
+from conftest import REPO, interrupt_at
 from pipelines.cli import app
 
 OUTPUT_MARKER = ".pgat-slam-output"
@@ -136,28 +136,8 @@ def test_case1_stale_staging_of_a_dead_process_is_cleaned(tmp_path, small_seq, f
 
 
 def test_case1_interrupted_run_is_published_as_partial(tmp_path, small_seq, fast_config, monkeypatch):
-    import pgat_slam.datasets
-
-    opened = pgat_slam.datasets.open_sequence
-
-    def interrupting(*args, **kwargs):
-        sequence = opened(*args, **kwargs)
-        inner = sequence.dataset
-
-        class Dataset:  # the kiss-icp dataset, with Ctrl-C at scan 10
-            def __len__(self):
-                return len(inner)
-
-            def __getitem__(self, i):
-                if i == 10:
-                    raise KeyboardInterrupt
-                return inner[i]
-
-        sequence.dataset = Dataset()
-        return sequence
-
     out = tmp_path / "out"
-    monkeypatch.setattr(pgat_slam.datasets, "open_sequence", interrupting)
+    interrupt_at(monkeypatch, 10)
     code, output = invoke(small_seq, "-o", out, "-c", fast_config)
     assert code == 130, output
     partial = tmp_path / "out.partial"
