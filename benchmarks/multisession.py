@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Optional
@@ -272,13 +273,13 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
 
 
 def world_case(work: Path, world: int, sessions: list[int], length: float, threads: int,
-               reuse: bool = False) -> tuple[list[dict], list]:
+               reuse: bool = False, prior_mode: str = "fixed") -> tuple[list[dict], list]:
     """Session 0 of one world mapped, each of ``sessions`` run against the map: (rows, cases)."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
 
     _setup(threads, reuse)
-    cfg, both = load_config(None), ["none", "descriptor", "pgat"]
+    cfg, both = with_prior(load_config(None), prior_mode), ["none", "descriptor", "pgat"]
     d0 = work / "runs" / f"w{world}" / "s0"
     map_path = work / "runs" / f"w{world}" / "s0_map.npz"
     run(simulated(work, world, 0, length), d0, cfg, ["none", "descriptor"], save_map=map_path)
@@ -286,7 +287,7 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
     rows, cases = [], []
     for s in sessions:
         seq = simulated(work, world, s, length)
-        d = work / "runs" / f"w{world}" / f"s{s}"
+        d = work / "runs" / f"w{world}" / (f"s{s}" if prior_mode == "fixed" else f"s{s}-{prior_mode}")
         m = run(seq, d, cfg, both, prior=prior, map_path=map_path, single_session_too=True,
                 rrd=d / "recording.rrd" if (world, s) == (0, 1) else None)
         rows += session_rows(f"world {world} session {s}", m, None)
@@ -295,7 +296,7 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
     return rows, cases
 
 
-def hku1_case(work: Path, threads: int, reuse: bool = False) -> tuple[list[dict], list]:
+def hku1_case(work: Path, threads: int, reuse: bool = False, prior_mode: str = "fixed") -> tuple[list[dict], list]:
     """hku1's first half mapped, its second half run against the map: (rows, cases); empty without the data."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
@@ -305,16 +306,21 @@ def hku1_case(work: Path, threads: int, reuse: bool = False) -> tuple[list[dict]
     if halves is None:
         print(f"skipping hku1: no scans under {HKU1}", flush=True)
         return [], []
-    cfg, both = load_config(LIVOX_CONFIG), ["none", "descriptor", "pgat"]
+    cfg, both = with_prior(load_config(LIVOX_CONFIG), prior_mode), ["none", "descriptor", "pgat"]
     first, second = halves
     map_path = work / "runs" / "hku1" / "first_map.npz"
     run(first / "Scans", work / "runs" / "hku1" / "first", cfg, ["none", "descriptor"], gt=first / "gt.txt",
         save_map=map_path)
     prior = load_map(map_path, cfg, both)
-    d = work / "runs" / "hku1" / "second"
+    d = work / "runs" / "hku1" / ("second" if prior_mode == "fixed" else f"second-{prior_mode}")
     m = run(second / "Scans", d, cfg, both, gt=second / "gt.txt", prior=prior, map_path=map_path,
             single_session_too=True)
     return session_rows("hku1 second half", m, None), [("hku1 second half", d, m["sequence"], map_path, LIVOX_CONFIG)]
+
+
+def with_prior(cfg, mode: str):
+    """``cfg`` with ``multisession.prior`` set to ``mode`` (how the map's poses enter the joint graph)."""
+    return cfg.model_copy(update={"multisession": cfg.multisession.model_copy(update={"prior": mode})})
 
 
 def _setup(n: int, reuse: bool) -> None:
@@ -337,6 +343,8 @@ def main(
     out: Path = typer.Option(REPO / "benchmarks" / "results", help="where multisession.json / .md / .png go"),
     threads: int = typer.Option(1, help="OMP / torch threads per process (the machine is shared)"),
     jobs: int = typer.Option(1, help="worlds (and hku1) run in this many processes at once"),
+    prior: str = typer.Option("fixed", help="multisession.prior: fixed, loose or graph (the map's own pose graph "
+                              "joins the session's)"),
     reuse: bool = typer.Option(False, help="read back complete runs already in --work instead of running them again "
                                "(the table marks them; only for runs of the same code)"),
 ) -> None:
@@ -349,9 +357,9 @@ def main(
     machine = machine_info()
     out.mkdir(parents=True, exist_ok=True)
     session_list = [int(x) for x in sessions.split(",") if x]
-    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse)) for w in worlds.split(",") if w]
+    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior)) for w in worlds.split(",") if w]
     if hku1:
-        tasks.append((hku1_case, (work, threads, reuse)))
+        tasks.append((hku1_case, (work, threads, reuse, prior)))
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         results = [f.result() for f in [pool.submit(fn, *args) for fn, args in tasks]]
     rows = [r for rs, _ in results for r in rs]
@@ -363,7 +371,7 @@ def main(
         png = {"world 0 session 1": "multisession_w0s1.png", "hku1 second half": "multisession_hku1.png"}.get(case)
         if png:
             plot_case(out / png, d, name, map_path, "descriptor", cfg, case)
-    command = "python -m benchmarks.multisession" + (" --reuse" if reuse else "")
+    command = "python -m benchmarks.multisession " + " ".join(sys.argv[1:])
     result = {"command": command, "machine": machine, "worlds": worlds, "sessions": sessions,
               "length_m": length, "rows": rows, "checks": checks(rows), "replay": replay,
               "wall_s": time.perf_counter() - t0}

@@ -96,7 +96,9 @@ class MultisessionConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    prior: Literal["fixed", "loose"] = Field("fixed", description="the prior map's poses: fixed, or held by loose priors")
+    prior: Literal["fixed", "loose", "graph"] = Field(
+        "fixed", description="the prior map's poses: fixed; held each by a loose prior; or 'graph': the map's own pose "
+        "graph (relative poses of consecutive keynodes, its closures) joins the session's, anchored at its first keynode")
     loose_trans_sigma: float = Field(0.5, gt=0, description="m, sigma of the loose prior on each map keynode position")
     loose_rot_sigma: float = Field(0.01, gt=0, description="rad, sigma of the loose prior on each map keynode rotation")
     top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode")

@@ -444,11 +444,27 @@ class JointGraph:
         pose3 = lambda T: gtsam.Pose3(np.asarray(T, dtype=np.float64))  # noqa: E731
         connected = self.localised
         if connected:
-            sig = (np.array([1e-6] * 6) if self.ms.prior == "fixed"
-                   else np.array([self.ms.loose_rot_sigma] * 3 + [self.ms.loose_trans_sigma] * 3))
-            noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
-            for i, p0 in zip(self.prior.db.ids, self.prior.db.poses):
-                graph.add(gtsam.PriorFactorPose3(M(i), pose3(p0), noise))
+            ids, poses = self.prior.db.ids, self.prior.poses
+            if self.ms.prior == "graph":
+                # The map as a pose graph of its own: consecutive keynodes tied by their relative pose (the
+                # odometry's noise model over the distance between them), its kept closures, and only its
+                # first keynode anchored; both sessions are then solved as one (a merged map).
+                graph.add(gtsam.PriorFactorPose3(M(ids[0]), pose3(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+                for a, b, Pa, Pb in zip(ids[:-1], ids[1:], poses[:-1], poses[1:]):
+                    T = np.linalg.inv(Pa) @ Pb
+                    graph.add(gtsam.BetweenFactorPose3(M(a), M(b), pose3(T),
+                                                       odometry_noise(self.config, float(np.linalg.norm(T[:3, 3])))))
+                loop = gtsam.noiseModel.Diagonal.Sigmas(
+                    np.array([self.config.loop_rot_sigma] * 3 + [self.config.loop_trans_sigma] * 3))
+                for (q, m), T in zip(self.prior.closures, self.prior.closure_poses):
+                    graph.add(gtsam.BetweenFactorPose3(M(int(m)), M(int(q)), pose3(T), loop))
+            else:
+                sig = (np.array([1e-6] * 6) if self.ms.prior == "fixed"
+                       else np.array([self.ms.loose_rot_sigma] * 3 + [self.ms.loose_trans_sigma] * 3))
+                noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+                for i, p0 in zip(ids, poses):
+                    graph.add(gtsam.PriorFactorPose3(M(i), pose3(p0), noise))
+            for i in ids:
                 values.insert(M(i), pose3(self._map_estimate[int(i)]))
         else:
             first = self._ids[0]

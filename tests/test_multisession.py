@@ -149,7 +149,7 @@ def _line_db(n: int, offset=np.eye(4)) -> "KeynodeDatabase":
     return db
 
 
-@pytest.mark.parametrize("prior_mode", ["fixed", "loose"])
+@pytest.mark.parametrize("prior_mode", ["fixed", "loose", "graph"])
 def test_joint_graph_moves_the_session_into_the_map_frame(prior_mode):
     """Exact inter-session closures: the session lands on the map; fixed map poses do not move, loose ones
     stay close; before localisation the session keeps its own frame."""
@@ -179,6 +179,41 @@ def test_joint_graph_moves_the_session_into_the_map_frame(prior_mode):
         assert np.allclose(p, db.poses[i], atol=1e-6 if prior_mode == "fixed" else 1e-2)
     g.finalize()
     assert len(g.inter_closures) == 3
+
+
+def test_graph_prior_lets_a_better_session_straighten_the_map():
+    """prior 'graph': a map whose odometry drifted (yaw 0.02 rad per 10 m step, its far end about 10 m off
+    the line) and a session that drove the true straight line, with closures to every map keynode: the
+    joint solution pulls the map's far end towards the line; with 'fixed' the map stays where it was."""
+    from pgat_slam.detectors import KeynodeDatabase
+    from pgat_slam.multisession import JointGraph, PriorMap
+    from pgat_slam.types import LoopClosure, Verification
+
+    n = 10
+    step = np.eye(4)
+    step[0, 3] = 10.0
+    turn = np.eye(4)
+    turn[:2, :2] = [[np.cos(0.02), -np.sin(0.02)], [np.sin(0.02), np.cos(0.02)]]
+    truth, bent = _line_db(n), KeynodeDatabase()
+    P = np.eye(4)
+    for k in range(n):
+        bent.add(k, P.copy(), float(k), np.ones(4, np.float32) / 2, np.zeros((2, 2)), np.zeros((1, 3)))
+        P = P @ turn @ step
+    far = {}
+    for mode in ("fixed", "graph"):
+        cfg = _config()
+        cfg.multisession.prior = mode
+        prior = PriorMap(bent, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(n, np.int64),
+                         None, None)
+        g = JointGraph(cfg.graph, cfg.multisession, prior)
+        for k in range(n):
+            g.add_keynode(k, truth.poses[k])
+        closures = [LoopClosure(k, k, np.eye(4), np.eye(6), 1.0, "test", Verification(True, "accepted", np.eye(4)))
+                    for k in range(n)]
+        g.add_inter_closures(closures, np.eye(4))
+        far[mode] = abs(g.map_poses()[n - 1][1, 3])
+    assert far["fixed"] == pytest.approx(abs(bent.poses[n - 1][1, 3]), abs=1e-3)
+    assert far["fixed"] > 5.0 and far["graph"] < 0.75 * far["fixed"]
 
 
 def test_rigid_fit_recovers_a_rotation_and_translation():
