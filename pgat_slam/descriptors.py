@@ -148,15 +148,35 @@ def shift_distances(sc_query: np.ndarray, sc_match: np.ndarray) -> np.ndarray:
         raise ValueError(
             f"scan contexts must have the same (rings, sectors) shape, got {sc_query.shape} and {sc_match.shape}"
         )
+    return shift_distances_many(sc_query, sc_match[None])[0]
+
+
+def _circular_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum over rows r and columns c of a[r, c] * b[k, r, (c + s) % S], for every shift s:
+    (R, S), (K, R, S) -> (K, S), by the DFT (correlation is a product of spectra), O(K R S log S)."""
+    num = a.shape[-1]
+    spectrum = (np.conj(np.fft.rfft(a, axis=-1)) * np.fft.rfft(b, axis=-1)).sum(axis=1)  # (K, S//2 + 1)
+    return np.fft.irfft(spectrum, n=num, axis=-1)
+
+
+def shift_distances_many(sc_query: np.ndarray, sc_matches: np.ndarray) -> np.ndarray:
+    """:func:`shift_distances` of one query against K matches at once: (R, S), (K, R, S) -> (K, S) float64.
+
+    With q and m the column-normalised matrices, shift s pairs query column a with match column (a + s) % S,
+    so the summed cosines and the number of non-empty column pairs are circular correlations over the
+    sector axis: a few small FFTs for all matches and shifts, instead of an (S, S) matrix of column cosines
+    and a gather per match. Equal to the direct sums up to float rounding (about 1e-15); the pair counts
+    are integers and rounded to them exactly.
+    """
+    sc_matches = np.asarray(sc_matches)
+    if sc_query.ndim != 2 or sc_matches.ndim != 3 or sc_matches.shape[1:] != sc_query.shape:
+        raise ValueError(f"scan contexts must have the same (rings, sectors) shape, got {sc_query.shape} and "
+                         f"{sc_matches.shape[1:] if sc_matches.ndim == 3 else sc_matches.shape}")
     q = sc_query.astype(np.float64)
-    m = sc_match.astype(np.float64)
-    nq, nm = np.linalg.norm(q, axis=0), np.linalg.norm(m, axis=0)  # (S,)
-    cos = (q / np.where(nq > 0, nq, 1.0)).T @ (m / np.where(nm > 0, nm, 1.0))  # (S, S): query col a vs match col b
-    num_sectors = q.shape[1]
-    cols = np.arange(num_sectors)
-    src = (cols[None, :] - cols[:, None]) % num_sectors  # (S shifts, S match cols): query col rolled onto match col
-    sims = cos[src, cols[None, :]].sum(axis=1)
-    pairs = ((nq > 0)[src] & (nm > 0)[None, :]).sum(axis=1)
+    m = sc_matches.astype(np.float64)  # (K, R, S)
+    nq, nm = np.linalg.norm(q, axis=0), np.linalg.norm(m, axis=1)  # (S,), (K, S)
+    sims = _circular_correlation(q / np.where(nq > 0, nq, 1.0), m / np.where(nm > 0, nm, 1.0)[:, None, :])  # (K, S)
+    pairs = np.rint(_circular_correlation((nq > 0)[None].astype(np.float64), (nm > 0)[:, None].astype(np.float64)))
     return np.where(pairs > 0, 1.0 - sims / np.maximum(pairs, 1), 1.0).clip(0.0, 1.0)
 
 
@@ -176,6 +196,15 @@ def yaw_search(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, float
     d = shift_distances(sc_query, sc_match)
     best = int(np.argmin(d))
     return float(d[best]), shift_to_yaw(best, sc_query.shape[1])
+
+
+def yaw_search_many(sc_query: np.ndarray, sc_matches) -> list[tuple[float, float]]:
+    """:func:`yaw_search` of one query against K matches ((K, R, S) or a list of (R, S)): K (distance, yaw)."""
+    if len(sc_matches) == 0:
+        return []
+    d = shift_distances_many(sc_query, np.asarray(sc_matches))  # (K, S)
+    best = np.argmin(d, axis=1)
+    return [(float(d[k, b]), shift_to_yaw(int(b), sc_query.shape[1])) for k, b in enumerate(best)]
 
 
 class ScanContextEncoder(Encoder):

@@ -17,6 +17,7 @@ baseline every run has; it needs no descriptor.
 
 from __future__ import annotations
 
+import bisect
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search
+from pgat_slam.descriptors import yaw_search_many
 from pgat_slam.types import LoopCandidate
 
 if TYPE_CHECKING:
@@ -45,6 +46,7 @@ class KeynodeDatabase:
     contexts: list[np.ndarray] = field(default_factory=list)  # (rings, sectors) Scan Context matrices
     clouds: list[np.ndarray] = field(default_factory=list)  # (N, 3) float32, keynode frame
     _index: dict[int, int] = field(default_factory=dict, repr=False)  # keynode id -> position
+    _stamp_max: list[float] = field(default_factory=list, repr=False, compare=False)  # running max of timestamps, see eligible
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -74,11 +76,22 @@ class KeynodeDatabase:
         Travel alone is not enough: jittery odometry overstates it, so near neighbours would pass;
         time and keynode count do not depend on the odometry.
         """
-        by_travel = np.searchsorted(np.asarray(self.travel[: query + 1]), self.travel[query] - exclude_recent_m, side="right")
-        stamps = np.maximum.accumulate(np.asarray(self.timestamps[: query + 1]))  # non-decreasing, for the search
-        by_time = np.searchsorted(stamps, self.timestamps[query] - exclude_recent_s, side="right")
+        # binary searches on the lists themselves: a query costs O(log n), not a copy of the map's lists
+        by_travel = bisect.bisect_right(self.travel, self.travel[query] - exclude_recent_m, 0, query + 1)
+        by_time = bisect.bisect_right(self._latest_stamps(query + 1), self.timestamps[query] - exclude_recent_s, 0,
+                                      query + 1)
         by_count = max(0, query + 1 - max(exclude_recent_keynodes, 1))
         return int(min(by_travel, by_time, by_count, query))
+
+    def _latest_stamps(self, n: int) -> list[float]:
+        """The running maximum of ``timestamps`` (non-decreasing, so it can be binary-searched), valid for at
+        least its first n entries; extended as keynodes are added, rebuilt if the list was replaced."""
+        latest = self._stamp_max
+        if len(latest) > len(self.timestamps) or (latest and latest[0] != self.timestamps[0]):
+            latest.clear()
+        for t in self.timestamps[len(latest) : n]:
+            latest.append(max(latest[-1], t) if latest else t)
+        return latest
 
     # -- persistence ------------------------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -196,13 +209,9 @@ class DescriptorDetector(LoopDetector):
         if n == 0:
             return []
         sims, idx = self._index.search(db.descriptors[query][None, :], min(self.top_k, n))
-        ranked = []
-        for sim, j in zip(sims[0], idx[0]):
-            if j < 0:
-                continue
-            dist, yaw = yaw_search(db.contexts[query], db.contexts[j])
-            if dist <= self.max_distance:
-                ranked.append((dist, int(j), float(sim), yaw))
+        found = [(float(sim), int(j)) for sim, j in zip(sims[0], idx[0]) if j >= 0]
+        searched = yaw_search_many(db.contexts[query], [db.contexts[j] for _, j in found])  # one call for all
+        ranked = [(dist, j, sim, yaw) for (sim, j), (dist, yaw) in zip(found, searched) if dist <= self.max_distance]
         ranked.sort()
         return [
             LoopCandidate(

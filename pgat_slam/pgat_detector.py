@@ -100,10 +100,17 @@ def best_by_average(sums: dict[tuple[int, int], list[float]], done: set[tuple[in
     ``min_probability`` and (i, j) not in ``done``; the best ``max_candidates`` as (mean, i, j), highest first
     (ties: newer query first). ``skip_query(i)``: leave query position i out."""
     best: dict[int, tuple[float, int]] = {}
+    skipped: dict[int, bool] = {}  # skip_query per query position, asked once
     for (i, j), (total, count) in sums.items():
         mean = total / count
-        if (i, j) in done or mean < min_probability or (skip_query is not None and skip_query(i)):
+        if mean < min_probability or (i, j) in done:
             continue
+        if skip_query is not None:
+            skip = skipped.get(i)
+            if skip is None:
+                skip = skipped[i] = bool(skip_query(i))
+            if skip:
+                continue
         if mean > best.get(i, (-1.0, -1))[0]:
             best[i] = (mean, j)
     ranked = sorted(((m, i, j) for i, (m, j) in best.items()), key=lambda t: (-t[0], -t[1], t[2]))

@@ -22,7 +22,9 @@ from pgat_slam.descriptors import (
     register_encoder,
     scan_context,
     shift_distances,
+    shift_distances_many,
     yaw_search,
+    yaw_search_many,
 )
 
 
@@ -220,3 +222,40 @@ def test_torch_encoder_wraps_a_module(street):
         TorchEncoder(module, bev, dim=8).encode(clouds[0])
     register_encoder("tiny-bev-test", lambda cfg: TorchEncoder(module, bev, dim=cfg.dim), overwrite=True)
     assert make_encoder(DescriptorConfig(encoder="tiny-bev-test", dim=16)).encode(clouds[1]).shape == (16,)
+
+
+def _rolled_distances(sc_query: np.ndarray, sc_match: np.ndarray) -> np.ndarray:
+    """The definition written out: for each shift, roll the query and average the cosines of the column pairs
+    where both columns are non-empty. (S,)"""
+    out = []
+    for s in range(sc_query.shape[1]):
+        q = np.roll(sc_query, s, axis=1).astype(np.float64)
+        m = sc_match.astype(np.float64)
+        nq, nm = np.linalg.norm(q, axis=0), np.linalg.norm(m, axis=0)
+        both = (nq > 0) & (nm > 0)
+        cos = (q[:, both] * m[:, both]).sum(0) / (nq[both] * nm[both])
+        out.append(1.0 - cos.mean() if both.any() else 1.0)
+    return np.clip(out, 0.0, 1.0)
+
+
+def test_batched_shift_distances_equal_the_definition():
+    """shift_distances_many (one FFT correlation for K matches) equals the rolled definition per match, empty
+    columns and an all-empty match included; yaw_search_many equals yaw_search one by one."""
+    rng = np.random.default_rng(3)
+    query = rng.random((20, 60)).astype(np.float32)
+    query[:, ::7] = 0.0  # empty sectors
+    matches = rng.random((6, 20, 60)).astype(np.float32)
+    matches[:, :, ::5] = 0.0
+    matches[2] = np.roll(query, -13, axis=1)  # a rotated copy: distance 0 at the shift that undoes it
+    matches[4] = 0.0  # empty: distance 1 everywhere
+    many = shift_distances_many(query, matches)
+    assert many.shape == (6, 60)
+    for k in range(6):
+        np.testing.assert_allclose(many[k], _rolled_distances(query, matches[k]), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(shift_distances(query, matches[k]), many[k], atol=1e-12, rtol=0)
+    assert int(np.argmin(many[2])) == 60 - 13 and many[2].min() < 1e-12
+    assert (many[4] == 1.0).all()
+    assert yaw_search_many(query, matches) == pytest.approx([yaw_search(query, m) for m in matches], abs=1e-12)
+    assert yaw_search_many(query, []) == []
+    with pytest.raises(ValueError, match="same"):
+        shift_distances_many(query, matches[:, :, :30])

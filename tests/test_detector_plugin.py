@@ -89,3 +89,26 @@ def test_config_file_names_a_registered_detector(tmp_path):
     assert load_config(detector={"name": "toy"}).detector.name == "toy"
     with pytest.raises(ConfigError, match="unknown detector 'magic'"):
         load_config(detector={"name": "magic"})
+
+
+def test_eligible_equals_the_searches_over_the_whole_lists():
+    """KeynodeDatabase.eligible binary-searches its lists (and a running maximum of the timestamps) instead of
+    converting them per query: the same counts as searching numpy copies, out-of-order timestamps included."""
+    rng = np.random.default_rng(1)
+    db = KeynodeDatabase()
+    stamps = np.cumsum(rng.uniform(-0.3, 1.0, 120))  # mostly increasing, with steps back
+    xs = np.cumsum(rng.uniform(0.0, 3.0, 120))  # m along x, some steps nearly 0
+    for k in range(120):
+        pose = np.eye(4)
+        pose[0, 3] = xs[k]
+        db.add(k, pose, stamps[k], np.ones(4, np.float32), np.zeros((2, 3)), np.zeros((1, 3)))
+    for q in range(120):
+        for m, s, n in ((10.0, 0.0, 0), (25.0, 5.0, 3), (0.0, 12.0, 40)):
+            travel = np.searchsorted(np.asarray(db.travel[: q + 1]), db.travel[q] - m, side="right")
+            latest = np.maximum.accumulate(np.asarray(db.timestamps[: q + 1]))
+            by_time = np.searchsorted(latest, db.timestamps[q] - s, side="right")
+            expected = int(min(travel, by_time, max(0, q + 1 - max(n, 1)), q))
+            assert db.eligible(q, m, s, n) == expected
+    db.timestamps = [float(t) for t in stamps[::-1]]  # a replaced list: the running maximum is rebuilt
+    assert db.eligible(119, 0.0, 1.0) == int(min(np.searchsorted(np.maximum.accumulate(db.timestamps),
+                                                                   db.timestamps[119] - 1.0, side="right"), 119))

@@ -90,8 +90,8 @@ def test_cost_is_bounded_by_window_and_shortlist():
 @pytest.mark.parametrize("head", ["cosine", "residual"])
 def test_cached_path_gives_the_plain_forward_probabilities(head):
     """cache=True (incremental shortlist, kept database windows, PGAT.prepare + match) against cache=False
-    (one PGAT.forward per query): the same windows, probabilities, attention and running sums within 1e-5,
-    also after poses move (a loop closure re-optimising the map invalidates kept windows); both score heads."""
+    (one PGAT.forward per query): the same candidates (pairs, order, yaw), and windows, probabilities,
+    attention, running sums and candidate scores within 1e-5, also after poses move (a loop closure re-optimising the map invalidates kept windows); both score heads."""
     db = _database(160)
     torch.manual_seed(0)
     model = PGAT(TINY.model_copy(update={"score_head": head, "correction_init": 1.0})).eval()
@@ -103,8 +103,10 @@ def test_cached_path_gives_the_plain_forward_probabilities(head):
             for i in range(q):
                 db.poses[i] = db.poses[i].copy()
                 db.poses[i][:2, 3] += 0.05 * i * np.array([1.0, -0.5])
-        plain.detect(db, q)
-        cached.detect(db, q)
+        out_plain, out_cached = plain.detect(db, q), cached.detect(db, q)
+        assert [(c.query_id, c.match_id, c.yaw_guess) for c in out_plain] == \
+            [(c.query_id, c.match_id, c.yaw_guess) for c in out_cached]  # the same candidates, in the same order
+        np.testing.assert_allclose([c.score for c in out_plain], [c.score for c in out_cached], atol=1e-5, rtol=0)
         assert plain._sums.keys() == cached._sums.keys()
         for key, (total, count) in plain._sums.items():
             assert count == cached._sums[key][1]
