@@ -6,7 +6,10 @@ places are revisited again and again), simulated once and cached like the demo's
 detector) runs in a fresh interpreter, so its peak RSS is its own; each scan's wall time and the RSS after it
 are recorded, and at the end what the back end keeps per keynode (clouds, descriptors, FAISS, graph).
 Targets (issue 15): peak RSS under 2 GB; time per scan flat, the median of the last tenth of the scans
-within 1.2x of the first tenth's. Judged on CPU time per scan (the process's own cost: on a shared
+within 1.2x of the first tenth's (the route circles the town, so on the full 5 km the last tenth drives the
+streets of the first again); since a scan's cost depends on the place, the last tenth is also compared with
+the same places on an earlier pass (``same_place_ratio``), which a shorter run (``--max-scans``) shows too.
+Judged on CPU time per scan (the process's own cost: on a shared
 machine wall time also counts waiting for a core, which changes with the neighbours' load); the wall
 time ratio is reported too. Outputs in OUT: long_run.json, long_run.md and long_run.png
 (time per scan and RSS over the run).
@@ -84,6 +87,34 @@ def tenth_ratio(seconds: list[float]) -> tuple[float, float, float]:
     return first, last, last / first
 
 
+def same_place_ratio(cpu: list[float], positions: np.ndarray, radius_m: float = 5.0,
+                     min_gap: int = 100) -> dict | None:
+    """The last tenth's CPU time per scan against the same places' on an earlier pass.
+
+    A scan's cost depends on the place (how much structure lies within range), so a tenth of the run can cost
+    more than another without anything growing. For each scan of the last tenth: the first earlier scan (at
+    least ``min_gap`` scans before it) whose reference position lies within ``radius_m`` of it, if any.
+    Returns the pairs' count and the median CPU seconds of the last-tenth scans and of their earlier
+    counterparts, and the ratio; None when no scan of the last tenth revisits an earlier place.
+    positions (N, 3) reference positions of the scans, N >= len(cpu).
+    """
+    n = len(cpu)
+    tenth = max(1, n // 10)
+    pairs = []
+    for i in range(n - tenth, n):
+        if i - min_gap <= 0:
+            continue
+        near = np.flatnonzero(np.linalg.norm(positions[: i - min_gap] - positions[i], axis=1) <= radius_m)
+        if len(near):
+            pairs.append((i, int(near[0])))
+    if not pairs:
+        return None
+    late = float(np.median([cpu[i] for i, _ in pairs]))
+    early = float(np.median([cpu[j] for _, j in pairs]))
+    return {"pairs": len(pairs), "late_s": late, "early_s": early, "ratio": late / early,
+            "earliest_counterpart": min(j for _, j in pairs), "latest_counterpart": max(j for _, j in pairs)}
+
+
 def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans: int | None,
              rate_hz: float | None = None, deterministic: bool = False) -> dict:
     from pgat_slam.poses_io import write_json_atomic, write_text_atomic
@@ -101,7 +132,12 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
     first, last, ratio = tenth_ratio(r["cpu_seconds"])
     n = max(1, len(r["cpu_seconds"]) // 10)
     tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]
+    from pgat_slam.datasets import open_sequence
+
+    gt = open_sequence(path).gt_poses  # (N, 4, 4) the simulator's reference poses
+    same_place = None if gt is None else same_place_ratio(r["cpu_seconds"], gt[:, :3, 3])
     report = {"machine": machine, "km": km, "rate_hz": sim.route.rate_hz, "deterministic": deterministic,
+              "same_place": same_place,
               "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
               "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
@@ -134,6 +170,11 @@ def to_markdown(r: dict) -> str:
         f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
         f"{'met' if r['flat_met'] else 'NOT met'}",
         "- median CPU s/scan per tenth of the run: " + ", ".join(f"{t:.3f}" for t in r["cpu_tenths_s"]),
+        ("- the same places on an earlier pass (each last-tenth scan against the first earlier scan within 5 m of "
+         f"it, {r['same_place']['pairs']} pairs, earlier scans {r['same_place']['earliest_counterpart']}-"
+         f"{r['same_place']['latest_counterpart']}): median CPU s/scan {r['same_place']['late_s']:.3f} against "
+         f"{r['same_place']['early_s']:.3f}, **{r['same_place']['ratio']:.2f}x**" if r.get("same_place") else
+         "- no scan of the last tenth revisits an earlier place (no same-place comparison)"),
         f"- RSS after the first scan {r['rss_mb'][0]:.0f} MB, after the last {r['rss_mb'][-1]:.0f} MB; kept per "
         f"keynode: cloud {k['cloud_mb'] * 1024 / max(k['keynodes'], 1):.0f} kB, descriptor and Scan Context "
         f"{(k['descriptor_mb'] + k['context_mb']) * 1024 / max(k['keynodes'], 1):.1f} kB; graph factors {k['graph_factors']}",
@@ -187,7 +228,9 @@ def main(
     r = run_long(out, km, detector, cache, max_scans, rate_hz, deterministic)
     console.print(f"{r['scans']} scans: peak RSS {r['peak_rss_mb']:.0f} MB ({'met' if r['peak_met'] else 'NOT met'}); "
                   f"median CPU s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
-                  f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'}); wrote {out / 'long_run.md'}",
+                  f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'})"
+                  + (f"; same places on an earlier pass {r['same_place']['ratio']:.2f}x" if r.get("same_place") else "")
+                  + f"; wrote {out / 'long_run.md'}",
                   highlight=False)
 
 

@@ -84,3 +84,19 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     assert out["scans"] == len(out["seconds"]) == len(out["cpu_seconds"]) == len(out["rss_mb"]) == 30
     assert out["kept"]["keynodes"] > 0 and out["peak_rss_mb"] >= max(out["rss_mb"]) * 0.99
     assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
+
+
+def test_same_place_ratio_pairs_the_last_tenth_with_an_earlier_pass():
+    """Two laps of a 50-scan circle: the last tenth's scans are paired with the first lap's at the same places
+    (not with their neighbours on the second lap), so a place that costs twice as much on lap 2 reads 2x;
+    a run that never comes back has no comparison."""
+    from benchmarks.long_run import same_place_ratio
+
+    a = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    lap = np.stack([40 * np.cos(a), 40 * np.sin(a), np.zeros(50)], axis=1)
+    positions = np.concatenate([lap, lap])  # (100, 3)
+    cpu = [1.0] * 50 + [2.0] * 50
+    r = same_place_ratio(cpu, positions, radius_m=1.0, min_gap=20)
+    assert r["pairs"] == 10 and r["ratio"] == 2.0 and 40 <= r["earliest_counterpart"] <= r["latest_counterpart"] < 50
+    line = np.stack([np.arange(100.0) * 5, np.zeros(100), np.zeros(100)], axis=1)  # straight on: no revisit
+    assert same_place_ratio(cpu, line) is None
