@@ -100,3 +100,15 @@ def test_same_place_ratio_pairs_the_last_tenth_with_an_earlier_pass():
     assert r["pairs"] == 10 and r["ratio"] == 2.0 and 40 <= r["earliest_counterpart"] <= r["latest_counterpart"] < 50
     line = np.stack([np.arange(100.0) * 5, np.zeros(100), np.zeros(100)], axis=1)  # straight on: no revisit
     assert same_place_ratio(cpu, line) is None
+
+
+def test_backend_scaling_times_every_keynode_of_a_grid_drive():
+    """The synthetic drive keeps its 10 m spacing on the street grid; every keynode gets a cost per part."""
+    from benchmarks.backend_scaling import PARTS, SPACING_M, grid_drive, measure
+
+    poses = grid_drive(50)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    np.testing.assert_allclose(steps, SPACING_M)
+    np.testing.assert_allclose(np.linalg.det(poses[:, :3, :3]), 1.0)
+    cost = measure(45)
+    assert all(len(cost[p]) == 45 for p in PARTS) and (cost["closer"] > 0).all()
