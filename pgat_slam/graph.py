@@ -93,7 +93,10 @@ class PoseGraph:
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = 1
         self._isam = gtsam.ISAM2(params)
+        # The estimate of every keynode is computed when asked for (poses(), finalize): converting all of them
+        # after each keynode costs O(keynodes) per keynode; a single pose is read from iSAM2 directly.
         self._estimate = gtsam.Values()
+        self._stale = False  # iSAM2 moved on since _estimate was computed
         self._ids: list[int] = []  # keynode ids in insertion order
         self._odom_pose: dict[int, np.ndarray] = {}  # keynode id -> the odometry pose it was added at
         self._odometry: list[tuple[int, int, np.ndarray, float]] = []  # (id_a, id_b, T_a_b, distance)
@@ -113,12 +116,12 @@ class PoseGraph:
             d = float(np.linalg.norm(T_prev_cur[:3, 3])) if distance is None else float(distance)
             graph.add(gtsam.BetweenFactorPose3(X(prev), X(keynode_id), _pose3(T_prev_cur), odometry_noise(self.config, d)))
             # initial guess: the current estimate of the previous keynode composed with the odometry step
-            values.insert(X(keynode_id), self._estimate.atPose3(X(prev)).compose(_pose3(T_prev_cur)))
+            values.insert(X(keynode_id), self._pose3(prev).compose(_pose3(T_prev_cur)))
             self._odometry.append((prev, keynode_id, T_prev_cur, d))
         self._odom_pose[keynode_id] = np.asarray(pose, dtype=np.float64).copy()
         self._ids.append(keynode_id)
         self._isam.update(graph, values)
-        self._estimate = self._isam.calculateEstimate()
+        self._stale = True
 
     def add_loop_closures(self, closures: list[LoopClosure]) -> None:
         """Add verified closures as robust between-factors and re-optimise."""
@@ -131,7 +134,7 @@ class PoseGraph:
         self._isam.update(graph, gtsam.Values())
         for _ in range(self.config.isam2_extra_iterations):
             self._isam.update()
-        self._estimate = self._isam.calculateEstimate()
+        self._stale = True
 
     # -- reading --------------------------------------------------------------------------------------
     @property
@@ -142,11 +145,25 @@ class PoseGraph:
     def loop_closures(self) -> list[LoopClosure]:
         return [c for c in self._loops if c not in self.rejected_by_gnc]
 
+    def _pose3(self, keynode_id: int) -> gtsam.Pose3:
+        """The current estimate of one keynode: iSAM2's linearisation point retracted by its delta, the same
+        value ``calculateEstimate()`` gives it, without converting the others."""
+        if self._stale:
+            return self._isam.calculateEstimatePose3(X(keynode_id))
+        return self._estimate.atPose3(X(keynode_id))
+
+    def _current(self) -> gtsam.Values:
+        """Every keynode's current estimate."""
+        if self._stale:
+            self._estimate, self._stale = self._isam.calculateEstimate(), False
+        return self._estimate
+
     def pose(self, keynode_id: int) -> np.ndarray:
-        return self._estimate.atPose3(X(keynode_id)).matrix()
+        return self._pose3(keynode_id).matrix()
 
     def poses(self) -> dict[int, np.ndarray]:
-        return {i: self.pose(i) for i in self._ids}
+        estimate = self._current()
+        return {i: estimate.atPose3(X(i)).matrix() for i in self._ids}
 
     # -- final pass -----------------------------------------------------------------------------------
     def full_graph(self, robust: bool = True) -> tuple[gtsam.NonlinearFactorGraph, int]:
@@ -169,7 +186,7 @@ class PoseGraph:
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS if self.config.gnc_loss == "tls" else gtsam.GncLossType.GM)
         params.setKnownInliers(list(range(n_fixed)))
-        optimizer = gtsam.GncLMOptimizer(graph, self._estimate, params)
+        optimizer = gtsam.GncLMOptimizer(graph, self._current(), params)
         optimizer.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
         result = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights())[n_fixed:]
@@ -180,5 +197,5 @@ class PoseGraph:
         graph_kept = gtsam.NonlinearFactorGraph()
         for k in range(graph.size() - len(self.rejected_by_gnc)):
             graph_kept.add(graph.at(k))
-        self._estimate = gtsam.LevenbergMarquardtOptimizer(graph_kept, result).optimize()
+        self._estimate, self._stale = gtsam.LevenbergMarquardtOptimizer(graph_kept, result).optimize(), False
         return list(self.rejected_by_gnc)

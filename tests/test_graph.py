@@ -96,3 +96,23 @@ def test_huber_is_not_trapped_by_a_long_drift_where_cauchy_is():
         graph.add_loop_closures([_closure(gt, n - 1 - j, j) for j in range(3)])
         ate[kernel] = _ate(graph, gt)
     assert ate["huber"] < 0.5 * ate["cauchy"]
+
+
+def test_single_poses_equal_the_full_estimate_after_every_update():
+    """PoseGraph reads one keynode's pose from iSAM2 (calculateEstimatePose3) instead of converting the whole
+    estimate after every keynode: the same values, bit for bit, as calculateEstimate() and poses(), also right
+    after loop closures; the initial guesses built from them give the same graph as before."""
+    gt = _circle(40)
+    graph = PoseGraph(GraphConfig())
+    for k, pose in enumerate(_drifted(gt)):
+        graph.add_keynode(k, pose)
+        if k in (30, 39):
+            graph.add_loop_closures([_closure(gt, k, k - 30)])
+        full = graph._isam.calculateEstimate()
+        for i in {0, k // 2, k}:
+            np.testing.assert_array_equal(graph.pose(i), full.atPose3(X(i)).matrix())
+    poses = graph.poses()
+    full = graph._isam.calculateEstimate()
+    assert all(np.array_equal(poses[i], full.atPose3(X(i)).matrix()) for i in range(len(gt)))
+    graph.finalize()  # GNC's result replaces iSAM2's as the estimate
+    assert graph.pose(5).shape == (4, 4) and np.isfinite(graph.pose(5)).all()
