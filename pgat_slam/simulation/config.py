@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Union
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -114,6 +115,23 @@ class RouteConfig(BaseModel):
         3.0, gt=0.0, description="Largest lateral acceleration, m/s^2 (slows the car at corners)."
     )
     accel: float = Field(1.5, gt=0.0, description="Largest longitudinal acceleration and braking, m/s^2.")
+    max_yaw_accel_dps2: float | None = Field(
+        None,
+        gt=0.0,
+        description="Largest yaw acceleration, deg/s^2, as a driver steers: corners are clothoid-arc-clothoid "
+        "(the curvature ramps linearly over transition_length m) and the speed is capped so that the yaw rate "
+        "changes at most this fast (KITTI odometry 05/06: 99.9th percentile 36-38 deg/s^2). None: circular arcs "
+        "straight off the road, so the yaw rate jumps at a corner's start and end.",
+    )
+
+    @property
+    def transition_length(self) -> float:
+        """Length of a corner's curvature ramps, m: the ramp that takes the yaw rate from 0 to that of the corner's
+        arc, driven at the arc's lateral-acceleration-limited speed, at the largest yaw acceleration
+        (v^2 / (r L) = a with v^2 = lateral_accel r, so L = lateral_accel / a); 0 without a yaw-acceleration limit."""
+        if self.max_yaw_accel_dps2 is None:
+            return 0.0
+        return self.lateral_accel / np.deg2rad(self.max_yaw_accel_dps2)
 
 
 class SimulationConfig(BaseModel):

@@ -22,11 +22,12 @@ ouster_keyframes
     thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m (log-normal) or sooner
     after 15 deg of turning (so at most about 17 deg between keyframes), 20 % of them followed by a 15-60 m gap
     (about 10 % of all gaps end up over 15 m), a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
-    corner arcs) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km
+    corner arcs entered along clothoids, as every car profile) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km
     (about 115 keyframes, 20 MB).
 hdl64_car
     The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
-    KITTI), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then the
+    KITTI), steering like a car (corners along clothoids: the yaw rate, up to 3.1 deg per scan as KITTI's
+    3.4-4.2, changes by at most 0.37 deg per scan, KITTI's at most 0.76), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then the
     first street again, same direction). Default 500 m (about 650 scans, 430 MB).
 """
 
@@ -62,7 +63,12 @@ SENSOR_CLASS = {  # profile -> the sensor class (and so the pipeline config) it 
     "hdl64_car": "hdl64_car",
 }
 _WALK_NOISE_STREAM = 2100
-VERSION = 2  # bump when a profile's output changes for the same config (caches key on it)
+VERSION = 3  # bump when a profile's output changes for the same config (caches key on it)
+# How a car steers: its yaw rate changes at most this fast (deg/s^2), so corners are entered and left along
+# clothoids. KITTI odometry 05/06 (../shared/data/real/kitti_bev, 10 Hz): the yaw rate reaches 3.4-4.2 deg per
+# scan, and changes from one scan to the next by at most 0.76 deg (99.9th percentile 0.36-0.38): 36-38 deg/s^2.
+# The default world (demo, P-GAT training data) keeps its circular corners (RouteConfig's default None).
+CAR_MAX_YAW_ACCEL_DPS2 = 35.0
 
 
 def _compact_town(tiny: bool, block_min: float, block_max: float) -> WorldConfig:
@@ -89,9 +95,11 @@ def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: 
         lidar = LidarConfig(beams=64, fov_min_deg=-16.6, fov_max_deg=16.6, columns=1024, min_range=0.8,
                             max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9)
         route = tiny_route.model_copy(update={"length": length or 300.0}) if tiny else RouteConfig(length=length or 1000.0, cruise_speed=17.0, turn_radius=15.0)
+        route = route.model_copy(update={"max_yaw_accel_dps2": CAR_MAX_YAW_ACCEL_DPS2})
         sim = SimulationConfig(seed=seed, world=_compact_town(tiny, 60.0, 85.0), lidar=lidar, route=route)
         return CarProfileConfig(profile=name, sim=sim, keyframes=KeyframeConfig())
     route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 500.0)
+    route = route.model_copy(update={"max_yaw_accel_dps2": CAR_MAX_YAW_ACCEL_DPS2})
     lidar = SimulationConfig.tiny().lidar if tiny else LidarConfig()
     return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny, 45.0, 60.0), lidar=lidar,
                                                                      route=route))

@@ -66,8 +66,38 @@ def _lane_polyline(nodes: np.ndarray, lanes: list[int], offsets: list[float]) ->
     return np.array(vertices)
 
 
-def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fillet each vertex with a circular arc -> dense (xy (P, 2), heading (P,), curvature (P,))."""
+def _corner(turn: float, radius: float, transition: float, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One corner that turns by ``turn`` (rad, left positive) along clothoid-arc-clothoid, in the frame where it
+    starts at the origin heading along +x: the curvature ramps linearly from 0 to 1 / ``radius`` over
+    ``transition`` m, stays there, and ramps back (turns too small for two full ramps are two shorter ramps).
+    Returns dense (xy (M, 2), heading (M,), curvature (M,)), without the end point, and the tangent length: how
+    far before the vertex (where the two straight roads meet) it starts, and after it ends."""
+    a = abs(turn)
+    ramp = min(transition, a * radius)  # each ramp turns by ramp / (2 radius)
+    arc = radius * a - ramp  # length of the constant-curvature part
+    total = 2 * ramp + arc
+    n = max(int(np.ceil(total / step)), 2)
+    ds = total / n
+    s = (np.arange(n) + 0.5) * ds  # (n,) midpoints
+    k = np.minimum(np.minimum(s, total - s) / max(ramp, 1e-12), 1.0) / radius if ramp > 0 else np.full(n, 1 / radius)
+    h = np.concatenate([[0.0], np.cumsum(k * ds)])  # (n + 1,) heading at the sample points
+    h *= a / h[-1]  # exact total turn despite the discretisation
+    hm = 0.5 * (h[:-1] + h[1:])
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(ds * np.stack([np.cos(hm), np.sin(hm)], 1), axis=0)])  # (n + 1, 2)
+    # the straight roads are y = 0 and the line through the end point along the end heading: they meet at x = T
+    end, he = xy[-1], h[-1]
+    tangent = end[0] - end[1] * np.cos(he) / np.sin(he)
+    sign = np.sign(turn)
+    curv = np.concatenate([[0.0], 0.5 * (k[:-1] + k[1:])]) * sign  # curvature at the sample points 0..n-1
+    return xy[:-1] * [1.0, sign], h[:-1] * sign, curv, float(tangent)
+
+
+def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2,
+                 transition: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Round each vertex -> dense (xy (P, 2), heading (P,), curvature (P,)): with a circular arc (``transition``
+    0), or with clothoid-arc-clothoid corners whose curvature ramps over ``transition`` m (:func:`_corner`)."""
+    if transition > 0:
+        return _clothoid_path(vertices, radius, step, transition)
     seg = np.diff(vertices, axis=0)
     length = np.linalg.norm(seg, axis=1)
     u = seg / length[:, None]
@@ -104,6 +134,46 @@ def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2) -> tupl
     return np.concatenate(xy), np.unwrap(np.concatenate(heading)), np.concatenate(curv)
 
 
+def _clothoid_path(vertices: np.ndarray, radius: float, step: float,
+                   transition: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_smooth_path` with clothoid corners; a corner that would take more than 45 % of either road beside
+    it is scaled down as a whole (radius and transition alike)."""
+    seg = np.diff(vertices, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / length[:, None]
+    xy, heading, curv = [], [], []
+    start = vertices[0]
+    for k in range(len(u)):
+        h0 = np.arctan2(u[k, 1], u[k, 0])
+        end, corner = vertices[k + 1], None
+        if k + 1 < len(u):
+            a, b = u[k], u[k + 1]
+            turn = np.arctan2(a[0] * b[1] - a[1] * b[0], np.dot(a, b))  # signed, left positive
+            c_xy, c_h, c_k, tangent = _corner(turn, radius, transition, step)
+            room = 0.45 * min(length[k], length[k + 1])
+            if tangent > room:  # a similar, smaller corner: lengths scale, curvatures scale inversely
+                f = room / tangent
+                c_xy, c_h, c_k, tangent = _corner(turn, f * radius, f * transition, step)
+            end = vertices[k + 1] - tangent * a
+            corner = (c_xy, c_h, c_k, tangent)
+        n = max(int(np.linalg.norm(end - start) / step), 1)
+        t = np.arange(n)[:, None] / n
+        xy.append(start + t * (end - start))
+        heading.append(np.full(n, h0))
+        curv.append(np.zeros(n))
+        if corner is not None:
+            c_xy, c_h, c_k, tangent = corner
+            rot = np.array([[np.cos(h0), -np.sin(h0)], [np.sin(h0), np.cos(h0)]])
+            xy.append(end + c_xy @ rot.T)
+            heading.append(h0 + c_h)
+            curv.append(c_k)
+            start = vertices[k + 1] + tangent * u[k + 1]
+    xy.append(vertices[-1][None])
+    heading.append(np.array([np.arctan2(u[-1, 1], u[-1, 0])]))
+    curv.append(np.zeros(1))
+    return np.concatenate(xy), np.unwrap(np.concatenate(heading)), np.concatenate(curv)
+
+
 def _speed_profile(s: np.ndarray, curvature: np.ndarray, config: SimulationConfig) -> np.ndarray:
     """Speed (P,) along the dense path: from 1 m/s up to cruise with smooth random slow-downs, slower in turns."""
     rc = config.route
@@ -114,6 +184,9 @@ def _speed_profile(s: np.ndarray, curvature: np.ndarray, config: SimulationConfi
     )
     v = rc.cruise_speed * (1.0 - rc.speed_variation * slow)
     v = np.minimum(v, np.sqrt(rc.lateral_accel / np.maximum(np.abs(curvature), 1e-9)))
+    if rc.max_yaw_accel_dps2 is not None:  # yaw acceleration v^2 dk/ds: a driver steers slower the faster they go
+        dk = np.abs(np.gradient(curvature, s))
+        v = np.minimum(v, np.sqrt(np.deg2rad(rc.max_yaw_accel_dps2) / np.maximum(dk, 1e-12)))
     v[0] = min(v[0], 1.0)  # the car drives off from (almost) standstill
     ds = np.diff(s)
     for i in range(1, len(v)):  # accelerate at most rc.accel
@@ -146,7 +219,7 @@ def route_poses(config: SimulationConfig) -> np.ndarray:
     nodes = np.concatenate([cycle[:-1]] * repeats + [cycle[-1:]])
     offsets = [(wc.lanes_per_direction - 0.5 - min(k, wc.lanes_per_direction - 1)) * wc.lane_width for k in range(2)]
     vertices = _lane_polyline(nodes, lanes * repeats, offsets)
-    xy, heading, curvature = _smooth_path(vertices, rc.turn_radius)
+    xy, heading, curvature = _smooth_path(vertices, rc.turn_radius, transition=rc.transition_length)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     v = _speed_profile(s, curvature, config)
 
