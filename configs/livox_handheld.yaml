@@ -14,6 +14,7 @@ odometry:
     step_slack_m: 0.2
     step_slack_deg: 10.0
     yaw_search_deg: [15.0, 30.0, 45.0]
+    degenerate_ratio: null  # a 70 deg field of view sees few surface directions in any scene (hku1: 57 % of scans)
   priors:
     mode: "off"           # keyframe steps vary 0.2-0.6 s: not yet measured with the gap priors
 keynodes:

@@ -10,7 +10,10 @@ alignment to the previous scan) and the result whose structure fits the local ma
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
   bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``);
 - *registration support*: the share of the scan's points that land near the previous scan (inliers)
-  must not collapse against its recent level (``health.inlier_collapse_ratio``).
+  must not collapse against its recent level (``health.inlier_collapse_ratio``);
+- *geometry* (reported, not retried): a scan whose surfaces leave its horizontal translation weakly constrained
+  in one direction (``health.degenerate_ratio``) lets ICP slide along it; such scans are counted with the
+  stretches they form.
 
 A scan that fails either check is registered again from other motion priors: no motion, the constant
 velocity scaled by the actual time step, and a coarse yaw search around the previous pose. Every
@@ -105,6 +108,12 @@ class OdometryHealthConfig(BaseModel):
                                          "fraction of the recent median has failed")
     yaw_search_deg: list[float] = Field([15.0, 30.0, 45.0, 90.0], description="yaw offsets (deg, both signs) "
                                         "tried from the previous pose when a registration failed")
+    degenerate_ratio: Optional[float] = Field(0.3, gt=0, lt=1, description="a scan whose surfaces constrain its "
+                                              "horizontal translation this many times less in the weakest direction "
+                                              "than in the strongest is degenerate (a street between blank walls, an "
+                                              "open field): ICP can slide along that direction; reported in the health "
+                                              "report (degenerate_scans, degenerate_stretches); None: no check (a "
+                                              "narrow field of view sees few surface directions in any scene)")
 
     @model_validator(mode="after")
     def _positive_yaws(self):
@@ -313,6 +322,22 @@ def _structure_points(points: np.ndarray) -> np.ndarray:
     return points[keep] if keep.sum() >= 20 else points
 
 
+def horizontal_constraint(points: np.ndarray, radius: float) -> tuple[float, np.ndarray]:
+    """How well the surfaces of a scan (N, 3) pin down its horizontal translation, as point-to-plane ICP sees them:
+    the eigenvalues of the 2x2 information sum(n_xy n_xy^T) over the points' unit normals (from neighbours within
+    ``radius``). Returns (weakest / strongest eigenvalue, the weakest direction (2,) in the scan's frame); a ratio
+    near 0 means the scan can slide along that direction without any point leaving its surface."""
+    import open3d as o3d
+
+    if len(points) < 10:
+        return 1.0, np.array([1.0, 0.0])
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=20))
+    n = np.asarray(cloud.normals)[:, :2]  # (N, 2): the ground's normals add nothing here, walls' add most
+    w, v = np.linalg.eigh(n.T @ n)
+    return (float(w[0] / w[1]) if w[1] > 0 else 0.0), v[:, 0]
+
+
 @dataclass
 class OdometryHealth:
     """How far a run's odometry can be trusted; ``as_dict`` is what metrics.json holds."""
@@ -326,6 +351,8 @@ class OdometryHealth:
     path_m: float = 0.0  # travelled, m
     turn_deg: float = 0.0  # turned, deg
     still: bool = False  # set by the pipeline: the trajectory never moved while the scans changed
+    degenerate_scans: int = 0  # scans whose surfaces constrain the horizontal translation weakly in one direction
+    degenerate_stretches: list[dict] = field(default_factory=list)  # runs of consecutive ones, longest travel first
 
     @property
     def trusted(self) -> bool:
@@ -334,7 +361,8 @@ class OdometryHealth:
     def as_dict(self) -> dict:
         return {"trusted": self.trusted, "scans": self.scans, "failures": self.failures, "recovered": self.recovered,
                 "unrecovered": self.unrecovered, "path_m": self.path_m, "turn_deg": self.turn_deg, "still": self.still,
-                "worst_step": self.worst_step, "failure_records": self.records}
+                "worst_step": self.worst_step, "failure_records": self.records,
+                "degenerate_scans": self.degenerate_scans, "degenerate_stretches": self.degenerate_stretches}
 
 
 class Odometry:
@@ -353,6 +381,7 @@ class Odometry:
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor, structure points) of one scan
+        self._degenerate_run: dict | None = None  # the stretch of degenerate scans the previous scan belonged to
 
     def set_scan_period(self, period: float | None) -> None:
         """The sensor's nominal scan period (median time step); deskewing uses it across time gaps."""
@@ -383,6 +412,7 @@ class Odometry:
         if self.config.health.enabled and len(source):
             if not kiss.local_map.empty():
                 pose = self._check_and_recover(source, pose, last_pose, last_delta, sigma, dt)
+                self._note_degenerate(source, pose, last_pose)
             self._prev_tree = _tree(source @ pose[:3, :3].T + pose[:3, 3])
 
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(prior) @ pose)
@@ -506,6 +536,33 @@ class Odometry:
         if len(source) <= INLIER_SAMPLE:
             return source
         return source[np.linspace(0, len(source) - 1, INLIER_SAMPLE).astype(np.int64)]  # even, deterministic
+
+    def _note_degenerate(self, source: np.ndarray, pose: np.ndarray, last_pose: np.ndarray) -> None:
+        """Flag the scan when its surfaces leave its horizontal translation weakly constrained
+        (``health.degenerate_ratio``): ICP then slides along the weak direction (a street between blank walls,
+        an open field) by tens of centimetres a scan, which neither the step bounds nor the inlier share see.
+        Only reported (``degenerate_scans``, ``degenerate_stretches``): with no other sensor there is nothing to
+        take the weak direction's motion from (the constant velocity lags as much as ICP does)."""
+        h, health = self.config.health, self.health
+        if h.degenerate_ratio is None:
+            return
+        ratio, _ = horizontal_constraint(source, 3.0 * self._voxel)
+        if ratio >= h.degenerate_ratio:
+            self._degenerate_run = None
+            return
+        m = step_size(np.linalg.inv(last_pose) @ pose)[0]
+        health.degenerate_scans += 1
+        run = self._degenerate_run
+        if run is None:  # a new stretch of consecutive degenerate scans
+            run = {"first_scan": health.scans, "last_scan": health.scans, "travel_m": m, "min_ratio": ratio}
+            self._degenerate_run = run
+            health.degenerate_stretches.append(run)
+        else:
+            run.update(last_scan=health.scans, travel_m=run["travel_m"] + m, min_ratio=min(run["min_ratio"], ratio))
+        health.degenerate_stretches.sort(key=lambda r: -r["travel_m"])
+        del health.degenerate_stretches[MAX_FAILURE_RECORDS:]
+        if not any(r is run for r in health.degenerate_stretches):  # dropped from the list: start a new one
+            self._degenerate_run = None
 
     def _check_and_recover(self, source, pose, last_pose, last_delta, sigma, dt) -> np.ndarray:
         h, health = self.config.health, self.health

@@ -218,3 +218,56 @@ def test_health_check_tree_finds_the_default_trees_neighbours():
     np.testing.assert_array_equal(i_fast, i_ref)
     assert _inlier_share(fast, query, 0.5) == _inlier_share(ref, query, 0.5)
     assert 0.2 < _inlier_share(fast, query, 0.5) < 0.95
+
+
+# -- degenerate geometry ---------------------------------------------------------------------------------
+def _corridor(pillars: bool) -> np.ndarray:
+    """World points (N, 3) of a 10 m wide street between two blank 5 m walls along x, with a ground; with
+    ``pillars``, 2 m square pillars every 6 m in front of both walls (surfaces facing along the street)."""
+    g = np.arange(-60.0, 60.0, 0.25)
+    h = np.arange(0.0, 5.0, 0.25)
+    X, Z = np.meshgrid(g, h)
+    walls = [np.stack([X.ravel(), np.full(X.size, y), Z.ravel() - 1.7], 1) for y in (-5.0, 5.0)]
+    Gx, Gy = np.meshgrid(g[::2], np.arange(-5.0, 5.0, 0.5))
+    ground = np.stack([Gx.ravel(), Gy.ravel(), np.full(Gx.size, -1.7)], 1)
+    parts = walls + [ground]
+    if pillars:
+        Y, Zp = np.meshgrid(np.arange(0.0, 2.0, 0.2), h)
+        for x0 in np.arange(-57.0, 60.0, 6.0):
+            for y0 in (-5.0, 3.0):
+                for face_x in (x0, x0 + 2.0):  # the two faces across the street direction
+                    parts.append(np.stack([np.full(Y.size, face_x), y0 + Y.ravel(), Zp.ravel() - 1.7], 1))
+    return np.concatenate(parts)
+
+
+def _corridor_drive(pillars: bool) -> Odometry:
+    world = _corridor(pillars)
+    cfg = OdometryConfig()
+    cfg.data.deskew = False
+    cfg.data.max_range = 40.0
+    odo = Odometry(cfg)
+    for i in range(12):
+        x = -10.0 + 0.5 * i  # 5 m/s at 10 Hz
+        near = world[np.linalg.norm(world[:, :2] - [x, 0.0], axis=1) < 35.0]
+        odo.register(near - [x, 0.0, 0.0], None, time=0.1 * i)
+    return odo
+
+
+def test_horizontal_constraint_sees_a_blank_street_and_a_structured_one():
+    from pgat_slam.odometry import horizontal_constraint
+
+    blank, weak = horizontal_constraint(_corridor(False)[::3], 1.2)
+    structured, _ = horizontal_constraint(_corridor(True)[::3], 1.2)
+    assert blank < 0.05 and abs(weak[0]) > 0.99  # nothing pins the translation along the street (x)
+    assert structured > 0.3
+
+
+def test_a_degenerate_stretch_is_reported():
+    """Between blank walls the odometry cannot see its motion along the street: the health report says so (the
+    step bounds and the inlier share cannot: every point stays on its wall); with pillars it does not."""
+    blank = _corridor_drive(False).health
+    assert blank.degenerate_scans >= 10 and blank.trusted
+    stretch = blank.as_dict()["degenerate_stretches"][0]
+    assert stretch["last_scan"] - stretch["first_scan"] + 1 == blank.degenerate_scans  # one stretch, consecutive
+    assert stretch["min_ratio"] < 0.1
+    assert _corridor_drive(True).health.degenerate_scans == 0

@@ -127,3 +127,56 @@ def test_cli_profile_option(tmp_path):
     assert not (tmp_path / "x").exists()
     mixed = runner.invoke(app, ["simulate", str(tmp_path / "y"), "--profile", "hdl64_car", "--variant", "1"])
     assert mixed.exit_code == 2 and not (tmp_path / "y").exists()
+
+
+def _yaw_rate_deg_per_scan(poses: np.ndarray) -> np.ndarray:
+    """Signed yaw of each scan-to-scan step (N - 1,), degrees."""
+    rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
+    return np.degrees(np.arctan2(rel[:, 1, 0], rel[:, 0, 0]))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_car_profiles_steer_like_a_car(seed):
+    """Corners are entered along clothoids: the yaw rate changes by at most the car's yaw acceleration per scan
+    (KITTI 05/06: at most 0.76 deg per scan at 10 Hz), while the corners are still driven at the yaw rate a car
+    reaches (KITTI: 3.4-4.2 deg per scan), so the route is not slowed to make odometry easy."""
+    from pgat_slam.simulation.profiles import CAR_MAX_YAW_ACCEL_DPS2
+    from pgat_slam.simulation.route import route_poses
+
+    for name in ("hdl64_car", "ouster_keyframes"):
+        sim = profile_config(name, seed=seed).sim
+        yaw = _yaw_rate_deg_per_scan(route_poses(sim))
+        dt = 1.0 / sim.route.rate_hz
+        assert np.max(np.abs(np.diff(yaw))) <= 1.1 * CAR_MAX_YAW_ACCEL_DPS2 * dt * dt
+        if name == "hdl64_car":  # every scan: the corners' own yaw rate shows (keyframes sample it too sparsely)
+            assert np.max(np.abs(yaw)) > 2.0
+        # the same corners without the limit: the yaw rate jumps by the whole corner's rate in a scan or two
+        circular = sim.model_copy(update={"route": sim.route.model_copy(update={"max_yaw_accel_dps2": None})})
+        assert np.max(np.abs(np.diff(_yaw_rate_deg_per_scan(route_poses(circular))))) > 1.0
+
+
+def test_clothoid_corner_joins_both_roads():
+    """A clothoid corner starts and ends on the two straight roads, tangent to them, with continuous heading."""
+    from pgat_slam.simulation.route import _smooth_path
+
+    vertices = np.array([[0.0, 0.0], [50.0, 0.0], [50.0, -40.0], [10.0, -40.0]])  # two right turns
+    xy, heading, curvature = _smooth_path(vertices, 10.0, step=0.2, transition=5.0)
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    assert steps.max() < 0.25  # no jump where a corner meets a road
+    assert np.max(np.abs(np.diff(heading))) < np.deg2rad(2.0)
+    assert np.isclose(heading[-1], heading[0] - np.pi)  # turned by -180 deg in all
+    assert np.max(np.abs(curvature)) <= 1 / 10.0 + 1e-9
+    on_roads = (np.abs(xy[:, 1]) < 1e-6) | (np.abs(xy[:, 0] - 50.0) < 1e-6) | (np.abs(xy[:, 1] + 40.0) < 1e-6)
+    assert on_roads[0] and on_roads[-1] and np.sum(~on_roads) > 0
+    # curvature ramps: it takes at least the transition length to reach the arc's curvature
+    first = np.argmax(np.abs(curvature) > 0)
+    full = np.argmax(np.abs(curvature) >= 0.99 / 10.0)
+    assert np.sum(steps[first:full]) >= 0.9 * 5.0
+
+
+def test_default_world_keeps_circular_corners():
+    """The default world (demo, P-GAT training data) is not changed by the car profiles' steering limit."""
+    from pgat_slam.simulation import SimulationConfig
+
+    assert SimulationConfig().route.max_yaw_accel_dps2 is None
+    assert SimulationConfig().route.transition_length == 0.0
