@@ -22,13 +22,14 @@ ouster_keyframes
     thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m (log-normal) or sooner
     after 15 deg of turning (so at most about 17 deg between keyframes), 20 % of them followed by a 15-60 m gap
     (about 10 % of all gaps end up over 15 m), a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
-    corner arcs entered along clothoids, as every car profile) in a town of 60-85 m blocks whose route revisits streets in both directions. Default 1 km
-    (about 115 keyframes, 20 MB).
+    corner arcs, entered along clothoids as in every car profile) in a town of 60-85 m blocks whose route revisits
+    streets in both directions. Default 1 km (about 115 keyframes, 20 MB).
 hdl64_car
     The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
-    KITTI), steering like a car (corners along clothoids: the yaw rate, up to 3.1 deg per scan as KITTI's
-    3.4-4.2, changes by at most 0.37 deg per scan, KITTI's at most 0.76), in a town of 45-60 m blocks so that a 0.5 km route revisits streets (a lap is about 420 m; then the
-    first street again, same direction). Default 500 m (about 650 scans, 430 MB).
+    KITTI), steering like a car (corners along clothoids: the yaw rate, up to 3.1 deg per scan as KITTI's 3.4-4.2,
+    changes by at most 0.37 deg per scan, KITTI's by at most 0.76), in a town of 45-60 m blocks so that a 0.5 km
+    route revisits streets (a lap is about 420 m; then the first street again, same direction). Default 500 m
+    (about 650 scans, 430 MB).
 """
 
 from __future__ import annotations
