@@ -84,3 +84,15 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     assert out["scans"] == len(out["seconds"]) == len(out["cpu_seconds"]) == len(out["rss_mb"]) == 30
     assert out["kept"]["keynodes"] > 0 and out["peak_rss_mb"] >= max(out["rss_mb"]) * 0.99
     assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
+
+
+def test_motion_realism_measures_the_yaw_rate_and_its_jump():
+    """A drive that goes straight and then turns at 2 deg per scan: yaw max 2, a 2 deg jump in one scan."""
+    from benchmarks.motion_realism import car_row
+
+    yaw = np.radians(np.concatenate([np.zeros(10), 2.0 * np.arange(1, 21)]))
+    poses = np.tile(np.eye(4), (len(yaw), 1, 1))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    poses[:, 0, 3] = np.arange(len(yaw))  # 1 m per scan
+    cells = [c.strip() for c in car_row("test", poses).strip("|").split("|")]
+    assert cells[0] == "test" and float(cells[2]) == pytest.approx(2.0) and float(cells[4]) == pytest.approx(2.0)
