@@ -149,8 +149,9 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     The copies of one drive share their frames, so pairs across them would be the same scans: training
     uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
     Validation (and AR@1 selection) holds out whole copies (``val_split="run"``): a run's tail rarely holds
-    a revisit. A held-out copy is another keynode draw of a training drive, so its AR@1 measures the fit
-    to that drive, not generalisation; test on another sequence.
+    a revisit; its AR@1 is single-session only (``select_protocols``): across copies, multi-session would
+    retrieve the same scans. A held-out copy is another keynode draw of a training drive, so its AR@1
+    measures the fit to that drive, not generalisation; test on another sequence.
     """
     from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
     from pgat_slam.learning.settings import set_options
@@ -160,7 +161,7 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     runs = kitti_training_runs(list(dirs), enc, aug)
     settings = settings.model_copy(deep=True)
     set_options(settings.data, "data", encoder=encoder)
-    set_options(settings.train, "train", cross_run=False, val_split="run")
+    set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session")
     source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
     return train_command(out, settings, sequences=runs, source=source, progress=progress)
 

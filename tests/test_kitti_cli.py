@@ -61,6 +61,8 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     info = json.loads(ckpt.with_suffix(".json").read_text())
     assert info["encoder"] == "bev-polar" and info["data"]["kind"] == "kitti-bev"
     assert info["train_config"]["cross_run"] is False and info["selection"]["base"] >= 0
+    assert info["train_config"]["select_protocols"] == "single-session"  # copies of one drive share their scans
+    assert all("multi-session" not in e for e in info["selection"]["epochs"])
     out = tmp_path / "report.json"
     r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--protocol", "single-session",
                                  "--json", str(out), "--out", str(tmp_path / "ev")])

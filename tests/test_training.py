@@ -224,6 +224,22 @@ def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, ru
         train(runs, tiny_model(), tiny_train(tmp_path, selection="ar1", val_fraction=0.0), progress=False)
 
 
+def test_correction_grid_selects_the_correction_weight_on_validation(tmp_path, runs):
+    """With ``correction_grid`` every measurement also scores the model at each grid value of g; the
+    checkpoint holds the best (epoch, g) and records it."""
+    grid = [0.0, 3.0, 10.0]
+    cfg = tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1, val_fraction=0.3, correction_grid=grid)
+    hist = train(runs, tiny_model(), cfg, progress=False, encoder="toy")
+    sel = hist["selection"]
+    measured = [e for e in sel["epochs"] if e["epoch"] > 0]
+    assert [(e["epoch"], e.get("correction")) for e in measured] == [(ep, g) for ep in (1, 2) for g in (None, *grid)]
+    at_zero = [e["model"] for e in measured if e.get("correction") == 0.0]
+    assert all(m == sel["base"] for m in at_zero)  # g = 0 ranks as the base, whatever the network learned
+    assert sel["chosen"] == max(sel["base"], *(e["model"] for e in sel["epochs"]))
+    model, meta = load_checkpoint(cfg.checkpoint)
+    assert model.correction.item() == pytest.approx(sel["chosen_correction"])
+
+
 @pytest.mark.parametrize("feature_loss", [0.0, 1.0])
 def test_the_residual_head_trains_the_network_only_with_the_feature_loss(runs, feature_loss):
     """At the start (correction g = 0) the residual head's loss passes no gradient into P-GAT's layers;

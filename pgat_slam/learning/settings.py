@@ -53,6 +53,13 @@ class TrainConfig(BaseModel):
         "the head's loss (0 = the head's loss only: its gradient into the network is scaled by the correction weight, "
         "which starts at 0, and the final features collapse to one direction)")
     select_every: int = Field(5, ge=1, description="epochs between validation AR@1 measurements (and the last epoch)")
+    select_protocols: Literal["all", "single-session"] = Field(
+        "all", description="validation AR@1 of the selection: single-session and (worlds with 2+ held-out runs) "
+        "multi-session, averaged; or single-session only (augmented copies of one drive share their scans)")
+    correction_grid: list[float] = Field(
+        [], description="residual head, selection ar1: at every measurement also score the model with its correction "
+        "weight g set to each of these values (the base cosine's weight is about 10) and keep the best (model, g) on "
+        "validation; [] = the learned g only")
     head_lr_scale: float = Field(
         20.0, gt=0, description="learning-rate factor of the residual head's three scalars (a, g, b), so g leaves 0 in a short run"
     )

@@ -15,7 +15,9 @@ keeps the best, the untrained one on ties. With the residual score head the base
 candidate too: the model with its correction weight g set to 0 ranks exactly as the base does, and it is
 what the checkpoint holds when no measured model beats the base on validation, so a run never ships a
 model below its base there. The checkpoint's ``selection`` records the base's, the starting model's and
-every measured epoch's validation AR@1.
+every measured epoch's validation AR@1. ``correction_grid`` adds, at every measurement, the same model with
+its correction weight g set to each grid value, so the selection also picks how much of P-GAT's similarity to
+add to the base (``chosen_correction``).
 
 Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
 equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files. Rank r takes
@@ -93,7 +95,8 @@ def validation_ar1(model: PGAT, sequences: list[KeynodeSequence], cfg: TrainConf
     ecfg = EvalConfig(max_travel=cfg.max_travel, max_nodes=cfg.max_nodes, shortlist_windows=cfg.select_windows,
                       device=str(device))
     model.eval()
-    protocols = ["single-session"] + (["multi-session"] if any(len(g) >= 2 for g in world_groups(sequences)) else [])
+    multi = cfg.select_protocols == "all" and any(len(g) >= 2 for g in world_groups(sequences))
+    protocols = ["single-session"] + (["multi-session"] if multi else [])
     out: dict = {}
     for protocol in protocols:
         rep = evaluate_sequences(model, sequences, protocol, ecfg)
@@ -256,7 +259,8 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         first = validation_ar1(model, val_seqs, cfg, device)
         earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
         selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
-                     "epochs": [*earlier, {"epoch": start, **first}], "chosen_epoch": start, "chosen": first["model"]}
+                     "epochs": [*earlier, {"epoch": start, **first}], "chosen_epoch": start, "chosen": first["model"],
+                     "chosen_correction": float(model.correction.detach()) if model_cfg.score_head == "residual" else None}
         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     net = model
     if world > 1:
@@ -309,11 +313,14 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             history["train_loss"].append(total / steps)
             history["val_loss"].append(val_loss)
             if selecting and ((epoch + 1) % cfg.select_every == 0 or epoch + 1 == cfg.epochs):
-                score = validation_ar1(model, val_seqs, cfg, device)
-                selection["epochs"].append({"epoch": epoch + 1, **score})
-                if score["model"] > selection["chosen"]:
-                    selection["chosen_epoch"], selection["chosen"] = epoch + 1, score["model"]
-                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                for g, score in _scores_over_correction(model, val_seqs, cfg, device):
+                    selection["epochs"].append({"epoch": epoch + 1, **({} if g is None else {"correction": g}), **score})
+                    if score["model"] > selection["chosen"]:
+                        selection["chosen_epoch"], selection["chosen"] = epoch + 1, score["model"]
+                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                        if g is not None:
+                            best_state["correction"] = torch.full_like(best_state["correction"], g)
+                        selection["chosen_correction"] = float(best_state["correction"]) if "correction" in best_state else None
                 bar.update(task, val=f"{val_loss:.4f} AR@1 {score['model']:.1f} (base {score['base']:.1f})"
                            if val_loss is not None else "-")
             history["seconds"].append(time.perf_counter() - t0)
@@ -324,12 +331,32 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     if selecting and model_cfg.score_head == "residual" and selection["chosen"] <= selection["base"]:
         best_state = {**best_state, "correction": torch.zeros_like(best_state["correction"])}  # = the base ranking
         selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
+        selection["chosen_correction"] = 0.0
     if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
         save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history, encoder,
                         {"selection": selection}, state_dict=best_state)
     if selecting:
         history["selection"] = selection
     return history
+
+
+@torch.no_grad()
+def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[float | None, dict]]:
+    """Validation AR@1 of the model as trained (g None) and, for the residual head, with its correction
+    weight g set to each value of ``cfg.correction_grid``: [(g, validation_ar1 dict)]. The model is left as
+    it was. The grid lets the selection find how much of P-GAT's trained similarity to add to the base when a
+    short run has not moved g far from 0 (the base cosine's weight starts at 10, g at 0)."""
+    out = [(None, validation_ar1(model, val_seqs, cfg, device))]
+    if model.cfg.score_head != "residual" or not cfg.correction_grid:
+        return out
+    learned = model.correction.detach().clone()
+    try:
+        for g in cfg.correction_grid:
+            model.correction.fill_(float(g))
+            out.append((float(g), validation_ar1(model, val_seqs, cfg, device)))
+    finally:
+        model.correction.copy_(learned)
+    return out
 
 
 @torch.no_grad()
