@@ -339,6 +339,9 @@ def train(
     kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders (imgs/, pose.txt) to train on, each drawn "
                                                    "into augmented runs (see --kitti-copies); --encoder default bev-polar"),
     kitti_copies: int = typer.Option(8, min=1, help="augmented runs per KITTI BEV folder (own spacing, offset, drops, drift)"),
+    kitti_sim: bool = typer.Option(False, "--kitti-sim/--no-kitti-sim", help="with --kitti-bev: also train on the simulated "
+                                   "worlds (--worlds, --sessions, --variants), same encoder; validation holds out the last "
+                                   "simulated runs"),
 ) -> None:
     """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
     from pgat_slam.descriptors import available_encoders
@@ -360,8 +363,11 @@ def train(
 
         if data:
             fail("give either --data or --kitti-bev, not both")
-        history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or "bev-polar", kitti_copies)
+        history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or "bev-polar", kitti_copies,
+                         simulation=kitti_sim)
     else:
+        if kitti_sim:
+            fail("--kitti-sim needs --kitti-bev")
         history = _guard(train_command, out, settings, data=data or None)
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False, soft_wrap=True)

@@ -143,8 +143,13 @@ def train_command(
 
 
 def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
-                        progress: bool = True) -> dict:
+                        progress: bool = True, simulation: bool = False, cache_dir: Path | None = None) -> dict:
     """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
+
+    ``simulation``: also train on the simulated drives of ``settings.data`` (worlds x sessions x variants,
+    descriptors of the same ``encoder``), listed after the KITTI runs, so that with ``val_split="run"`` the
+    held-out runs are the last simulated ones: the selection is then measured on simulated worlds that
+    training never saw, not on another keynode draw of the training drive.
 
     The copies of one drive share their frames, so pairs across them would be the same scans: training
     uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
@@ -163,5 +168,10 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     set_options(settings.data, "data", encoder=encoder)
     set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session")
     source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
+    if simulation:
+        d = settings.data
+        runs += simulated_data(d.train_worlds, d.sessions, d.variants, encoder, cache_dir=cache_dir, progress=progress)
+        source["simulation"] = {"worlds": list(d.train_worlds), "sessions": list(range(d.sessions)),
+                                "variants": list(range(d.variants))}
     return train_command(out, settings, sequences=runs, source=source, progress=progress)
 

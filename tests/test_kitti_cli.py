@@ -74,3 +74,37 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     assert r.exit_code != 0 and "not a KITTI BEV folder" in r.output
     r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--encoder", "scancontext"])
     assert r.exit_code != 0 and "encoder" in r.output
+
+
+def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_runs(tmp_path, monkeypatch):
+    """``--kitti-sim``: the simulated drives follow the KITTI copies, so whole-run validation holds out
+    simulated runs (never a keynode draw of the training drive)."""
+    import pipelines.train as train_mod
+    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+
+    asked = {}
+    sim_folder = fake_kitti(tmp_path / "sim")  # stands in for simulated drives (they too hold revisits)
+
+    def fake_simulated_data(worlds, sessions, variants, encoder, **kw):
+        asked.update(worlds=list(worlds), sessions=sessions, variants=variants, encoder=encoder)
+        runs = kitti_training_runs([sim_folder], make_encoder(DescriptorConfig(encoder=encoder)), KittiAugmentConfig(copies=3, seed=5))
+        for k, run in enumerate(runs):
+            run.name = run.run_id = f"sim-seed{worlds[-1]}-session0-variant{k}"
+        return runs
+
+    monkeypatch.setattr(train_mod, "simulated_data", fake_simulated_data)
+    seq = fake_kitti(tmp_path / "00")
+    cfg = tmp_path / "learn.yaml"
+    cfg.write_text("train:\n  pairs_per_epoch: 32\n  batch_size: 16\n  val_pairs: 16\n  select_every: 1\n")
+    ckpt = tmp_path / "k.pt"
+    r = CliRunner().invoke(app, ["train", "--kitti-bev", str(seq), "--kitti-copies", "2", "--kitti-sim", "--worlds", "3,4",
+                                 "--sessions", "1", "--variants", "1", "--epochs", "1", "--config", str(cfg),
+                                 "--device", "cpu", "--out", str(ckpt)])
+    assert r.exit_code == 0, r.output
+    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": "bev-polar"}
+    info = json.loads(ckpt.with_suffix(".json").read_text())
+    names = [s["name"] for s in info["sequences"]]
+    assert names[:2] == ["kitti-00-aug0", "kitti-00-aug1"] and not names[-1].startswith("kitti")
+    assert info["data"]["simulation"]["worlds"] == [3, 4] and info["train_config"]["val_split"] == "run"
+    r = CliRunner().invoke(app, ["train", "--kitti-sim", "--epochs", "1", "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code != 0 and "--kitti-sim needs --kitti-bev" in r.output
