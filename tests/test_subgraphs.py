@@ -110,6 +110,15 @@ def test_pair_sampler_respects_allowed_and_run_filters():
         PairSampler(index, 10.0, 0.3, 100.0, cross_run=False)  # straight lines: no revisit within a run
 
 
+def test_same_run_pairs_are_found_among_many_runs():
+    """cross_run=False with 40 runs: a random pair's partner is drawn from its own run, so sampling never
+    runs out of tries (independent draws share a run 1 time in 40)."""
+    index = SubgraphIndex.build([line_run(f"r{k}", 60, y=100.0 * k) for k in range(40)], max_travel=50.0)
+    wa, wb = PairSampler(index, 10.0, 0.0, 100.0, cross_run=False).sample(2000, np.random.default_rng(0))
+    assert (index.window_run[wa] == index.window_run[wb]).all() and index.separated(wa, wb, 100.0).all()
+    assert len(np.unique(index.window_run[wa])) == 40
+
+
 def test_score_accumulator_matches_dense_brute_force():
     rng = np.random.default_rng(0)
     nq, nd, k = 30, 50, 6
