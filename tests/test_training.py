@@ -231,8 +231,8 @@ def test_correction_grid_selects_the_correction_weight_on_validation(tmp_path, r
     cfg = tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1, val_fraction=0.3, correction_grid=grid)
     hist = train(runs, tiny_model(), cfg, progress=False, encoder="toy")
     sel = hist["selection"]
-    measured = [e for e in sel["epochs"] if e["epoch"] > 0]
-    assert [(e["epoch"], e.get("correction")) for e in measured] == [(ep, g) for ep in (1, 2) for g in (None, *grid)]
+    measured = sel["epochs"]  # the starting model too
+    assert [(e["epoch"], e.get("correction")) for e in measured] == [(ep, g) for ep in (0, 1, 2) for g in (None, *grid)]
     at_zero = [e["model"] for e in measured if e.get("correction") == 0.0]
     assert all(m == sel["base"] for m in at_zero)  # g = 0 ranks as the base, whatever the network learned
     assert sel["chosen"] == max(sel["base"], *(e["model"] for e in sel["epochs"]))

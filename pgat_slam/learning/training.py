@@ -255,13 +255,13 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         start, history = meta["epoch"], meta["history"]
     selection = None
     if selecting:
-        # the starting weights (untrained, or those resumed from) compete first
-        first = validation_ar1(model, val_seqs, cfg, device)
+        # the starting weights (untrained, warm-started or resumed from) compete first
+        scores = _scores_over_correction(model, val_seqs, cfg, device)
+        first = scores[0][1]
         earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
         selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
-                     "epochs": [*earlier, {"epoch": start, **first}], "chosen_epoch": start, "chosen": first["model"],
-                     "chosen_correction": float(model.correction.detach()) if model_cfg.score_head == "residual" else None}
-        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                     "epochs": [*earlier], "chosen_epoch": start, "chosen": -1.0}
+        best_state = _select(selection, scores, start, model)
     net = model
     if world > 1:
         ids = [device.index] if device.type == "cuda" else None
@@ -313,15 +313,9 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             history["train_loss"].append(total / steps)
             history["val_loss"].append(val_loss)
             if selecting and ((epoch + 1) % cfg.select_every == 0 or epoch + 1 == cfg.epochs):
-                for g, score in _scores_over_correction(model, val_seqs, cfg, device):
-                    selection["epochs"].append({"epoch": epoch + 1, **({} if g is None else {"correction": g}), **score})
-                    if score["model"] > selection["chosen"]:
-                        selection["chosen_epoch"], selection["chosen"] = epoch + 1, score["model"]
-                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                        if g is not None:
-                            best_state["correction"] = torch.full_like(best_state["correction"], g)
-                        selection["chosen_correction"] = float(best_state["correction"]) if "correction" in best_state else None
-                bar.update(task, val=f"{val_loss:.4f} AR@1 {score['model']:.1f} (base {score['base']:.1f})"
+                scores = _scores_over_correction(model, val_seqs, cfg, device)
+                best_state = _select(selection, scores, epoch + 1, model) or best_state
+                bar.update(task, val=f"{val_loss:.4f} AR@1 {scores[0][1]['model']:.1f} (base {scores[0][1]['base']:.1f})"
                            if val_loss is not None else "-")
             history["seconds"].append(time.perf_counter() - t0)
             if rank == 0:
@@ -338,6 +332,21 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     if selecting:
         history["selection"] = selection
     return history
+
+
+def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int, model: PGAT) -> dict | None:
+    """Record the scores of one measurement in ``selection``; the model's state (with g set where a grid
+    value won) if one of them beats the chosen model so far (ties keep the earlier one), else None."""
+    best = None
+    for g, score in scores:
+        selection["epochs"].append({"epoch": epoch, **({} if g is None else {"correction": g}), **score})
+        if score["model"] > selection["chosen"]:
+            selection["chosen_epoch"], selection["chosen"] = epoch, score["model"]
+            best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if g is not None:
+                best["correction"] = torch.full_like(best["correction"], g)
+            selection["chosen_correction"] = float(best["correction"]) if "correction" in best else None
+    return best
 
 
 @torch.no_grad()
