@@ -108,3 +108,23 @@ def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_ru
     assert info["data"]["simulation"]["worlds"] == [3, 4] and info["train_config"]["val_split"] == "run"
     r = CliRunner().invoke(app, ["train", "--kitti-sim", "--epochs", "1", "--out", str(tmp_path / "x.pt")])
     assert r.exit_code != 0 and "--kitti-sim needs --kitti-bev" in r.output
+
+
+def test_revisit_table_splits_queries_by_direction_and_distance():
+    """Two laps of a circle, the second one driven backwards on a lane 15 m outside: every query of the
+    second lap has its nearest true match in the opposite direction, 15 m away."""
+    from benchmarks.kitti_revisits import revisit_table
+    from pgat_slam.metrics import path_distances
+
+    a = np.linspace(0, 2 * np.pi, 80, endpoint=False)
+    first = np.stack([40 * np.cos(a), 40 * np.sin(a), 0 * a], 1)
+    second = np.stack([55 * np.cos(a[::-1]), 55 * np.sin(a[::-1]), 0 * a], 1)
+    pos = np.concatenate([first, second])
+    yaw = np.concatenate([a + np.pi / 2, a[::-1] - np.pi / 2])
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(160, 8))
+    rep = revisit_table(pos, yaw, desc, path_distances(pos), radius=25.0, gap_m=100.0, context=(1,))
+    opp = rep["by_match"]["opposite direction"]
+    assert opp["queries"] >= 70 and abs(opp["mean_nearest_m"] - 15.0) < 1.0
+    assert rep["queries"] == sum(rep["by_match"][k]["queries"] for k in ("same direction", "opposite direction"))
+    assert rep["base_recall_at"]["1"] == rep["base_ar1"] and set(rep["sequence_context_ar1"]) == {"L=1"}

@@ -1,0 +1,100 @@
+"""Where the base descriptor fails on a KITTI BEV sequence: single-session revisits split by heading and
+distance to the nearest true match, and how much a training-free sequence context would recover.
+
+The protocol is ``pgat-slam eval --kitti-bev DIR --protocol single-session`` without P-GAT: keynodes every
+``--spacing`` m (ground-truth positions), each query retrieves among keynodes at least ``--gap`` m of travel
+behind it, a retrieval within ``--radius`` m is correct. For every query with a true match it reports the
+base cosine rank of its nearest true match, whether that match was driven in the same or the opposite
+direction (heading difference under / over 90 degrees) and its distance; then AR@1 of a SeqSLAM-like
+similarity, the mean cosine over +-L aligned neighbours (same direction, or the better of both), which
+tells how much context alone (what P-GAT's subgraphs add) can change.
+
+    python -m benchmarks.kitti_revisits ../shared/data/real/kitti_bev/05 ../shared/data/real/kitti_bev/06
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarray, travel: np.ndarray,
+                  radius: float = 25.0, gap_m: float = 100.0, context: tuple[int, ...] = (1, 2, 3, 5)) -> dict:
+    """positions (n,3), yaw (n,) rad, descriptors (n,E), travel (n,) metres -> the report (see module docstring)."""
+    d = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True)
+    n = len(d)
+    sim = d @ d.T  # (n,n) cosine
+    ok = travel[None, :] <= travel[:, None] - gap_m  # (n,n) database of each query
+    dist = np.linalg.norm(positions[:, None, :2] - positions[None, :, :2], axis=-1)
+    has = (ok & (dist < radius)).any(1)
+    queries = np.flatnonzero(has)
+
+    def ar1(score: np.ndarray) -> float:
+        best = np.where(ok, score, -np.inf).argmax(1)
+        return round(100 * float(np.mean(dist[queries, best[queries]] < radius)), 1) if len(queries) else 0.0
+
+    order = np.argsort(-np.where(ok, sim, -np.inf), axis=1)
+    rows = []
+    for q in queries:
+        true = np.flatnonzero(ok[q] & (dist[q] < radius))
+        near = true[np.argmin(dist[q, true])]
+        rank = int(np.flatnonzero(np.isin(order[q], true))[0])
+        turn = abs((yaw[q] - yaw[near] + np.pi) % (2 * np.pi) - np.pi)
+        rows.append((rank, float(dist[q, near]), turn < np.pi / 2))
+    rank = np.array([r[0] for r in rows])
+    near_m = np.array([r[1] for r in rows])
+    same = np.array([r[2] for r in rows], bool)
+    groups = {}
+    for name, m in (("same direction", same), ("opposite direction", ~same)):
+        groups[name] = {"queries": int(m.sum()), "base_ar1": round(100 * float(np.mean(rank[m] == 0)), 1) if m.any() else None,
+                        "mean_nearest_m": round(float(near_m[m].mean()), 1) if m.any() else None}
+    for lo, hi in ((0, 3), (3, 10), (10, radius)):
+        m = (near_m >= lo) & (near_m < hi)
+        groups[f"nearest {lo}-{hi:g} m"] = {"queries": int(m.sum()),
+                                             "base_ar1": round(100 * float(np.mean(rank[m] == 0)), 1) if m.any() else None}
+    seq = {}
+    idx = np.arange(n)
+    for L in context:
+        fw, bw = np.zeros_like(sim), np.zeros_like(sim)
+        for k in range(-L, L + 1):
+            q = np.clip(idx + k, 0, n - 1)
+            fw += sim[q][:, np.clip(idx + k, 0, n - 1)]
+            bw += sim[q][:, np.clip(idx - k, 0, n - 1)]
+        seq[f"L={L}"] = {"same direction": ar1(fw), "either direction": ar1(np.maximum(fw, bw))}
+    return {"queries": int(len(queries)), "base_ar1": ar1(sim),
+            "base_recall_at": {str(k): round(100 * float(np.mean(rank < k)), 1) for k in (1, 5, 25)},
+            "by_match": groups, "sequence_context_ar1": seq}
+
+
+def main(argv: list[str] | None = None) -> None:
+    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.learning.bev import load_kitti_bev
+    from pgat_slam.learning.sim_keynodes import keynode_indices
+    from pgat_slam.metrics import path_distances
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("dirs", nargs="+", type=Path, help="KITTI BEV folders (imgs/, pose.txt)")
+    ap.add_argument("--encoder", default="bev-polar")
+    ap.add_argument("--spacing", type=float, default=5.0)
+    ap.add_argument("--radius", type=float, default=25.0)
+    ap.add_argument("--gap", type=float, default=100.0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the reports here")
+    args = ap.parse_args(argv)
+    enc = make_encoder(DescriptorConfig(encoder=args.encoder))
+    out = {}
+    for folder in args.dirs:
+        images, poses = load_kitti_bev(folder)
+        idx = keynode_indices(poses, args.spacing)
+        pos = poses[idx, :3, 3]
+        yaw = np.arctan2(poses[idx, 1, 0], poses[idx, 0, 0])
+        out[folder.name] = revisit_table(pos, yaw, enc.encode_images(images[idx]), path_distances(pos), args.radius, args.gap)
+        print(folder.name, json.dumps(out[folder.name], indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
