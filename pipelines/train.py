@@ -143,14 +143,20 @@ def train_command(
 
 
 def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
-                        progress: bool = True) -> dict:
+                        progress: bool = True, simulation: bool = False, cache_dir: Path | None = None) -> dict:
     """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
+
+    ``simulation``: also train on the simulated drives of ``settings.data`` (worlds x sessions x variants,
+    descriptors of the same ``encoder``), listed after the KITTI runs, so that with ``val_split="run"`` the
+    held-out runs are the last simulated ones: the selection is then measured on simulated worlds that
+    training never saw, not on another keynode draw of the training drive.
 
     The copies of one drive share their frames, so pairs across them would be the same scans: training
     uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
     Validation (and AR@1 selection) holds out whole copies (``val_split="run"``): a run's tail rarely holds
-    a revisit. A held-out copy is another keynode draw of a training drive, so its AR@1 measures the fit
-    to that drive, not generalisation; test on another sequence.
+    a revisit; its AR@1 is single-session only (``select_protocols``): across copies, multi-session would
+    retrieve the same scans. A held-out copy is another keynode draw of a training drive, so its AR@1
+    measures the fit to that drive, not generalisation; test on another sequence.
     """
     from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
     from pgat_slam.learning.settings import set_options
@@ -160,7 +166,12 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     runs = kitti_training_runs(list(dirs), enc, aug)
     settings = settings.model_copy(deep=True)
     set_options(settings.data, "data", encoder=encoder)
-    set_options(settings.train, "train", cross_run=False, val_split="run")
+    set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session")
     source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
+    if simulation:
+        d = settings.data
+        runs += simulated_data(d.train_worlds, d.sessions, d.variants, encoder, cache_dir=cache_dir, progress=progress)
+        source["simulation"] = {"worlds": list(d.train_worlds), "sessions": list(range(d.sessions)),
+                                "variants": list(range(d.variants))}
     return train_command(out, settings, sequences=runs, source=source, progress=progress)
 

@@ -61,6 +61,8 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     info = json.loads(ckpt.with_suffix(".json").read_text())
     assert info["encoder"] == "bev-polar" and info["data"]["kind"] == "kitti-bev"
     assert info["train_config"]["cross_run"] is False and info["selection"]["base"] >= 0
+    assert info["train_config"]["select_protocols"] == "single-session"  # copies of one drive share their scans
+    assert all("multi-session" not in e for e in info["selection"]["epochs"])
     out = tmp_path / "report.json"
     r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--protocol", "single-session",
                                  "--json", str(out), "--out", str(tmp_path / "ev")])
@@ -72,3 +74,57 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     assert r.exit_code != 0 and "not a KITTI BEV folder" in r.output
     r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--encoder", "scancontext"])
     assert r.exit_code != 0 and "encoder" in r.output
+
+
+def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_runs(tmp_path, monkeypatch):
+    """``--kitti-sim``: the simulated drives follow the KITTI copies, so whole-run validation holds out
+    simulated runs (never a keynode draw of the training drive)."""
+    import pipelines.train as train_mod
+    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+
+    asked = {}
+    sim_folder = fake_kitti(tmp_path / "sim")  # stands in for simulated drives (they too hold revisits)
+
+    def fake_simulated_data(worlds, sessions, variants, encoder, **kw):
+        asked.update(worlds=list(worlds), sessions=sessions, variants=variants, encoder=encoder)
+        runs = kitti_training_runs([sim_folder], make_encoder(DescriptorConfig(encoder=encoder)), KittiAugmentConfig(copies=3, seed=5))
+        for k, run in enumerate(runs):
+            run.name = run.run_id = f"sim-seed{worlds[-1]}-session0-variant{k}"
+        return runs
+
+    monkeypatch.setattr(train_mod, "simulated_data", fake_simulated_data)
+    seq = fake_kitti(tmp_path / "00")
+    cfg = tmp_path / "learn.yaml"
+    cfg.write_text("train:\n  pairs_per_epoch: 32\n  batch_size: 16\n  val_pairs: 16\n  select_every: 1\n")
+    ckpt = tmp_path / "k.pt"
+    r = CliRunner().invoke(app, ["train", "--kitti-bev", str(seq), "--kitti-copies", "2", "--kitti-sim", "--worlds", "3,4",
+                                 "--sessions", "1", "--variants", "1", "--epochs", "1", "--config", str(cfg),
+                                 "--device", "cpu", "--out", str(ckpt)])
+    assert r.exit_code == 0, r.output
+    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": "bev-polar"}
+    info = json.loads(ckpt.with_suffix(".json").read_text())
+    names = [s["name"] for s in info["sequences"]]
+    assert names[:2] == ["kitti-00-aug0", "kitti-00-aug1"] and not names[-1].startswith("kitti")
+    assert info["data"]["simulation"]["worlds"] == [3, 4] and info["train_config"]["val_split"] == "run"
+    r = CliRunner().invoke(app, ["train", "--kitti-sim", "--epochs", "1", "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code != 0 and "--kitti-sim needs --kitti-bev" in r.output
+
+
+def test_revisit_table_splits_queries_by_direction_and_distance():
+    """Two laps of a circle, the second one driven backwards on a lane 15 m outside: every query of the
+    second lap has its nearest true match in the opposite direction, 15 m away."""
+    from benchmarks.kitti_revisits import revisit_table
+    from pgat_slam.metrics import path_distances
+
+    a = np.linspace(0, 2 * np.pi, 80, endpoint=False)
+    first = np.stack([40 * np.cos(a), 40 * np.sin(a), 0 * a], 1)
+    second = np.stack([55 * np.cos(a[::-1]), 55 * np.sin(a[::-1]), 0 * a], 1)
+    pos = np.concatenate([first, second])
+    yaw = np.concatenate([a + np.pi / 2, a[::-1] - np.pi / 2])
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(160, 8))
+    rep = revisit_table(pos, yaw, desc, path_distances(pos), radius=25.0, gap_m=100.0, context=(1,))
+    opp = rep["by_match"]["opposite direction"]
+    assert opp["queries"] >= 70 and abs(opp["mean_nearest_m"] - 15.0) < 1.0
+    assert rep["queries"] == sum(rep["by_match"][k]["queries"] for k in ("same direction", "opposite direction"))
+    assert rep["base_recall_at"]["1"] == rep["base_ar1"] and set(rep["sequence_context_ar1"]) == {"L=1"}
