@@ -106,8 +106,9 @@ class VerificationConfig(BaseModel):
         description="metres; extent of the bird's-eye-view images whose correlation gives the initial translation",
     )
     fpfh_max_iterations: int = Field(
-        20_000, gt=0, description="most RANSAC iterations of the FPFH registration; it stops as soon as a hypothesis "
-        "reaches 0.999 confidence, so a matching pair ends early and a pair that does not match runs them all")
+        100_000, gt=0, description="most RANSAC iterations of the FPFH registration; it stops as soon as a hypothesis "
+        "reaches 0.999 confidence, so a matching pair ends early and a pair that does not match runs them all "
+        "(20000 costs the demo 2 of its 11 / 13 kept closures)")
     fpfh_max_nn: int = Field(100, ge=5, description="neighbours (within 5 coarse voxels) of one FPFH feature")
     fpfh_mutual: bool = Field(True, description="FPFH correspondences must be mutual nearest neighbours")
     fpfh_seed: int = Field(0, ge=0, description="seed of open3d's random generator for the FPFH RANSAC")
