@@ -15,20 +15,9 @@ from typer.testing import CliRunner
 
 from pipelines.cli import app
 
-from conftest import interrupt_at, sim_config, write_config, write_subsequence
+from conftest import interrupt_at
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def seq(tiny_sequence, tmp_path_factory) -> Path:
-    """The first 30 scans of the tiny simulated sequence, in the simulator's layout."""
-    return write_subsequence(tiny_sequence, tmp_path_factory.mktemp("cli") / "seq", 30)
-
-
-@pytest.fixture(scope="module")
-def config_file(tmp_path_factory) -> Path:
-    return write_config(sim_config(), tmp_path_factory.mktemp("cfg"))
 
 
 def invoke(*args) -> tuple[int, str]:
@@ -107,8 +96,8 @@ BAD_INPUT = {
 
 
 @pytest.mark.parametrize("case", list(BAD_INPUT))
-def test_bad_input_fails_cleanly(tmp_path, seq, config_file, case):
-    args, words = BAD_INPUT[case](tmp_path, seq, config_file)
+def test_bad_input_fails_cleanly(tmp_path, small_seq, fast_config, case):
+    args, words = BAD_INPUT[case](tmp_path, small_seq, fast_config)
     out = tmp_path / "out"
     code, output = invoke(*args, "-o", out)
     assert code == 2, output
@@ -117,38 +106,38 @@ def test_bad_input_fails_cleanly(tmp_path, seq, config_file, case):
     assert_nothing_written(out)
 
 
-def test_existing_output_is_refused_then_replaced(tmp_path, seq, config_file):
+def test_existing_output_is_refused_then_replaced(tmp_path, small_seq, fast_config):
     out = tmp_path / "out"
     out.mkdir()
     (out / "old.txt").write_text("keep me")
-    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5")
+    code, output = invoke(small_seq, "-o", out, "-c", fast_config, "--max-scans", "5")
     assert code == 2 and "output folder exists" in output and "--overwrite" in output
     assert [p.name for p in out.iterdir()] == ["old.txt"]
-    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5", "--overwrite")
+    code, output = invoke(small_seq, "-o", out, "-c", fast_config, "--max-scans", "5", "--overwrite")
     assert code == 2 and "not written by pgat-slam" in output  # a folder of the user's is never replaced
     assert [p.name for p in out.iterdir()] == ["old.txt"]
     (out / "old.txt").unlink()  # an empty folder is used as is
-    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "5")
+    code, output = invoke(small_seq, "-o", out, "-c", fast_config, "--max-scans", "5")
     assert code == 0, output
-    code, output = invoke(seq, "-o", out, "-c", config_file, "--max-scans", "6", "--overwrite")  # ours: replaced
+    code, output = invoke(small_seq, "-o", out, "-c", fast_config, "--max-scans", "6", "--overwrite")  # ours: replaced
     assert code == 0, output
     assert json.loads((out / "metrics.json").read_text())["scans"] == 6
 
 
-def test_corrupt_scan_file_is_reported(tmp_path, seq, config_file):
+def test_corrupt_scan_file_is_reported(tmp_path, small_seq, fast_config):
     broken = tmp_path / "broken"
-    shutil.copytree(seq, broken)
+    shutil.copytree(small_seq, broken)
     (broken / "velodyne" / "000012.bin").write_bytes(b"\x00" * 10)  # not a whole number of float32 x4 points
-    code, output = invoke(broken, "-o", tmp_path / "out", "-c", config_file)
+    code, output = invoke(broken, "-o", tmp_path / "out", "-c", fast_config)
     assert code == 0, output
     assert "scan 12: unreadable scan 000012.bin: ValueError" in output
     events = json.loads((tmp_path / "out" / "metrics.json").read_text())["events"]
     assert [(e["scan"], e["kind"]) for e in events] == [(12, "unreadable"), (12, "too_few_points")]
 
 
-def test_interrupted_run_exits_130(tmp_path, seq, config_file, monkeypatch):
+def test_interrupted_run_exits_130(tmp_path, small_seq, fast_config, monkeypatch):
     interrupt_at(monkeypatch, 10)
-    code, output = invoke(seq, "-o", tmp_path / "out", "-c", config_file)
+    code, output = invoke(small_seq, "-o", tmp_path / "out", "-c", fast_config)
     assert code == 130, output
     assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output
     partial = tmp_path / "out.partial"  # never under the final name
