@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import typing
 import time
 from pathlib import Path
 from typing import Optional
@@ -351,11 +352,14 @@ def main(
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from pgat_slam.config import load_config
+    from pgat_slam.config import MultisessionConfig, load_config
 
     t0 = time.perf_counter()
     machine = machine_info()
     out.mkdir(parents=True, exist_ok=True)
+    modes = typing.get_args(MultisessionConfig.model_fields["prior"].annotation)
+    if prior not in modes:  # checked here: the worlds run in other processes
+        raise typer.BadParameter(f"--prior must be one of {', '.join(modes)}, not '{prior}'")
     session_list = [int(x) for x in sessions.split(",") if x]
     tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior)) for w in worlds.split(",") if w]
     if hku1:
