@@ -46,7 +46,7 @@ class KeynodeDatabase:
     contexts: list[np.ndarray] = field(default_factory=list)  # (rings, sectors) Scan Context matrices
     clouds: list[np.ndarray] = field(default_factory=list)  # (N, 3) float32, keynode frame
     _index: dict[int, int] = field(default_factory=dict, repr=False)  # keynode id -> position
-    _stamp_max: list[float] = field(default_factory=list, repr=False, compare=False)  # running max of timestamps, see eligible
+    _stamp_max: list[float] = field(default_factory=list, repr=False, compare=False)  # running max of timestamps (non-decreasing: eligible binary-searches it)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -63,6 +63,7 @@ class KeynodeDatabase:
         self.ids.append(int(keynode_id))
         self.poses.append(np.asarray(pose, dtype=np.float64).copy())
         self.timestamps.append(float(timestamp))
+        self._stamp_max.append(max(self._stamp_max[-1], float(timestamp)) if self._stamp_max else float(timestamp))
         self.descriptors.append(np.asarray(descriptor, dtype=np.float32))
         self.contexts.append(np.asarray(context, dtype=np.float32))
         self.clouds.append(np.asarray(cloud, dtype=np.float32))
@@ -78,20 +79,9 @@ class KeynodeDatabase:
         """
         # binary searches on the lists themselves: a query costs O(log n), not a copy of the map's lists
         by_travel = bisect.bisect_right(self.travel, self.travel[query] - exclude_recent_m, 0, query + 1)
-        by_time = bisect.bisect_right(self._latest_stamps(query + 1), self.timestamps[query] - exclude_recent_s, 0,
-                                      query + 1)
+        by_time = bisect.bisect_right(self._stamp_max, self.timestamps[query] - exclude_recent_s, 0, query + 1)
         by_count = max(0, query + 1 - max(exclude_recent_keynodes, 1))
         return int(min(by_travel, by_time, by_count, query))
-
-    def _latest_stamps(self, n: int) -> list[float]:
-        """The running maximum of ``timestamps`` (non-decreasing, so it can be binary-searched), valid for at
-        least its first n entries; extended as keynodes are added, rebuilt if the list was replaced."""
-        latest = self._stamp_max
-        if len(latest) > len(self.timestamps) or (latest and latest[0] != self.timestamps[0]):
-            latest.clear()
-        for t in self.timestamps[len(latest) : n]:
-            latest.append(max(latest[-1], t) if latest else t)
-        return latest
 
     # -- persistence ------------------------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -116,6 +106,7 @@ class KeynodeDatabase:
         db.poses = list(a["poses"])
         db.travel = [float(t) for t in a["travel"]]
         db.timestamps = [float(t) for t in a["timestamps"]]
+        db._stamp_max = np.maximum.accumulate(np.asarray(db.timestamps, dtype=np.float64)).tolist()
         db.descriptors = list(a["descriptors"])
         db.contexts = list(a["contexts"])
         db.clouds = [a["clouds"][offsets[k] : offsets[k + 1]] for k in range(len(db.ids))]

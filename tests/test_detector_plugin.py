@@ -109,6 +109,5 @@ def test_eligible_equals_the_searches_over_the_whole_lists():
             by_time = np.searchsorted(latest, db.timestamps[q] - s, side="right")
             expected = int(min(travel, by_time, max(0, q + 1 - max(n, 1)), q))
             assert db.eligible(q, m, s, n) == expected
-    db.timestamps = [float(t) for t in stamps[::-1]]  # a replaced list: the running maximum is rebuilt
-    assert db.eligible(119, 0.0, 1.0) == int(min(np.searchsorted(np.maximum.accumulate(db.timestamps),
-                                                                   db.timestamps[119] - 1.0, side="right"), 119))
+    loaded = KeynodeDatabase.from_arrays(db.to_arrays())  # a loaded database has the same running maximum
+    assert all(loaded.eligible(q, 25.0, 5.0, 3) == db.eligible(q, 25.0, 5.0, 3) for q in range(120))
