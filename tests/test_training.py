@@ -10,7 +10,7 @@ import torch
 from pgat_slam.learning.evaluation import EvalConfig, evaluate_multi_session, evaluate_single_session, plot_recall
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
 from pgat_slam.learning.subgraphs import SubgraphIndex
-from pgat_slam.learning.training import TrainConfig, split_windows, train, weighted_bce
+from pgat_slam.learning.training import TrainConfig, split_windows, train, warm_start, weighted_bce
 from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
 
 
@@ -256,3 +256,17 @@ def test_the_residual_head_trains_the_network_only_with_the_feature_loss(runs, f
     body = max(float(p.grad.abs().max()) for n, p in model.named_parameters()
                if n.startswith("layers.") and p.grad is not None)
     assert (body > 1e-6) == (feature_loss > 0), body
+
+
+def test_warm_start_across_position_frames_only_when_asked(tmp_path, runs):
+    train(runs, tiny_model(score_head="cosine", frame="principal_axis"), tiny_train(tmp_path, epochs=1), progress=False,
+          encoder="toy")
+    body = load_checkpoint(tmp_path / "pgat.pt", descriptor_dim=DIM, encoder="toy")[0].state_dict()
+    new = PGAT(tiny_model(score_head="residual", frame="relative"))
+    with pytest.raises(ValueError, match="position frame 'principal_axis'"):
+        warm_start(new, tmp_path / "pgat.pt", "toy")
+    warm_start(new, tmp_path / "pgat.pt", "toy", other_frame=True)
+    own = new.state_dict()
+    head = {"log_base_scale", "correction", "logit_bias"}
+    assert all(torch.equal(own[k], v) for k, v in body.items() if k in own and k not in head)
+    assert float(new.correction.detach()) == 0.0  # the head is new: the warm-started model still ranks as its base

@@ -66,6 +66,10 @@ class TrainConfig(BaseModel):
     init_from: Path | None = Field(
         None, description="start the attention layers from this checkpoint's weights (its frame must match; the head is new)"
     )
+    init_other_frame: bool = Field(
+        False, description="init_from may name a checkpoint of the other position frame (its positional MLP then "
+        "sees other features and must re-learn them; an experiment, off: a mismatch is refused)"
+    )
     select_windows: int = Field(8, ge=1, description="database subgraphs per query subgraph in the validation AR@1")
     device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
     checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")

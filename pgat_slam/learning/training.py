@@ -238,7 +238,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     torch.manual_seed(cfg.seed)
     model = PGAT(model_cfg).to(device)
     if cfg.init_from is not None:
-        warm_start(model, cfg.init_from, encoder)
+        warm_start(model, cfg.init_from, encoder, other_frame=cfg.init_other_frame)
     head = {"log_base_scale", "correction", "logit_bias"}
     groups = [{"params": [p for n, p in model.named_parameters() if n not in head]}]
     if model_cfg.score_head == "residual":
@@ -369,10 +369,12 @@ def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> 
 
 
 @torch.no_grad()
-def warm_start(model: PGAT, path: Path, encoder: str) -> None:
-    """Copy every weight of checkpoint ``path`` that ``model`` has with the same shape (not the score head)."""
+def warm_start(model: PGAT, path: Path, encoder: str, other_frame: bool = False) -> None:
+    """Copy every weight of checkpoint ``path`` that ``model`` has with the same shape (not the score head).
+
+    ``other_frame``: accept a checkpoint of another position frame (same feature count, other features)."""
     old, meta = load_checkpoint(path, descriptor_dim=model.cfg.descriptor_dim, encoder=encoder)
-    if (old.cfg.frame, old.cfg.yaw_invariant) != (model.cfg.frame, model.cfg.yaw_invariant):
+    if not other_frame and (old.cfg.frame, old.cfg.yaw_invariant) != (model.cfg.frame, model.cfg.yaw_invariant):
         raise ValueError(f"{path}: trained with position frame {old.cfg.frame!r}, the model uses {model.cfg.frame!r}")
     own = model.state_dict()
     body = {k: v for k, v in old.state_dict().items() if k in own and own[k].shape == v.shape
