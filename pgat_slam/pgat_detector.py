@@ -54,7 +54,7 @@ from pgat_slam.model import PGAT, base_similarity, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small.pt"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small_residual.pt"  # warm-started from pgat_sim_small.pt (its card)
 
 
 def stack_subgraphs(db: KeynodeDatabase, rows: list[np.ndarray], device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
