@@ -27,7 +27,7 @@ trajectory never moved while the scans changed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Callable, Literal, Optional
 
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
@@ -270,13 +270,16 @@ def voxel_centroids(points: np.ndarray, cell: float, radius: float) -> np.ndarra
 
 
 def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPriorsConfig,
-                      yaws: list[float] = (), centers: list[np.ndarray] = ()) -> list[np.ndarray]:
+                      yaws: list[float] = (), centers: list[np.ndarray] = (),
+                      admissible: Callable[[np.ndarray], bool] | None = None) -> list[np.ndarray]:
     """Candidate T_match_query (4, 4) of two scans (N, 3) and (M, 3), each in its own sensor frame, from no motion
     model, best first: a grid of yaws (``coarse_yaw_range_deg`` in ``coarse_yaw_step_deg`` steps, plus ``yaws``,
     rad, and the Scan Context hypotheses), each with the shift of the bird's-eye-view correlation of structure
     above the ground (pgat_slam.verification's bev_translation) within ``coarse_max_shift_m`` of no shift and of
     each of ``centers`` ((2,) predicted xy shifts, m: a long gap); ranked by the share of the query's structure
-    voxels that land within a cell of the match's, ``coarse_candidates`` distinct ones returned.
+    voxels that land within a cell of the match's, ``coarse_candidates`` distinct ones returned among those
+    ``admissible`` accepts (the caller's motion bounds: a place behind the sensor that both scans see well must
+    not use up the candidates that the caller would drop anyway).
 
     A grid and not Scan Context alone: between consecutive scans metres apart, near structure moves between
     Scan Context sectors and its best shift was measured 9 deg off on a straight road."""
@@ -306,6 +309,8 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
     scored.sort(key=lambda c: -c[0])
     out: list[np.ndarray] = []
     for _, T in scored:
+        if admissible is not None and not admissible(T):
+            continue
         if all(max(pose_difference(T, U)[0] / 2.0, pose_difference(T, U)[1] / 5.0) > 1.0 for U in out):
             out.append(T)  # distinct: more than 2 m or 5 deg from every one kept
         if len(out) == config.coarse_candidates:
@@ -454,7 +459,9 @@ class Odometry:
             centers = self._gap_centers(last_delta, dt)
             if c.coarse_radius_m is None:
                 c = c.model_copy(update={"coarse_radius_m": self.config.data.max_range})
-            for k, T in enumerate(coarse_alignments(frame, self._prev_points, c, yaws=[yaw_v], centers=centers)):
+            forward = lambda T: not self._reverses(T, last_delta, dt)  # noqa: E731
+            for k, T in enumerate(coarse_alignments(frame, self._prev_points, c, yaws=[yaw_v], centers=centers,
+                                                    admissible=forward)):
                 guesses.append((f"coarse{k}", last_pose @ T))
         return guesses
 

@@ -159,3 +159,16 @@ def test_a_right_registration_after_a_gap_is_not_reported_as_a_failure(monkeypat
     _, est, odo = _gap_health(False, monkeypatch)  # the same right pose, judged like a constant-rate step
     assert pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0] < 0.5
     assert odo.health.failures == 1 and "inlier share" in odo.health.records[0]["why"]
+
+
+def test_coarse_alignment_spends_its_candidates_on_admissible_steps():
+    """A filter on the steps (the odometry's: nothing backwards) is applied before the best are picked, so a
+    well-fitting step the caller would drop does not take the place of the right one."""
+    world = scene()
+    a, b = pose(0.0), pose(12.0, 0.5, 4.0)
+    truth = np.linalg.inv(a) @ b
+    cfg = OdometryPriorsConfig(coarse_radius_m=50.0, coarse_candidates=1)
+    ahead = coarse_alignments(scan(world, b), scan(world, a), cfg, admissible=lambda T: T[0, 3] > 5.0)
+    assert ahead and ahead[0][0, 3] > 5.0
+    assert pose_difference(truth, ahead[0])[0] < 1.5
+    assert coarse_alignments(scan(world, b), scan(world, a), cfg, admissible=lambda T: False) == []
