@@ -140,7 +140,7 @@ def main(
               "results": results}
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "ground_reference.json", report)
-    lines = ["# Ground plane under the reference poses", "", f"`{report['command']}`, every {every}th scan, "
+    lines = ["# Ground plane under the reference poses", "", f"`{report['command']}`, one scan in {every}, "
              f"{report['date']}", "", "| sequence | class | planes | median [deg] | p90 | max | > 2 deg | > 4 deg |",
              "|---|---|---|---|---|---|---|---|"]
     for r in results:
