@@ -32,11 +32,19 @@ TARGET_PEAK_MB, TARGET_FLAT = 2048.0, 1.2
 
 
 def long_simulation(km: float, rate_hz: float | None = None):
-    """The demo's world and lidar on a ``km`` route; ``rate_hz`` (default: the demo's 10 Hz) sets how often it scans."""
+    """The demo's world and lidar on a ``km`` route; ``rate_hz`` (default: the demo's 10 Hz) sets how often it scans.
+
+    The route's corners are driven as the car profiles drive them (clothoids, yaw acceleration under
+    CAR_MAX_YAW_ACCEL_DPS2, KITTI's): the demo's circular corners start turning at full rate from one scan to
+    the next, 7.8 deg per scan at 4 Hz, which no car does and which constant-velocity odometry misses whole
+    (measured: the first corner estimated straight, 88 deg off, with nothing flagged), and timings of a
+    diverged run describe nothing a user would run."""
+    from pgat_slam.simulation.profiles import CAR_MAX_YAW_ACCEL_DPS2
     from pipelines.demo import demo_simulation
 
     sim = demo_simulation()
     sim.route.length = km * 1000.0
+    sim.route.max_yaw_accel_dps2 = CAR_MAX_YAW_ACCEL_DPS2
     if rate_hz is not None:
         sim.route.rate_hz = rate_hz
     return sim
@@ -77,6 +85,7 @@ def pipeline_worker(spec: dict) -> dict:
     return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
             "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept,
             "interrupted": bool(front.interrupted), "sequence_scans": len(seq),
+            "odometry_poses": np.asarray(front.odom_poses).tolist(),
             "odometry_health": {k: front.odometry_health.get(k) for k in ("failures", "recovered", "unrecovered")}}
 
 
@@ -134,10 +143,19 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
     tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]
     from pgat_slam.datasets import open_sequence
 
+    from benchmarks.suite import DIVERGED_DEG, rotation_drift_deg
+    from pgat_slam.metrics import trajectory_metrics
+
     gt = open_sequence(path).gt_poses  # (N, 4, 4) the simulator's reference poses
     same_place = None if gt is None else same_place_ratio(r["cpu_seconds"], gt[:, :3, 3])
+    odom = np.asarray(r.pop("odometry_poses"))  # (scans, 4, 4)
+    accuracy = None
+    if gt is not None and len(odom) > 1:  # a timing of a diverged run would describe nothing a user runs
+        ref = gt[: len(odom)]
+        accuracy = {"ate_m": float(trajectory_metrics(ref, odom)["ate_m"]), "rot_deg": rotation_drift_deg(ref, odom)}
+        accuracy["diverged"] = bool(accuracy["rot_deg"] is not None and accuracy["rot_deg"] > DIVERGED_DEG)
     report = {"machine": machine, "km": km, "rate_hz": sim.route.rate_hz, "deterministic": deterministic,
-              "same_place": same_place,
+              "same_place": same_place, "odometry_accuracy": accuracy,
               "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
               "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
@@ -166,6 +184,10 @@ def to_markdown(r: dict) -> str:
         f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
         f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} ({r['wall_last_over_first']:.2f}) | "
         f"{r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
+        (f"- odometry against the simulator's poses: ATE {r['odometry_accuracy']['ate_m']:.2f} m, largest rotation "
+         f"error {r['odometry_accuracy']['rot_deg']:.1f} deg" + (" (**diverged**: the timings below are of a broken run)"
+                                                                 if r['odometry_accuracy']['diverged'] else "")
+         if r.get("odometry_accuracy") else "- odometry accuracy: no reference"),
         f"- peak RSS under {TARGET_PEAK_MB:.0f} MB: {'met' if r['peak_met'] else 'NOT met'}",
         f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
         f"{'met' if r['flat_met'] else 'NOT met'}",
