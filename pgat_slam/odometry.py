@@ -383,6 +383,7 @@ class Odometry:
         self._period: float | None = None  # the sensor's scan period, s (for deskewing across gaps)
         self._prev_tree = None  # scipy cKDTree of the previous scan's registration points, world frame
         self._inliers: list[float] = []  # recent inlier shares
+        self._structure_inliers: list[float] = []  # the same for the points above the ground
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor, structure points) of one scan
@@ -578,31 +579,43 @@ class Odometry:
         sample = self._sample(source)
         step = np.linalg.inv(last_pose) @ pose
         ok_motion, ratio = self._plausible(step, bounds)
-        recent = float(np.median(self._inliers)) if len(self._inliers) >= MIN_INLIER_HISTORY else None
+        recent = self._recent(self._inliers)
+        recent_structure = self._recent(self._structure_inliers)
         # after a time gap the scan overlaps the previous one less however right its pose is, so a low share there
         # is no sign of failure; the step bounds still apply
         gap = self._is_gap(dt)
+        # the share of all points is mostly ground, which fits under a wrong heading too (a corner whose turn the
+        # constant velocity missed keeps 0.9 of it); the share of the structure above the ground does not (0.25)
+        structure = self._sample(_structure_points(source))
 
-        def inliers(pose) -> tuple[float | None, bool]:
+        def inliers(pose) -> tuple[float | None, float | None, bool]:
             if self._prev_tree is None:
-                return None, True
-            share = _inlier_share(self._prev_tree, sample @ pose[:3, :3].T + pose[:3, 3], tol)
-            return share, recent is None or gap or share >= h.inlier_collapse_ratio * recent
+                return None, None, True
+            R, t = pose[:3, :3], pose[:3, 3]
+            share = _inlier_share(self._prev_tree, sample @ R.T + t, tol)
+            s_share = _inlier_share(self._prev_tree, structure @ R.T + t, tol)
+            ok = gap or ((recent is None or share >= h.inlier_collapse_ratio * recent)
+                         and (recent_structure is None or s_share >= h.inlier_collapse_ratio * recent_structure))
+            return share, s_share, ok
 
-        share, ok_inliers = inliers(pose)
+        share, s_share, ok_inliers = inliers(pose)
         if not (ok_motion and ok_inliers):
             m, deg = step_size(step)
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
                                         f"for {dt:.3f} s"]
-            why += [] if ok_inliers else [f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}"]
-            first, first_motion_ok = (pose, share), ok_motion
+            if recent is not None and share < h.inlier_collapse_ratio * recent:
+                why.append(f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}")
+            if recent_structure is not None and s_share < h.inlier_collapse_ratio * recent_structure:
+                why.append(f"structure inlier share {s_share:.2f} < {h.inlier_collapse_ratio:g} x recent "
+                           f"{recent_structure:.2f}")
+            first, first_motion_ok = (pose, share, s_share), ok_motion
             pose, chosen, _ = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
             step = np.linalg.inv(last_pose) @ pose
             ok_motion, ratio = self._plausible(step, bounds)
-            share, ok_inliers = inliers(pose)
+            share, s_share, ok_inliers = inliers(pose)
             ok = ok_motion and ok_inliers
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
-                (pose, share), chosen = first, "velocity"
+                (pose, share, s_share), chosen = first, "velocity"
                 step = np.linalg.inv(last_pose) @ pose
                 ratio = self._plausible(step, bounds)[1]
             health.failures += 1
@@ -619,7 +632,13 @@ class Odometry:
                                  "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
         if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
+            self._structure_inliers = (self._structure_inliers + [s_share])[-INLIER_WINDOW:]
         return pose
+
+    @staticmethod
+    def _recent(shares: list[float]) -> float | None:
+        """The median of the recent inlier shares, once there are enough of them."""
+        return float(np.median(shares)) if len(shares) >= MIN_INLIER_HISTORY else None
 
     def _recover(self, source, first, last_pose, last_delta, sigma, dt, bounds) -> tuple[np.ndarray, str, bool]:
         """Register ``source`` from every other motion prior; returns (pose, prior name, plausible)."""
@@ -630,6 +649,9 @@ class Odometry:
         for y in h.yaw_search_deg:
             for sign in (1, -1):
                 priors[f"yaw{sign * y:+g}"] = last_pose @ _yaw(sign * y)
+        for y in h.yaw_search_deg:  # a turn that began since the last scan: the constant velocity, turned
+            for sign in (1, -1):
+                priors[f"velocity_yaw{sign * y / 2:+g}"] = last_pose @ last_delta @ _yaw(sign * y / 2)
         score = self._map_score(source, last_pose)
 
         def ratio(pose):

@@ -172,3 +172,38 @@ def test_coarse_alignment_spends_its_candidates_on_admissible_steps():
     assert ahead and ahead[0][0, 3] > 5.0
     assert pose_difference(truth, ahead[0])[0] < 1.5
     assert coarse_alignments(scan(world, b), scan(world, a), cfg, admissible=lambda T: False) == []
+
+
+
+def _first_corner(tmp_path, structure: bool, monkeypatch) -> tuple[float, Odometry]:
+    """The demo world's first corner scanned at 4 Hz: its circular arc starts turning 7.8 deg a scan from one scan to
+    the next, which the constant velocity misses. Returns (largest rotation error, deg, the odometry)."""
+    import pgat_slam.odometry as odometry
+    from pgat_slam.datasets import open_sequence
+    from pgat_slam.simulation import simulate
+    from pipelines.demo import demo_simulation
+
+    if not structure:  # the structure share made the share of all points, i.e. the check without it
+        monkeypatch.setattr(odometry, "_structure_points", lambda points: points)
+    sim = demo_simulation()
+    sim.route.rate_hz, sim.route.length = 4.0, 260.0
+    seq = open_sequence(simulate(tmp_path / "corner", sim, progress=False))
+    odo = Odometry(OdometryConfig())
+    odo.set_scan_period(0.25)
+    worst = 0.0
+    for i in range(len(seq)):
+        points, stamps = seq[i]
+        est = odo.register(points, stamps, float(seq.times[i]))
+        err = np.linalg.inv(np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[i]) @ est
+        worst = max(worst, pose_difference(np.eye(4), err)[1])
+    return worst, odo
+
+
+@pytest.mark.slow
+def test_a_turn_the_constant_velocity_missed_is_flagged_by_the_structure_share_and_recovered(tmp_path, monkeypatch):
+    err, odo = _first_corner(tmp_path, True, monkeypatch)
+    assert err < 5.0, err
+    assert odo.health.recovered >= 1
+    assert any("structure inlier share" in r["why"] for r in odo.health.records)
+    blind, odo = _first_corner(tmp_path / "without", False, monkeypatch)
+    assert blind > 30.0 and odo.health.failures == 0, "the share of all points (mostly ground) should not see it"
