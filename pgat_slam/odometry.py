@@ -384,6 +384,7 @@ class Odometry:
         self._prev_tree = None  # scipy cKDTree of the previous scan's registration points, world frame
         self._inliers: list[float] = []  # recent inlier shares
         self._structure_inliers: list[float] = []  # the same for the points above the ground
+        self._trusted_step = np.eye(4)  # the last step that passed the checks (or was recovered)
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor, structure points) of one scan
@@ -599,7 +600,8 @@ class Odometry:
             return share, s_share, ok
 
         share, s_share, ok_inliers = inliers(pose)
-        if not (ok_motion and ok_inliers):
+        trusted = ok_motion and ok_inliers
+        if not trusted:
             m, deg = step_size(step)
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
                                         f"for {dt:.3f} s"]
@@ -609,16 +611,21 @@ class Odometry:
                 why.append(f"structure inlier share {s_share:.2f} < {h.inlier_collapse_ratio:g} x recent "
                            f"{recent_structure:.2f}")
             first, first_motion_ok = (pose, share, s_share), ok_motion
-            pose, chosen, _ = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
+            pose, chosen, _, candidates = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
             step = np.linalg.inv(last_pose) @ pose
             ok_motion, ratio = self._plausible(step, bounds)
             share, s_share, ok_inliers = inliers(pose)
             ok = ok_motion and ok_inliers
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
+            elif not ok:  # nothing passes and KISS-ICP's motion is implausible: the candidate whose step is
+                # closest to the last step that passed (the best-fitting one was no evidence: it failed a check)
+                chosen, pose = min(candidates, key=lambda c: self._step_change(c[1], last_pose, bounds))
+                share, s_share, _ = inliers(pose)
                 step = np.linalg.inv(last_pose) @ pose
                 ratio = self._plausible(step, bounds)[1]
             health.failures += 1
+            trusted = ok
             if ok:
                 health.recovered += 1
             else:
@@ -630,18 +637,26 @@ class Odometry:
             m, deg = step_size(step)
             health.worst_step = {"scan": health.scans, "step_m": m, "step_deg": deg, "dt_s": dt,
                                  "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
+        if trusted:  # this scan passed or was recovered
+            self._trusted_step = np.linalg.inv(last_pose) @ pose
         if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
             self._structure_inliers = (self._structure_inliers + [s_share])[-INLIER_WINDOW:]
         return pose
+
+    def _step_change(self, pose: np.ndarray, last_pose: np.ndarray, bounds) -> float:
+        """How far the step to ``pose`` (4, 4) is from the last trusted step, as a fraction of the step bounds."""
+        m, deg = pose_difference(self._trusted_step, np.linalg.inv(last_pose) @ pose)
+        return m / bounds[0] + deg / bounds[1]
 
     @staticmethod
     def _recent(shares: list[float]) -> float | None:
         """The median of the recent inlier shares, once there are enough of them."""
         return float(np.median(shares)) if len(shares) >= MIN_INLIER_HISTORY else None
 
-    def _recover(self, source, first, last_pose, last_delta, sigma, dt, bounds) -> tuple[np.ndarray, str, bool]:
-        """Register ``source`` from every other motion prior; returns (pose, prior name, plausible)."""
+    def _recover(self, source, first, last_pose, last_delta, sigma, dt, bounds) -> tuple[np.ndarray, str, bool, list]:
+        """Register ``source`` from every other motion prior; returns (pose, prior name, plausible, every candidate
+        as (name, pose))."""
         h = self.config.health
         priors = {"identity": last_pose}
         if dt is not None and self._last_dt:
@@ -661,15 +676,16 @@ class Odometry:
         for name, prior in priors.items():
             pose = self._align(source, prior, sigma)
             candidates.append((name, pose, score(pose), ratio(pose)))
+        named = [(c[0], c[1]) for c in candidates]
         plausible = [c for c in candidates if c[3] <= 1.0]
         if not plausible:  # nothing fits the motion bounds: the least implausible step
             best = min(candidates, key=lambda c: c[3])
-            return best[1], best[0], False
+            return best[1], best[0], False, named
         best = plausible[0]
         for c in plausible[1:]:  # more inliers win, by a margin over the earlier (simpler) priors
             if c[2] > best[2] + SWITCH_MARGIN:
                 best = c
-        return best[1], best[0], True
+        return best[1], best[0], True, named
 
     @property
     def pose(self) -> np.ndarray:
