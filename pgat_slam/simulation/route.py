@@ -92,52 +92,43 @@ def _corner(turn: float, radius: float, transition: float, step: float) -> tuple
     return xy[:-1] * [1.0, sign], h[:-1] * sign, curv, float(tangent)
 
 
+def _arc_corner(turn: float, radius: float, room: float, step: float):
+    """A circular fillet of ``radius`` (smaller where the roads beside it leave less than ``room`` m for it):
+    (tangent length, place) where place(end, h0, u) gives its dense (xy, heading, curvature) in the world, from
+    ``end`` (where it leaves the first road) along heading h0 = direction u (2,)."""
+    r = min(radius, room / np.tan(abs(turn) / 2))
+    trim = r * np.tan(abs(turn) / 2)
+
+    def place(end: np.ndarray, h0: float, u: np.ndarray):
+        left = np.array([-u[1], u[0]])
+        centre = end + np.sign(turn) * r * left
+        m = max(int(r * abs(turn) / step), 2)
+        h = h0 + turn * np.arange(m) / m
+        return centre + np.sign(turn) * r * np.stack([np.sin(h), -np.cos(h)], 1), h, np.full(m, np.sign(turn) / r)
+
+    return trim, place
+
+
+def _clothoid_corner(turn: float, radius: float, transition: float, room: float, step: float):
+    """:func:`_corner` placed like :func:`_arc_corner`; a corner that needs more than ``room`` m of either road is
+    scaled down as a whole (radius and transition alike: lengths scale, curvatures scale inversely)."""
+    c_xy, c_h, c_k, tangent = _corner(turn, radius, transition, step)
+    if tangent > room:
+        f = room / tangent
+        c_xy, c_h, c_k, tangent = _corner(turn, f * radius, f * transition, step)
+
+    def place(end: np.ndarray, h0: float, u: np.ndarray):
+        rot = np.array([[np.cos(h0), -np.sin(h0)], [np.sin(h0), np.cos(h0)]])
+        return end + c_xy @ rot.T, h0 + c_h, c_k
+
+    return tangent, place
+
+
 def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2,
                  transition: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Round each vertex -> dense (xy (P, 2), heading (P,), curvature (P,)): with a circular arc (``transition``
-    0), or with clothoid-arc-clothoid corners whose curvature ramps over ``transition`` m (:func:`_corner`)."""
-    if transition > 0:
-        return _clothoid_path(vertices, radius, step, transition)
-    seg = np.diff(vertices, axis=0)
-    length = np.linalg.norm(seg, axis=1)
-    u = seg / length[:, None]
-    xy, heading, curv = [], [], []
-    start = vertices[0]
-    for k in range(len(u)):
-        end, trim, arc = vertices[k + 1], 0.0, None
-        if k + 1 < len(u):
-            a, b = u[k], u[k + 1]
-            turn = np.arctan2(a[0] * b[1] - a[1] * b[0], np.dot(a, b))  # signed, left positive
-            r = min(radius, 0.45 * min(length[k], length[k + 1]) / np.tan(abs(turn) / 2))
-            trim = r * np.tan(abs(turn) / 2)
-            end = vertices[k + 1] - trim * a
-            arc = (r, turn)
-        n = max(int(np.linalg.norm(end - start) / step), 1)
-        t = np.arange(n)[:, None] / n
-        xy.append(start + t * (end - start))
-        heading.append(np.full(n, np.arctan2(u[k, 1], u[k, 0])))
-        curv.append(np.zeros(n))
-        if arc is not None:
-            r, turn = arc
-            h0 = np.arctan2(u[k, 1], u[k, 0])
-            left = np.array([-u[k, 1], u[k, 0]])
-            centre = end + np.sign(turn) * r * left
-            m = max(int(r * abs(turn) / step), 2)
-            h = h0 + turn * np.arange(m) / m
-            xy.append(centre + np.sign(turn) * r * np.stack([np.sin(h), -np.cos(h)], 1))
-            heading.append(h)
-            curv.append(np.full(m, np.sign(turn) / r))
-            start = vertices[k + 1] + trim * u[k + 1]
-    xy.append(vertices[-1][None])
-    heading.append(np.array([np.arctan2(u[-1, 1], u[-1, 0])]))
-    curv.append(np.zeros(1))
-    return np.concatenate(xy), np.unwrap(np.concatenate(heading)), np.concatenate(curv)
-
-
-def _clothoid_path(vertices: np.ndarray, radius: float, step: float,
-                   transition: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_smooth_path` with clothoid corners; a corner that would take more than 45 % of either road beside
-    it is scaled down as a whole (radius and transition alike)."""
+    0), or with clothoid-arc-clothoid corners whose curvature ramps over ``transition`` m (:func:`_corner`). A
+    corner takes at most 45 % of either road beside it."""
     seg = np.diff(vertices, axis=0)
     length = np.linalg.norm(seg, axis=1)
     u = seg / length[:, None]
@@ -145,27 +136,23 @@ def _clothoid_path(vertices: np.ndarray, radius: float, step: float,
     start = vertices[0]
     for k in range(len(u)):
         h0 = np.arctan2(u[k, 1], u[k, 0])
-        end, corner = vertices[k + 1], None
+        end, tangent, place = vertices[k + 1], 0.0, None
         if k + 1 < len(u):
             a, b = u[k], u[k + 1]
             turn = np.arctan2(a[0] * b[1] - a[1] * b[0], np.dot(a, b))  # signed, left positive
-            c_xy, c_h, c_k, tangent = _corner(turn, radius, transition, step)
             room = 0.45 * min(length[k], length[k + 1])
-            if tangent > room:  # a similar, smaller corner: lengths scale, curvatures scale inversely
-                f = room / tangent
-                c_xy, c_h, c_k, tangent = _corner(turn, f * radius, f * transition, step)
+            tangent, place = (_clothoid_corner(turn, radius, transition, room, step) if transition > 0
+                              else _arc_corner(turn, radius, room, step))
             end = vertices[k + 1] - tangent * a
-            corner = (c_xy, c_h, c_k, tangent)
         n = max(int(np.linalg.norm(end - start) / step), 1)
         t = np.arange(n)[:, None] / n
         xy.append(start + t * (end - start))
         heading.append(np.full(n, h0))
         curv.append(np.zeros(n))
-        if corner is not None:
-            c_xy, c_h, c_k, tangent = corner
-            rot = np.array([[np.cos(h0), -np.sin(h0)], [np.sin(h0), np.cos(h0)]])
-            xy.append(end + c_xy @ rot.T)
-            heading.append(h0 + c_h)
+        if place is not None:
+            c_xy, c_h, c_k = place(end, h0, u[k])
+            xy.append(c_xy)
+            heading.append(c_h)
             curv.append(c_k)
             start = vertices[k + 1] + tangent * u[k + 1]
     xy.append(vertices[-1][None])
