@@ -9,16 +9,18 @@ alignment to the previous scan) and the result whose structure fits the local ma
 
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
   bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``);
-- *registration support*: the share of the scan's points that land near the previous scan (inliers)
-  must not collapse against its recent level (``health.inlier_collapse_ratio``);
+- *registration support*: the share of the scan's points that land near the previous scan (inliers), and the
+  same share of its structure above the ground (which, unlike the ground, does not fit under a wrong heading),
+  must not collapse against their recent level (``health.inlier_collapse_ratio``);
 - *geometry* (reported, not retried): a scan whose surfaces leave its horizontal translation weakly constrained
   in one direction (``health.degenerate_ratio``) lets ICP slide along it; such scans are counted with the
   stretches they form.
 
 A scan that fails either check is registered again from other motion priors: no motion, the constant
-velocity scaled by the actual time step, and a coarse yaw search around the previous pose. Every
-candidate is scored by its inliers against the local map; the best plausible one is kept (when none
-passes both checks, KISS-ICP's own result stays unless its motion was implausible). Failures,
+velocity scaled by the actual time step, and a coarse yaw search around the previous pose and around the
+constant velocity. Every candidate is scored by its inliers against the local map; the best plausible one
+is kept (when none passes both checks, KISS-ICP's own result stays unless its motion was implausible; then
+the candidate whose step is closest to the last trusted one). Failures,
 recoveries and the worst step are counted in :class:`OdometryHealth`, which the pipeline reports
 (``metrics.json`` ``odometry_health``; ``trusted`` is false when a failure could not be recovered or the
 trajectory never moved while the scans changed).
@@ -387,7 +389,8 @@ class Odometry:
         self._trusted_step = np.eye(4)  # the last step that passed the checks (or was recovered)
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
-        self._map_tree = None  # (scan count, KD-tree of the local map near the sensor, structure points) of one scan
+        self._map_tree = None  # (scan count, KD-tree of the local map near the sensor) of one scan
+        self._structure: tuple[int, np.ndarray] | None = None  # (scan count, that scan's structure points (M, 3))
         self._degenerate_run: dict | None = None  # the stretch of degenerate scans the previous scan belonged to
 
     def set_scan_period(self, period: float | None) -> None:
@@ -501,9 +504,16 @@ class Odometry:
         if self._map_tree is None or self._map_tree[0] != self.health.scans:
             map_points = self._kiss.local_map.point_cloud()
             near = np.linalg.norm(map_points - last_pose[:3, 3], axis=1) <= self.config.data.max_range
-            self._map_tree = (self.health.scans, _tree(map_points[near]), _structure_points(source))
-        _, tree, scored = self._map_tree
+            self._map_tree = (self.health.scans, _tree(map_points[near]))
+        tree, scored = self._map_tree[1], self._scan_structure(source)
         return lambda pose: _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
+
+    def _scan_structure(self, source: np.ndarray) -> np.ndarray:
+        """The scan's points above the ground (:func:`_structure_points`), found once per scan: the first guesses,
+        the health check and the recovery all score poses on them."""
+        if self._structure is None or self._structure[0] != self.health.scans:
+            self._structure = (self.health.scans, _structure_points(source))
+        return self._structure[1]
 
     def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
         """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
@@ -587,7 +597,7 @@ class Odometry:
         gap = self._is_gap(dt)
         # the share of all points is mostly ground, which fits under a wrong heading too (a corner whose turn the
         # constant velocity missed keeps 0.9 of it); the share of the structure above the ground does not (0.25)
-        structure = self._sample(_structure_points(source))
+        structure = self._sample(self._scan_structure(source))
 
         def inliers(pose) -> tuple[float | None, float | None, bool]:
             if self._prev_tree is None:
