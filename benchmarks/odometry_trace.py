@@ -4,7 +4,8 @@ Runs only the odometry (pgat_slam.odometry.Odometry, the pipeline's front end, w
 ``odometry`` section) on a sequence and prints, per scan: the time step, the reference's step (m, deg),
 the odometry's step error against it (m, deg: the relative pose of consecutive scans, so an error shows at
 the scan where it happens, not carried on), the accumulated rotation error (both trajectories relative to
-their first pose, as the suite's ``rot`` column), the prior the health check kept and the inlier share.
+their first pose, as the suite's ``rot`` column, and its tilt part: roll and pitch), the prior the health check
+kept and the inlier shares (all points / the structure above the ground).
 ``--worst K`` lists only the K scans with the largest step rotation error (and the first scan past 5 deg
 of accumulated error); ``--csv`` writes every row.
 """
@@ -29,6 +30,15 @@ def rotation_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
     r_est = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
     err = np.einsum("nji,njk->nik", r_gt, r_est)
     cos = np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
+def tilt_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """Per pose (N,), deg: the part of :func:`rotation_errors` that is tilt (roll and pitch): the angle between
+    the sensor's up axis under ``est`` and under ``gt``, both relative to their first pose."""
+    r_gt = np.einsum("ji,njk->nik", gt[0, :3, :3], gt[:, :3, :3])
+    r_est = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
+    cos = np.clip(np.einsum("ni,ni->n", r_gt[:, :, 2], r_est[:, :, 2]), -1.0, 1.0)
     return np.degrees(np.arccos(cos))
 
 
@@ -64,18 +74,19 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
         rows.append({"scan": i, "points": len(points), "dt": float(times[i] - times[i - 1]) if times is not None and i else 0.0,
                      "failed": odo.health.failures > failures, "first_guess": odo.last_prior,
                      "prior": rec["prior"] if rec else "",
-                     "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan")})
+                     "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan"),
+                     "structure_inliers": odo._structure_inliers[-1] if odo._structure_inliers else float("nan")})
     est = np.asarray(poses)
     gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[:n]
     if gt is not None and np.all(np.isfinite(gt)):
         from pgat_slam.metrics import trajectory_metrics
 
         rows[-1]["ate_m"] = float(trajectory_metrics(gt, est)["ate_m"])
-        rot = rotation_errors(gt, est)
+        rot, tilt = rotation_errors(gt, est), tilt_errors(gt, est)
         steps = step_errors(gt, est)
-        for r, a, s in zip(rows, rot, steps):
-            r.update(rot_err=float(a), gt_step_m=float(s[0]), gt_step_deg=float(s[1]), step_err_m=float(s[2]),
-                     step_err_deg=float(s[3]))
+        for r, a, t, s in zip(rows, rot, tilt, steps):
+            r.update(rot_err=float(a), tilt_err=float(t), gt_step_m=float(s[0]), gt_step_deg=float(s[1]),
+                     step_err_m=float(s[2]), step_err_deg=float(s[3]))
     return rows
 
 
@@ -105,13 +116,15 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
         line = f"{r['scan']:5d} pts {r['points']:6d} dt {r['dt']:6.2f}"
         if has_gt:
             line += (f" gt {r['gt_step_m']:6.2f} m {r['gt_step_deg']:5.1f} deg | err {r['step_err_m']:6.2f} m "
-                     f"{r['step_err_deg']:6.2f} deg | rot {r['rot_err']:6.1f}")
-        line += f" | inl {r['inliers']:.2f} {r['first_guess']} {r['prior']} {r['why']}"
+                     f"{r['step_err_deg']:6.2f} deg | rot {r['rot_err']:6.1f} (tilt {r['tilt_err']:5.1f})")
+        line += f" | inl {r['inliers']:.2f} / {r['structure_inliers']:.2f} {r['first_guess']} {r['prior']} {r['why']}"
         print(line)
     if has_gt:
         rot = np.array([r["rot_err"] for r in rows])
         first = next((r["scan"] for r in rows if r["rot_err"] > 5.0), None)
-        print(f"ATE {rows[-1]['ate_m']:.2f} m; max rot err {rot.max():.1f} deg; first scan past 5 deg: {first}; "
+        worst = int(np.argmax(rot))
+        print(f"ATE {rows[-1]['ate_m']:.2f} m; max rot err {rot.max():.1f} deg at scan {worst} (tilt "
+              f"{rows[worst]['tilt_err']:.1f}); last scan {rot[-1]:.1f} (tilt {rows[-1]['tilt_err']:.1f}); first scan past 5 deg: {first}; "
               f"failures {sum(r['failed'] for r in rows)}")
 
 

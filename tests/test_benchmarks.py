@@ -124,3 +124,17 @@ def test_motion_realism_measures_the_yaw_rate_and_its_jump():
     poses[:, 0, 3] = np.arange(len(yaw))  # 1 m per scan
     cells = [c.strip() for c in car_row("test", poses).strip("|").split("|")]
     assert cells[0] == "test" and float(cells[2]) == pytest.approx(2.0) and float(cells[4]) == pytest.approx(2.0)
+
+
+def test_odometry_trace_splits_tilt_from_heading():
+    """A heading error is no tilt; a roll error is all tilt; both add up in the rotation error."""
+    from scipy.spatial.transform import Rotation
+
+    from benchmarks.odometry_trace import rotation_errors, tilt_errors
+
+    gt = np.tile(np.eye(4), (3, 1, 1))
+    est = gt.copy()
+    est[1, :3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    est[2, :3, :3] = Rotation.from_euler("x", 4, degrees=True).as_matrix()
+    np.testing.assert_allclose(tilt_errors(gt, est), [0.0, 0.0, 4.0], atol=1e-6)
+    np.testing.assert_allclose(rotation_errors(gt, est), [0.0, 10.0, 4.0], atol=1e-6)
