@@ -596,7 +596,7 @@ class Odometry:
         # is no sign of failure; the step bounds still apply
         gap = self._is_gap(dt)
         # the share of all points is mostly ground, which fits under a wrong heading too (a corner whose turn the
-        # constant velocity missed keeps 0.9 of it); the share of the structure above the ground does not (0.25)
+        # constant velocity missed keeps most of it); the share of the structure above the ground collapses
         structure = self._sample(self._scan_structure(source))
 
         def inliers(pose) -> tuple[float | None, float | None, bool]:
