@@ -208,6 +208,8 @@ class PairSampler:
         self.windows = np.flatnonzero(self.allowed)
         if len(self.windows) < 2:
             raise ValueError(f"need at least 2 subgraphs to sample pairs, got {len(self.windows)}")
+        runs = index.window_run[self.windows]
+        self._by_run = {int(r): self.windows[runs == r] for r in np.unique(runs)}  # run -> its allowed windows
         in_split = np.zeros(len(index.positions), bool)
         for w in self.windows:
             in_split[index.starts[w] : index.ends[w]] = True
@@ -275,17 +277,9 @@ class PairSampler:
     def _random_pair(self, rng: np.random.Generator, tries: int = 100) -> tuple[int, int] | None:
         wa, wb = rng.choice(self.windows, (2, tries))
         if not self.cross_run:  # the partner from wa's own run: with many runs, independent draws rarely share one
-            run_windows = self._run_windows()
-            wb = np.array([rng.choice(run_windows[r]) for r in self.index.window_run[wa]])
+            wb = np.array([rng.choice(self._by_run[r]) for r in self.index.window_run[wa]])
         ok = np.flatnonzero(self._ok(wa, wb))
         return (int(wa[ok[0]]), int(wb[ok[0]])) if len(ok) else None
-
-    def _run_windows(self) -> dict[int, np.ndarray]:
-        """Allowed window ids per run (built once)."""
-        if getattr(self, "_by_run", None) is None:
-            runs = self.index.window_run[self.windows]
-            self._by_run = {int(r): self.windows[runs == r] for r in np.unique(runs)}
-        return self._by_run
 
     def _positive_pair(self, rng: np.random.Generator, tries: int = 20) -> tuple[int, int] | None:
         for _ in range(tries):
