@@ -15,7 +15,16 @@ for a name starting with "bev"). ``encode(points)`` rasterises a LiDAR cloud int
 - ``"bev-polar"`` (training-free): the square root of the image (pixel / 255) sampled on a polar grid (``num_rings`` rings to the image
   edge x ``num_sectors`` sectors, bilinear, 2 x 2 samples per bin averaged), then per-ring DFT
   magnitudes along the sectors (yaw-invariant, as for the "scancontext" vector), frequency-major, the
-  lowest ``dim`` kept, L2-normalised.
+  lowest ``dim`` kept, L2-normalised. Centred on the sensor, so a view of the same place from a few metres
+  to the side samples other pixels in every ring.
+- ``"bev-fourier"`` (training-free, Fourier-Mellin-like): the magnitude of the 2-D DFT of the square-rooted
+  image (Hann-windowed, so the image edges do not ring), which a translation of the scene leaves unchanged
+  up to what enters and leaves the window; a rotation of the scene rotates it about the zero frequency. It
+  is sampled on a polar grid of the half plane (``num_rings`` frequency rings x ``num_sectors`` sectors over
+  180 degrees: the magnitude of a real image's DFT is point-symmetric), log-compressed, and turned into
+  per-ring DFT magnitudes along the sectors as for ``"bev-polar"`` (yaw-invariant), frequency-major, the
+  lowest ``dim`` kept, L2-normalised. It matches views of a place from another lane, which the polar
+  descriptor does not (see the README's KITTI tables).
 - ``"bev-cnn"`` (learned, :class:`PolarBEVNet`, 73 k parameters): the image sampled on a 24 x 64 polar grid, four
   convolutions with circular padding along the sectors (yaw-equivariant up to one sector), GeM pooling
   over the sectors (yaw-invariant), a linear map to ``dim``. Trained by
@@ -155,6 +164,35 @@ class BEVPolarEncoder(BEVEncoder):
         return ring_spectrum(polar, self.dim)
 
 
+class BEVFourierEncoder(BEVEncoder):
+    """Training-free: polar samples of the image's DFT magnitude, per-ring DFT magnitudes (module docstring)."""
+
+    name = "bev-fourier"
+
+    def __init__(self, cfg: DescriptorConfig, bev: BEVConfig | None = None):
+        super().__init__(bev)
+        self.cfg, self.dim = cfg, cfg.dim
+        self.rings, self.sectors = cfg.num_rings, cfg.num_sectors
+        if self.dim > self.rings * (self.sectors // 2 + 1):
+            raise ValueError(f"bev-fourier dim {self.dim} > num_rings * (num_sectors // 2 + 1) Fourier magnitudes")
+        hann = np.hanning(self.bev.size)
+        self._window = hann[:, None] * hann[None, :]  # (size, size)
+        # Frequency-plane grid: after fftshift the zero frequency is pixel (centre, centre) (odd size), the
+        # highest frequency centre pixels away; 2 x 2 samples per bin over the half plane phi in [0, pi).
+        c, n = self.bev.centre, 2
+        rho = (np.arange(self.rings * n) + 0.5) * c / (self.rings * n)
+        phi = (np.arange(self.sectors * n) + 0.5) * np.pi / (self.sectors * n)
+        self._rows = c - rho[:, None] * np.cos(phi)[None]
+        self._cols = c - rho[:, None] * np.sin(phi)[None]
+
+    def encode_image(self, image: np.ndarray) -> np.ndarray:
+        img = np.sqrt(check_image(image, self.bev) / 255.0) * self._window
+        magnitude = np.abs(np.fft.fftshift(np.fft.fft2(img)))  # (size, size), zero frequency at the centre
+        samples = map_coordinates(magnitude, [self._rows, self._cols], order=1, mode="nearest")
+        polar = np.log1p(samples).reshape(self.rings, 2, self.sectors, 2).mean((1, 3))  # (R, S) over 180 deg
+        return ring_spectrum(polar, self.dim)
+
+
 class _CircularConv(nn.Module):
     """3x3 conv, circular padding along sectors (width), zero padding along rings, then BatchNorm + ReLU."""
 
@@ -240,4 +278,5 @@ def load_bev_cnn(path: str | Path) -> PolarBEVNet:
 
 
 register_encoder("bev-polar", BEVPolarEncoder, overwrite=True)
+register_encoder("bev-fourier", BEVFourierEncoder, overwrite=True)
 register_encoder("bev-cnn", BEVCNNEncoder, overwrite=True)

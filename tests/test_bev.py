@@ -50,9 +50,10 @@ def test_rasterise_format_orientation_cap_and_ground_removal():
         rasterise(np.zeros((4, 2)))
 
 
-def test_encoders_are_registered_and_bev_polar_is_yaw_invariant():
-    assert {"bev-polar", "bev-cnn"} <= set(available_encoders())
-    enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
+@pytest.mark.parametrize("name", ["bev-polar", "bev-fourier"])
+def test_encoders_are_registered_and_yaw_invariant(name):
+    assert {"bev-polar", "bev-fourier", "bev-cnn"} <= set(available_encoders())
+    enc = make_encoder(DescriptorConfig(encoder=name))
     rng = np.random.default_rng(0)
     a, b = scene(rng), scene(rng)
     da = enc.encode(a)
@@ -60,10 +61,27 @@ def test_encoders_are_registered_and_bev_polar_is_yaw_invariant():
     other = float(da @ enc.encode(b))
     for yaw in (0.3, 1.7, -2.5):
         same = float(da @ enc.encode(rotate(a, yaw)))
-        assert same > 0.8 and same > other + 0.3, (yaw, same, other)
+        assert same > 0.8 and 1 - same < 0.5 * (1 - other), (yaw, same, other)
     np.testing.assert_allclose(enc.encode_image(rasterise(a)), da)
     with pytest.raises(ValueError, match="151"):
         enc.encode_image(np.zeros((10, 10), np.uint8))
+
+
+def test_bev_fourier_finds_a_place_seen_from_a_few_metres_aside_and_is_exact_under_quarter_turns():
+    rng = np.random.default_rng(3)
+    scenes = [scene(rng, n=60) for _ in range(10)]
+    found = {}
+    for name in ("bev-polar", "bev-fourier"):
+        enc = make_encoder(DescriptorConfig(encoder=name))
+        database = np.stack([enc.encode(a) for a in scenes])
+        aside = np.stack([enc.encode(a + np.array([2.0, 4.0, 0.0])) for a in scenes])  # 4.5 m to the side
+        found[name] = int(np.sum((aside @ database.T).argmax(1) == np.arange(len(scenes))))
+    assert found["bev-fourier"] >= 9 and found["bev-polar"] <= 5, found
+    fourier = make_encoder(DescriptorConfig(encoder="bev-fourier"))
+    img = rasterise(scenes[0])
+    np.testing.assert_allclose(fourier.encode_image(np.rot90(img)), fourier.encode_image(img), atol=1e-5)
+    with pytest.raises(ValueError, match="dim"):
+        make_encoder(DescriptorConfig(encoder="bev-fourier", dim=5000))
 
 
 def test_bev_cnn_forward_one_training_step_and_encoder(tmp_path):
