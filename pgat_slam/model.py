@@ -24,7 +24,14 @@ Differences from the reference code, on purpose:
   features; a > 0, g and b learned; g starts at ``correction_init``, 0 by default), ``p_ij = sigmoid``:
   an untrained model ranks every pair exactly as the base descriptor does, and training learns how far to
   move away from it. "cosine" (the paper, and checkpoints written before ``score_head`` existed):
-  ``p_ij = 0.5 cos(f_i, f_j) + 0.5``.
+  ``p_ij = 0.5 cos(f_i, f_j) + 0.5``;
+- ``context`` L > 0 (residual head only; 0 by default): the base term compares the two subgraphs along
+  their travel order as well, ``cos(d_i, d_j)`` replaced by :func:`aligned_context`, the pair's cosine moved
+  towards those of its aligned neighbours (i +- k with j +- k, or with j -+ k for a place driven the other
+  way), by learned weights w_1..w_L that start at 0, so the untrained model is still exactly the base. The
+  paper leaves it to attention to find that the neighbours of a matching pair match too; this gives the
+  model that comparison directly (on KITTI the mean cosine of +-3-5 aligned neighbours alone raises the
+  base's AR@1 on 05 by 15-20 points, README).
 Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
 runs in the positions' dtype before the cast to the feature dtype.
 """
@@ -75,6 +82,8 @@ class PGATConfig(BaseModel):
     )
     correction_init: float = Field(0.0, description="residual head: initial weight g of P-GAT's correction")
     base_scale_init: float = Field(10.0, gt=0, description="residual head: initial weight a of the base cosine")
+    context: int = Field(0, ge=0, le=16, description="residual head: aligned neighbours +-1..L compared along the "
+                         "subgraphs' travel order (aligned_context); 0 = the pair's own cosine only")
     identity_init: bool = Field(
         False, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
     )
@@ -257,6 +266,10 @@ class PGAT(nn.Module):
             self.log_base_scale = nn.Parameter(torch.tensor(math.log(cfg.base_scale_init)))
             self.correction = nn.Parameter(torch.tensor(float(cfg.correction_init)))
             self.logit_bias = nn.Parameter(torch.tensor(-0.5 * cfg.base_scale_init))
+            if cfg.context:
+                self.context_weights = nn.Parameter(torch.zeros(cfg.context))  # w_1..w_L, 0 = the base
+        elif cfg.context:
+            raise ValueError("context needs the residual score head")
         if cfg.identity_init:
             self._init_as_identity()
 
@@ -288,9 +301,10 @@ class PGAT(nn.Module):
                 nn.init.orthogonal_(lin.weight) if lin.weight.shape[0] != lin.weight.shape[1] else nn.init.eye_(lin.weight)
                 nn.init.zeros_(lin.bias)
 
-    def logit(self, desc_a: torch.Tensor, desc_b: torch.Tensor, sim: torch.Tensor) -> torch.Tensor:
-        """Residual head: a cos(d_i, d_j) + g sim_ij + b, (B,N,E), (B,M,E), (B,N,M) -> (B,N,M)."""
-        base = base_similarity(desc_a, desc_b)
+    def logit(self, base: torch.Tensor, sim: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor) -> torch.Tensor:
+        """Residual head: a C_ij + g sim_ij + b; C = base, or its aligned context. (B,N,M) x 2, (B,N), (B,M) -> (B,N,M)."""
+        if self.cfg.context:
+            base = aligned_context(base, mask_a, mask_b, self.context_weights)
         return self.log_base_scale.exp() * base + self.correction * sim + self.logit_bias
 
     def encode(self, pos: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -338,7 +352,7 @@ class PGAT(nn.Module):
         sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
         eps = self.cfg.prob_eps
         if self.cfg.score_head == "residual":
-            prob = torch.sigmoid(self.logit(desc_a, desc_b, sim))
+            prob = torch.sigmoid(self.logit(base_similarity(desc_a, desc_b), sim, mask_a, mask_b))
         else:
             prob = 0.5 * sim + 0.5
         prob = torch.where(valid, prob.clamp(eps, 1 - eps), 0.0)
@@ -409,11 +423,37 @@ class PGAT(nn.Module):
         sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
         eps = self.cfg.prob_eps
         if self.cfg.score_head == "residual":
-            prob = torch.sigmoid(self.log_base_scale.exp() * base + self.correction * sim + self.logit_bias)
+            prob = torch.sigmoid(self.logit(base, sim, mask_a, mask_b))
         else:
             prob = 0.5 * sim + 0.5
         prob = torch.where(valid, prob.clamp(eps, 1 - eps), 0.0)
         return {"prob": prob, "sim": sim, "desc_a": fa, "desc_b": fb} | att
+
+
+def aligned_context(base: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The base cosine of each pair moved towards its aligned neighbours': (B,N,M), (B,N), (B,M), (L,) -> (B,N,M).
+
+    Nodes are in travel order. Forward, pair (i, j) is compared with (i + s k, j + s k), s = +-1, k = 1..L
+    (both subgraphs driven the same way); backward with (i + s k, j - s k) (the other way). Each direction gives
+    C_ij = S_ij + sum_k w_k sum_s [both nodes valid] (S_neighbour - S_ij), so a neighbour outside a subgraph or
+    on padding leaves S_ij as it is, and w = 0 gives S exactly; the pair takes the larger of the two directions.
+    """
+    B, N, M = base.shape
+    L = weights.shape[0]
+    S = F.pad(base, (L, L, L, L))  # (B, N+2L, M+2L), neighbours beyond the ends are padding
+    va = F.pad(mask_a, (L, L))  # (B, N+2L)
+    vb = F.pad(mask_b, (L, L))
+    out = []
+    for direction in (1, -1):
+        c = base
+        for k in range(1, L + 1):
+            for s in (1, -1):
+                di, dj = s * k, direction * s * k
+                nb = S[:, L + di : L + di + N, L + dj : L + dj + M]
+                ok = va[:, L + di : L + di + N, None] & vb[:, None, L + dj : L + dj + M]
+                c = c + weights[k - 1] * torch.where(ok, nb - base, 0.0)
+        out.append(c)
+    return torch.maximum(out[0], out[1])
 
 
 def base_similarity(desc_a: torch.Tensor, desc_b: torch.Tensor) -> torch.Tensor:

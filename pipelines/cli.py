@@ -335,6 +335,8 @@ def train(
     score_head: Optional[str] = typer.Option(None, help=f"residual (base cosine + learned correction) or cosine (paper) (default {LEARNING.model.score_head})"),
     frame: Optional[str] = typer.Option(None, help=f"position features: relative or principal_axis (older checkpoints) (default {LEARNING.model.frame})"),
     correction_init: Optional[float] = typer.Option(None, help=f"residual head: initial correction weight (default {LEARNING.model.correction_init:g}, the base)"),
+    context: Optional[int] = typer.Option(None, help="residual head: aligned neighbours +-1..L compared along the subgraphs "
+                                          f"(learned weights, start at the base) (default {LEARNING.model.context})"),
     init_from: Optional[Path] = typer.Option(None, help="start the attention layers from this checkpoint (same preset and frame)"),
     kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders (imgs/, pose.txt) to train on, each drawn "
                                                    "into augmented runs (see --kitti-copies); --encoder default bev-polar"),
@@ -354,7 +356,7 @@ def train(
     _guard(set_options, settings.data, "data", encoder=None if kitti_bev else encoder, sessions=sessions, variants=variants,
            train_worlds=None if worlds is None else _ints(worlds, "--worlds"))
     _guard(set_options, settings.model, "model", preset=preset, identity_init=identity_init, score_head=score_head,
-           frame=frame, correction_init=correction_init)
+           frame=frame, correction_init=correction_init, context=context)
     _guard(set_options, settings.train, "train", epochs=epochs, max_travel=max_travel, device=device, resume=resume,
            seed=seed, threads=threads, lr=lr, balanced_loss=balanced_loss, hard_negative_rate=hard_negative_rate,
            selection=selection, select_every=select_every, val_split=val_split, init_from=init_from)

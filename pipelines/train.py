@@ -53,7 +53,7 @@ def simulated_data(
 
 
 def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False, **head) -> PGATConfig:
-    """The preset's configuration; ``head``: score_head, frame, correction_init (``ModelChoice``)."""
+    """The preset's configuration; ``head``: score_head, frame, correction_init, context (``ModelChoice``)."""
     if preset == "small":
         return PGATConfig.small(descriptor_dim=descriptor_dim, identity_init=identity_init, **head)
     if preset == "paper":
@@ -114,7 +114,7 @@ def train_command(
     dim = sequences[0].descriptor_dim
     m = settings.model
     model_cfg = model or model_preset(m.preset, dim, m.identity_init, score_head=m.score_head, frame=m.frame,
-                                      correction_init=m.correction_init)
+                                      correction_init=m.correction_init, context=m.context)
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.model import PGAT, MaskedNorm, PGATConfig, count_parameters, normalise_positions
+from pgat_slam.model import PGAT, MaskedNorm, PGATConfig, aligned_context, base_similarity, count_parameters, normalise_positions
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -65,7 +65,7 @@ def test_shapes_range_and_padding():
     assert (prob[valid] > 0).all() and (prob[valid] < 1).all()
     assert (sim.abs() <= 1 + 1e-6).all()
     net = model()
-    logit = net.logit(da, db, sim)
+    logit = net.logit(base_similarity(da, db), sim, ma, mb)
     torch.testing.assert_close(prob[valid], torch.sigmoid(logit)[valid])
     cosine = model(score_head="cosine")(pa, da, ma, pb, db, mb)
     torch.testing.assert_close(cosine["prob"][valid], 0.5 * cosine["sim"][valid] + 0.5)
@@ -101,9 +101,13 @@ def test_masked_norm_uses_valid_nodes_only():
     torch.testing.assert_close(norm(x2, mask)[0, :3], y[0, :3])
 
 
-def test_padding_never_changes_valid_outputs():
+@pytest.mark.parametrize("context", [0, 2])
+def test_padding_never_changes_valid_outputs(context):
     pa, da, ma, pb, db, mb = inputs()
-    net = model()
+    net = model(context=context)
+    if context:
+        with torch.no_grad():
+            net.context_weights.copy_(torch.tensor([0.4, 0.2]))
     ref = net(pa, da, ma, pb, db, mb)["prob"]
     pa2, da2, pb2, db2 = pa.clone(), da.clone(), pb.clone(), db.clone()
     pa2[~ma] = torch.randn_like(pa2[~ma]) * 1e4
@@ -118,9 +122,13 @@ def test_padding_never_changes_valid_outputs():
     torch.testing.assert_close(alone[0], ref[0, :5], atol=1e-5, rtol=0)
 
 
-def test_swapping_subgraphs_transposes_scores():
+@pytest.mark.parametrize("context", [0, 2])
+def test_swapping_subgraphs_transposes_scores(context):
     pa, da, ma, pb, db, mb = inputs(seed=3)
-    net = model(seed=1)
+    net = model(seed=1, context=context)
+    if context:
+        with torch.no_grad():
+            net.context_weights.copy_(torch.tensor([0.5, -0.3]))
     ab = net(pa, da, ma, pb, db, mb, return_attention=True)
     ba = net(pb, db, mb, pa, da, ma, return_attention=True)
     torch.testing.assert_close(ba["prob"], ab["prob"].transpose(1, 2), atol=1e-5, rtol=0)
@@ -224,9 +232,10 @@ def test_translation_invariance_and_ablations():
     torch.testing.assert_close(no_pos(pa * 3, da, ma, pb, db, mb)["prob"], no_pos(pa, da, ma, pb, db, mb)["prob"])
 
 
-def test_gradients_reach_every_parameter():
+@pytest.mark.parametrize("context", [0, 3])
+def test_gradients_reach_every_parameter(context):
     pa, da, ma, pb, db, mb = inputs()
-    net = model()
+    net = model(context=context)
     net(pa, da, ma, pb, db, mb)["prob"].sum().backward()
     missing = [n for n, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing, missing
@@ -245,3 +254,25 @@ def test_identity_init_scores_pairs_as_the_base_descriptor():
     net(pa, da, ma, pb, db, mb)["prob"].sum().backward()
     assert all(blk.fc2.weight.grad.abs().sum() > 0 for layer in net.layers for blk in (layer.intra, layer.inter))
     assert model(identity_init=False).layers[0].intra.fc2.weight.abs().sum() > 0
+
+
+def test_aligned_context_by_hand_and_untrained_context_is_the_base():
+    S = torch.arange(9.0).reshape(1, 3, 3) ** 1.5  # S_ij, any values
+    m = torch.ones(1, 3, dtype=torch.bool)
+    torch.testing.assert_close(aligned_context(S, m, m, torch.zeros(2)), S)
+    C = aligned_context(S, m, m, torch.tensor([1.0]))[0]
+    s = S[0]
+    forward = s[1, 1] + (s[2, 2] - s[1, 1]) + (s[0, 0] - s[1, 1])  # (1,1) against (2,2) and (0,0)
+    backward = s[1, 1] + (s[2, 0] - s[1, 1]) + (s[0, 2] - s[1, 1])  # driven the other way: (2,0) and (0,2)
+    assert float(C[1, 1]) == pytest.approx(float(max(forward, backward)))
+    assert float(C[0, 0]) == pytest.approx(float(max(s[1, 1], s[0, 0])))  # only (1,1) exists forward, nothing backward
+    short = torch.tensor([[True, True, False]])  # padding is no neighbour
+    assert float(aligned_context(S, short, m, torch.tensor([1.0]))[0, 1, 1]) == pytest.approx(
+        float(max(s[0, 0], s[1, 1] + s[0, 2] - s[1, 1])))
+    # an untrained model with context scores exactly as one without (weights 0)
+    pa, da, ma, pb, db, mb = inputs(seed=4)
+    plain = model(seed=2, correction_init=0.0)(pa, da, ma, pb, db, mb)["prob"]
+    ctx = model(seed=2, correction_init=0.0, context=3)(pa, da, ma, pb, db, mb)["prob"]
+    torch.testing.assert_close(ctx, plain, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="residual"):
+        PGAT(tiny(score_head="cosine", context=2))

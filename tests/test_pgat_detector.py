@@ -132,13 +132,14 @@ def test_match_of_the_residual_head_needs_the_base_similarity():
         model.match(x, x, mask, mask)
 
 
-@pytest.mark.parametrize("head", ["cosine", "residual"])
+@pytest.mark.parametrize("head", ["cosine", "residual", "context"])
 def test_match_equals_forward_with_padding(head):
     """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side,
     also after the weights change in place (the merged weights ``match`` keeps are rebuilt)."""
     torch.manual_seed(1)
+    head, context = ("residual", 2) if head == "context" else (head, 0)
     model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8],
-                            score_head=head, correction_init=1.0)).eval()
+                            score_head=head, correction_init=1.0, context=context)).eval()
     pa, pb = torch.rand(3, 5, 3, dtype=torch.float64) * 50, torch.rand(3, 7, 3, dtype=torch.float64) * 50
     da, db = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
     ma, mb = torch.ones(3, 5, dtype=torch.bool), torch.ones(3, 7, dtype=torch.bool)

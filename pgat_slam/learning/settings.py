@@ -118,6 +118,8 @@ class ModelChoice(BaseModel):
     score_head: Literal["residual", "cosine"] = Field("residual", description="base cosine + learned correction, or the paper's")
     frame: Literal["relative", "principal_axis"] = Field("relative", description="yaw-invariant position features")
     correction_init: float = Field(0.0, description="residual head: initial weight of P-GAT's correction (0 = the base)")
+    context: int = Field(0, ge=0, le=16, description="residual head: aligned neighbours +-1..L the base term compares "
+                         "along the subgraphs (pgat_slam.model.aligned_context; learned weights start at 0 = the base)")
 
 
 class LearningConfig(BaseModel):

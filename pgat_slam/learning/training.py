@@ -42,6 +42,8 @@ from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
 from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, load_checkpoint
 
+HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights")  # the residual score head
+
 
 def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:
     """sum(w * BCE(prob, y)) / number of weighted entries; all (B,N,M).
@@ -239,7 +241,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     model = PGAT(model_cfg).to(device)
     if cfg.init_from is not None:
         warm_start(model, cfg.init_from, encoder, other_frame=cfg.init_other_frame)
-    head = {"log_base_scale", "correction", "logit_bias"}
+    head = set(HEAD_PARAMETERS)
     groups = [{"params": [p for n, p in model.named_parameters() if n not in head]}]
     if model_cfg.score_head == "residual":
         groups.append({"params": [p for n, p in model.named_parameters() if n in head], "lr": cfg.lr * cfg.head_lr_scale})
@@ -378,8 +380,8 @@ def warm_start(model: PGAT, path: Path, encoder: str, other_frame: bool = False)
         raise ValueError(f"{path}: trained with position frame {old.cfg.frame!r}, the model uses {model.cfg.frame!r}")
     own = model.state_dict()
     body = {k: v for k, v in old.state_dict().items() if k in own and own[k].shape == v.shape
-            and k not in ("log_base_scale", "correction", "logit_bias")}
-    if len(body) < len([k for k in own if k not in ("log_base_scale", "correction", "logit_bias")]):
+            and k not in HEAD_PARAMETERS}
+    if len(body) < len([k for k in own if k not in HEAD_PARAMETERS]):
         raise ValueError(f"{path}: its weights do not fit the model's layers (another preset or width?)")
     model.load_state_dict(body, strict=False)
 
