@@ -166,7 +166,8 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     runs = kitti_training_runs(list(dirs), enc, aug)
     settings = settings.model_copy(deep=True)
     set_options(settings.data, "data", encoder=encoder)
-    set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session")
+    set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session",
+                calibrate_head=True)
     source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
     if simulation:
         d = settings.data

@@ -270,3 +270,35 @@ def test_warm_start_across_position_frames_only_when_asked(tmp_path, runs):
     head = {"log_base_scale", "correction", "logit_bias"}
     assert all(torch.equal(own[k], v) for k, v in body.items() if k in own and k not in head)
     assert float(new.correction.detach()) == 0.0  # the head is new: the warm-started model still ranks as its base
+
+
+def test_calibrate_head_fits_compressed_cosines_and_keeps_the_base_ranking(runs):
+    from pgat_slam.learning.subgraphs import PairSampler, collate, pair_labels
+    from pgat_slam.learning.training import calibrate_head
+    from pgat_slam.model import base_similarity
+
+    common = np.ones(DIM) / np.sqrt(DIM)  # descriptors near one direction: cosines in a narrow band near 1
+    squeezed = [KeynodeSequence(r.name, r.positions, common * 20 + r.descriptors) for r in runs]
+    cfg = TrainConfig(max_travel=100.0, pos_radius=10.0, neg_radius=25.0)
+    index = SubgraphIndex.build(squeezed, cfg.max_travel, None)
+    sampler = PairSampler(index, cfg.pos_radius, cfg.positive_rate, cfg.same_run_gap_m, neg_radius=cfg.neg_radius)
+    wa, wb = sampler.sample(128, np.random.default_rng(7))  # other pairs than the fit's
+    a, b = collate(index, wa), collate(index, wb)
+    y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
+
+    def held_out_loss(model):
+        with torch.no_grad():
+            prob = model(a.pos, a.desc, a.mask, b.pos, b.desc, b.mask)["prob"]
+        return float(weighted_bce(prob, y, w, balanced=True)), prob
+
+    torch.manual_seed(0)
+    model = PGAT(tiny_model(score_head="residual", correction_init=0.0)).eval()
+    before, p0 = held_out_loss(model)
+    scale, bias = calibrate_head(model, index, sampler, cfg)
+    after, p1 = held_out_loss(model)
+    cos = base_similarity(a.desc, b.desc)
+    assert float(cos[w > 0].std()) < 0.01  # the narrow band
+    assert scale > 100 and after < 0.8 * before, (scale, before, after)
+    keep = w > 0  # still the base's ranking: the probability rises with the cosine
+    order = torch.argsort(cos[keep])
+    assert bool((torch.diff(p1[keep][order]) >= -1e-6).all())

@@ -63,6 +63,11 @@ class TrainConfig(BaseModel):
     head_lr_scale: float = Field(
         20.0, gt=0, description="learning-rate factor of the residual head's three scalars (a, g, b), so g leaves 0 in a short run"
     )
+    calibrate_head: bool = Field(
+        False, description="residual head: before training, fit the base term's weight a and bias b to the training "
+        "pairs' labels (logistic regression on their base cosines; the ranking stays the base's): encoders differ in "
+        "cosine spread (bev-fourier: 0.99-0.997), and the default start (a = 10, b = -5) suits a spread over [0, 1]"
+    )
     init_from: Path | None = Field(
         None, description="start the attention layers from this checkpoint's weights (its frame must match; the head is new)"
     )

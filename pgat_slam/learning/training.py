@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
 from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
-from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, load_checkpoint
+from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, base_similarity, load_checkpoint
 
 HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights")  # the residual score head
 
@@ -138,6 +138,46 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
         own = (0.5 * out["sim"] + 0.5).clamp(eps, 1 - eps)
         loss = loss + cfg.feature_loss * weighted_bce(own, y, w, cfg.balanced_loss)
     return loss, float(w.sum())
+
+
+@torch.no_grad()
+def calibrate_head(model: PGAT, index: SubgraphIndex, sampler: PairSampler, cfg: TrainConfig, pairs: int = 512) -> tuple[float, float]:
+    """Set the residual head's base weight a and bias b to the logistic regression of training labels on base cosines.
+
+    ``pairs`` window pairs are drawn from ``sampler``; every weighted node pair gives (cos(d_i, d_j), y) (positives
+    and negatives weighed equally with ``cfg.balanced_loss``, as the loss does). A few Newton steps on the
+    standardised cosine fit logit = alpha z + beta; then a = alpha / sigma and b = beta - a mu. a > 0 keeps the base
+    ranking (the untrained model still ranks exactly as the base); if the fit gives no positive slope (labels not
+    rising with the cosine), a and b are left as they are. Returns (a, b).
+    """
+    wa, wb = sampler.sample(pairs, np.random.default_rng([cfg.seed, 3]))
+    a, b = collate(index, wa), collate(index, wb)
+    y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
+    x = base_similarity(a.desc, b.desc).double()
+    keep = w > 0
+    x, y, w = x[keep], y[keep].double(), w[keep].double()
+    if cfg.balanced_loss and 0 < int((y > 0.5).sum()) < len(y):
+        pos = y > 0.5
+        w = torch.where(pos, w / w[pos].sum(), w / w[~pos].sum())
+    current = (float(model.log_base_scale.exp()), float(model.logit_bias))
+    if len(x) < 2 or float(x.std()) == 0.0 or not (0 < float(y.mean()) < 1):
+        return current
+    mu, sigma = float(x.mean()), float(x.std())
+    z = (x - mu) / sigma
+    theta = torch.zeros(2, dtype=torch.float64)  # alpha, beta
+    design = torch.stack([z, torch.ones_like(z)], 1)  # (K, 2)
+    for _ in range(25):  # Newton's method on the weighted log-likelihood (convex)
+        p = torch.sigmoid(design @ theta)
+        grad = design.T @ (w * (p - y))
+        hess = (design * (w * p * (1 - p))[:, None]).T @ design + 1e-9 * torch.eye(2, dtype=torch.float64)
+        theta = theta - torch.linalg.solve(hess, grad)
+    alpha, beta = float(theta[0]), float(theta[1])
+    if not (alpha > 0 and math.isfinite(alpha) and math.isfinite(beta)):
+        return current
+    scale = alpha / sigma
+    model.log_base_scale.fill_(math.log(scale))
+    model.logit_bias.fill_(beta - scale * mu)
+    return scale, beta - scale * mu
 
 
 def save_checkpoint(
@@ -241,6 +281,8 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     model = PGAT(model_cfg).to(device)
     if cfg.init_from is not None:
         warm_start(model, cfg.init_from, encoder, other_frame=cfg.init_other_frame)
+    if cfg.calibrate_head and cfg.resume is None and model_cfg.score_head == "residual":
+        calibrate_head(model, index, sampler, cfg)
     head = set(HEAD_PARAMETERS)
     groups = [{"params": [p for n, p in model.named_parameters() if n not in head]}]
     if model_cfg.score_head == "residual":
