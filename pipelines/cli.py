@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from pgat_slam.learning.settings import LearningConfig
+from pgat_slam.learning.settings import KITTI_ENCODER, LearningConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="P-GAT loop closure for LiDAR SLAM: KISS-ICP odometry, GTSAM pose graph, Rerun views.")
@@ -339,7 +339,7 @@ def train(
                                           f"(learned weights, start at the base) (default {LEARNING.model.context})"),
     init_from: Optional[Path] = typer.Option(None, help="start the attention layers from this checkpoint (same preset and frame)"),
     kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders (imgs/, pose.txt) to train on, each drawn "
-                                                   "into augmented runs (see --kitti-copies); --encoder default bev-polar"),
+                                                   "into augmented runs (see --kitti-copies); --encoder default " + KITTI_ENCODER),
     kitti_copies: int = typer.Option(8, min=1, help="augmented runs per KITTI BEV folder (own spacing, offset, drops, drift)"),
     kitti_sim: bool = typer.Option(False, "--kitti-sim/--no-kitti-sim", help="with --kitti-bev: also train on the simulated "
                                    "worlds (--worlds, --sessions, --variants), same encoder; validation holds out the last "
@@ -365,7 +365,7 @@ def train(
 
         if data:
             fail("give either --data or --kitti-bev, not both")
-        history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or "bev-polar", kitti_copies,
+        history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or KITTI_ENCODER, kitti_copies,
                          simulation=kitti_sim)
     else:
         if kitti_sim:

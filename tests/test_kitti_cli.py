@@ -59,8 +59,9 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
                                  "--config", str(cfg), "--device", "cpu", "--out", str(ckpt)])
     assert r.exit_code == 0, r.output
     info = json.loads(ckpt.with_suffix(".json").read_text())
-    assert info["encoder"] == "bev-polar" and info["data"]["kind"] == "kitti-bev"
+    assert info["encoder"] == "bev-fourier" and info["data"]["kind"] == "kitti-bev"  # the route's default
     assert info["train_config"]["cross_run"] is False and info["selection"]["base"] >= 0
+    assert info["train_config"]["calibrate_head"] is True
     assert info["train_config"]["select_protocols"] == "single-session"  # copies of one drive share their scans
     assert all("multi-session" not in e for e in info["selection"]["epochs"])
     out = tmp_path / "report.json"
@@ -101,7 +102,7 @@ def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_ru
                                  "--sessions", "1", "--variants", "1", "--epochs", "1", "--config", str(cfg),
                                  "--device", "cpu", "--out", str(ckpt)])
     assert r.exit_code == 0, r.output
-    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": "bev-polar"}
+    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": "bev-fourier"}
     info = json.loads(ckpt.with_suffix(".json").read_text())
     names = [s["name"] for s in info["sequences"]]
     assert names[:2] == ["kitti-00-aug0", "kitti-00-aug1"] and not names[-1].startswith("kitti")

@@ -17,6 +17,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 DEFAULT_TRAIN_WORLDS = (1, 2, 3, 4, 5, 6)
 DEFAULT_EVAL_WORLDS = (7, 8)  # never seen by the shipped checkpoint; the demo world is seed 0
 
+# The encoder of the KITTI BEV route (`pgat-slam train --kitti-bev` without --encoder): bev-fourier matches a
+# place seen from another lane, which bev-polar does not (README, KITTI tables: base AR@1 76.0 / 54.4 on 05 / 06
+# against 53.1 / 48.8).
+KITTI_ENCODER = "bev-fourier"
+
 
 class TrainConfig(BaseModel):
     """How to train P-GAT. The defaults are the ``pgat-slam train`` recipe (the shipped checkpoint's but
