@@ -144,17 +144,24 @@ def ring_spectrum(polar: np.ndarray, dim: int) -> np.ndarray:
     return (v / n if n > 0 else v).astype(np.float32)
 
 
-class BEVPolarEncoder(BEVEncoder):
-    """Training-free: polar resampling of the BEV image, per-ring DFT magnitudes (see module docstring)."""
-
-    name = "bev-polar"
+class _RingSpectrumEncoder(BEVEncoder):
+    """A training-free encoder whose vector is ``ring_spectrum`` of a (num_rings, num_sectors) polar image."""
 
     def __init__(self, cfg: DescriptorConfig, bev: BEVConfig | None = None):
         super().__init__(bev)
         self.cfg, self.dim = cfg, cfg.dim
         self.rings, self.sectors = cfg.num_rings, cfg.num_sectors
         if self.dim > self.rings * (self.sectors // 2 + 1):
-            raise ValueError(f"bev-polar dim {self.dim} > num_rings * (num_sectors // 2 + 1) Fourier magnitudes")
+            raise ValueError(f"{self.name} dim {self.dim} > num_rings * (num_sectors // 2 + 1) Fourier magnitudes")
+
+
+class BEVPolarEncoder(_RingSpectrumEncoder):
+    """Training-free: polar resampling of the BEV image, per-ring DFT magnitudes (see module docstring)."""
+
+    name = "bev-polar"
+
+    def __init__(self, cfg: DescriptorConfig, bev: BEVConfig | None = None):
+        super().__init__(cfg, bev)
         self._rows, self._cols = polar_grid(self.bev, self.rings, self.sectors, samples=2)
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:
@@ -164,17 +171,13 @@ class BEVPolarEncoder(BEVEncoder):
         return ring_spectrum(polar, self.dim)
 
 
-class BEVFourierEncoder(BEVEncoder):
+class BEVFourierEncoder(_RingSpectrumEncoder):
     """Training-free: polar samples of the image's DFT magnitude, per-ring DFT magnitudes (module docstring)."""
 
     name = "bev-fourier"
 
     def __init__(self, cfg: DescriptorConfig, bev: BEVConfig | None = None):
-        super().__init__(bev)
-        self.cfg, self.dim = cfg, cfg.dim
-        self.rings, self.sectors = cfg.num_rings, cfg.num_sectors
-        if self.dim > self.rings * (self.sectors // 2 + 1):
-            raise ValueError(f"bev-fourier dim {self.dim} > num_rings * (num_sectors // 2 + 1) Fourier magnitudes")
+        super().__init__(cfg, bev)
         hann = np.hanning(self.bev.size)
         self._window = hann[:, None] * hann[None, :]  # (size, size)
         # Frequency-plane grid: after fftshift the zero frequency is pixel (centre, centre) (odd size), the
