@@ -5,7 +5,8 @@ The protocol is ``pgat-slam eval --kitti-bev DIR --protocol single-session`` wit
 ``--spacing`` m (ground-truth positions), each query retrieves among keynodes at least ``--gap`` m of travel
 behind it, a retrieval within ``--radius`` m is correct. For every query with a true match it reports the
 base cosine rank of its nearest true match, whether that match was driven in the same or the opposite
-direction (heading difference under / over 90 degrees) and its distance; then AR@1 of a SeqSLAM-like
+direction (heading difference under / over 90 degrees) and its distance, and for the failed ones how far the
+first retrieval lies and whether it was driven the way the match was; then AR@1 of a SeqSLAM-like
 similarity, the mean cosine over +-L aligned neighbours (same direction, or the better of both), which
 tells how much context alone (what P-GAT's subgraphs add) can change.
 
@@ -37,20 +38,31 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
         return round(100 * float(np.mean(dist[queries, best[queries]] < radius)), 1) if len(queries) else 0.0
 
     order = np.argsort(-np.where(ok, sim, -np.inf), axis=1)
+
+    def turn(i, j) -> float:
+        return abs((yaw[i] - yaw[j] + np.pi) % (2 * np.pi) - np.pi)
+
     rows = []
     for q in queries:
         true = np.flatnonzero(ok[q] & (dist[q] < radius))
         near = true[np.argmin(dist[q, true])]
         rank = int(np.flatnonzero(np.isin(order[q], true))[0])
-        turn = abs((yaw[q] - yaw[near] + np.pi) % (2 * np.pi) - np.pi)
-        rows.append((rank, float(dist[q, near]), turn < np.pi / 2))
+        top = order[q, 0]  # the base's first retrieval; for a failed query, where it lies and which way it was driven
+        rows.append((rank, float(dist[q, near]), turn(q, near) < np.pi / 2, float(dist[q, top]), turn(top, near) < np.pi / 2))
     rank = np.array([r[0] for r in rows])
     near_m = np.array([r[1] for r in rows])
     same = np.array([r[2] for r in rows], bool)
+    top_m = np.array([r[3] for r in rows])
+    top_as_match = np.array([r[4] for r in rows], bool)
     groups = {}
     for name, m in (("same direction", same), ("opposite direction", ~same)):
+        failed = m & (rank > 0)
         groups[name] = {"queries": int(m.sum()), "base_ar1": round(100 * float(np.mean(rank[m] == 0)), 1) if m.any() else None,
-                        "mean_nearest_m": round(float(near_m[m].mean()), 1) if m.any() else None}
+                        "mean_nearest_m": round(float(near_m[m].mean()), 1) if m.any() else None,
+                        # failed queries: how far the first retrieval is, and whether it was driven as the match was
+                        "failed_top1_m_quartiles": [round(float(v), 1) for v in np.percentile(top_m[failed], [25, 50, 75])]
+                        if failed.any() else None,
+                        "failed_top1_driven_as_match": round(100 * float(top_as_match[failed].mean()), 1) if failed.any() else None}
     for lo, hi in ((0, 3), (3, 10), (10, radius)):
         m = (near_m >= lo) & (near_m < hi)
         groups[f"nearest {lo}-{hi:g} m"] = {"queries": int(m.sum()),
