@@ -138,3 +138,23 @@ def test_odometry_trace_splits_tilt_from_heading():
     est[2, :3, :3] = Rotation.from_euler("x", 4, degrees=True).as_matrix()
     np.testing.assert_allclose(tilt_errors(gt, est), [0.0, 0.0, 4.0], atol=1e-6)
     np.testing.assert_allclose(rotation_errors(gt, est), [0.0, 10.0, 4.0], atol=1e-6)
+
+
+def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tiny_sequence):
+    from benchmarks.odometry_sensitivity import Perturbed, sensitivity, to_markdown
+    from benchmarks.common import machine_info
+    from pgat_slam.config import load_config
+    from pgat_slam.datasets import open_sequence
+
+    seq = open_sequence(tiny_sequence)
+    moved = Perturbed(seq, 1e-4, seed=1)
+    a, b = moved[3][0], moved[3][0]
+    raw = np.asarray(seq[3][0], dtype=np.float64)
+    assert np.array_equal(a, b) and len(moved) == len(seq)  # the same copy on every read
+    assert 0 < np.abs(a[:, :3] - raw[:, :3]).max() < 1e-3 and not np.array_equal(Perturbed(seq, 1e-4, seed=2)[3][0], a)
+    report = sensitivity(seq, load_config(), replicas=1, noise_m=1e-4, max_scans=12)
+    assert [r["replica"] for r in report["runs"]] == [0, 1] and all(r["scans"] == 12 for r in report["runs"])
+    assert all(np.isfinite(r["ate_m"]) and r["max_rot_deg"] >= 0 for r in report["runs"])
+    assert report["spread"]["ate_m_min"] <= report["spread"]["ate_m_max"]
+    md = to_markdown({"sequence": "tiny", "config": None, "noise_mm": 0.1, "command": "x", "machine": machine_info(), **report})
+    assert "replica 1" in md and "as recorded" in md

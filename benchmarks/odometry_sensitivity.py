@@ -1,0 +1,116 @@
+"""``python -m benchmarks.odometry_sensitivity SEQUENCE [--config C] [--gt G]``: does the odometry's result
+survive a change of the input that no sensor could tell apart?
+
+Runs the odometry alone (``benchmarks.odometry_trace.trace``: the pipeline's front end with the config's
+``odometry`` section) on the sequence as it is and on ``--replicas`` copies whose points are each moved by
+Gaussian noise of ``--noise-mm`` (0.1 mm by default, far below any LiDAR's range noise; each replica its own
+seed), and reports ATE and the largest rotation error of every run. A sequence whose numbers change by metres
+under it sits on a knife edge (a bifurcation of the registration, e.g. a street whose walls leave the forward
+motion barely constrained): one run of it, or one machine's floating-point rounding, is no measurement,
+and a development-suite row on it should be read with the replicas' spread. The copies are made in memory;
+nothing is written next to the sequence. Outputs in OUT: odometry_sensitivity.json and .md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+
+from benchmarks.common import machine_info
+
+console = Console(stderr=True)
+app = typer.Typer(add_completion=False)
+
+
+class Perturbed:
+    """A scan sequence whose points are moved by N(0, sigma) per coordinate, the same noise on every read."""
+
+    def __init__(self, sequence, sigma_m: float, seed: int):
+        self.sequence, self.sigma_m, self.seed = sequence, sigma_m, seed
+        self.times, self.gt_poses = sequence.times, sequence.gt_poses
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def __getitem__(self, i: int):
+        points, stamps = self.sequence[i]
+        points = np.array(points, dtype=np.float64)  # a copy: the wrapped sequence may cache its arrays
+        rng = np.random.default_rng([self.seed, i])
+        points[:, :3] += rng.normal(0.0, self.sigma_m, (len(points), 3))
+        return points, stamps
+
+
+def summarise(rows: list[dict]) -> dict:
+    """One trace (benchmarks.odometry_trace) -> ATE, largest rotation error and failures."""
+    rot = [r["rot_err"] for r in rows if "rot_err" in r]
+    return {"ate_m": rows[-1].get("ate_m"), "max_rot_deg": max(rot) if rot else None,
+            "failures": int(sum(r["failed"] for r in rows)), "scans": len(rows)}
+
+
+def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int | None = None) -> dict:
+    from benchmarks.odometry_trace import trace
+
+    runs = []
+    for k in range(replicas + 1):
+        seq = sequence if k == 0 else Perturbed(sequence, noise_m, seed=k)
+        console.log(f"run {k + 1}/{replicas + 1}: " + ("the sequence as it is" if k == 0 else f"noise seed {k}"))
+        runs.append({"replica": k, "noise_mm": 0.0 if k == 0 else noise_m * 1e3, **summarise(trace(seq, config, max_scans))})
+    ate = [r["ate_m"] for r in runs if r["ate_m"] is not None]
+    rot = [r["max_rot_deg"] for r in runs if r["max_rot_deg"] is not None]
+    spread = {"ate_m_min": min(ate), "ate_m_max": max(ate), "max_rot_deg_min": min(rot), "max_rot_deg_max": max(rot)} if ate else {}
+    return {"runs": runs, "spread": spread}
+
+
+def to_markdown(report: dict) -> str:
+    m = report["machine"]
+    lines = [f"# Odometry sensitivity: {report['sequence']}", "",
+             f"`{report['command']}`: {m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average "
+             f"{m['load_average_1_5_15']} at the start; commit {m['git_commit']}. Config: {report['config'] or 'default'}. Each replica moves every point by "
+             f"N(0, {report['noise_mm']:g} mm) per coordinate (its own seed).", "",
+             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations |", "|---|---|---|---|---|"]
+    for r in report["runs"]:
+        ate = "-" if r["ate_m"] is None else f"{r['ate_m']:.2f}"
+        rot = "-" if r["max_rot_deg"] is None else f"{r['max_rot_deg']:.1f}"
+        lines.append(f"| {'as recorded' if r['replica'] == 0 else 'replica ' + str(r['replica'])} | {r['noise_mm']:g} | "
+                     f"{ate} | {rot} | {r['failures']} |")
+    s = report["spread"]
+    if s:
+        lines += ["", f"ATE {s['ate_m_min']:.2f}-{s['ate_m_max']:.2f} m, largest rotation error "
+                      f"{s['max_rot_deg_min']:.1f}-{s['max_rot_deg_max']:.1f} deg over the runs."]
+    return "\n".join(lines) + "\n"
+
+
+@app.command()
+def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam run reads"),
+         config: Optional[Path] = typer.Option(None, "--config", help="pgat-slam config (its odometry section)"),
+         gt: Optional[Path] = typer.Option(None, "--gt", help="reference poses (default: those beside the scans)"),
+         replicas: int = typer.Option(3, min=1, help="perturbed copies"),
+         noise_mm: float = typer.Option(0.1, min=0.0, help="standard deviation of the noise per coordinate, mm"),
+         max_scans: Optional[int] = typer.Option(None, "--max-scans", min=1),
+         out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o")):
+    """The odometry on a sequence and on copies moved by sub-millimetre noise: ATE and rotation error of each."""
+    import json
+    import sys
+
+    from pgat_slam.config import load_config
+    from pgat_slam.datasets import open_sequence
+
+    seq = open_sequence(sequence, gt=gt)
+    if seq.gt_poses is None:
+        raise typer.BadParameter(f"{sequence}: no reference poses (pass --gt)")
+    report = {"sequence": sequence.name, "config": None if config is None else str(config), "noise_mm": noise_mm,
+              "command": "python -m benchmarks.odometry_sensitivity " + " ".join(sys.argv[1:]), "machine": machine_info(),
+              **sensitivity(seq, load_config(config), replicas, noise_mm * 1e-3, max_scans)}
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"odometry_sensitivity_{sequence.name}"
+    (out / f"{stem}.json").write_text(json.dumps(report, indent=2))
+    (out / f"{stem}.md").write_text(to_markdown(report))
+    console.print(to_markdown(report))
+
+
+if __name__ == "__main__":
+    app()
