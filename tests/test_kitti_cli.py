@@ -129,3 +129,10 @@ def test_revisit_table_splits_queries_by_direction_and_distance():
     assert opp["queries"] >= 70 and abs(opp["mean_nearest_m"] - 15.0) < 1.0
     assert rep["queries"] == sum(rep["by_match"][k]["queries"] for k in ("same direction", "opposite direction"))
     assert rep["base_recall_at"]["1"] == rep["base_ar1"] and set(rep["sequence_context_ar1"]) == {"L=1"}
+    # random descriptors: almost every query fails, and its first retrieval lies far away on either lap
+    assert opp["failed_top1_m_quartiles"][1] > 25.0 and 0.0 <= opp["failed_top1_driven_as_match"] <= 100.0
+    # descriptors equal along each lap's position: the opposite lap's nearest node is found, driven as the match
+    angle = np.concatenate([a, a[::-1]])
+    same_place = np.stack([np.cos(angle), np.sin(angle), np.cos(3 * angle), np.sin(3 * angle)], 1)
+    rep = revisit_table(pos, yaw, same_place, path_distances(pos), radius=25.0, gap_m=100.0, context=(1,))
+    assert rep["by_match"]["opposite direction"]["base_ar1"] > 90.0
