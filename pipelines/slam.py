@@ -25,6 +25,7 @@ from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.odometry import Odometry, pin_threads
 from pgat_slam.output_folder import OutputExistsError  # noqa: F401  (re-exported)
+from pgat_slam.progress import PlainProgress
 from pgat_slam.types import LoopClosure
 
 MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
@@ -137,28 +138,6 @@ def clean_scan(points: np.ndarray) -> tuple[np.ndarray, str | None]:
         return points, None
     finite = np.all(np.isfinite(points), axis=1)
     return points[finite], f"{int((~finite).sum())} non-finite points dropped"
-
-
-class PlainProgress:
-    """Progress as plain lines on stderr, every ``every_frac`` of the scans or ``every_s`` seconds, whichever
-    comes first: for logs and pipes, where a live bar shows nothing until the end."""
-
-    def __init__(self, name: str, total: int, every_s: float = 10.0, every_frac: float = 0.05, stream=None):
-        self.name, self.total, self.every_s = name, total, every_s
-        self.step = max(1, int(round(total * every_frac)))
-        self.stream = stream
-        self.t0 = self.last = time.monotonic()
-        self.next_count = self.step
-
-    def update(self, done: int, info: str = "") -> None:
-        now = time.monotonic()
-        if done < self.total and done < self.next_count and now - self.last < self.every_s:
-            return
-        self.last, self.next_count = now, done + self.step
-        pct = 100.0 * done / self.total if self.total else 100.0
-        line = f"{self.name}: {done}/{self.total} scans ({pct:.0f}%), {now - self.t0:.0f} s" + (f", {info}" if info else "")
-        stream = self.stream or sys.stderr
-        print(line, file=stream, flush=True)
 
 
 class SlamPipeline:

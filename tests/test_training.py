@@ -302,3 +302,12 @@ def test_calibrate_head_fits_compressed_cosines_and_keeps_the_base_ranking(runs)
     keep = w > 0  # still the base's ranking: the probability rises with the cosine
     order = torch.argsort(cos[keep])
     assert bool((torch.diff(p1[keep][order]) >= -1e-6).all())
+
+
+def test_training_progress_is_plain_lines_when_stderr_is_not_a_terminal(tmp_path, runs, capsys):
+    train(runs, tiny_model(score_head="residual"), tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1),
+          progress=True, encoder="toy")
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("P-GAT")]
+    assert any("steps (100%)" in line and "epoch 2/2" in line for line in lines), err
+    assert sum("validation AR@1" in line for line in lines) == 2

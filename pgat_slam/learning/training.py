@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -41,6 +42,7 @@ from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_di
 from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
 from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, base_similarity, load_checkpoint
+from pgat_slam.progress import PlainProgress
 
 HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights")  # the residual score head
 
@@ -319,8 +321,9 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         MofNCompleteColumn(),
         TextColumn("loss {task.fields[loss]:.4f} val {task.fields[val]}"),
         TimeRemainingColumn(),
-        disable=not progress,
+        disable=not (progress and sys.stderr.isatty()),
     )
+    plain = PlainProgress("P-GAT", (cfg.epochs - start) * steps, unit="steps") if progress and not sys.stderr.isatty() else None
     with bar:
         task = bar.add_task("train", total=(cfg.epochs - start) * steps, epoch=start + 1, loss=float("nan"), val="-")
         for epoch in range(start, cfg.epochs):
@@ -349,6 +352,8 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
                     step = step / world
                 total += step.item()
                 bar.update(task, advance=1, epoch=epoch + 1, loss=total / (s + 1))
+                if plain is not None:
+                    plain.update((epoch - start) * steps + s + 1, f"epoch {epoch + 1}/{cfg.epochs}, loss {total / (s + 1):.4f}")
             val_loss = None
             if val is not None:
                 val_loss = _validate(model, index, val, cfg, device)
@@ -361,6 +366,9 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
                 best_state = _select(selection, scores, epoch + 1, model) or best_state
                 bar.update(task, val=f"{val_loss:.4f} AR@1 {scores[0][1]['model']:.1f} (base {scores[0][1]['base']:.1f})"
                            if val_loss is not None else "-")
+                if plain is not None:
+                    print(f"P-GAT epoch {epoch + 1}: validation AR@1 {scores[0][1]['model']:.1f} (base "
+                          f"{scores[0][1]['base']:.1f})", file=sys.stderr, flush=True)
             history["seconds"].append(time.perf_counter() - t0)
             if rank == 0:
                 save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder,
