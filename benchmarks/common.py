@@ -135,6 +135,10 @@ def open_spec_sequence(spec: dict):
     from pgat_slam.datasets import open_sequence
 
     seq = open_sequence(spec["sequence"], gt=spec.get("gt"))
+    if spec.get("noise_m"):  # a copy moved by sub-millimetre noise (benchmarks.odometry_sensitivity)
+        from benchmarks.odometry_sensitivity import Perturbed
+
+        seq = Perturbed(seq, spec["noise_m"], seed=spec["noise_seed"])
     n = len(seq) if spec.get("max_scans") is None else min(spec["max_scans"], len(seq))
     return seq, n
 

@@ -4,7 +4,8 @@ survive a change of the input that no sensor could tell apart?
 Runs the odometry alone (``benchmarks.odometry_trace.trace``: the pipeline's front end with the config's
 ``odometry`` section) on the sequence as it is and on ``--replicas`` copies whose points are each moved by
 Gaussian noise of ``--noise-mm`` (0.1 mm by default, far below any LiDAR's range noise; each replica its own
-seed), and reports ATE and the largest rotation error of every run. A sequence whose numbers change by metres
+seed), and reports ATE and the largest rotation error of every run (``--kiss-slam-python``: KISS-SLAM's ATE on
+every copy too, with the development suite's config for ``--sensor``). A sequence whose numbers change by metres
 under it sits on a knife edge (a bifurcation of the registration, e.g. a street whose walls leave the forward
 motion barely constrained): one run of it, or one machine's floating-point rounding, is no measurement,
 and a development-suite row on it should be read with the replicas' spread. The copies are made in memory;
@@ -51,17 +52,46 @@ def summarise(rows: list[dict]) -> dict:
             "failures": int(sum(r["failed"] for r in rows)), "scans": len(rows)}
 
 
-def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int | None = None) -> dict:
+def kiss_slam_ate(path: Path, gt_path: Path | None, noise_m: float, seed: int, sensor: str, python: str,
+                  max_scans: int | None) -> float:
+    """KISS-SLAM (the development suite's config for ``sensor``) on the same copy; its ATE against the reference."""
+    import tempfile
+
+    from benchmarks.common import run_worker
+    from benchmarks.run import _trajectory
+    from benchmarks.suite import kiss_slam_config
+    from pgat_slam.datasets import open_sequence
+
+    with tempfile.TemporaryDirectory(prefix="pgat-sensitivity-") as tmp:
+        spec = {"worker": "kiss_slam", "sequence": str(path), "gt": None if gt_path is None else str(gt_path),
+                "max_scans": max_scans, "kiss_slam_config": kiss_slam_config(sensor), "noise_m": noise_m,
+                "noise_seed": seed, "poses_out": str(Path(tmp) / "poses.npy")}
+        result = run_worker(spec, python=python)
+        poses = np.load(spec["poses_out"])
+    gt = np.asarray(open_sequence(path, gt=gt_path).gt_poses)[: result["scans"]]
+    return float(_trajectory(gt, poses)["ate_m"])
+
+
+def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int | None = None,
+                kiss_slam: dict | None = None) -> dict:
+    """``kiss_slam``: {"path", "gt", "sensor", "python"} to run KISS-SLAM on every copy too."""
     from benchmarks.odometry_trace import trace
 
     runs = []
     for k in range(replicas + 1):
         seq = sequence if k == 0 else Perturbed(sequence, noise_m, seed=k)
         console.log(f"run {k + 1}/{replicas + 1}: " + ("the sequence as it is" if k == 0 else f"noise seed {k}"))
-        runs.append({"replica": k, "noise_mm": 0.0 if k == 0 else noise_m * 1e3, **summarise(trace(seq, config, max_scans))})
+        run = {"replica": k, "noise_mm": 0.0 if k == 0 else noise_m * 1e3, **summarise(trace(seq, config, max_scans))}
+        if kiss_slam is not None:
+            run["kiss_slam_ate_m"] = kiss_slam_ate(kiss_slam["path"], kiss_slam["gt"], 0.0 if k == 0 else noise_m, k,
+                                                   kiss_slam["sensor"], kiss_slam["python"], max_scans)
+        runs.append(run)
     ate = [r["ate_m"] for r in runs if r["ate_m"] is not None]
     rot = [r["max_rot_deg"] for r in runs if r["max_rot_deg"] is not None]
     spread = {"ate_m_min": min(ate), "ate_m_max": max(ate), "max_rot_deg_min": min(rot), "max_rot_deg_max": max(rot)} if ate else {}
+    if kiss_slam is not None:
+        ks = [r["kiss_slam_ate_m"] for r in runs]
+        spread |= {"kiss_slam_ate_m_min": min(ks), "kiss_slam_ate_m_max": max(ks)}
     return {"runs": runs, "spread": spread}
 
 
@@ -71,16 +101,19 @@ def to_markdown(report: dict) -> str:
              f"`{report['command']}`: {m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average "
              f"{m['load_average_1_5_15']} at the start; commit {m['git_commit']}. Config: {report['config'] or 'default'}. Each replica moves every point by "
              f"N(0, {report['noise_mm']:g} mm) per coordinate (its own seed).", "",
-             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations |", "|---|---|---|---|---|"]
+             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations | KISS-SLAM ATE [m] |",
+             "|---|---|---|---|---|---|"]
     for r in report["runs"]:
         ate = "-" if r["ate_m"] is None else f"{r['ate_m']:.2f}"
         rot = "-" if r["max_rot_deg"] is None else f"{r['max_rot_deg']:.1f}"
+        ks = f"{r['kiss_slam_ate_m']:.2f}" if "kiss_slam_ate_m" in r else "-"
         lines.append(f"| {'as recorded' if r['replica'] == 0 else 'replica ' + str(r['replica'])} | {r['noise_mm']:g} | "
-                     f"{ate} | {rot} | {r['failures']} |")
+                     f"{ate} | {rot} | {r['failures']} | {ks} |")
     s = report["spread"]
     if s:
         lines += ["", f"ATE {s['ate_m_min']:.2f}-{s['ate_m_max']:.2f} m, largest rotation error "
-                      f"{s['max_rot_deg_min']:.1f}-{s['max_rot_deg_max']:.1f} deg over the runs."]
+                      f"{s['max_rot_deg_min']:.1f}-{s['max_rot_deg_max']:.1f} deg over the runs"
+                  + (f"; KISS-SLAM {s['kiss_slam_ate_m_min']:.2f}-{s['kiss_slam_ate_m_max']:.2f} m." if "kiss_slam_ate_m_min" in s else ".")]
     return "\n".join(lines) + "\n"
 
 
@@ -91,6 +124,9 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
          replicas: int = typer.Option(3, min=1, help="perturbed copies"),
          noise_mm: float = typer.Option(0.1, min=0.0, help="standard deviation of the noise per coordinate, mm"),
          max_scans: Optional[int] = typer.Option(None, "--max-scans", min=1),
+         kiss_slam_python: Optional[str] = typer.Option(None, help="also run KISS-SLAM on every copy with this "
+                                                        "interpreter (kiss_slam installed)", envvar="KISS_SLAM_PYTHON"),
+         sensor: str = typer.Option("hdl64_car", help="sensor class of KISS-SLAM's config (benchmarks.suite)"),
          out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o")):
     """The odometry on a sequence and on copies moved by sub-millimetre noise: ATE and rotation error of each."""
     import json
@@ -104,7 +140,9 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
         raise typer.BadParameter(f"{sequence}: no reference poses (pass --gt)")
     report = {"sequence": sequence.name, "config": None if config is None else str(config), "noise_mm": noise_mm,
               "command": "python -m benchmarks.odometry_sensitivity " + " ".join(sys.argv[1:]), "machine": machine_info(),
-              **sensitivity(seq, load_config(config), replicas, noise_mm * 1e-3, max_scans)}
+              **sensitivity(seq, load_config(config), replicas, noise_mm * 1e-3, max_scans,
+                            None if kiss_slam_python is None else
+                            {"path": sequence, "gt": gt, "sensor": sensor, "python": kiss_slam_python})}
     out.mkdir(parents=True, exist_ok=True)
     stem = f"odometry_sensitivity_{sequence.name}"
     (out / f"{stem}.json").write_text(json.dumps(report, indent=2))

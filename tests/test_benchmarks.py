@@ -158,3 +158,8 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
     assert report["spread"]["ate_m_min"] <= report["spread"]["ate_m_max"]
     md = to_markdown({"sequence": "tiny", "config": None, "noise_mm": 0.1, "command": "x", "machine": machine_info(), **report})
     assert "replica 1" in md and "as recorded" in md
+    # the workers (KISS-SLAM's included) read the same copy when the spec asks for noise
+    from benchmarks.common import open_spec_sequence
+
+    worker_seq, n = open_spec_sequence({"sequence": str(tiny_sequence), "noise_m": 1e-4, "noise_seed": 1, "max_scans": 5})
+    assert n == 5 and np.array_equal(worker_seq[3][0], a)
