@@ -72,9 +72,30 @@ def kiss_slam_ate(path: Path, gt_path: Path | None, noise_m: float, seed: int, s
     return float(_trajectory(gt, poses)["ate_m"])
 
 
+def bare_kiss_icp_ate(path: Path, gt_path: Path | None, noise_m: float, seed: int, config, max_scans: int | None) -> float:
+    """KISS-ICP alone (``KissICP.register_frame``, the config's odometry settings) on the same copy; its ATE."""
+    import tempfile
+
+    from benchmarks.common import run_worker
+    from benchmarks.run import _trajectory
+    from pgat_slam.datasets import open_sequence
+    from pipelines.slam import MIN_SCAN_POINTS
+
+    with tempfile.TemporaryDirectory(prefix="pgat-sensitivity-") as tmp:
+        spec = {"worker": "kiss_icp", "sequence": str(path), "gt": None if gt_path is None else str(gt_path),
+                "max_scans": max_scans, "kiss_config": config.odometry.to_kiss().model_dump(),
+                "min_scan_points": MIN_SCAN_POINTS, "noise_m": noise_m, "noise_seed": seed,
+                "poses_out": str(Path(tmp) / "poses.npy")}
+        run_worker(spec)
+        poses = np.load(spec["poses_out"])
+    gt = np.asarray(open_sequence(path, gt=gt_path).gt_poses)[: len(poses)]
+    return float(_trajectory(gt, poses)["ate_m"])
+
+
 def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int | None = None,
-                kiss_slam: dict | None = None) -> dict:
-    """``kiss_slam``: {"path", "gt", "sensor", "python"} to run KISS-SLAM on every copy too."""
+                kiss_slam: dict | None = None, bare: dict | None = None) -> dict:
+    """``kiss_slam``: {"path", "gt", "sensor", "python"} to run KISS-SLAM on every copy too; ``bare``: {"path",
+    "gt"} to run KISS-ICP alone on every copy (is a difference the wrapper's or KISS-ICP's own?)."""
     from benchmarks.odometry_trace import trace
 
     runs = []
@@ -85,6 +106,9 @@ def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int 
         if kiss_slam is not None:
             run["kiss_slam_ate_m"] = kiss_slam_ate(kiss_slam["path"], kiss_slam["gt"], 0.0 if k == 0 else noise_m, k,
                                                    kiss_slam["sensor"], kiss_slam["python"], max_scans)
+        if bare is not None:
+            run["bare_kiss_icp_ate_m"] = bare_kiss_icp_ate(bare["path"], bare["gt"], 0.0 if k == 0 else noise_m, k,
+                                                           config, max_scans)
         runs.append(run)
     ate = [r["ate_m"] for r in runs if r["ate_m"] is not None]
     rot = [r["max_rot_deg"] for r in runs if r["max_rot_deg"] is not None]
@@ -101,14 +125,15 @@ def to_markdown(report: dict) -> str:
              f"`{report['command']}`: {m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average "
              f"{m['load_average_1_5_15']} at the start; commit {m['git_commit']}. Config: {report['config'] or 'default'}. Each replica moves every point by "
              f"N(0, {report['noise_mm']:g} mm) per coordinate (its own seed).", "",
-             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations | KISS-SLAM ATE [m] |",
-             "|---|---|---|---|---|---|"]
+             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations | KISS-SLAM ATE [m] | "
+             "KISS-ICP alone ATE [m] |", "|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
         ate = "-" if r["ate_m"] is None else f"{r['ate_m']:.2f}"
         rot = "-" if r["max_rot_deg"] is None else f"{r['max_rot_deg']:.1f}"
         ks = f"{r['kiss_slam_ate_m']:.2f}" if "kiss_slam_ate_m" in r else "-"
+        bk = f"{r['bare_kiss_icp_ate_m']:.2f}" if "bare_kiss_icp_ate_m" in r else "-"
         lines.append(f"| {'as recorded' if r['replica'] == 0 else 'replica ' + str(r['replica'])} | {r['noise_mm']:g} | "
-                     f"{ate} | {rot} | {r['failures']} | {ks} |")
+                     f"{ate} | {rot} | {r['failures']} | {ks} | {bk} |")
     s = report["spread"]
     if s:
         lines += ["", f"ATE {s['ate_m_min']:.2f}-{s['ate_m_max']:.2f} m, largest rotation error "
@@ -127,6 +152,7 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
          kiss_slam_python: Optional[str] = typer.Option(None, help="also run KISS-SLAM on every copy with this "
                                                         "interpreter (kiss_slam installed)", envvar="KISS_SLAM_PYTHON"),
          sensor: str = typer.Option("hdl64_car", help="sensor class of KISS-SLAM's config (benchmarks.suite)"),
+         bare_kiss_icp: bool = typer.Option(False, "--bare-kiss-icp", help="also run KISS-ICP alone on every copy"),
          out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o")):
     """The odometry on a sequence and on copies moved by sub-millimetre noise: ATE and rotation error of each."""
     import json
@@ -142,7 +168,8 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
               "command": "python -m benchmarks.odometry_sensitivity " + " ".join(sys.argv[1:]), "machine": machine_info(),
               **sensitivity(seq, load_config(config), replicas, noise_mm * 1e-3, max_scans,
                             None if kiss_slam_python is None else
-                            {"path": sequence, "gt": gt, "sensor": sensor, "python": kiss_slam_python})}
+                            {"path": sequence, "gt": gt, "sensor": sensor, "python": kiss_slam_python},
+                            {"path": sequence, "gt": gt} if bare_kiss_icp else None)}
     out.mkdir(parents=True, exist_ok=True)
     stem = f"odometry_sensitivity_{sequence.name}"
     (out / f"{stem}.json").write_text(json.dumps(report, indent=2))

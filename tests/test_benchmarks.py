@@ -163,3 +163,6 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
 
     worker_seq, n = open_spec_sequence({"sequence": str(tiny_sequence), "noise_m": 1e-4, "noise_seed": 1, "max_scans": 5})
     assert n == 5 and np.array_equal(worker_seq[3][0], a)
+    from benchmarks.odometry_sensitivity import bare_kiss_icp_ate
+
+    assert np.isfinite(bare_kiss_icp_ate(tiny_sequence, None, 1e-4, 1, load_config(), max_scans=8))
