@@ -130,14 +130,30 @@ def _finite(points: np.ndarray) -> np.ndarray:
     return points[np.all(np.isfinite(points), axis=1)]
 
 
+class Perturbed:
+    """A scan sequence whose points are moved by N(0, sigma) per coordinate, the same noise on every read."""
+
+    def __init__(self, sequence, sigma_m: float, seed: int):
+        self.sequence, self.sigma_m, self.seed = sequence, sigma_m, seed
+        self.name, self.times, self.gt_poses = getattr(sequence, "name", "perturbed"), sequence.times, sequence.gt_poses
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def __getitem__(self, i: int):
+        points, stamps = self.sequence[i]
+        points = np.array(points, dtype=np.float64)  # a copy: the wrapped sequence may cache its arrays
+        rng = np.random.default_rng([self.seed, i])
+        points[:, :3] += rng.normal(0.0, self.sigma_m, (len(points), 3))
+        return points, stamps
+
+
 def open_spec_sequence(spec: dict):
     """The spec's sequence (with its reference) and the number of scans to run."""
     from pgat_slam.datasets import open_sequence
 
     seq = open_sequence(spec["sequence"], gt=spec.get("gt"))
     if spec.get("noise_m"):  # a copy moved by sub-millimetre noise (benchmarks.odometry_sensitivity)
-        from benchmarks.odometry_sensitivity import Perturbed
-
         seq = Perturbed(seq, spec["noise_m"], seed=spec["noise_seed"])
     n = len(seq) if spec.get("max_scans") is None else min(spec["max_scans"], len(seq))
     return seq, n

@@ -5,7 +5,8 @@ Runs the odometry alone (``benchmarks.odometry_trace.trace``: the pipeline's fro
 ``odometry`` section) on the sequence as it is and on ``--replicas`` copies whose points are each moved by
 Gaussian noise of ``--noise-mm`` (0.1 mm by default, far below any LiDAR's range noise; each replica its own
 seed), and reports ATE and the largest rotation error of every run (``--kiss-slam-python``: KISS-SLAM's ATE on
-every copy too, with the development suite's config for ``--sensor``). A sequence whose numbers change by metres
+every copy too, with the development suite's config for ``--sensor``; ``--bare-kiss-icp``: KISS-ICP alone with
+the same settings). A sequence whose numbers change by metres
 under it sits on a knife edge (a bifurcation of the registration, e.g. a street whose walls leave the forward
 motion barely constrained): one run of it, or one machine's floating-point rounding, is no measurement,
 and a development-suite row on it should be read with the replicas' spread. The copies are made in memory;
@@ -21,28 +22,10 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from benchmarks.common import machine_info
+from benchmarks.common import Perturbed, machine_info, run_worker
 
 console = Console(stderr=True)
 app = typer.Typer(add_completion=False)
-
-
-class Perturbed:
-    """A scan sequence whose points are moved by N(0, sigma) per coordinate, the same noise on every read."""
-
-    def __init__(self, sequence, sigma_m: float, seed: int):
-        self.sequence, self.sigma_m, self.seed = sequence, sigma_m, seed
-        self.times, self.gt_poses = sequence.times, sequence.gt_poses
-
-    def __len__(self) -> int:
-        return len(self.sequence)
-
-    def __getitem__(self, i: int):
-        points, stamps = self.sequence[i]
-        points = np.array(points, dtype=np.float64)  # a copy: the wrapped sequence may cache its arrays
-        rng = np.random.default_rng([self.seed, i])
-        points[:, :3] += rng.normal(0.0, self.sigma_m, (len(points), 3))
-        return points, stamps
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -52,70 +35,56 @@ def summarise(rows: list[dict]) -> dict:
             "failures": int(sum(r["failed"] for r in rows)), "scans": len(rows)}
 
 
-def kiss_slam_ate(path: Path, gt_path: Path | None, noise_m: float, seed: int, sensor: str, python: str,
-                  max_scans: int | None) -> float:
-    """KISS-SLAM (the development suite's config for ``sensor``) on the same copy; its ATE against the reference."""
+def worker_ate(spec: dict, gt: np.ndarray, python: str | None = None) -> float:
+    """ATE against ``gt`` of a benchmark worker (benchmarks.common: "kiss_slam", "kiss_icp") run on ``spec``."""
     import tempfile
 
-    from benchmarks.common import run_worker
     from benchmarks.run import _trajectory
-    from benchmarks.suite import kiss_slam_config
-    from pgat_slam.datasets import open_sequence
 
     with tempfile.TemporaryDirectory(prefix="pgat-sensitivity-") as tmp:
-        spec = {"worker": "kiss_slam", "sequence": str(path), "gt": None if gt_path is None else str(gt_path),
-                "max_scans": max_scans, "kiss_slam_config": kiss_slam_config(sensor), "noise_m": noise_m,
-                "noise_seed": seed, "poses_out": str(Path(tmp) / "poses.npy")}
-        result = run_worker(spec, python=python)
+        spec = {**spec, "poses_out": str(Path(tmp) / "poses.npy")}
+        run_worker(spec, python=python)
         poses = np.load(spec["poses_out"])
-    gt = np.asarray(open_sequence(path, gt=gt_path).gt_poses)[: result["scans"]]
-    return float(_trajectory(gt, poses)["ate_m"])
+    return float(_trajectory(np.asarray(gt)[: len(poses)], poses)["ate_m"])
 
 
-def bare_kiss_icp_ate(path: Path, gt_path: Path | None, noise_m: float, seed: int, config, max_scans: int | None) -> float:
-    """KISS-ICP alone (``KissICP.register_frame``, the config's odometry settings) on the same copy; its ATE."""
-    import tempfile
-
-    from benchmarks.common import run_worker
-    from benchmarks.run import _trajectory
-    from pgat_slam.datasets import open_sequence
+def baseline_specs(config, kiss_slam_python: str | None, sensor: str, bare_kiss_icp: bool) -> dict[str, tuple[dict, str | None]]:
+    """Column -> (worker spec without its sequence, interpreter) of the baselines run on every copy."""
     from pipelines.slam import MIN_SCAN_POINTS
 
-    with tempfile.TemporaryDirectory(prefix="pgat-sensitivity-") as tmp:
-        spec = {"worker": "kiss_icp", "sequence": str(path), "gt": None if gt_path is None else str(gt_path),
-                "max_scans": max_scans, "kiss_config": config.odometry.to_kiss().model_dump(),
-                "min_scan_points": MIN_SCAN_POINTS, "noise_m": noise_m, "noise_seed": seed,
-                "poses_out": str(Path(tmp) / "poses.npy")}
-        run_worker(spec)
-        poses = np.load(spec["poses_out"])
-    gt = np.asarray(open_sequence(path, gt=gt_path).gt_poses)[: len(poses)]
-    return float(_trajectory(gt, poses)["ate_m"])
+    specs = {}
+    if kiss_slam_python is not None:
+        from benchmarks.suite import kiss_slam_config
+
+        specs["kiss_slam_ate_m"] = ({"worker": "kiss_slam", "kiss_slam_config": kiss_slam_config(sensor)}, kiss_slam_python)
+    if bare_kiss_icp:  # KISS-ICP alone with the same settings: is a difference the wrapper's or KISS-ICP's own?
+        specs["bare_kiss_icp_ate_m"] = ({"worker": "kiss_icp", "kiss_config": config.odometry.to_kiss().model_dump(),
+                                         "min_scan_points": MIN_SCAN_POINTS}, None)
+    return specs
 
 
 def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int | None = None,
-                kiss_slam: dict | None = None, bare: dict | None = None) -> dict:
-    """``kiss_slam``: {"path", "gt", "sensor", "python"} to run KISS-SLAM on every copy too; ``bare``: {"path",
-    "gt"} to run KISS-ICP alone on every copy (is a difference the wrapper's or KISS-ICP's own?)."""
+                source: dict | None = None, baselines: dict[str, tuple[dict, str | None]] | None = None) -> dict:
+    """Every copy through the odometry and, with ``source`` ({"sequence", "gt"}: the paths the workers open), through
+    each of ``baselines`` (``baseline_specs``)."""
     from benchmarks.odometry_trace import trace
 
+    baselines = baselines or {}
     runs = []
     for k in range(replicas + 1):
+        noise = 0.0 if k == 0 else noise_m
         seq = sequence if k == 0 else Perturbed(sequence, noise_m, seed=k)
         console.log(f"run {k + 1}/{replicas + 1}: " + ("the sequence as it is" if k == 0 else f"noise seed {k}"))
-        run = {"replica": k, "noise_mm": 0.0 if k == 0 else noise_m * 1e3, **summarise(trace(seq, config, max_scans))}
-        if kiss_slam is not None:
-            run["kiss_slam_ate_m"] = kiss_slam_ate(kiss_slam["path"], kiss_slam["gt"], 0.0 if k == 0 else noise_m, k,
-                                                   kiss_slam["sensor"], kiss_slam["python"], max_scans)
-        if bare is not None:
-            run["bare_kiss_icp_ate_m"] = bare_kiss_icp_ate(bare["path"], bare["gt"], 0.0 if k == 0 else noise_m, k,
-                                                           config, max_scans)
+        run = {"replica": k, "noise_mm": noise * 1e3, **summarise(trace(seq, config, max_scans))}
+        for column, (spec, python) in baselines.items():
+            run[column] = worker_ate({**spec, **source, "max_scans": max_scans, "noise_m": noise, "noise_seed": k},
+                                     sequence.gt_poses, python)
         runs.append(run)
     ate = [r["ate_m"] for r in runs if r["ate_m"] is not None]
     rot = [r["max_rot_deg"] for r in runs if r["max_rot_deg"] is not None]
     spread = {"ate_m_min": min(ate), "ate_m_max": max(ate), "max_rot_deg_min": min(rot), "max_rot_deg_max": max(rot)} if ate else {}
-    if kiss_slam is not None:
-        ks = [r["kiss_slam_ate_m"] for r in runs]
-        spread |= {"kiss_slam_ate_m_min": min(ks), "kiss_slam_ate_m_max": max(ks)}
+    for column in baselines:
+        spread |= {f"{column}_min": min(r[column] for r in runs), f"{column}_max": max(r[column] for r in runs)}
     return {"runs": runs, "spread": spread}
 
 
@@ -138,7 +107,9 @@ def to_markdown(report: dict) -> str:
     if s:
         lines += ["", f"ATE {s['ate_m_min']:.2f}-{s['ate_m_max']:.2f} m, largest rotation error "
                       f"{s['max_rot_deg_min']:.1f}-{s['max_rot_deg_max']:.1f} deg over the runs"
-                  + (f"; KISS-SLAM {s['kiss_slam_ate_m_min']:.2f}-{s['kiss_slam_ate_m_max']:.2f} m." if "kiss_slam_ate_m_min" in s else ".")]
+                  + (f"; KISS-SLAM {s['kiss_slam_ate_m_min']:.2f}-{s['kiss_slam_ate_m_max']:.2f} m" if "kiss_slam_ate_m_min" in s else "")
+                  + (f"; KISS-ICP alone {s['bare_kiss_icp_ate_m_min']:.2f}-{s['bare_kiss_icp_ate_m_max']:.2f} m"
+                     if "bare_kiss_icp_ate_m_min" in s else "") + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -161,15 +132,14 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
 
-    seq = open_sequence(sequence, gt=gt)
+    seq, cfg = open_sequence(sequence, gt=gt), load_config(config)
     if seq.gt_poses is None:
         raise typer.BadParameter(f"{sequence}: no reference poses (pass --gt)")
     report = {"sequence": sequence.name, "config": None if config is None else str(config), "noise_mm": noise_mm,
               "command": "python -m benchmarks.odometry_sensitivity " + " ".join(sys.argv[1:]), "machine": machine_info(),
-              **sensitivity(seq, load_config(config), replicas, noise_mm * 1e-3, max_scans,
-                            None if kiss_slam_python is None else
-                            {"path": sequence, "gt": gt, "sensor": sensor, "python": kiss_slam_python},
-                            {"path": sequence, "gt": gt} if bare_kiss_icp else None)}
+              **sensitivity(seq, cfg, replicas, noise_mm * 1e-3, max_scans,
+                            {"sequence": str(sequence), "gt": None if gt is None else str(gt)},
+                            baseline_specs(cfg, kiss_slam_python, sensor, bare_kiss_icp))}
     out.mkdir(parents=True, exist_ok=True)
     stem = f"odometry_sensitivity_{sequence.name}"
     (out / f"{stem}.json").write_text(json.dumps(report, indent=2))

@@ -141,8 +141,8 @@ def test_odometry_trace_splits_tilt_from_heading():
 
 
 def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tiny_sequence):
-    from benchmarks.odometry_sensitivity import Perturbed, sensitivity, to_markdown
-    from benchmarks.common import machine_info
+    from benchmarks.common import Perturbed, machine_info
+    from benchmarks.odometry_sensitivity import baseline_specs, sensitivity, to_markdown
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
 
@@ -163,6 +163,8 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
 
     worker_seq, n = open_spec_sequence({"sequence": str(tiny_sequence), "noise_m": 1e-4, "noise_seed": 1, "max_scans": 5})
     assert n == 5 and np.array_equal(worker_seq[3][0], a)
-    from benchmarks.odometry_sensitivity import bare_kiss_icp_ate
-
-    assert np.isfinite(bare_kiss_icp_ate(tiny_sequence, None, 1e-4, 1, load_config(), max_scans=8))
+    # KISS-ICP alone as a baseline column: its ATE and spread are reported for every copy
+    report = sensitivity(seq, load_config(), replicas=1, noise_m=1e-4, max_scans=8, source={"sequence": str(tiny_sequence),
+                         "gt": None}, baselines=baseline_specs(load_config(), None, "hdl64_car", bare_kiss_icp=True))
+    assert all(np.isfinite(r["bare_kiss_icp_ate_m"]) for r in report["runs"])
+    assert report["spread"]["bare_kiss_icp_ate_m_min"] <= report["spread"]["bare_kiss_icp_ate_m_max"]
