@@ -311,3 +311,18 @@ def test_training_progress_is_plain_lines_when_stderr_is_not_a_terminal(tmp_path
     lines = [line for line in err.splitlines() if line.startswith("P-GAT")]
     assert any("steps (100%)" in line and "epoch 2/2" in line for line in lines), err
     assert sum("validation AR@1" in line for line in lines) == 2
+
+
+def test_logistic_fit_recovers_a_slope_and_stays_finite_when_the_labels_separate():
+    from pgat_slam.learning.training import fit_logistic
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4000, generator=g, dtype=torch.float64) * 0.01 + 0.99  # a narrow band, as bev-fourier's cosines
+    y = (torch.rand(4000, generator=g, dtype=torch.float64) < torch.sigmoid(800 * (x - 0.995))).double()
+    a, b = fit_logistic(x, y, torch.ones_like(x))
+    assert a == pytest.approx(800, rel=0.15) and -b / a == pytest.approx(0.995, abs=5e-4)
+    separated = (x > 0.995).double()  # perfectly separable: the slope must stay bounded
+    a, b = fit_logistic(x, separated, torch.ones_like(x))
+    assert math.isfinite(a) and a * float(x.std()) < 50
+    assert fit_logistic(x, torch.zeros_like(x), torch.ones_like(x)) is None  # one class: nothing to fit
+    assert fit_logistic(x, 1 - separated, torch.ones_like(x)) is None  # falling with the cosine: not a base ranking

@@ -142,44 +142,56 @@ def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[tor
     return loss, float(w.sum())
 
 
+def fit_logistic(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[float, float] | None:
+    """Weighted logistic regression of labels y on one feature x, all (K,): (a, b) with P(y) = sigmoid(a x + b).
+
+    Newton's method on the standardised feature (convex); a small ridge on the slope keeps it finite when the
+    labels separate perfectly (without it the slope grows with every step). None when there is nothing to fit
+    (fewer than 2 samples, a constant feature, or one class only) or the slope is not positive.
+    """
+    x, y, w = x.double(), y.double(), w.double()
+    if len(x) < 2 or float(x.std()) == 0.0 or not (0 < float(y.mean()) < 1):
+        return None
+    mu, sigma = float(x.mean()), float(x.std())
+    design = torch.stack([(x - mu) / sigma, torch.ones_like(x)], 1)  # (K, 2)
+    w = w / w.sum()
+    ridge = torch.diag(torch.tensor([1e-3, 0.0], dtype=torch.float64))
+    theta = torch.zeros(2, dtype=torch.float64)  # slope and intercept on the standardised feature
+    for _ in range(25):
+        p = torch.sigmoid(design @ theta)
+        grad = design.T @ (w * (p - y)) + ridge @ theta
+        hess = (design * (w * p * (1 - p))[:, None]).T @ design + ridge + 1e-9 * torch.eye(2, dtype=torch.float64)
+        theta = theta - torch.linalg.solve(hess, grad)
+    alpha, beta = float(theta[0]), float(theta[1])
+    if not (alpha > 0 and math.isfinite(alpha) and math.isfinite(beta)):
+        return None
+    return alpha / sigma, beta - alpha * mu / sigma
+
+
 @torch.no_grad()
 def calibrate_head(model: PGAT, index: SubgraphIndex, sampler: PairSampler, cfg: TrainConfig, pairs: int = 512) -> tuple[float, float]:
     """Set the residual head's base weight a and bias b to the logistic regression of training labels on base cosines.
 
     ``pairs`` window pairs are drawn from ``sampler``; every weighted node pair gives (cos(d_i, d_j), y) (positives
-    and negatives weighed equally with ``cfg.balanced_loss``, as the loss does). A few Newton steps on the
-    standardised cosine fit logit = alpha z + beta; then a = alpha / sigma and b = beta - a mu. a > 0 keeps the base
-    ranking (the untrained model still ranks exactly as the base); if the fit gives no positive slope (labels not
-    rising with the cosine), a and b are left as they are. Returns (a, b).
+    and negatives weighed equally with ``cfg.balanced_loss``, as the loss does), fitted by :func:`fit_logistic`.
+    a > 0 keeps the base ranking (the untrained model still ranks exactly as the base); without a fit (see
+    fit_logistic) a and b are left as they are. Returns (a, b).
     """
     wa, wb = sampler.sample(pairs, np.random.default_rng([cfg.seed, 3]))
     a, b = collate(index, wa), collate(index, wb)
     y, w = pair_labels(index, a.ids, b.ids, cfg.pos_radius, cfg.neg_radius)
-    x = base_similarity(a.desc, b.desc).double()
     keep = w > 0
-    x, y, w = x[keep], y[keep].double(), w[keep].double()
+    x, y, w = base_similarity(a.desc, b.desc)[keep], y[keep], w[keep]
     if cfg.balanced_loss and 0 < int((y > 0.5).sum()) < len(y):
         pos = y > 0.5
         w = torch.where(pos, w / w[pos].sum(), w / w[~pos].sum())
-    current = (float(model.log_base_scale.exp()), float(model.logit_bias))
-    if len(x) < 2 or float(x.std()) == 0.0 or not (0 < float(y.mean()) < 1):
-        return current
-    mu, sigma = float(x.mean()), float(x.std())
-    z = (x - mu) / sigma
-    theta = torch.zeros(2, dtype=torch.float64)  # alpha, beta
-    design = torch.stack([z, torch.ones_like(z)], 1)  # (K, 2)
-    for _ in range(25):  # Newton's method on the weighted log-likelihood (convex)
-        p = torch.sigmoid(design @ theta)
-        grad = design.T @ (w * (p - y))
-        hess = (design * (w * p * (1 - p))[:, None]).T @ design + 1e-9 * torch.eye(2, dtype=torch.float64)
-        theta = theta - torch.linalg.solve(hess, grad)
-    alpha, beta = float(theta[0]), float(theta[1])
-    if not (alpha > 0 and math.isfinite(alpha) and math.isfinite(beta)):
-        return current
-    scale = alpha / sigma
+    fit = fit_logistic(x, y, w)
+    if fit is None:
+        return float(model.log_base_scale.exp()), float(model.logit_bias)
+    scale, bias = fit
     model.log_base_scale.fill_(math.log(scale))
-    model.logit_bias.fill_(beta - scale * mu)
-    return scale, beta - scale * mu
+    model.logit_bias.fill_(bias)
+    return scale, bias
 
 
 def save_checkpoint(
