@@ -76,7 +76,10 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
             fw += sim[q][:, np.clip(idx + k, 0, n - 1)]
             bw += sim[q][:, np.clip(idx - k, 0, n - 1)]
         seq[f"L={L}"] = {"same direction": ar1(fw), "either direction": ar1(np.maximum(fw, bw))}
+    pairs = sim[np.triu_indices(n, 1)]
     return {"queries": int(len(queries)), "base_ar1": ar1(sim),
+            # how the descriptor's cosines spread over all keynode pairs (a learned head on them must be scaled to it)
+            "cosine_percentiles_5_50_95": [round(float(v), 4) for v in np.percentile(pairs, [5, 50, 95])] if len(pairs) else None,
             "base_recall_at": {str(k): round(100 * float(np.mean(rank < k)), 1) for k in (1, 5, 25)},
             "by_match": groups, "sequence_context_ar1": seq}
 

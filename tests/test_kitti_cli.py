@@ -129,6 +129,8 @@ def test_revisit_table_splits_queries_by_direction_and_distance():
     assert opp["queries"] >= 70 and abs(opp["mean_nearest_m"] - 15.0) < 1.0
     assert rep["queries"] == sum(rep["by_match"][k]["queries"] for k in ("same direction", "opposite direction"))
     assert rep["base_recall_at"]["1"] == rep["base_ar1"] and set(rep["sequence_context_ar1"]) == {"L=1"}
+    lo, mid, hi = rep["cosine_percentiles_5_50_95"]
+    assert -1 <= lo < mid < hi <= 1 and abs(mid) < 0.3  # random 8-d descriptors: cosines spread around 0
     # random descriptors: almost every query fails, and its first retrieval lies far away on either lap
     assert opp["failed_top1_m_quartiles"][1] > 25.0 and 0.0 <= opp["failed_top1_driven_as_match"] <= 100.0
     # descriptors equal along each lap's position: the opposite lap's nearest node is found, driven as the match
