@@ -31,7 +31,7 @@ Differences from the reference code, on purpose:
   way), by learned weights w_1..w_L that start at 0, so the untrained model is still exactly the base. The
   paper leaves it to attention to find that the neighbours of a matching pair match too; this gives the
   model that comparison directly (on KITTI the mean cosine of +-3-5 aligned neighbours alone raises the
-  base's AR@1 on 05 by 15-20 points, README).
+  bev-polar base's AR@1 on 05 by 15-20 points, README).
 Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
 runs in the positions' dtype before the cast to the feature dtype.
 """
