@@ -61,7 +61,9 @@ def test_encoders_are_registered_and_yaw_invariant(name):
     other = float(da @ enc.encode(b))
     for yaw in (0.3, 1.7, -2.5):
         same = float(da @ enc.encode(rotate(a, yaw)))
-        assert same > 0.8 and 1 - same < 0.5 * (1 - other), (yaw, same, other)
+        # bev-fourier's cosines lie close to 1 for any two scenes: its margin is measured relative to 1 - other
+        margin = same > other + 0.3 if name == "bev-polar" else 1 - same < 0.5 * (1 - other)
+        assert same > 0.8 and margin, (yaw, same, other)
     np.testing.assert_allclose(enc.encode_image(rasterise(a)), da)
     with pytest.raises(ValueError, match="151"):
         enc.encode_image(np.zeros((10, 10), np.uint8))

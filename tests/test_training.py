@@ -293,7 +293,7 @@ def test_calibrate_head_fits_compressed_cosines_and_keeps_the_base_ranking(runs)
 
     torch.manual_seed(0)
     model = PGAT(tiny_model(score_head="residual", correction_init=0.0)).eval()
-    before, p0 = held_out_loss(model)
+    before, _ = held_out_loss(model)
     scale, bias = calibrate_head(model, index, sampler, cfg)
     after, p1 = held_out_loss(model)
     cos = base_similarity(a.desc, b.desc)
