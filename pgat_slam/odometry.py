@@ -110,6 +110,17 @@ class OdometryHealthConfig(BaseModel):
                                          "fraction of the recent median has failed")
     yaw_search_deg: list[float] = Field([15.0, 30.0, 45.0, 90.0], description="yaw offsets (deg, both signs) "
                                         "tried from the previous pose when a registration failed")
+    map_fit_drop: Optional[float] = Field(None, gt=0, lt=1, description="a registration whose fit to the local map "
+                                          "(share of structure points within a voxel) falls more than this below "
+                                          "its recent median has failed: a wrong pose can keep its overlap with "
+                                          "the previous scan (the inlier check) and still fit the map worse than "
+                                          "the right one; costs a KD-tree of the local map per scan; None: off")
+    recovery_fit_margin: Optional[float] = Field(0.1, gt=0, lt=1, description="a recovery candidate whose fit to the "
+                                                 "local map (share of structure points within a voxel) is more than "
+                                                 "this below the best candidate's is never chosen: a plausible step "
+                                                 "under a worse fit is a wrong rotation, not a recovery (when the best "
+                                                 "fits all overstate the step, the scene lets ICP slide and the "
+                                                 "rotation they agree on is kept); None: any plausible candidate")
     degenerate_ratio: Optional[float] = Field(0.3, gt=0, lt=1, description="a scan whose surfaces constrain its "
                                               "horizontal translation this many times less in the weakest direction "
                                               "than in the strongest is degenerate (a street between blank walls, an "
@@ -386,6 +397,7 @@ class Odometry:
         self._prev_tree = None  # scipy cKDTree of the previous scan's registration points, world frame
         self._inliers: list[float] = []  # recent inlier shares
         self._structure_inliers: list[float] = []  # the same for the points above the ground
+        self._map_fits: list[float] = []  # recent fits to the local map (health.map_fit_drop)
         self._trusted_step = np.eye(4)  # the last step that passed the checks (or was recovered)
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
@@ -610,7 +622,11 @@ class Odometry:
             return share, s_share, ok
 
         share, s_share, ok_inliers = inliers(pose)
-        trusted = ok_motion and ok_inliers
+        recent_fit = self._recent(self._map_fits) if h.map_fit_drop is not None else None
+        map_fit = self._map_score(source, last_pose) if h.map_fit_drop is not None else None
+        fit = None if map_fit is None else map_fit(pose)
+        ok_fit = recent_fit is None or fit >= recent_fit - h.map_fit_drop
+        trusted = ok_motion and ok_inliers and ok_fit
         if not trusted:
             m, deg = step_size(step)
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
@@ -620,12 +636,15 @@ class Odometry:
             if recent_structure is not None and s_share < h.inlier_collapse_ratio * recent_structure:
                 why.append(f"structure inlier share {s_share:.2f} < {h.inlier_collapse_ratio:g} x recent "
                            f"{recent_structure:.2f}")
+            if not ok_fit:
+                why.append(f"map fit {fit:.2f} < recent {recent_fit:.2f} - {h.map_fit_drop:g}")
             first, first_motion_ok = (pose, share, s_share), ok_motion
             pose, chosen, _, candidates = self._recover(source, pose, last_pose, last_delta, sigma, dt, bounds)
             step = np.linalg.inv(last_pose) @ pose
             ok_motion, ratio = self._plausible(step, bounds)
             share, s_share, ok_inliers = inliers(pose)
-            ok = ok_motion and ok_inliers
+            fit = None if map_fit is None else map_fit(pose)
+            ok = ok_motion and ok_inliers and (recent_fit is None or fit >= recent_fit - h.map_fit_drop)
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
             elif not ok:  # nothing passes and KISS-ICP's motion is implausible: the candidate whose step is
@@ -634,6 +653,8 @@ class Odometry:
                 share, s_share, _ = inliers(pose)
                 step = np.linalg.inv(last_pose) @ pose
                 ratio = self._plausible(step, bounds)[1]
+            if map_fit is not None:
+                fit = map_fit(pose)
             health.failures += 1
             trusted = ok
             if ok:
@@ -649,6 +670,8 @@ class Odometry:
                                  "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
         if trusted:  # this scan passed or was recovered
             self._trusted_step = np.linalg.inv(last_pose) @ pose
+        if fit is not None:
+            self._map_fits = (self._map_fits + [fit])[-INLIER_WINDOW:]
         if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
             self._structure_inliers = (self._structure_inliers + [s_share])[-INLIER_WINDOW:]
@@ -686,6 +709,9 @@ class Odometry:
         for name, prior in priors.items():
             pose = self._align(source, prior, sigma)
             candidates.append((name, pose, score(pose), ratio(pose)))
+        if h.recovery_fit_margin is not None:  # only candidates that fit about as well as the best one
+            floor = max(c[2] for c in candidates) - h.recovery_fit_margin
+            candidates = [c for c in candidates if c[2] >= floor]
         named = [(c[0], c[1]) for c in candidates]
         plausible = [c for c in candidates if c[3] <= 1.0]
         if not plausible:  # nothing fits the motion bounds: the least implausible step

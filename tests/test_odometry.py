@@ -271,3 +271,49 @@ def test_a_degenerate_stretch_is_reported():
     assert stretch["last_scan"] - stretch["first_scan"] + 1 == blank.degenerate_scans  # one stretch, consecutive
     assert stretch["min_ratio"] < 0.1
     assert _corridor_drive(True).health.degenerate_scans == 0
+
+
+def _recovery_choice(margin):
+    """_recover on a scan like hku1's scan 119 under 0.1 mm noise: every prior that fits the map (0.99) overstates
+    the step (the scene let ICP slide), and the only candidate inside the step bounds fits far worse (0.67)
+    under a 15 deg wrong yaw."""
+    odo = Odometry(OdometryConfig.model_validate({"health": {"recovery_fit_margin": margin,
+                                                              "yaw_search_deg": [15.0]}}))
+    slid = np.eye(4)
+    slid[0, 3] = 0.68  # 0.68 m where at most 0.40 m fits the bounds
+    wrong = np.eye(4)
+    wrong[:3, :3] = np.array([[np.cos(0.26), -np.sin(0.26), 0], [np.sin(0.26), np.cos(0.26), 0], [0, 0, 1]])
+    wrong[0, 3] = 0.35
+
+    def align(source, prior, sigma):
+        turned = abs(np.arctan2(prior[1, 0], prior[0, 0])) > 0.1
+        return wrong.copy() if turned else slid.copy()
+
+    odo._align = align
+    odo._map_score = lambda source, last_pose: (lambda pose: 0.67 if abs(pose[1, 0]) > 0.1 else 0.99)
+    pose, name, plausible, _ = odo._recover(np.zeros((10, 3)), slid, np.eye(4), np.eye(4), 1.0, 0.2, (0.4, 22.0))
+    return pose, name, plausible
+
+
+def test_a_recovery_never_trades_the_map_fit_for_a_plausible_step():
+    pose, name, plausible = _recovery_choice(0.1)
+    assert not plausible and abs(pose[1, 0]) < 1e-9  # the rotation every good fit agrees on is kept
+    pose, name, plausible = _recovery_choice(None)  # without the margin: the wrong yaw wins for its step alone
+    assert plausible and abs(pose[1, 0]) > 0.1 and "yaw" in name
+
+
+@pytest.mark.parametrize("drop", [0.1, None])
+def test_a_pose_that_fits_the_local_map_worse_than_usual_fails_the_map_fit_check(drop):
+    odo = Odometry(OdometryConfig.model_validate({"health": {"map_fit_drop": drop}}))
+    kiss_pose, right = np.eye(4), np.eye(4)
+    kiss_pose[0, 3], right[0, 3] = 1.1, 0.3
+    odo._map_fits = [0.99] * 10
+    odo._map_score = lambda source, last_pose: (lambda pose: 0.99 if abs(pose[0, 3] - 0.3) < 1e-9 else 0.8)
+    odo._recover = lambda *a: (right, "identity", True, [("velocity", kiss_pose), ("identity", right)])
+    points = np.random.default_rng(0).normal(size=(200, 3)) * 5
+    pose = odo._check_and_recover(points, kiss_pose, np.eye(4), np.eye(4), 1.0, 0.5)
+    if drop is None:  # off: the inlier and step checks pass this pose
+        assert pose is kiss_pose and odo.health.failures == 0
+    else:
+        assert np.allclose(pose, right) and odo.health.failures == 1 and odo.health.recovered == 1
+        assert "map fit 0.80 < recent 0.99 - 0.1" in odo.health.records[0]["why"]
