@@ -187,6 +187,11 @@ class OdometryConfig(BaseModel):
     adaptive_threshold: OdometryThreshold = Field(default_factory=OdometryThreshold)
     health: OdometryHealthConfig = Field(default_factory=OdometryHealthConfig)
     priors: OdometryPriorsConfig = Field(default_factory=OdometryPriorsConfig)
+    rebase_every_m: Optional[float] = Field(None, gt=0, description="m; when the sensor is this far from the local "
+                                            "map's origin, the local map is re-expressed in the sensor's frame (and "
+                                            "so re-sampled into new voxels) and registration goes on from the "
+                                            "identity, as KISS-SLAM does at each of its local-map splits (100 m); the "
+                                            "poses returned stay in one frame; None: never")
     deterministic: bool = Field(False, description="bit-identical reruns: one thread for KISS-ICP, Open3D, FAISS and "
                                 "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
 
@@ -404,6 +409,7 @@ class Odometry:
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor) of one scan
         self._structure: tuple[int, np.ndarray] | None = None  # (scan count, that scan's structure points (M, 3))
         self._degenerate_run: dict | None = None  # the stretch of degenerate scans the previous scan belonged to
+        self._base = np.eye(4)  # T_world_kiss: the local map's frame in the odometry frame (rebase_every_m)
 
     def set_scan_period(self, period: float | None) -> None:
         """The sensor's nominal scan period (median time step); deskewing uses it across time gaps."""
@@ -448,7 +454,23 @@ class Odometry:
         if time is not None:
             self._last_dt = dt if dt is not None else self._last_dt
             self._last_time = float(time)
-        return pose.copy()
+        world_pose = self._base @ pose
+        if self.config.rebase_every_m is not None and np.linalg.norm(pose[:3, 3]) > self.config.rebase_every_m:
+            self._rebase(pose)
+        return world_pose
+
+    def _rebase(self, pose: np.ndarray) -> None:
+        """Re-express the local map (and the previous scan's points) in the frame of ``pose`` (4, 4, local-map frame);
+        the constant-velocity step is relative and carries over."""
+        kiss, inv = self._kiss, np.linalg.inv(pose)
+        points = kiss.local_map.point_cloud()
+        kiss.local_map.clear()
+        kiss.local_map.add_points(np.ascontiguousarray(points @ inv[:3, :3].T + inv[:3, 3]))
+        if self._prev_tree is not None:
+            self._prev_tree = _tree(self._prev_tree.data @ inv[:3, :3].T + inv[:3, 3])
+        self._map_tree = None
+        kiss.last_pose = np.eye(4)
+        self._base = self._base @ pose
 
     # -- first guesses -------------------------------------------------------------------------------------
     def _is_gap(self, dt: float | None) -> bool:
@@ -725,8 +747,9 @@ class Odometry:
 
     @property
     def pose(self) -> np.ndarray:
-        return self._kiss.last_pose.copy()
+        return self._base @ self._kiss.last_pose
 
     def local_map(self) -> np.ndarray:
         """The local map's points (M, 3) in the odometry (world) frame."""
-        return np.asarray(self._kiss.local_map.point_cloud(), dtype=np.float64)
+        points = np.asarray(self._kiss.local_map.point_cloud(), dtype=np.float64)
+        return points @ self._base[:3, :3].T + self._base[:3, 3]

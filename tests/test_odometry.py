@@ -317,3 +317,24 @@ def test_a_pose_that_fits_the_local_map_worse_than_usual_fails_the_map_fit_check
     else:
         assert np.allclose(pose, right) and odo.health.failures == 1 and odo.health.recovered == 1
         assert "map fit 0.80 < recent 0.99 - 0.1" in odo.health.records[0]["why"]
+
+
+def test_rebasing_the_local_map_keeps_the_poses_in_one_frame(short_seq):
+    seq = open_sequence(short_seq)
+    runs = {}
+    for every in (None, 3.0):
+        cfg = sim_config().odometry
+        cfg.rebase_every_m = every
+        odo = Odometry(cfg)
+        poses = [odo.register(np.asarray(seq[i][0], dtype=np.float64)) for i in range(30)]
+        runs[every] = (odo, np.asarray(poses))
+    odo, rebased = runs[3.0]
+    plain = runs[None][1]
+    travelled = np.linalg.norm(plain[-1, :3, 3] - plain[0, :3, 3])
+    assert travelled > 6.0 and np.linalg.norm(odo._base[:3, 3]) > 3.0  # it did re-base, at least twice
+    assert np.linalg.norm(odo._kiss.last_pose[:3, 3]) < 3.0 + 1.0
+    for a, b in zip(plain, rebased):  # one frame: no jump at a re-basing, the two runs agree within ICP noise
+        assert pose_difference(a, b)[0] < 0.3
+    assert np.allclose(odo.pose, rebased[-1])
+    local = odo.local_map()  # in the odometry frame: around the sensor, not around the local map's origin
+    assert np.linalg.norm(np.median(local, axis=0)[:2] - rebased[-1, :2, 3]) < 30.0
