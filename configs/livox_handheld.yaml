@@ -1,6 +1,7 @@
 # Handheld Livox Avia keyframes (e.g. ../shared/data/real/hku1_livox_loop): ~3-5k points per scan,
 # 70-80 deg field of view, ~0.2 m between keyframes, a campus loop of ~60 m.
 odometry:
+  rebase_every_m: null  # the default's 100 m re-basing of the local map: not yet measured on handheld walks
   data:
     max_range: 100.0      # kiss-icp scales the rotation part of its adaptive threshold by max_range
     deskew: false

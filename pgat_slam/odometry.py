@@ -187,7 +187,7 @@ class OdometryConfig(BaseModel):
     adaptive_threshold: OdometryThreshold = Field(default_factory=OdometryThreshold)
     health: OdometryHealthConfig = Field(default_factory=OdometryHealthConfig)
     priors: OdometryPriorsConfig = Field(default_factory=OdometryPriorsConfig)
-    rebase_every_m: Optional[float] = Field(None, gt=0, description="m; when the sensor is this far from the local "
+    rebase_every_m: Optional[float] = Field(100.0, gt=0, description="m; when the sensor is this far from the local "
                                             "map's origin, the local map is re-expressed in the sensor's frame (and "
                                             "so re-sampled into new voxels) and registration goes on from the "
                                             "identity, as KISS-SLAM does at each of its local-map splits (100 m); the "
