@@ -60,6 +60,9 @@ def invoke(*args) -> tuple[int, str]:
         ("registration:\n    convergence_criterion: 0\n", "odometry.registration.convergence_criterion"),
         ("health:\n    max_speed_mps: 0\n", "odometry.health.max_speed_mps"),
         ("health:\n    yaw_search_deg: [15, 400]\n", "odometry.health"),
+        ("health:\n    recovery_fit_margin: 1.5\n", "odometry.health.recovery_fit_margin"),
+        ("health:\n    map_fit_drop: 0\n", "odometry.health.map_fit_drop"),
+        ("rebase_every_m: -100\n", "odometry.rebase_every_m"),
     ],
 )
 def test_every_odometry_field_is_validated(tmp_path, text, key):
