@@ -644,10 +644,15 @@ class Odometry:
             return share, s_share, ok
 
         share, s_share, ok_inliers = inliers(pose)
-        recent_fit = self._recent(self._map_fits) if h.map_fit_drop is not None else None
+        # the map-fit check (health.map_fit_drop): a pose's fit to the local map against the recent median
         map_fit = self._map_score(source, last_pose) if h.map_fit_drop is not None else None
+        recent_fit = self._recent(self._map_fits) if map_fit is not None else None
+
+        def fits(fit: float | None) -> bool:
+            return recent_fit is None or fit >= recent_fit - h.map_fit_drop
+
         fit = None if map_fit is None else map_fit(pose)
-        ok_fit = recent_fit is None or fit >= recent_fit - h.map_fit_drop
+        ok_fit = fits(fit)
         trusted = ok_motion and ok_inliers and ok_fit
         if not trusted:
             m, deg = step_size(step)
@@ -666,7 +671,7 @@ class Odometry:
             ok_motion, ratio = self._plausible(step, bounds)
             share, s_share, ok_inliers = inliers(pose)
             fit = None if map_fit is None else map_fit(pose)
-            ok = ok_motion and ok_inliers and (recent_fit is None or fit >= recent_fit - h.map_fit_drop)
+            ok = ok_motion and ok_inliers and fits(fit)
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
             elif not ok:  # nothing passes and KISS-ICP's motion is implausible: the candidate whose step is
@@ -675,7 +680,7 @@ class Odometry:
                 share, s_share, _ = inliers(pose)
                 step = np.linalg.inv(last_pose) @ pose
                 ratio = self._plausible(step, bounds)[1]
-            if map_fit is not None:
+            if map_fit is not None and not ok:  # a fallback pose: its own fit goes into the history
                 fit = map_fit(pose)
             health.failures += 1
             trusted = ok
