@@ -5,7 +5,9 @@ Variants, each run in a fresh interpreter (so peak RSS never mixes) and alternat
     pgat-slam/descriptor  the full pipeline with the descriptor detector
     pgat-slam/pgat        the full pipeline with P-GAT (the shipped checkpoint, or --pgat-random: an
                           untrained small model with a low min_probability, for timing only)
-    kiss-slam             KISS-SLAM's scan loop with our odometry settings (where kiss_slam is installed)
+    kiss-slam             KISS-SLAM's scan loop with our odometry settings (where kiss_slam is installed), or
+                          with --kiss-slam-class the development suite's KISS-SLAM settings of a sensor class
+                          (its defaults; hand-held walks: max_range 40 m, local maps every 10 m, no deskew)
 Speed is reported as FPS and as the ratio to kiss-icp measured in the same invocation; absolute numbers
 depend on the machine and its load (recorded in the results). Outputs in OUT: bench_<seq>.json, .md and
 bench_<seq>_stages.png (where pgat-slam's time goes).
@@ -13,6 +15,7 @@ bench_<seq>_stages.png (where pgat-slam's time goes).
 
 from __future__ import annotations
 
+import json
 import sys
 import tempfile
 import time
@@ -129,8 +132,16 @@ def _resolve(sequence: Path | None, config: Path | None, quick: bool):
     return path, load_config(config) if config is not None else demo_config(sim)
 
 
-def _kiss_slam_config(cfg, splitting_m: float) -> dict:
-    """KISS-SLAM with our odometry settings (max_range, deskew, voxel size, thresholds); its own local maps."""
+def kiss_slam_settings(cfg, splitting_m: float = 100.0, sensor_class: str | None = None) -> dict:
+    """KISS-SLAM's config: with our odometry settings (max_range, deskew, voxel size, thresholds) and its own
+    local maps every ``splitting_m``; or, with ``sensor_class``, the development suite's KISS-SLAM settings of that
+    class (``benchmarks.suite.kiss_slam_config``: its defaults; hand-held walks as issue 12's table ran it)."""
+    if sensor_class is not None:
+        from benchmarks.suite import KISS_SLAM_SETTINGS, kiss_slam_config
+
+        if sensor_class not in KISS_SLAM_SETTINGS:
+            raise ValueError(f"unknown --kiss-slam-class {sensor_class!r}; choose from {', '.join(KISS_SLAM_SETTINGS)}")
+        return kiss_slam_config(sensor_class)
     kiss = cfg.odometry.to_kiss().model_dump()
     return {"odometry": {"preprocessing": kiss["data"], "registration": kiss["registration"],
                          "mapping": kiss["mapping"], "adaptive_threshold": kiss["adaptive_threshold"]},
@@ -180,11 +191,13 @@ def run_benchmark(
     kiss_slam_splitting_m: float = 100.0,
     max_scans: int | None = None,
     rerun: bool = False,
+    kiss_slam_class: str | None = None,
 ) -> dict:
     """Run the variants ``repeats`` times in alternation and write bench_<seq>.json/.md/_stages.png to OUT.
 
     ``quick``: one repeat over the first QUICK_MAX_SCANS scans (or ``max_scans``), on the tiny simulated world
-    when no sequence is given.
+    when no sequence is given. ``kiss_slam_class``: run KISS-SLAM as the development suite does for that sensor
+    class (``benchmarks.suite.kiss_slam_config``) instead of with our odometry settings.
     """
     from pgat_slam.datasets import open_sequence
     from pgat_slam.poses_io import write_json_atomic, write_text_atomic
@@ -200,7 +213,9 @@ def run_benchmark(
     if quick:
         repeats, max_scans = 1, max_scans or QUICK_MAX_SCANS
     machine = machine_info()  # load average before anything runs
+    kiss_cfg = kiss_slam_settings(None, sensor_class=kiss_slam_class) if kiss_slam_class else None  # checked first
     path, cfg = _resolve(sequence, config, quick)
+    kiss_cfg = kiss_cfg or kiss_slam_settings(cfg, kiss_slam_splitting_m)
     seq = open_sequence(path, gt=gt)
     n = len(seq) if max_scans is None else min(max_scans, len(seq))
     times = None if seq.times is None else np.asarray(seq.times)[:n]
@@ -228,8 +243,7 @@ def run_benchmark(
     if "kiss-slam" in variants:
         python = kiss_slam_python or sys.executable
         if can_import(python, "kiss_slam"):
-            specs["kiss-slam"] = {**base, "worker": "kiss_slam", "python": python,
-                                  "kiss_slam_config": _kiss_slam_config(cfg, kiss_slam_splitting_m)}
+            specs["kiss-slam"] = {**base, "worker": "kiss_slam", "python": python, "kiss_slam_config": kiss_cfg}
         else:
             notes.append(f"kiss-slam skipped: {python} cannot import kiss_slam (pip install kiss-slam, best in its own "
                          "virtual environment: it pins numpy<2.3 and typer<0.26; then pass --kiss-slam-python)")
@@ -255,6 +269,11 @@ def run_benchmark(
                           f"peak RSS {result['peak_rss_mb']:6.0f} MB", highlight=False)
 
     report = _report(seq.name, path, n, rate, machine, runs, gt_poses, cfg, repeats, notes, rerun)
+    if "kiss-slam" in specs:
+        report["definitions"]["kiss-slam"] = (
+            f"kiss-slam with the development suite's settings of the {kiss_slam_class} class"
+            if kiss_slam_class else f"kiss-slam with pgat-slam's odometry settings, local maps every "
+            f"{kiss_slam_splitting_m:g} m") + ": " + json.dumps(specs["kiss-slam"]["kiss_slam_config"])
     tmp.cleanup()
     out = Path(out)
     stem = out / f"bench_{seq.name}"
@@ -451,12 +470,15 @@ def main(
     kiss_slam_splitting: float = typer.Option(100.0, help="KISS-SLAM local map length, m (its default)"),
     max_scans: Optional[int] = typer.Option(None, help="use only the first N scans"),
     rerun: bool = typer.Option(False, "--rerun", help="include Rerun logging (to a temporary file) in pgat-slam's time"),
+    kiss_slam_class: Optional[str] = typer.Option(None, help="run KISS-SLAM with the development suite's settings of "
+                                                  "this sensor class (livox_handheld, ouster_keyframes, hdl64_car) "
+                                                  "instead of our odometry settings; --kiss-slam-splitting is then unused"),
 ) -> None:
     """Speed, memory and drift of pgat-slam next to KISS-ICP and KISS-SLAM on one sequence."""
     try:
         report = run_benchmark(out, sequence, gt, config, repeats, quick,
                                tuple(v.strip() for v in variants.split(",") if v.strip()), pgat_random,
-                               kiss_slam_python, kiss_slam_splitting, max_scans, rerun)
+                               kiss_slam_python, kiss_slam_splitting, max_scans, rerun, kiss_slam_class)
     except (ValueError, FileNotFoundError) as e:
         console.print(f"[bold red]error:[/] {str(e).splitlines()[0]}", highlight=False)
         raise typer.Exit(code=2)

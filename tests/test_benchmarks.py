@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from benchmarks.pgat_latency import make_model, query_latency, synthetic_database
-from benchmarks.run import kiss_slam_closure_truth, run_benchmark, to_markdown
+from benchmarks.common import REPO
+from benchmarks.run import kiss_slam_closure_truth, kiss_slam_settings, run_benchmark, to_markdown
 
 
 def test_run_benchmark_writes_every_output(tiny_sequence, tmp_path):
@@ -37,6 +38,22 @@ def test_bad_arguments_are_value_errors(tiny_sequence, tmp_path):
         run_benchmark(tmp_path, sequence=tiny_sequence, variants=("orb-slam",))
     with pytest.raises(ValueError, match="repeats"):
         run_benchmark(tmp_path, sequence=tiny_sequence, repeats=0)
+    with pytest.raises(ValueError, match="kiss-slam-class 'tractor'"):
+        run_benchmark(tmp_path, sequence=tiny_sequence, kiss_slam_class="tractor")
+
+
+def test_kiss_slam_runs_with_our_settings_or_the_suites_of_a_class():
+    from benchmarks.suite import kiss_slam_config
+    from pgat_slam.config import load_config
+
+    cfg = load_config(REPO / "configs" / "livox_handheld.yaml")
+    ours = kiss_slam_settings(cfg, splitting_m=25.0)
+    assert ours["local_mapper"]["splitting_distance"] == 25.0
+    assert ours["odometry"]["preprocessing"]["max_range"] == cfg.odometry.data.max_range == 100.0
+    assert ours["odometry"]["adaptive_threshold"]["initial_threshold"] == 10.0
+    hand = kiss_slam_settings(cfg, splitting_m=25.0, sensor_class="livox_handheld")
+    assert hand == kiss_slam_config("livox_handheld")  # the setting: max_range 40 m, 10 m local maps
+    assert hand["odometry"]["preprocessing"]["max_range"] == 40.0 and hand["local_mapper"]["splitting_distance"] == 10.0
 
 
 def test_kiss_slam_closure_truth_checks_the_relative_pose():
