@@ -11,6 +11,7 @@ it only imports kiss_slam, kiss_icp and pgat_slam.datasets, never torch or gtsam
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import datetime as dt
 import importlib
@@ -21,6 +22,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -103,17 +105,46 @@ def percentile_ms(seconds: list[float], q: float) -> float:
 
 
 # -- subprocess plumbing -------------------------------------------------------------------------------
-def run_worker(spec: dict, python: str | None = None, timeout_s: float | None = None) -> dict:
-    """Run one worker in a fresh interpreter and return its result dict."""
+def run_worker(spec: dict, python: str | None = None, timeout_s: float | None = None, progress: bool = False) -> dict:
+    """Run one worker in a fresh interpreter and return its result dict.
+
+    ``progress``: pass the worker's stderr (its progress lines) through to this process's stderr as it comes,
+    for workers that run for minutes; otherwise it is kept and only its tail is shown if the worker fails.
+    """
     with tempfile.TemporaryDirectory(prefix="pgat-bench-") as tmp:
         spec_path, result_path = Path(tmp) / "spec.json", Path(tmp) / "result.json"
         spec_path.write_text(json.dumps(spec))
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-        proc = subprocess.run([python or sys.executable, "-m", "benchmarks.common", str(spec_path), str(result_path)],
-                              cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
-        if proc.returncode != 0 or not result_path.is_file():
-            tail = "\n".join(proc.stderr.strip().splitlines()[-8:])
-            raise WorkerError(f"worker '{spec['worker']}' exited with {proc.returncode}:\n{tail}")
+        cmd = [python or sys.executable, "-m", "benchmarks.common", str(spec_path), str(result_path)]
+        if progress:
+            tail: collections.deque[str] = collections.deque(maxlen=8)
+            with subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                  text=True) as proc:
+                timed_out = threading.Event()
+
+                def stop() -> None:
+                    timed_out.set()
+                    proc.kill()
+
+                timer = threading.Timer(timeout_s, stop) if timeout_s else None
+                if timer:
+                    timer.start()
+                try:
+                    for line in proc.stderr:
+                        tail.append(line.rstrip("\n"))
+                        print(line, end="", file=sys.stderr, flush=True)
+                    returncode = proc.wait()
+                finally:
+                    if timer:
+                        timer.cancel()
+            stderr_tail = "\n".join(tail)
+            if timed_out.is_set():
+                stderr_tail += f"\n(stopped after the {timeout_s:g} s limit)"
+        else:
+            done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
+            returncode, stderr_tail = done.returncode, "\n".join(done.stderr.strip().splitlines()[-8:])
+        if returncode != 0 or not result_path.is_file():
+            raise WorkerError(f"worker '{spec['worker']}' exited with {returncode}:\n{stderr_tail}")
         return json.loads(result_path.read_text())
 
 

@@ -54,6 +54,7 @@ def pipeline_worker(spec: dict) -> dict:
     """In a fresh interpreter: run the cached sequence at spec['path']; per-scan seconds and RSS."""
     from pgat_slam.config import SimulationConfig
     from pgat_slam.datasets import open_sequence
+    from pgat_slam.progress import PlainProgress
     from pipelines.demo import demo_config
     from pipelines.slam import SlamPipeline
 
@@ -63,6 +64,8 @@ def pipeline_worker(spec: dict) -> dict:
     pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
     seconds, cpu, rss = [], [], []
     scan = pipeline._scan
+    n = len(seq) if spec.get("max_scans") is None else min(len(seq), int(spec["max_scans"]))
+    progress = PlainProgress("long run", n, every_s=60.0, every_frac=0.05)  # the parent passes stderr through
 
     def timed_scan(*args, **kwargs):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -70,6 +73,7 @@ def pipeline_worker(spec: dict) -> dict:
         seconds.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         rss.append(rss_mb())
+        progress.update(len(seconds), f"median CPU {np.median(cpu[-50:]):.3f} s a scan (last 50), RSS {rss[-1]:.0f} MB")
 
     pipeline._scan = timed_scan
     t0 = time.perf_counter()
@@ -137,7 +141,7 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
     console.print(f"sequence {path} ({simulate_s:.0f} s); running the pipeline ...", highlight=False)
     r = run_worker({"worker": "long_run", "path": str(path), "simulation": sim.model_dump(mode="json"),
                     "detector": detector, "max_scans": max_scans,
-                    "deterministic": deterministic})
+                    "deterministic": deterministic}, progress=True)
     first, last, ratio = tenth_ratio(r["cpu_seconds"])
     n = max(1, len(r["cpu_seconds"]) // 10)
     tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]

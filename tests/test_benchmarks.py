@@ -103,6 +103,21 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
 
 
+def test_a_long_worker_shows_its_progress_and_a_failing_one_its_error(tiny_sequence, capfd):
+    """run_worker(progress=True) passes the worker's progress lines through as they come (a log shows them);
+    a worker that fails raises WorkerError with the tail of what it wrote."""
+    from benchmarks.common import WorkerError, run_worker
+    from pgat_slam.simulation import SimulationConfig
+
+    spec = {"worker": "long_run", "path": str(tiny_sequence), "detector": "none", "max_scans": 12,
+            "simulation": SimulationConfig.tiny().model_dump(mode="json")}
+    out = run_worker(spec, progress=True)
+    assert out["scans"] == 12
+    assert "long run: 12/12 scans (100%)" in capfd.readouterr().err
+    with pytest.raises(WorkerError, match="exited with 1"):
+        run_worker({**spec, "path": str(tiny_sequence / "missing")}, progress=True)
+
+
 def test_same_place_ratio_pairs_the_last_tenth_with_an_earlier_pass():
     """Two laps of a 50-scan circle: the last tenth's scans are paired with the first lap's at the same places
     (not with their neighbours on the second lap), so a place that costs twice as much on lap 2 reads 2x;
