@@ -21,6 +21,8 @@ from typing import Optional
 import numpy as np
 import typer
 
+from benchmarks.common import one_line_errors
+
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
 
@@ -57,6 +59,7 @@ class _Recorder:
 
 
 @app.command()
+@one_line_errors
 def record(sequence: Path, out: Path = typer.Option(..., "--out"), gt: Optional[Path] = typer.Option(None),
            config: Optional[Path] = typer.Option(None, "--config"), max_scans: Optional[int] = None) -> None:
     """Run odometry and keynode selection once; save the keynode stream to OUT (.npz)."""
@@ -151,6 +154,7 @@ def closure_report(b, rec: dict) -> list[dict]:
 
 
 @app.command()
+@one_line_errors
 def replay(recording: Path, config: Optional[Path] = typer.Option(None, "--config"),
            detector: list[str] = typer.Option(["descriptor"], "--detector"),
            overrides: Optional[str] = typer.Option(None, "--set", help="JSON of config sections to merge, e.g. "

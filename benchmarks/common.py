@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import datetime as dt
+import functools
 import importlib
 import json
 import os
@@ -102,6 +103,22 @@ def sensor_rate_hz(times: np.ndarray | None, default: float = 10.0) -> float:
 
 def percentile_ms(seconds: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(seconds) * 1e3, q))
+
+
+def one_line_errors(command):
+    """A benchmark command whose bad input (a missing file, a malformed sequence or argument: ValueError,
+    FileNotFoundError, NotADirectoryError, PermissionError) ends in one line on stderr and exit status 2."""
+
+    @functools.wraps(command)
+    def checked(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
+            text = f"{e.strerror}: {e.filename}" if isinstance(e, OSError) and e.filename else str(e)
+            print(f"error: {' '.join(text.split()) or type(e).__name__}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
+
+    return checked
 
 
 # -- subprocess plumbing -------------------------------------------------------------------------------

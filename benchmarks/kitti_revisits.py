@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import one_line_errors
+
 
 def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarray, travel: np.ndarray,
                   radius: float = 25.0, gap_m: float = 100.0, context: tuple[int, ...] = (1, 2, 3, 5)) -> dict:
@@ -84,6 +86,7 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
             "by_match": groups, "sequence_context_ar1": seq}
 
 
+@one_line_errors
 def main(argv: list[str] | None = None) -> None:
     from pgat_slam.descriptors import DescriptorConfig, make_encoder
     from pgat_slam.learning.bev import load_kitti_bev

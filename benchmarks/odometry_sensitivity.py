@@ -22,7 +22,7 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from benchmarks.common import Perturbed, machine_info, run_worker
+from benchmarks.common import Perturbed, machine_info, one_line_errors, run_worker
 
 console = Console(stderr=True)
 app = typer.Typer(add_completion=False)
@@ -114,6 +114,7 @@ def to_markdown(report: dict) -> str:
 
 
 @app.command()
+@one_line_errors
 def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam run reads"),
          config: Optional[Path] = typer.Option(None, "--config", help="pgat-slam config (its odometry section)"),
          gt: Optional[Path] = typer.Option(None, "--gt", help="reference poses (default: those beside the scans)"),

@@ -19,6 +19,8 @@ from typing import Optional
 import numpy as np
 import typer
 
+from benchmarks.common import one_line_errors
+
 from pgat_slam.metrics import pose_difference
 
 app = typer.Typer(add_completion=False)
@@ -91,6 +93,7 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
 
 
 @app.command()
+@one_line_errors
 def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config"),
          gt: Optional[Path] = typer.Option(None, "--gt"), max_scans: Optional[int] = typer.Option(None, "--max-scans"),
          worst: int = typer.Option(0, "--worst", help="print only the K worst steps (0: every scan)"),

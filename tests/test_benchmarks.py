@@ -200,3 +200,25 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
                          "gt": None}, baselines=baseline_specs(load_config(), None, "hdl64_car", bare_kiss_icp=True))
     assert all(np.isfinite(r["bare_kiss_icp_ate_m"]) for r in report["runs"])
     assert report["spread"]["bare_kiss_icp_ate_m_min"] <= report["spread"]["bare_kiss_icp_ate_m_max"]
+
+
+def test_benchmark_commands_end_bad_input_in_one_line(capsys, tmp_path):
+    """A missing file or a malformed input: one line on stderr and exit status 2, not a traceback."""
+    from benchmarks.closure_replay import replay
+    from benchmarks.common import one_line_errors
+    from benchmarks.odometry_trace import main as trace
+
+    for call, needle in ((lambda: replay(tmp_path / "missing.npz"), "No such file or directory: "),
+                         (lambda: trace(tmp_path / "missing"), "sequence path does not exist")):
+        with pytest.raises(SystemExit) as stop:
+            call()
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and needle in err and err.count("\n") == 1
+
+    @one_line_errors
+    def broken():
+        raise KeyError("a bug, not bad input")
+
+    with pytest.raises(KeyError):  # programming errors keep their traceback
+        broken()
