@@ -62,15 +62,16 @@ def pipeline_worker(spec: dict) -> dict:
     cfg = demo_config(SimulationConfig.model_validate(spec["simulation"]))
     cfg.odometry.deterministic = bool(spec.get("deterministic", False))
     pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
-    seconds, cpu, rss = [], [], []
+    seconds, cpu, rss, odometry = [], [], [], []  # odometry: the scan's wall seconds in the odometry stage
     scan = pipeline._scan
     n = len(seq) if spec.get("max_scans") is None else min(len(seq), int(spec["max_scans"]))
     progress = PlainProgress("long run", n, every_s=60.0, every_frac=0.05)  # the parent passes stderr through
 
     def timed_scan(*args, **kwargs):
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, o0 = time.perf_counter(), time.process_time(), pipeline.front.timings["odometry"]
         scan(*args, **kwargs)
         seconds.append(time.perf_counter() - t0)
+        odometry.append(pipeline.front.timings["odometry"] - o0)
         cpu.append(time.process_time() - c0)
         rss.append(rss_mb())
         progress.update(len(seconds), f"median CPU {np.median(cpu[-50:]):.3f} s a scan (last 50), RSS {rss[-1]:.0f} MB")
@@ -86,7 +87,7 @@ def pipeline_worker(spec: dict) -> dict:
             "descriptor_mb": sum(d.nbytes for d in db.descriptors) / 2**20,
             "context_mb": sum(c.nbytes for c in db.contexts) / 2**20,
             "graph_factors": int(backend.graph._isam.getFactorsUnsafe().size())}
-    return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
+    return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "odometry_seconds": odometry, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
             "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept,
             "interrupted": bool(front.interrupted), "sequence_scans": len(seq),
             "odometry_poses": np.asarray(front.odom_poses).tolist(),
@@ -163,6 +164,10 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
               "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
               "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
+              "odometry_tenths_s": [float(np.median(r["odometry_seconds"][i * n : (i + 1) * n]))
+                                    for i in range(len(r["odometry_seconds"]) // n)],
+              "rest_tenths_s": [float(np.median(np.subtract(r["seconds"], r["odometry_seconds"])[i * n : (i + 1) * n]))
+                                for i in range(len(r["seconds"]) // n)],
               "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
               "peak_met": r["peak_rss_mb"] < TARGET_PEAK_MB, "flat_met": ratio <= TARGET_FLAT}
     out.mkdir(parents=True, exist_ok=True)
@@ -196,6 +201,9 @@ def to_markdown(r: dict) -> str:
         f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
         f"{'met' if r['flat_met'] else 'NOT met'}",
         "- median CPU s/scan per tenth of the run: " + ", ".join(f"{t:.3f}" for t in r["cpu_tenths_s"]),
+        ("- of the wall time, median s/scan per tenth in the odometry: " + ", ".join(f"{t:.3f}" for t in r["odometry_tenths_s"])
+         + "; in everything else (keynodes, loop closing, graph): " + ", ".join(f"{t:.3f}" for t in r["rest_tenths_s"])
+         if r.get("odometry_tenths_s") else "- (no per-stage split recorded)"),
         ("- the same places on an earlier pass (each last-tenth scan against the first earlier scan within 5 m of "
          f"it, {r['same_place']['pairs']} pairs, earlier scans {r['same_place']['earliest_counterpart']}-"
          f"{r['same_place']['latest_counterpart']}): median CPU s/scan {r['same_place']['late_s']:.3f} against "

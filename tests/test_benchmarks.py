@@ -99,6 +99,7 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     out = pipeline_worker({"path": str(tiny_sequence), "simulation": SimulationConfig.tiny().model_dump(mode="json"),
                            "detector": "descriptor", "max_scans": 30})
     assert out["scans"] == len(out["seconds"]) == len(out["cpu_seconds"]) == len(out["rss_mb"]) == 30
+    assert len(out["odometry_seconds"]) == 30 and 0 < sum(out["odometry_seconds"]) < sum(out["seconds"])
     assert out["kept"]["keynodes"] > 0 and out["peak_rss_mb"] >= max(out["rss_mb"]) * 0.99
     assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
 
