@@ -38,7 +38,7 @@ from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
-from pgat_slam.verification import PreparedCloud, information_from_icp, prepare, refine_on_scans, verify
+from pgat_slam.verification import PreparedCloud, information_from_icp, prepare, refine_on_scans, rejected, verify
 
 if TYPE_CHECKING:
     import gtsam
@@ -141,8 +141,9 @@ class LoopCloser:
                 raise RuntimeError(f"detector {cand.detector} proposed keynode {cand.match_id}, not older than {cand.query_id}")
             if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
                 continue
-            v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
-                       yaw_guess=cand.yaw_guess)
+            out_of_reach = self._out_of_reach(q, match)
+            v = rejected(out_of_reach) if out_of_reach else verify(
+                self._ready("cloud", q), self._ready("cloud", match), self.config.verification, yaw_guess=cand.yaw_guess)
             if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
                 v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), v.T_match_query,
                                     self.config.verification, v.margin, v.yaw_init)
@@ -210,6 +211,29 @@ class LoopCloser:
             out.append(lc)
         return out
 
+    def _correction_limit(self, q: int, match: int) -> tuple[np.ndarray, float, float]:
+        """The graph's relative pose of keynode ``q`` in ``match``'s frame (4, 4), the travel between them (m) and
+        the largest correction a closure between them may imply (m)."""
+        cfg = self.config.verification
+        T_graph = np.linalg.inv(self.db.poses[match]) @ self.db.poses[q]
+        travel = self.db.travel[q] - self.db.travel[match]
+        return T_graph, travel, max(cfg.min_correction_m, cfg.max_correction_rate * travel)
+
+    def _out_of_reach(self, q: int, match: int) -> str | None:
+        """Why no registration of this pair could pass :meth:`_check_consistency`, from the graph alone, or None.
+
+        An accepted registration moves the query by at most ``max_translation``, so a closure between keynodes
+        ``d`` metres apart in the graph implies a correction of at least ``d - max_translation``; when that is over
+        the limit, registering them (FPFH + RANSAC included, the costliest part of verification) would end in the
+        same rejection. Only ever rejects: it decides nothing that the check after registration would not.
+        """
+        T_graph, travel, limit = self._correction_limit(q, match)
+        least = float(np.linalg.norm(T_graph[:3, 3])) - self.config.verification.max_translation
+        if least <= limit:
+            return None
+        return (f"inconsistent with the graph before registration: at least a {least:.1f} m correction over "
+                f"{travel:.0f} m of travel (> {limit:.1f} m)")
+
     def _check_consistency(self, q: int, match: int, v: Verification) -> Verification:
         """Reject a registration that would move the graph by more than drift can explain.
 
@@ -218,11 +242,8 @@ class LoopCloser:
         keynodes (or ``min_correction_m``). Perceptual aliasing (a similar street elsewhere) implies
         corrections of tens of percent of the travel; real drift a few percent.
         """
-        cfg = self.config.verification
-        T_graph = np.linalg.inv(self.db.poses[match]) @ self.db.poses[q]
+        T_graph, travel, limit = self._correction_limit(q, match)
         correction = float(np.linalg.norm((np.linalg.inv(T_graph) @ v.T_match_query)[:3, 3]))
-        travel = self.db.travel[q] - self.db.travel[match]
-        limit = max(cfg.min_correction_m, cfg.max_correction_rate * travel)
         if correction <= limit:
             return v
         return replace(v, accepted=False, reason=f"inconsistent with the graph: a {correction:.1f} m correction "

@@ -339,7 +339,8 @@ def _best_and_rival(hypotheses: list, config: VerificationConfig) -> tuple[tuple
     return best, None
 
 
-def _rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **metrics: float) -> Verification:
+def rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **metrics: float) -> Verification:
+    """A rejection with its reason (and the pose reached, where registration got that far)."""
     return Verification(False, reason, np.eye(4) if T is None else T, yaw_init=yaw_init, **metrics)
 
 
@@ -363,12 +364,12 @@ def verify(
     query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
     nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
-        return _rejected(f"too few points (query {nq}, match {nm} < {config.min_points} after downsampling)")
+        return rejected(f"too few points (query {nq}, match {nm} < {config.min_points} after downsampling)")
 
     # Cheap test first: both clouds need structure above the ground (the ground alone aligns anywhere).
     nsq, nsm = prepared_query.n_structure, prepared_match.n_structure
     if min(nsq, nsm) < config.min_structure_points:
-        return _rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
+        return rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
                          f"{config.min_structure_points} points)")
 
     # Initial hypotheses, none from odometry: yaws (the guess, Scan Context shifts) with the BEV
@@ -415,7 +416,7 @@ def verify(
         T = np.asarray(_icp(query_coarse, match_coarse, T, distance, config.icp_max_iterations).transformation)
     coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
     if coarse_fitness < config.min_fitness:  # the coarse fitness (at a wider distance) is the larger one
-        return _rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
+        return rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
                          fitness=coarse_fitness)
     T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
     return _final_checks(prepared_query, prepared_match, T, T_init, margin, yaw_init, config)
@@ -427,7 +428,7 @@ def _final_checks(prepared_query: PreparedCloud, prepared_match: PreparedCloud, 
     one more iteration (convergence), the structure-point metrics and the acceptance tests."""
     query, match = prepared_query.fine, prepared_match.fine
     if not np.isfinite(T).all():
-        return _rejected("icp did not converge (non-finite transform)", yaw_init=yaw_init)
+        return rejected("icp did not converge (non-finite transform)", yaw_init=yaw_init)
 
     # One more iteration: a converged ICP barely moves; its result also gives fitness and RMSE.
     final = _icp(query, match, T, config.icp_distances[-1], 1)
@@ -463,7 +464,7 @@ def _final_checks(prepared_query: PreparedCloud, prepared_match: PreparedCloud, 
     ]
     for ok, reason in checks:
         if not ok:
-            return _rejected(reason, T, yaw_init, **metrics)
+            return rejected(reason, T, yaw_init, **metrics)
     return Verification(True, "accepted", T, yaw_init=yaw_init, **metrics)
 
 
@@ -485,7 +486,7 @@ def refine_on_scans(query_scan: np.ndarray | PreparedCloud, match_scan: np.ndarr
     query, match = prepared_query.fine, prepared_match.fine
     nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
-        return _rejected(f"too few points in the keynode scans (query {nq}, match {nm} < {config.min_points})",
+        return rejected(f"too few points in the keynode scans (query {nq}, match {nm} < {config.min_points})",
                          np.asarray(T_submaps), yaw_init)
     T = np.asarray(T_submaps, dtype=np.float64)
     for distance in config.icp_distances[-2:]:

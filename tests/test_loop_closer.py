@@ -207,3 +207,44 @@ def test_closures_per_keynode_count_per_query_keynode(monkeypatch):
     for k in range(6):
         closer.add_keynode(k, np.eye(4), points, float(k))
     assert [(d.query_id, d.match_id) for d in closer.decisions] == [(5, 0), (4, 2)]
+
+
+def test_pairs_out_of_the_graphs_reach_are_rejected_before_registration(monkeypatch):
+    """A candidate whose keynodes lie so far apart in the graph that any acceptable registration (at most
+    max_translation) would imply a correction over the consistency limit is rejected without registering; one
+    within reach is registered. The bound is the same as the consistency check's after registration."""
+    from pgat_slam import loop_closer as lc
+    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.types import LoopCandidate, Verification
+
+    class Proposer(LoopDetector):
+        name = "proposer"
+
+        def detect(self, db, query):
+            return [LoopCandidate(query_id=query, match_id=0, score=1.0, detector=self.name)] if query >= 4 else []
+
+    registered = []
+
+    def fake_verify(query, match, *a, **k):
+        registered.append(len(registered))
+        return Verification(False, "fitness 0.1 < 0.5", np.eye(4), 0.1, 1.0, 0.0)
+
+    monkeypatch.setattr(lc, "verify", fake_verify)
+    cfg = Config()
+    cfg.detector.exclude_recent_m, cfg.detector.exclude_recent_s, cfg.detector.exclude_recent_keynodes = 0.0, 0.0, 1
+    v = cfg.verification  # min_correction_m 10, max_correction_rate 0.1, max_translation 30
+    closer = LoopCloser(cfg, detector=Proposer())
+    points = np.random.default_rng(0).normal(size=(500, 3)) * 10
+    # keynodes 1-3 drive 10 m each along x; keynode 4 is 35 m from keynode 0 (reach: 30 + 10), keynode 5 is 45 m
+    xs = [0.0, 10.0, 20.0, 30.0, 35.0, 45.0]
+    for k, x in enumerate(xs):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        closer.add_keynode(k, pose, points, float(k))
+    reasons = {d.query_id: d.reason for d in closer.decisions}
+    assert len(registered) == 1 and reasons[4] == "fitness 0.1 < 0.5"  # 35 m apart: registered
+    travel = closer.db.travel[5] - closer.db.travel[0]
+    limit = max(v.min_correction_m, v.max_correction_rate * travel)
+    assert 45.0 - v.max_translation > limit
+    assert reasons[5].startswith("inconsistent with the graph before registration: at least a 15.0 m correction")
+    assert not any(d.accepted for d in closer.decisions)
