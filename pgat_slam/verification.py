@@ -370,7 +370,7 @@ def verify(
     nsq, nsm = prepared_query.n_structure, prepared_match.n_structure
     if min(nsq, nsm) < config.min_structure_points:
         return rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
-                         f"{config.min_structure_points} points)")
+                        f"{config.min_structure_points} points)")
 
     # Initial hypotheses, none from odometry: yaws (the guess, Scan Context shifts) with the BEV
     # correlation's translation; FPFH + RANSAC when configured, or ("auto") when the yaw hypotheses
@@ -417,7 +417,7 @@ def verify(
     coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
     if coarse_fitness < config.min_fitness:  # the coarse fitness (at a wider distance) is the larger one
         return rejected(threshold_reason("fitness", coarse_fitness, "<", config.min_fitness) + " (coarse)", T, yaw_init,
-                         fitness=coarse_fitness)
+                        fitness=coarse_fitness)
     T = np.asarray(_icp(query, match, T, config.icp_distances[-1], config.icp_max_iterations).transformation)
     return _final_checks(prepared_query, prepared_match, T, T_init, margin, yaw_init, config)
 
@@ -487,7 +487,7 @@ def refine_on_scans(query_scan: np.ndarray | PreparedCloud, match_scan: np.ndarr
     nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
         return rejected(f"too few points in the keynode scans (query {nq}, match {nm} < {config.min_points})",
-                         np.asarray(T_submaps), yaw_init)
+                        np.asarray(T_submaps), yaw_init)
     T = np.asarray(T_submaps, dtype=np.float64)
     for distance in config.icp_distances[-2:]:
         T = np.asarray(_icp(query, match, T, distance, config.icp_max_iterations).transformation)
