@@ -223,3 +223,14 @@ def test_benchmark_commands_end_bad_input_in_one_line(capsys, tmp_path):
 
     with pytest.raises(KeyError):  # programming errors keep their traceback
         broken()
+
+
+def test_session_drift_compares_error_fields():
+    """Identical drifts correlate at 1 and average to themselves; opposite ones at -1 and cancel."""
+    from benchmarks.session_drift import compare
+
+    e = np.random.default_rng(0).normal(size=(50, 3))
+    same, opposite = compare({0: e, 1: e.copy()}), compare({0: e, 2: -e})
+    assert same[0]["correlation"] == pytest.approx(1.0)
+    assert same[0]["average_rms_m"] == pytest.approx(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    assert opposite[0]["correlation"] == pytest.approx(-1.0) and opposite[0]["average_rms_m"] == pytest.approx(0.0)
