@@ -94,6 +94,12 @@ def pipeline_worker(spec: dict) -> dict:
             "odometry_health": {k: front.odometry_health.get(k) for k in ("failures", "recovered", "unrecovered")}}
 
 
+def tenth_medians(seconds) -> list[float]:
+    """Median of each whole tenth of the run (a remainder of fewer than a tenth's scans is left out)."""
+    n = max(1, len(seconds) // 10)
+    return [float(np.median(seconds[i * n : (i + 1) * n])) for i in range(len(seconds) // n)]
+
+
 def tenth_ratio(seconds: list[float]) -> tuple[float, float, float]:
     """Median seconds per scan of the first and last tenth of the run, and last / first."""
     n = max(1, len(seconds) // 10)
@@ -144,8 +150,6 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
                     "detector": detector, "max_scans": max_scans,
                     "deterministic": deterministic}, progress=True)
     first, last, ratio = tenth_ratio(r["cpu_seconds"])
-    n = max(1, len(r["cpu_seconds"]) // 10)
-    tenths = [float(np.median(r["cpu_seconds"][i * n : (i + 1) * n])) for i in range(len(r["cpu_seconds"]) // n)]
     from pgat_slam.datasets import open_sequence
 
     from benchmarks.suite import DIVERGED_DEG, rotation_drift_deg
@@ -163,11 +167,9 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
               "same_place": same_place, "odometry_accuracy": accuracy,
               "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
-              "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenths,
-              "odometry_tenths_s": [float(np.median(r["odometry_seconds"][i * n : (i + 1) * n]))
-                                    for i in range(len(r["odometry_seconds"]) // n)],
-              "rest_tenths_s": [float(np.median(np.subtract(r["seconds"], r["odometry_seconds"])[i * n : (i + 1) * n]))
-                                for i in range(len(r["seconds"]) // n)],
+              "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenth_medians(r["cpu_seconds"]),
+              "odometry_tenths_s": tenth_medians(r["odometry_seconds"]),
+              "rest_tenths_s": tenth_medians(np.subtract(r["seconds"], r["odometry_seconds"])),
               "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
               "peak_met": r["peak_rss_mb"] < TARGET_PEAK_MB, "flat_met": ratio <= TARGET_FLAT}
     out.mkdir(parents=True, exist_ok=True)

@@ -55,8 +55,10 @@ def step_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
     return out
 
 
-def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
-    """Run the odometry over ``sequence`` (a ScanSequence) and return one row per scan."""
+def registrations(sequence, config, max_scans: int | None = None):
+    """Register the sequence's scans with the odometry alone (pgat_slam.odometry.Odometry, the config's
+    ``odometry`` section, the scan period taken from the timestamps as the pipeline does); yields, per scan,
+    (index, points (N, 3), pose (4, 4), the Odometry, its failure count before the scan)."""
     from pgat_slam.odometry import Odometry
 
     odo = Odometry(config.odometry)
@@ -65,12 +67,18 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
     if times is not None and len(times) > 1:
         steps = np.diff(np.asarray(times, dtype=np.float64))
         odo.set_scan_period(float(np.median(steps[steps > 0])) if np.any(steps > 0) else None)
-    rows, poses = [], []
     for i in range(n):
         points, stamps = sequence[i]
         failures = odo.health.failures
-        pose = odo.register(np.asarray(points, dtype=np.float64), stamps,
-                            time=None if times is None else float(times[i]))
+        pose = odo.register(np.asarray(points, dtype=np.float64), stamps, time=None if times is None else float(times[i]))
+        yield i, points, pose, odo, failures
+
+
+def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
+    """Run the odometry over ``sequence`` (a ScanSequence) and return one row per scan."""
+    times = sequence.times
+    rows, poses = [], []
+    for i, points, pose, odo, failures in registrations(sequence, config, max_scans):
         poses.append(pose)
         rec = odo.health.records[-1] if odo.health.failures > failures and odo.health.records else None
         rows.append({"scan": i, "points": len(points), "dt": float(times[i] - times[i - 1]) if times is not None and i else 0.0,
@@ -79,7 +87,7 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
                      "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan"),
                      "structure_inliers": odo._structure_inliers[-1] if odo._structure_inliers else float("nan")})
     est = np.asarray(poses)
-    gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[:n]
+    gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[: len(est)]
     if gt is not None and np.all(np.isfinite(gt)):
         from pgat_slam.metrics import trajectory_metrics
 

@@ -28,22 +28,16 @@ app = typer.Typer(add_completion=False)
 
 def odometry_errors(sequence: Path) -> np.ndarray:
     """(N, 3) position errors of the odometry on ``sequence`` after the rigid fit to its reference, m."""
+    from benchmarks.odometry_trace import registrations
     from pgat_slam.config import Config
     from pgat_slam.datasets import open_sequence
-    from pgat_slam.odometry import Odometry
     from pipelines.multisession import rigid_fit
 
     seq = open_sequence(sequence)
     cfg = Config()
     cfg.odometry.data.deskew = False  # simulated scans are taken at one pose
-    odometry = Odometry(cfg.odometry)
-    positions = []
-    for i in range(len(seq)):
-        points, _ = seq[i]
-        points = np.asarray(points, dtype=np.float64)
-        points = points[np.all(np.isfinite(points), axis=1)]
-        positions.append(odometry.register(points, None, None if seq.times is None else float(seq.times[i]))[:3, 3])
-    est, ref = np.asarray(positions), np.asarray(seq.gt_poses)[:, :3, 3]
+    est = np.asarray([pose[:3, 3] for _, _, pose, _, _ in registrations(seq, cfg)])
+    ref = np.asarray(seq.gt_poses)[:, :3, 3]
     R, t = rigid_fit(est, ref)
     return est @ R.T + t - ref
 

@@ -80,7 +80,7 @@ def test_query_latency_reports_every_part():
 
 def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     """The recording-size replay grows with the output settings; the long-run worker records every scan."""
-    from benchmarks.long_run import pipeline_worker, tenth_ratio
+    from benchmarks.long_run import pipeline_worker, tenth_medians, tenth_ratio
     from benchmarks.rerun_size import replay, settings
     from pgat_slam.datasets import open_sequence
     from pgat_slam.simulation import SimulationConfig
@@ -102,6 +102,7 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     assert len(out["odometry_seconds"]) == 30 and 0 < sum(out["odometry_seconds"]) < sum(out["seconds"])
     assert out["kept"]["keynodes"] > 0 and out["peak_rss_mb"] >= max(out["rss_mb"]) * 0.99
     assert tenth_ratio([1.0] * 10 + [2.0] * 10)[2] == 2.0
+    assert tenth_medians(list(range(21))) == [0.5 + 2 * i for i in range(10)]  # the 21st scan is left out
 
 
 def test_a_long_worker_shows_its_progress_and_a_failing_one_its_error(tiny_sequence, capfd):
