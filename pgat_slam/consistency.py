@@ -31,6 +31,7 @@ are chained here, so later graph corrections do not enter the test.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -61,6 +62,14 @@ class ConsistencyConfig(BaseModel):
     drift_rot_deg_per_m: float = Field(
         0.1, gt=0, description="deg of odometry rotation drift per axis per metre of travel (1 sigma)")
     max_pending: int = Field(200, ge=1, description="pending closures kept (the oldest are dropped first)")
+
+
+@lru_cache(maxsize=8)
+def _chi2_bound(probability: float) -> float:
+    """The chi-square quantile with 6 degrees of freedom (scipy's ppf costs ~0.3 ms; PCM asks for it per pair)."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(probability, 6))
 
 
 def tangent(T: np.ndarray) -> np.ndarray:
@@ -125,9 +134,7 @@ class ConsistencyChecker:
     # -- the tests ------------------------------------------------------------------------------------
     @property
     def bound(self) -> float:
-        from scipy.stats import chi2
-
-        return float(chi2.ppf(self.config.probability, 6))
+        return _chi2_bound(self.config.probability)
 
     def _sigmas2(self, travel: float, loops: int) -> np.ndarray:
         """(6,) variances [rx ry rz tx ty tz] of ``loops`` registrations plus ``travel`` m of odometry."""

@@ -47,6 +47,7 @@ MAP_FORMAT = "pgat-slam-map/1"
 # Keynode clouds kept prepared for verification (downsampled, normals, FPFH when used; a few MB each for dense
 # scans), least recently used dropped first: a revisit keeps hitting the same few old keynodes.
 PREPARED_CLOUDS = 64
+TRACK_LOOKBACK = 32  # the newest committed closures searched for one to carry an estimate over from
 
 
 class LoopCloser:
@@ -142,8 +143,15 @@ class LoopCloser:
             if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
                 continue
             out_of_reach = self._out_of_reach(q, match)
-            v = rejected(out_of_reach) if out_of_reach else verify(
-                self._ready("cloud", q), self._ready("cloud", match), self.config.verification, yaw_guess=cand.yaw_guess)
+            tracked = None if out_of_reach else self._carried_over(q, match)
+            v = rejected(out_of_reach) if out_of_reach else None
+            if tracked is not None:  # one ICP from the estimate a committed closure nearby carries over
+                v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
+                           initial=tracked[1])
+                tracked = tracked[0] if v.accepted else None
+            if v is None or (not out_of_reach and not v.accepted):
+                v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
+                           yaw_guess=cand.yaw_guess)
             if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
                 v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), v.T_match_query,
                                     self.config.verification, v.margin, v.yaw_init)
@@ -168,6 +176,7 @@ class LoopCloser:
                     query_time=self.db.timestamps[q],
                     match_time=self.db.timestamps[match],
                     margin=float(v.margin),
+                    tracked_from=tracked,
                 )
             )
             if v.accepted:
@@ -218,6 +227,29 @@ class LoopCloser:
         T_graph = np.linalg.inv(self.db.poses[match]) @ self.db.poses[q]
         travel = self.db.travel[q] - self.db.travel[match]
         return T_graph, travel, max(cfg.min_correction_m, cfg.max_correction_rate * travel)
+
+    def _carried_over(self, q: int, match: int) -> tuple[int, np.ndarray] | None:
+        """The query keynode id of a committed closure nearby and the estimate of T_match_query it carries over, or None.
+
+        A committed closure (q', m', T') whose query lies at most ``verification.track_travel_m`` of travel before
+        ``q`` and whose match lies within that distance of ``match`` in the graph gives
+        ``inv(P_match) P_m' T' inv(P_q') P_q``: its registration chained with the short stretches of graph on both
+        sides (P: graph poses). Its evidence is that closure's registration, which passed the global search and the
+        consistency check, not the odometry's belief about ``q`` and ``match``. The newest such closure is used.
+        """
+        limit = self.config.verification.track_travel_m
+        if limit <= 0:
+            return None
+        poses, travel = self.db.poses, self.db.travel
+        for c in reversed(self.consistency.committed[-TRACK_LOOKBACK:]):
+            if not 0 <= travel[q] - travel[c.query] <= limit:
+                continue
+            T_match_source = np.linalg.inv(poses[match]) @ poses[c.match]
+            if np.linalg.norm(T_match_source[:3, 3]) > limit:
+                continue
+            estimate = T_match_source @ c.T_match_query @ np.linalg.inv(poses[c.query]) @ poses[q]
+            return self.db.ids[c.query], estimate
+        return None
 
     def _out_of_reach(self, q: int, match: int) -> str | None:
         """Why no registration of this pair could pass :meth:`_check_consistency`, from the graph alone, or None.

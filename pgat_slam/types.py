@@ -87,6 +87,7 @@ class LoopDecision:
     odometry_difference_deg: float | None = None
     consistency: str | None = None  # "committed", "pending" or why the check rejected it
     committed_with: int | None = None  # the later query keynode whose consistent closure committed this pending one
+    tracked_from: int | None = None  # the query keynode of the committed closure whose estimate registration started from
     reference: ReferenceCheck | None = None  # set by an assessment pass on a copy (pgat_slam.assessment)
 
     def to_dict(self) -> dict:
@@ -96,7 +97,7 @@ class LoopDecision:
                "inlier_rmse": self.inlier_rmse, "overlap": self.overlap, "accepted": self.accepted,
                "reason": self.reason, "T_match_query": np.asarray(self.T_match_query).round(6).tolist(),
                "query_time": self.query_time, "match_time": self.match_time, "margin": self.margin}
-        for key in ("odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with"):
+        for key in ("odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with", "tracked_from"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         if self.reference is not None:
@@ -109,7 +110,7 @@ class LoopDecision:
     def from_dict(cls, d: dict) -> LoopDecision:
         known = {"query_id", "match_id", "detector", "score", "yaw_init_deg", "fitness", "inlier_rmse", "overlap",
                  "accepted", "reason", "T_match_query", "query_time", "match_time", "margin",
-                 "odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with"}
+                 "odometry_difference_m", "odometry_difference_deg", "consistency", "committed_with", "tracked_from"}
         reference = None
         if "gt_pose_consistent" in d:
             reference = ReferenceCheck(d["gt_distance_m"], d["gt_pose_error_m"], d["gt_pose_error_deg"],
@@ -121,4 +122,4 @@ class LoopDecision:
                    bool(d["accepted"]), d["reason"], np.asarray(d["T_match_query"], dtype=np.float64),
                    float(d.get("query_time", 0.0)), float(d.get("match_time", 0.0)), float(d.get("margin", 1.0)),
                    d.get("odometry_difference_m"), d.get("odometry_difference_deg"), d.get("consistency"),
-                   d.get("committed_with"), reference)
+                   d.get("committed_with"), d.get("tracked_from"), reference)

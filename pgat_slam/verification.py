@@ -134,6 +134,10 @@ class VerificationConfig(BaseModel):
         description="min shared occupied voxels / occupied voxels of the smaller cloud, after alignment",
     )
     max_translation: float = Field(30.0, gt=0, description="metres; reject alignments that move the query farther")
+    track_travel_m: float = Field(
+        20.0, ge=0, description="metres; a candidate whose query lies within this travel after the query of a committed "
+        "closure, and whose match within this distance of that closure's match in the graph, is first registered from "
+        "the estimate that closure carries over (one ICP, no global search); if that fails, as any other. 0: never")
     refine_on_scans: bool = Field(
         True, description="where keynode clouds are submaps, re-register an accepted closure on the two keynodes' own "
         "scans (undistorted by the odometry that composed the submaps); it must pass the same tests")
@@ -349,6 +353,7 @@ def verify(
     match_points: np.ndarray,
     config: VerificationConfig | None = None,
     yaw_guess: float | None = None,
+    initial: np.ndarray | None = None,
 ) -> Verification:
     """Register the query cloud to the match cloud and decide whether they show the same place.
 
@@ -356,6 +361,11 @@ def verify(
     Raises ValueError on malformed or non-finite points (drop NaN rows first); empty or tiny
     clouds are rejected with a reason. ``T_match_query`` of the result maps query points into the
     match frame (identity when no registration was attempted).
+
+    ``initial`` (4, 4): an estimate of T_match_query carried over from an accepted registration nearby
+    (LoopCloser: a committed closure a few metres back, chained with the odometry on both sides). It is then the
+    only hypothesis: no yaw search and no global registration, and so no rival alignment for the margin test
+    (margin 1); every other test is the same, including the bound on how far ICP may move the estimate.
     """
     config = config or VerificationConfig()
     prepared_query = prepare(query_points, config, "query_points")
@@ -372,11 +382,18 @@ def verify(
         return rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
                         f"{config.min_structure_points} points)")
 
-    # Initial hypotheses, none from odometry: yaws (the guess, Scan Context shifts) with the BEV
-    # correlation's translation; FPFH + RANSAC when configured, or ("auto") when the yaw hypotheses
-    # are ambiguous or fit badly. Each gets a few iterations of the widest ICP stage on the coarse clouds.
+    # Initial hypotheses, none from odometry: the carried-over estimate alone, where given; else yaws (the
+    # guess, Scan Context shifts) with the BEV correlation's translation; FPFH + RANSAC when configured, or
+    # ("auto") when the yaw hypotheses are ambiguous or fit badly. Each gets a few iterations of the widest
+    # ICP stage on the coarse clouds.
     coarse_stages = config.icp_distances[:-1] or config.icp_distances
     hypotheses: list[tuple[float, np.ndarray, np.ndarray, float]] = []  # (yaw, initial T, T after ICP, fitness)
+
+    if initial is not None:
+        initial = np.asarray(initial, dtype=np.float64)
+        if initial.shape != (4, 4) or not np.isfinite(initial).all():
+            raise ValueError(f"initial must be a finite 4x4 pose, got shape {initial.shape}")
+        hypotheses.append((float(np.arctan2(initial[1, 0], initial[0, 0])), initial, initial, 1.0))
 
     def try_hypothesis(yaw: float, init: np.ndarray) -> None:
         result = _icp(query_coarse, match_coarse, init, coarse_stages[0], config.hypothesis_iterations)
@@ -384,7 +401,7 @@ def verify(
         fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
         hypotheses.append((float(yaw), init, T_i, fitness))
 
-    if config.initial_alignment in ("scancontext_yaw", "both", "auto"):
+    if initial is None and config.initial_alignment in ("scancontext_yaw", "both", "auto"):
         yaws = [] if yaw_guess is None else [float(yaw_guess)]
         if yaw_guess is None or config.initial_alignment == "auto":
             yaws += yaw_hypotheses(prepared_query, prepared_match, config)
@@ -400,8 +417,8 @@ def verify(
             init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
                                           config.bev_radius, config.max_translation)
             try_hypothesis(yaw, init)
-    used_global = config.initial_alignment in ("fpfh_ransac", "both")
-    if not used_global and config.initial_alignment == "auto":
+    used_global = initial is None and config.initial_alignment in ("fpfh_ransac", "both")
+    if initial is None and not used_global and config.initial_alignment == "auto":
         best, second = _best_and_rival(hypotheses, config)
         used_global = best is None or best[3] < config.min_fitness or (
             second is not None and second[3] > (1 - config.min_margin) * best[3])

@@ -136,6 +136,9 @@ def test_closures_measure_the_place_not_the_drifted_odometry(tiny_sequence):
     for d in closer.decisions:
         if d.accepted:
             assert d.odometry_difference_m > 1.0, d  # not the odometry's relative pose
+    # most closures after the first started from an estimate carried over from a committed closure: those too
+    # measure the place (they chain a registration, not the drifted poses, and pass the same tests)
+    assert sum(d.tracked_from is not None for d in closer.decisions if d.accepted) > len(closures) / 2
 
 
 def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence):
@@ -248,3 +251,34 @@ def test_pairs_out_of_the_graphs_reach_are_rejected_before_registration(monkeypa
     assert 45.0 - v.max_translation > limit
     assert reasons[5].startswith("inconsistent with the graph before registration: at least a 15.0 m correction")
     assert not any(d.accepted for d in closer.decisions)
+
+
+def test_closures_after_a_committed_one_start_from_its_estimate(tiny_sequence):
+    """A candidate near a committed closure (query within track_travel_m after its query, match within that of its
+    match) is registered from the estimate that closure carries over; the decision names the closure. The same
+    pairs are accepted as with every candidate searched globally, to the same poses."""
+    seq = open_sequence(tiny_sequence)
+    keynodes = range(len(range(0, len(seq), STEP)))
+    tracking, searching = LoopCloser(_config()), LoopCloser(_config())
+    searching.config.verification.track_travel_m = 0.0
+    _feed(tracking, seq, keynodes), _feed(searching, seq, keynodes)
+    assert not any(d.tracked_from is not None for d in searching.decisions)
+    tracked = [d for d in tracking.decisions if d.tracked_from is not None]
+    assert tracked and all(d.accepted for d in tracked)
+    travel = tracking.db.travel
+    committed_queries = set()
+    for d in tracking.decisions:  # in order: a decision may only name a query closed before it
+        if d.tracked_from is not None:
+            assert d.tracked_from in committed_queries
+            assert 0 <= travel[d.query_id] - travel[d.tracked_from] <= tracking.config.verification.track_travel_m
+        if d.consistency == "committed":
+            committed_queries.add(d.query_id)
+    searched = {(d.query_id, d.match_id): d.T_match_query for d in searching.decisions if d.accepted}
+    both = [d for d in tracked if (d.query_id, d.match_id) in searched]
+    assert len(both) >= len(tracked) / 2
+    for d in both:
+        E = np.linalg.inv(searched[(d.query_id, d.match_id)]) @ d.T_match_query
+        assert np.linalg.norm(E[:3, 3]) < 0.1
+    from pgat_slam.types import LoopDecision
+
+    assert all(LoopDecision.from_dict(d.to_dict()).tracked_from == d.tracked_from for d in tracked)  # in the JSON record

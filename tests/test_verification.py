@@ -318,3 +318,22 @@ def test_prepared_cloud_is_reused_and_checked(street, match_cloud):
                        atol=1e-6)
     with pytest.raises(ValueError, match="voxel sizes"):
         verify(query, match, VerificationConfig(voxel_size=0.3))
+
+
+def test_an_estimate_carried_over_is_the_only_hypothesis(street, match_cloud):
+    """``initial`` (an estimate from a committed closure nearby) is refined by ICP and must pass the same tests:
+    near the truth it is accepted without a rival to measure (margin 1); a wrong estimate is rejected, not
+    corrected by a global search; another place is rejected whatever the estimate."""
+    query = (6.0, -1.0, np.radians(30))
+    T_true = relative_pose(query)
+    scan = raycast(street, *query)
+    v = verify(scan, match_cloud, initial=_perturbed(T_true, 0.5, -0.5, 0.4))
+    assert v.accepted, v.reason
+    assert v.margin == 1.0
+    t_err, r_err = pose_error(T_true, v.T_match_query)
+    assert t_err < 0.2 and r_err < 1.0, (t_err, r_err)
+    wrong = T_true @ gtsam.Pose3(gtsam.Rot3.Rz(np.radians(90)), np.array([6.0, 0.0, 0.0])).matrix()
+    assert not verify(scan, match_cloud, initial=wrong).accepted
+    assert not verify(raycast(street_scene(7), 0.0, 0.0, 0.0), match_cloud, initial=np.eye(4)).accepted
+    with pytest.raises(ValueError, match="initial"):
+        verify(scan, match_cloud, initial=np.eye(3))
