@@ -143,13 +143,16 @@ class LoopCloser:
             if match >= self._eligible(q):  # every detector: never a recent keynode (travel, time, count)
                 continue
             out_of_reach = self._out_of_reach(q, match)
-            tracked = None if out_of_reach else self._carried_over(q, match)
-            v = rejected(out_of_reach) if out_of_reach else None
-            if tracked is not None:  # one ICP from the estimate a committed closure nearby carries over
+            carried = None if out_of_reach else self._carried_over(q, match)
+            tracked = None if carried is None else carried[0]
+            if out_of_reach:
+                v = rejected(out_of_reach)
+            elif carried is not None:  # one ICP from the estimate a committed closure nearby carries over
                 v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
-                           initial=tracked[1])
-                tracked = tracked[0] if v.accepted else None
-            if v is None or (not out_of_reach and not v.accepted):
+                           initial=carried[1])
+                if not v.accepted:
+                    v = replace(v, reason=f"from the estimate of closure {tracked}: {v.reason}")
+            else:
                 v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
                            yaw_guess=cand.yaw_guess)
             if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
@@ -236,6 +239,10 @@ class LoopCloser:
         ``inv(P_match) P_m' T' inv(P_q') P_q``: its registration chained with the short stretches of graph on both
         sides (P: graph poses). Its evidence is that closure's registration, which passed the global search and the
         consistency check, not the odometry's belief about ``q`` and ``match``. The newest such closure is used.
+
+        Where ICP from that estimate fails, no global search follows: a pose it could find far from the estimate
+        would contradict the committed closure over a short odometry cycle, which the consistency check rejects
+        (``consistency.ConsistencyChecker.add``: every committed closure), and a pose near it is where ICP started.
         """
         limit = self.config.verification.track_travel_m
         if limit <= 0:

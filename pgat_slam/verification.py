@@ -137,7 +137,7 @@ class VerificationConfig(BaseModel):
     track_travel_m: float = Field(
         20.0, ge=0, description="metres; a candidate whose query lies within this travel after the query of a committed "
         "closure, and whose match within this distance of that closure's match in the graph, is first registered from "
-        "the estimate that closure carries over (one ICP, no global search); if that fails, as any other. 0: never")
+        "the estimate that closure carries over (one ICP, no global search), and rejected if that fails. 0: never")
     refine_on_scans: bool = Field(
         True, description="where keynode clouds are submaps, re-register an accepted closure on the two keynodes' own "
         "scans (undistorted by the odometry that composed the submaps); it must pass the same tests")

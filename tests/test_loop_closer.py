@@ -255,8 +255,8 @@ def test_pairs_out_of_the_graphs_reach_are_rejected_before_registration(monkeypa
 
 def test_closures_after_a_committed_one_start_from_its_estimate(tiny_sequence):
     """A candidate near a committed closure (query within track_travel_m after its query, match within that of its
-    match) is registered from the estimate that closure carries over; the decision names the closure. The same
-    pairs are accepted as with every candidate searched globally, to the same poses."""
+    match) is registered from the estimate that closure carries over; the decision names the closure. The pairs
+    accepted that way are accepted by the global search too, to the same poses."""
     seq = open_sequence(tiny_sequence)
     keynodes = range(len(range(0, len(seq), STEP)))
     tracking, searching = LoopCloser(_config()), LoopCloser(_config())
@@ -264,7 +264,8 @@ def test_closures_after_a_committed_one_start_from_its_estimate(tiny_sequence):
     _feed(tracking, seq, keynodes), _feed(searching, seq, keynodes)
     assert not any(d.tracked_from is not None for d in searching.decisions)
     tracked = [d for d in tracking.decisions if d.tracked_from is not None]
-    assert tracked and all(d.accepted for d in tracked)
+    assert sum(d.accepted for d in tracked) > len(tracking.decisions) / 2
+    assert all(d.accepted or d.reason.startswith(f"from the estimate of closure {d.tracked_from}:") for d in tracked)
     travel = tracking.db.travel
     committed_queries = set()
     for d in tracking.decisions:  # in order: a decision may only name a query closed before it
@@ -274,8 +275,8 @@ def test_closures_after_a_committed_one_start_from_its_estimate(tiny_sequence):
         if d.consistency == "committed":
             committed_queries.add(d.query_id)
     searched = {(d.query_id, d.match_id): d.T_match_query for d in searching.decisions if d.accepted}
-    both = [d for d in tracked if (d.query_id, d.match_id) in searched]
-    assert len(both) >= len(tracked) / 2
+    both = [d for d in tracked if d.accepted and (d.query_id, d.match_id) in searched]
+    assert len(both) >= 0.9 * sum(d.accepted for d in tracked)
     for d in both:
         E = np.linalg.inv(searched[(d.query_id, d.match_id)]) @ d.T_match_query
         assert np.linalg.norm(E[:3, 3]) < 0.1
