@@ -84,6 +84,11 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def children_peak_rss_mb() -> float:
+    """The largest peak resident set size of this process's ended (waited-for) child processes."""
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+
 def rss_mb() -> float:
     """This process's current resident set size."""
     with contextlib.suppress(OSError, ValueError):

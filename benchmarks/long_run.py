@@ -9,10 +9,12 @@ Targets (issue 15): peak RSS under 2 GB; time per scan flat, the median of the l
 within 1.2x of the first tenth's (the route circles the town, so on the full 5 km the last tenth drives the
 streets of the first again); since a scan's cost depends on the place, the last tenth is also compared with
 the same places on an earlier pass (``same_place_ratio``), which a shorter run (``--max-scans``) shows too.
-Judged on CPU time per scan (the process's own cost: on a shared
-machine wall time also counts waiting for a core, which changes with the neighbours' load); the wall
-time ratio is reported too. Outputs in OUT: long_run.json, long_run.md and long_run.png
-(time per scan and RSS over the run).
+Judged on the wall time from one scan's completion to the next (what a user waits per scan): with the
+odometry in a child process (``odometry.process``, the default on more than one core) the work of a scan
+runs in two processes at once, so no one process's CPU time is the scan's cost. Wall time also counts
+waiting for a core, so run it on a quiet machine (the load average at the start is recorded). Peak memory:
+this process's peak plus the odometry process's (an upper bound of the two together). Outputs in OUT:
+long_run.json, long_run.md and long_run.png (time per scan and RSS over the run).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from benchmarks.common import machine_info, peak_rss_mb, rss_mb, run_worker
+from benchmarks.common import children_peak_rss_mb, machine_info, peak_rss_mb, rss_mb, run_worker
 
 console = Console(stderr=True)
 TARGET_PEAK_MB, TARGET_FLAT = 2048.0, 1.2
@@ -62,24 +64,29 @@ def pipeline_worker(spec: dict) -> dict:
     cfg = demo_config(SimulationConfig.model_validate(spec["simulation"]))
     cfg.odometry.deterministic = bool(spec.get("deterministic", False))
     pipeline = SlamPipeline(seq, cfg, [spec["detector"]], progress=False)
-    seconds, cpu, rss, odometry = [], [], [], []  # odometry: the scan's wall seconds in the odometry stage
-    scan = pipeline._scan
+    # seconds: wall time from the previous scan's completion to this one's; cpu: this process's CPU time for the
+    # scan (keynodes, loop closing, graph; and the odometry where it runs here); odometry: the registration's time
+    seconds, cpu, rss, odometry = [], [], [], []
+    scan, previous = pipeline._scan, [0.0]
     n = len(seq) if spec.get("max_scans") is None else min(len(seq), int(spec["max_scans"]))
     progress = PlainProgress("long run", n, every_s=60.0, every_frac=0.05)  # the parent passes stderr through
 
     def timed_scan(*args, **kwargs):
-        t0, c0, o0 = time.perf_counter(), time.process_time(), pipeline.front.timings["odometry"]
+        c0, o0 = time.process_time(), pipeline.front.timings["odometry"]
         scan(*args, **kwargs)
-        seconds.append(time.perf_counter() - t0)
+        now = time.perf_counter()
+        seconds.append(now - previous[0])
+        previous[0] = now
         odometry.append(pipeline.front.timings["odometry"] - o0)
         cpu.append(time.process_time() - c0)
         rss.append(rss_mb())
         progress.update(len(seconds), f"median CPU {np.median(cpu[-50:]):.3f} s a scan (last 50), RSS {rss[-1]:.0f} MB")
 
     pipeline._scan = timed_scan
-    t0 = time.perf_counter()
+    t0 = previous[0] = time.perf_counter()
     front = pipeline.run(spec.get("max_scans"))
     total = time.perf_counter() - t0
+    own_peak, child_peak = peak_rss_mb(), children_peak_rss_mb()  # the odometry process has ended: it is counted
     backend = pipeline.backends[0]
     db = backend.closer.db
     kept = {"keynodes": len(db), "cloud_points": int(sum(len(c) for c in db.clouds)),
@@ -87,9 +94,10 @@ def pipeline_worker(spec: dict) -> dict:
             "descriptor_mb": sum(d.nbytes for d in db.descriptors) / 2**20,
             "context_mb": sum(c.nbytes for c in db.contexts) / 2**20,
             "graph_factors": int(backend.graph._isam.getFactorsUnsafe().size())}
-    return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "odometry_seconds": odometry, "rss_mb": rss, "peak_rss_mb": peak_rss_mb(),
+    return {"scans": len(seconds), "seconds": seconds, "cpu_seconds": cpu, "odometry_seconds": odometry, "rss_mb": rss, "peak_rss_mb": own_peak + child_peak,
+            "peak_rss_parts_mb": {"pipeline": own_peak, "odometry process": child_peak},
             "total_s": total, "closures": len(backend.closures), "timings": dict(front.timings), "kept": kept,
-            "interrupted": bool(front.interrupted), "sequence_scans": len(seq),
+            "interrupted": bool(front.interrupted), "sequence_scans": len(seq), "odometry_process": front.odometry_process,
             "odometry_poses": np.asarray(front.odom_poses).tolist(),
             "odometry_health": {k: front.odometry_health.get(k) for k in ("failures", "recovered", "unrecovered")}}
 
@@ -149,14 +157,14 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
     r = run_worker({"worker": "long_run", "path": str(path), "simulation": sim.model_dump(mode="json"),
                     "detector": detector, "max_scans": max_scans,
                     "deterministic": deterministic}, progress=True)
-    first, last, ratio = tenth_ratio(r["cpu_seconds"])
+    first, last, ratio = tenth_ratio(r["seconds"])
     from pgat_slam.datasets import open_sequence
 
     from benchmarks.suite import DIVERGED_DEG, rotation_drift_deg
     from pgat_slam.metrics import trajectory_metrics
 
     gt = open_sequence(path).gt_poses  # (N, 4, 4) the simulator's reference poses
-    same_place = None if gt is None else same_place_ratio(r["cpu_seconds"], gt[:, :3, 3])
+    same_place = None if gt is None else same_place_ratio(r["seconds"], gt[:, :3, 3])
     odom = np.asarray(r.pop("odometry_poses"))  # (scans, 4, 4)
     accuracy = None
     if gt is not None and len(odom) > 1:  # a timing of a diverged run would describe nothing a user runs
@@ -167,9 +175,8 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
               "same_place": same_place, "odometry_accuracy": accuracy,
               "detector": detector, "simulate_s": simulate_s, **r,
               "first_tenth_s": first, "last_tenth_s": last, "last_over_first": ratio,
-              "wall_last_over_first": tenth_ratio(r["seconds"])[2], "cpu_tenths_s": tenth_medians(r["cpu_seconds"]),
+              "wall_tenths_s": tenth_medians(r["seconds"]), "cpu_tenths_s": tenth_medians(r["cpu_seconds"]),
               "odometry_tenths_s": tenth_medians(r["odometry_seconds"]),
-              "rest_tenths_s": tenth_medians(np.subtract(r["seconds"], r["odometry_seconds"])),
               "targets": {"peak_rss_mb": TARGET_PEAK_MB, "last_over_first": TARGET_FLAT},
               "peak_met": r["peak_rss_mb"] < TARGET_PEAK_MB, "flat_met": ratio <= TARGET_FLAT}
     out.mkdir(parents=True, exist_ok=True)
@@ -190,11 +197,12 @@ def to_markdown(r: dict) -> str:
         + "." + (f" **Stopped (SIGTERM) after {r['scans']} of the sequence's {r['sequence_scans']} scans, about "
                  f"{r['km'] * r['scans'] / r['sequence_scans']:.1f} km**: what is below covers that part only."
                  if r.get("interrupted") else ""), "",
-        "| scans | keynodes | closures | total wall [s] | median CPU s/scan, first tenth | last tenth | last / first "
-        "(wall) | peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
+        "| scans | keynodes | closures | total wall [s] | median s/scan (wall, scan to scan), first tenth | last tenth "
+        "| last / first | peak RSS [MB] | keynode clouds kept [MB] |", "|---|---|---|---|---|---|---|---|---|",
         f"| {r['scans']} | {k['keynodes']} | {r['closures']} | {r['total_s']:.0f} | {r['first_tenth_s']:.3f} | "
-        f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} ({r['wall_last_over_first']:.2f}) | "
-        f"{r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
+        f"{r['last_tenth_s']:.3f} | {r['last_over_first']:.2f} | {r['peak_rss_mb']:.0f} | {k['cloud_mb']:.0f} |", "",
+        f"- odometry: `odometry.process` {r.get('odometry_process', 'same')}; peak RSS "
+        + ", ".join(f"{name} {mb:.0f} MB" for name, mb in r.get("peak_rss_parts_mb", {}).items()),
         (f"- odometry against the simulator's poses: ATE {r['odometry_accuracy']['ate_m']:.2f} m, largest rotation "
          f"error {r['odometry_accuracy']['rot_deg']:.1f} deg" + (" (**diverged**: the timings below are of a broken run)"
                                                                  if r['odometry_accuracy']['diverged'] else "")
@@ -202,13 +210,13 @@ def to_markdown(r: dict) -> str:
         f"- peak RSS under {TARGET_PEAK_MB:.0f} MB: {'met' if r['peak_met'] else 'NOT met'}",
         f"- time per scan flat (last tenth within {TARGET_FLAT}x of the first): "
         f"{'met' if r['flat_met'] else 'NOT met'}",
-        "- median CPU s/scan per tenth of the run: " + ", ".join(f"{t:.3f}" for t in r["cpu_tenths_s"]),
-        ("- of the wall time, median s/scan per tenth in the odometry: " + ", ".join(f"{t:.3f}" for t in r["odometry_tenths_s"])
-         + "; in everything else (keynodes, loop closing, graph): " + ", ".join(f"{t:.3f}" for t in r["rest_tenths_s"])
-         if r.get("odometry_tenths_s") else "- (no per-stage split recorded)"),
+        "- median wall s/scan per tenth of the run: " + ", ".join(f"{t:.3f}" for t in r["wall_tenths_s"]),
+        "- median s/scan per tenth in the odometry's registration: " + ", ".join(f"{t:.3f}" for t in r["odometry_tenths_s"]),
+        "- median CPU s/scan per tenth of the pipeline's own process (keynodes, loop closing, graph; the odometry too "
+        "where it runs there): " + ", ".join(f"{t:.3f}" for t in r["cpu_tenths_s"]),
         ("- the same places on an earlier pass (each last-tenth scan against the first earlier scan within 5 m of "
          f"it, {r['same_place']['pairs']} pairs, earlier scans {r['same_place']['earliest_counterpart']}-"
-         f"{r['same_place']['latest_counterpart']}): median CPU s/scan {r['same_place']['late_s']:.3f} against "
+         f"{r['same_place']['latest_counterpart']}): median wall s/scan {r['same_place']['late_s']:.3f} against "
          f"{r['same_place']['early_s']:.3f}, **{r['same_place']['ratio']:.2f}x**" if r.get("same_place") else
          "- no scan of the last tenth revisits an earlier place (no same-place comparison)"),
         f"- RSS after the first scan {r['rss_mb'][0]:.0f} MB, after the last {r['rss_mb'][-1]:.0f} MB; kept per "
@@ -223,13 +231,13 @@ def plot(r: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = np.asarray(r["cpu_seconds"])
+    s = np.asarray(r["seconds"])
     w = max(1, len(s) // 50)
     rolling = np.convolve(s, np.ones(w) / w, mode="valid")
     fig, (a, b) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     a.plot(s, ".", ms=1.5, alpha=0.4, label="per scan")
     a.plot(np.arange(len(rolling)) + w // 2, rolling, label=f"mean of {w}")
-    a.set_ylabel("CPU s per scan")
+    a.set_ylabel("s per scan (wall)")
     a.legend(fontsize=7)
     a.set_title(f"{r['km']:g} km simulated run ({r['detector']})")
     b.plot(r["rss_mb"])
@@ -255,7 +263,7 @@ def main(
     rate_hz: Optional[float] = typer.Option(None, min=0.5, max=100.0,
                                             help="scan rate of the simulated lidar, Hz (default: the demo's 10)"),
     deterministic: bool = typer.Option(False, "--deterministic", help="KISS-ICP on one thread (odometry.deterministic): "
-                                       "CPU time per scan then counts work, not worker threads waiting"),
+                                       "bit-identical reruns"),
 ) -> None:
     """Peak memory and time per scan over a long simulated run."""
     if detector not in ("descriptor", "pgat", "none"):
@@ -263,7 +271,7 @@ def main(
         raise typer.Exit(code=2)
     r = run_long(out, km, detector, cache, max_scans, rate_hz, deterministic)
     console.print(f"{r['scans']} scans: peak RSS {r['peak_rss_mb']:.0f} MB ({'met' if r['peak_met'] else 'NOT met'}); "
-                  f"median CPU s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
+                  f"median wall s/scan first tenth {r['first_tenth_s']:.3f}, last {r['last_tenth_s']:.3f} "
                   f"({r['last_over_first']:.2f}x, {'met' if r['flat_met'] else 'NOT met'})"
                   + (f"; same places on an earlier pass {r['same_place']['ratio']:.2f}x" if r.get("same_place") else "")
                   + f"; wrote {out / 'long_run.md'}",

@@ -78,7 +78,7 @@ def _time_forward(model) -> list[float]:
 
 def pgat_slam_worker(spec: dict) -> dict:
     """One pipeline run with one back end; returns wall time, stage timings, memory and loop statistics."""
-    from benchmarks.common import open_spec_sequence, peak_rss_mb
+    from benchmarks.common import children_peak_rss_mb, open_spec_sequence, peak_rss_mb
     from pgat_slam.assessment import evaluate
     from pgat_slam.config import Config
     from pipelines.slam import SlamPipeline
@@ -112,9 +112,12 @@ def pgat_slam_worker(spec: dict) -> dict:
     loops = evaluate(pipeline, {})["loops"].get(name, {})
     stages = {s: float(front.timings.get(s, 0.0)) for s in ("reading", "odometry", "keynode", "logging")}
     stages |= {s: float(t) for s, t in backend.timings.items()}
+    if front.odometry_process == "child":  # registration overlaps the stages here; the wait for it does not
+        stages["odometry_wait"] = float(front.timings.get("odometry_wait", 0.0))
     if forward is not None:
         stages["pgat_forward"] = forward[0]
-    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb(),
+    # the odometry process has ended (pipeline.run waits for it): its peak is counted with this process's
+    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb() + children_peak_rss_mb(),
             "keynodes": len(front.keynode_scans), "stages_s": stages, "loops": loops}
 
 
@@ -317,7 +320,8 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
             keys = set().union(*(r["stages_s"] for r in results))
             per = {k: float(np.median([r["stages_s"].get(k, 0.0) for r in results])) * 1e3 / n for k in keys}
             wall = float(np.median([r["wall_s"] for r in results])) * 1e3 / n
-            per["other"] = max(wall - sum(per.get(s, 0.0) for s in STAGES), 0.0)
+            serial = [s for s in STAGES if not ("odometry_wait" in per and s == "odometry")] + ["odometry_wait"]
+            per["other"] = max(wall - sum(per.get(s, 0.0) for s in serial), 0.0)
             per["total"] = wall
             stages[name] = per  # ms per scan
     return {"sequence": seq_name, "path": str(path), "scans": n, "sensor_rate_hz": rate, "repeats": repeats,
@@ -326,7 +330,8 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
             "definitions": {
                 "fps": "scans / wall time of the scan loop (reading included, interpreter start and imports excluded)",
                 "realtime_factor": "fps / sensor rate (>1: faster than the sensor)",
-                "peak_rss_mb": "peak resident memory of the variant's own process (imports included)",
+                "peak_rss_mb": "peak resident memory of the variant's own process (imports included), plus its odometry "
+                               "process's where it has one (odometry.process)",
                 "rss_growth_mb": "peak RSS minus RSS just before the scan loop",
                 "ate_m": "kiss-icp's absolute_trajectory_error (SE(3)-aligned RMSE) against the reference",
                 "loops": ("closures kept in the graph (pgat-slam: between keynodes; kiss-slam: between local "
@@ -358,11 +363,12 @@ STAGE_ORDER = (*STAGES, "other")
 def stage_rows(report: dict) -> list[list[str]]:
     names = list(report["stages"])
     rows = []
-    for stage in (*STAGE_ORDER, "pgat_forward", "total"):
+    for stage in (*STAGE_ORDER[:2], "odometry_wait", *STAGE_ORDER[2:], "pgat_forward", "total"):
         vals = [report["stages"][n].get(stage) for n in names]
-        if stage == "pgat_forward" and all(v is None for v in vals):
+        if stage in ("pgat_forward", "odometry_wait") and all(v is None for v in vals):
             continue
-        label = "  of which P-GAT forward" if stage == "pgat_forward" else stage
+        label = {"pgat_forward": "  of which P-GAT forward",
+                 "odometry_wait": "  waiting for the odometry (its own process)"}.get(stage, stage)
         rows.append([label] + [_f(v, ".2f") for v in vals])
     return rows
 
@@ -383,7 +389,10 @@ def to_markdown(report: dict) -> str:
     if report["stages"]:
         parts += ["## Where pgat-slam's time goes (ms per scan)", "",
                   table(["stage", *report["stages"]], stage_rows(report)), "",
-                  "Rerun logging " + ("on." if report["rerun_logging"] else "off (pass --rerun to include it)."), ""]
+                  "Rerun logging " + ("on." if report["rerun_logging"] else "off (pass --rerun to include it).")
+                  + (" The odometry ran in its own process (`odometry.process`), beside everything else: its "
+                     "registration time overlaps the other stages, and only the wait for it adds to the total."
+                     if any("odometry_wait" in v for v in report["stages"].values()) else ""), ""]
     if report["notes"]:
         parts += ["## Notes", ""] + [f"- {n}" for n in report["notes"]] + [""]
     parts += ["## Definitions", ""] + [f"- **{k}**: {v}" for k, v in report["definitions"].items()] + [""]

@@ -106,6 +106,7 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
     result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
               "complete": not front.interrupted, "events": front.events,
               "odometry_health": getattr(front, "odometry_health", {}),
+              "odometry_process": getattr(front, "odometry_process", ""),
               "trajectories": trajectory_rows(gt, trajectories), "loops": {}}
     if front.interrupted:
         result["interrupted_by"] = getattr(front, "stop_signal", None)

@@ -194,6 +194,10 @@ class OdometryConfig(BaseModel):
                                             "poses returned stay in one frame; None: never")
     deterministic: bool = Field(False, description="bit-identical reruns: one thread for KISS-ICP, Open3D, FAISS and "
                                 "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
+    process: Literal["auto", "child", "same"] = Field(
+        "auto", description="where scans are registered: a child process, beside loop closing (the same poses; "
+        "pgat_slam.odometry_process), or this process; auto: a child where more than one core is available and the "
+        "keynode clouds do not come from the odometry's local map")
 
     def to_kiss(self) -> KISSConfig:
         registration = self.registration.model_dump()

@@ -23,7 +23,8 @@ from pgat_slam.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
-from pgat_slam.odometry import Odometry, pin_threads
+from pgat_slam.odometry import OdometryHealth, pin_threads
+from pgat_slam.odometry_process import open_odometry
 from pgat_slam.output_folder import OutputExistsError  # noqa: F401  (re-exported)
 from pgat_slam.progress import PlainProgress
 from pgat_slam.types import LoopClosure
@@ -35,6 +36,17 @@ RANGE_WINDOW = 20  # recent scans whose median ranges are the reference for rang
 MILLIMETRE_MEDIAN_RANGE = 1000.0  # m; a scan whose median range exceeds this is in the wrong units (mm?)
 OUT_OF_RANGE_SCANS = 10  # this many scans in a row with (nearly) every point outside the range limits: an error
 STILL_MIN_SCANS = 10  # registered scans needed before a trajectory that never moved is judged
+READ_AHEAD = 8  # scans read and handed to an odometry in a child process before the current one is completed
+
+
+@dataclass
+class ReadScan:
+    """A scan read and checked, and (unless skipped) handed to the odometry; completed later, in order."""
+
+    index: int
+    points: np.ndarray  # (N, 3) finite points, sensor frame
+    skip: tuple[str, str] | None = None  # (kind, why) when the scan is not registered
+    error: Exception | None = None  # raised when the scan is completed (a fault that ends the run)
 
 
 class ScanUnitsError(ValueError):
@@ -122,6 +134,7 @@ class FrontEnd:
     interrupted: bool = False
     stop_signal: str | None = None  # what stopped an interrupted run: "SIGINT" (Ctrl-C) or "SIGTERM"
     odometry_health: dict = field(default_factory=dict)  # pgat_slam.odometry.OdometryHealth.as_dict()
+    odometry_process: str = ""  # where the scans were registered: "child" (a child process) or "same"
 
     def scan_poses(self, keynode_poses: list[np.ndarray]) -> np.ndarray:
         """Every scan's pose from its keynode's (optimised) pose and the odometry offset to it."""
@@ -153,6 +166,13 @@ class SlamPipeline:
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
         self.sequence = sequence
         self.config = config
+        self._period: float | None = None  # median scan period, s
+        times = sequence.times
+        if times is not None and len(times) > 1:
+            steps = np.diff(np.asarray(times, dtype=np.float64))
+            self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
+        # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)
+        self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map")
         shared = SharedDescriptors()
         self.backends = [BackEnd.create(name, config, shared) for name in detectors]
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
@@ -161,8 +181,9 @@ class SlamPipeline:
         self._submaps: SubmapBuilder | None = None  # keynode submaps (keynodes.cloud: submap), made by run()
         self._stop_requested = False
         self._recent_ranges: deque[float] = deque(maxlen=RANGE_WINDOW)  # median range of recent scans, m
-        self._period: float | None = None  # median scan period, s
-        self._registered = 0  # scans given to the odometry
+        self._registered = 0  # scans registered and completed
+        self._submitted = 0  # scans handed to the odometry (read ahead of the completed ones)
+        self._health: OdometryHealth | None = None  # the odometry's health after the last completed scan
         self._out_of_range = 0  # consecutive scans with (nearly) every point outside the odometry's range limits
         self._scan_change = 0.0  # m; largest change of a scan's median range against the first scan's
         self._first_scan: tuple[float, np.ndarray] | None = None  # median range and centroid of the first scan
@@ -172,42 +193,50 @@ class SlamPipeline:
         cfg, front = self.config, self.front
         if cfg.odometry.deterministic:
             pin_threads()
-        odometry = Odometry(cfg.odometry)
         selector = KeynodeSelector(cfg.keynodes)
         self._submaps = SubmapBuilder(cfg.keynodes) if cfg.keynodes.cloud == "submap" else None
         n = len(self.sequence) if max_scans is None else min(max_scans, len(self.sequence))
         times = self.sequence.times
-        if times is not None and len(times) > 1:
-            steps = np.diff(np.asarray(times, dtype=np.float64))
-            self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
-        odometry.set_scan_period(self._period)
+        odometry = self._odometry
+        if odometry is None:
+            raise RuntimeError("a SlamPipeline runs once: make a new one for another run")
+        self._odometry = None
+        ahead = READ_AHEAD if odometry.in_child else 1  # in this process a scan is registered when it is completed
+        front.odometry_process = "child" if odometry.in_child else "same"
         columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                    TextColumn("{task.fields[info]}")]
         live = self.progress and sys.stderr.isatty()
         plain = PlainProgress(self.sequence.name, n) if self.progress and not live else None
-        with Progress(*columns, disable=not live, transient=False) as bar, self._deferred_stop():
-            task = bar.add_task(f"{self.sequence.name}", total=n, info="")
-            for i in range(n):
-                try:
-                    if self._stop_requested:
-                        raise KeyboardInterrupt
-                    self._scan(i, odometry, selector, times)
-                except KeyboardInterrupt:
-                    if not self._consistent(i):  # raised half-way through a scan: nothing safe to keep
-                        raise
-                    front.interrupted = True
-                    front.stop_signal = front.stop_signal or "SIGINT"
-                    front.events.append({"scan": i, "kind": "interrupted", "event": "interrupted by the user"})
-                    break
-                info = f"{len(front.keynode_scans)} keynodes" + "".join(
-                    f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none")
-                bar.update(task, advance=1, info=info)
-                if plain is not None:
-                    plain.update(i + 1, info)
+        read: deque[ReadScan] = deque()
+        try:
+            with Progress(*columns, disable=not live, transient=False) as bar, self._deferred_stop():
+                task = bar.add_task(f"{self.sequence.name}", total=n, info="")
+                for i in range(n):
+                    try:
+                        if self._stop_requested:
+                            raise KeyboardInterrupt
+                        while len(read) < ahead and (read[-1].index + 1 if read else i) < n:
+                            read.append(self._read(read[-1].index + 1 if read else i, odometry, times))
+                        self._scan(read.popleft(), odometry, selector, times)
+                    except KeyboardInterrupt:
+                        if not self._consistent(i):  # raised half-way through a scan: nothing safe to keep
+                            raise
+                        front.interrupted = True
+                        front.stop_signal = front.stop_signal or "SIGINT"
+                        front.events = [e for e in front.events if e["scan"] < i]  # not of scans read ahead
+                        front.events.append({"scan": i, "kind": "interrupted", "event": "interrupted by the user"})
+                        break
+                    info = f"{len(front.keynode_scans)} keynodes" + "".join(
+                        f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none")
+                    bar.update(task, advance=1, info=info)
+                    if plain is not None:
+                        plain.update(i + 1, info)
+        finally:
+            odometry.close()
         if not front.keynode_scans:
             why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
             raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")
-        health = odometry.health
+        health = self._health or OdometryHealth()
         health.scans = self._registered
         # the same pose for every scan while the scans change: registration never worked
         poses = np.asarray(front.odom_poses)
@@ -217,6 +246,11 @@ class SlamPipeline:
         for b in self.backends:
             b.finish()
         return front
+
+    def __del__(self) -> None:  # a pipeline made and never run: stop its odometry process
+        odometry = getattr(self, "_odometry", None)
+        if odometry is not None:
+            odometry.close()
 
     def _consistent(self, i: int) -> bool:
         """True when exactly scans 0..i-1 are processed and every back end holds every keynode."""
@@ -270,7 +304,7 @@ class SlamPipeline:
         ranges = np.sqrt(np.einsum("ij,ij->i", points, points))  # (N,) m; a third of np.linalg.norm's time
         median = float(np.median(ranges))
         if median > MILLIMETRE_MEDIAN_RANGE:
-            if self._registered == 0:  # from the start: the whole sequence is in another unit
+            if self._submitted == 0:  # from the start: the whole sequence is in another unit
                 raise ScanUnitsError(f"scan {i}: median range {median:.0f} m: the scans look like millimetres (or "
                                      "another unit); pgat-slam needs metres")
             return "range_spike", f"median range {median:.0f} m (> {MILLIMETRE_MEDIAN_RANGE:g} m: not metres?)"
@@ -299,8 +333,8 @@ class SlamPipeline:
                                 float(np.linalg.norm(centroid - self._first_scan[1])))
         return None
 
-    def _scan(self, i: int, odometry: Odometry, selector: KeynodeSelector, times) -> None:
-        front, cfg = self.front, self.config
+    def _read(self, i: int, odometry, times) -> ReadScan:
+        """Read and check scan ``i``, and hand it to the odometry unless it is skipped."""
         t0 = time.perf_counter()
         try:
             points, stamps = self.sequence[i]
@@ -311,9 +345,22 @@ class SlamPipeline:
         points, note = clean_scan(points)
         if note:
             self._event(i, "non_finite", note)
-        skip = self._check_scan(i, points, times)
-        front.timings["reading"] += time.perf_counter() - t0
+        try:
+            skip = self._check_scan(i, points, times)
+        except ScanUnitsError as e:  # raised when the scan is reached: the scans before it are completed first
+            return ReadScan(i, points, error=e)
+        if skip is None:
+            odometry.submit(points, stamps, None if times is None else float(times[i]))
+            self._submitted += 1
+        self.front.timings["reading"] += time.perf_counter() - t0
+        return ReadScan(i, points, skip)
 
+    def _scan(self, scan: ReadScan, odometry, selector: KeynodeSelector, times) -> None:
+        """Complete a read scan: its pose, keynode, the back ends' loop closing, logging."""
+        front, cfg, i, points = self.front, self.config, scan.index, scan.points
+        if scan.error is not None:
+            raise scan.error
+        skip = scan.skip
         if skip is not None:
             self._event(i, skip[0], f"skipped: {skip[1]}")
             # hold the last pose (the identity, where the odometry frame will start, before the first scan)
@@ -322,9 +369,11 @@ class SlamPipeline:
             return
 
         t0 = time.perf_counter()
-        pose = odometry.register(points, stamps, time=None if times is None else float(times[i]))
+        pose, seconds, self._health = odometry.result()
         self._registered += 1
-        front.timings["odometry"] += time.perf_counter() - t0
+        front.timings["odometry"] += seconds  # the registration's own time, wherever it ran
+        if odometry.in_child:  # how long this process waited for it: where the odometry is the slower stage
+            front.timings["odometry_wait"] += time.perf_counter() - t0
         front.odom_poses.append(pose)
         is_keynode = selector.update(pose)
         if self._submaps is not None:  # older keynodes' submaps take this scan; completed ones are handed over

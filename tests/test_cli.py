@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from pipelines.cli import app
 
-from conftest import interrupt_at
+from conftest import interrupt_at, sim_config, write_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -135,9 +135,11 @@ def test_corrupt_scan_file_is_reported(tmp_path, small_seq, fast_config):
     assert [(e["scan"], e["kind"]) for e in events] == [(12, "unreadable"), (12, "too_few_points")]
 
 
-def test_interrupted_run_exits_130(tmp_path, small_seq, fast_config, monkeypatch):
+def test_interrupted_run_exits_130(tmp_path, small_seq, monkeypatch):
+    cfg = sim_config()
+    cfg.odometry.process = "same"  # scans are read as they are completed (a child process is handed them ahead)
     interrupt_at(monkeypatch, 10)
-    code, output = invoke(small_seq, "-o", tmp_path / "out", "-c", fast_config)
+    code, output = invoke(small_seq, "-o", tmp_path / "out", "-c", write_config(cfg, tmp_path))
     assert code == 130, output
     assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output
     partial = tmp_path / "out.partial"  # never under the final name

@@ -31,8 +31,10 @@ def test_minimal_slam_example(tiny_sequence, capsys):
     gt = open_sequence(tiny_sequence).gt_poses[result["scans"]]  # (K, 4, 4) truth at the keynodes
     closures = result["closures"]
     assert len(closures) >= 2
-    gaps = [np.linalg.norm(gt[c.query_id, :3, 3] - gt[c.match_id, :3, 3]) for c in closures]
-    assert max(gaps) < 5.0, gaps  # every kept closure joins places that are truly close
+    for c in closures:  # every kept closure joins places that are truly close, and measures their relative pose
+        T_true = np.linalg.inv(gt[c.match_id]) @ gt[c.query_id]
+        error = np.linalg.norm((np.linalg.inv(T_true) @ c.T_match_query)[:3, 3])
+        assert np.linalg.norm(T_true[:3, 3]) < 10.0 and error < 0.3, (c.query_id, c.match_id, error)
     assert result["scans"][min(c.query_id for c in closures)] < len(open_sequence(tiny_sequence)) / 2
     assert trajectory_metrics(gt, result["optimised"])["ate_m"] < trajectory_metrics(gt, result["odometry"])["ate_m"]
 

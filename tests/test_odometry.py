@@ -116,6 +116,7 @@ def test_range_limits_that_remove_every_point_are_an_error(short_seq, tmp_path):
 
 def test_a_trajectory_that_never_moves_is_reported_untrusted(short_seq, tmp_path, monkeypatch):
     cfg = sim_config()
+    cfg.odometry.process = "same"  # the patched registration runs in this process
     path = tmp_path / "c.yaml"
     path.write_text(dump_config(cfg))
     monkeypatch.setattr(Odometry, "register", lambda self, points, stamps=None, time=None: np.eye(4))

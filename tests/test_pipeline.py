@@ -20,7 +20,7 @@ from pgat_slam.config import dump_config
 from pgat_slam.datasets import open_sequence
 from pgat_slam.output_folder import MARKER
 from pipelines.run import run_sequence
-from pipelines.slam import BackEnd
+from pipelines.slam import READ_AHEAD, BackEnd
 
 from conftest import sim_config as fast_config, write_subsequence
 
@@ -150,23 +150,39 @@ class Interrupting(FaultySequence):
         return super().__getitem__(i)
 
 
-def test_keyboard_interrupt_keeps_partial_results(short_seq, tmp_path):
+def _with_process(process: str):
+    cfg = fast_config()
+    cfg.odometry.process = process
+    return cfg
+
+
+def _completed_when_read(scan: int, process: str) -> int:
+    """Scans completed when scan ``scan`` is read: an odometry in a child process is handed scans READ_AHEAD ahead."""
+    return scan if process == "same" else scan - (READ_AHEAD - 1)
+
+
+@pytest.mark.parametrize("process", ["same", "child"])
+def test_keyboard_interrupt_keeps_partial_results(short_seq, tmp_path, process):
     out = tmp_path / "out"
-    m = run(Interrupting(open_sequence(short_seq), 40, at=20), out, rrd=out / "recording.rrd")
+    m = run(Interrupting(open_sequence(short_seq), 40, at=20), out, rrd=out / "recording.rrd",
+            config=_with_process(process))
     partial = tmp_path / "out.partial"  # an interrupted run is never published under the final name
     assert not out.exists() and m["out_dir"] == str(partial) and (partial / "INCOMPLETE").is_file()
     saved = json.loads((partial / "metrics.json").read_text())
-    assert saved["complete"] is False and saved["scans"] == 20 and m["complete"] is False
-    assert saved["events"][-1] == {"scan": 20, "kind": "interrupted", "event": "interrupted by the user"}
-    assert len(np.loadtxt(partial / "short_odometry_poses_kitti.txt")) == 20
+    kept = _completed_when_read(20, process)  # the interrupt came while scan 20 was read
+    assert saved["complete"] is False and saved["scans"] == kept and m["complete"] is False
+    assert saved["events"][-1] == {"scan": kept, "kind": "interrupted", "event": "interrupted by the user"}
+    assert len(np.loadtxt(partial / "short_odometry_poses_kitti.txt")) == kept
     assert (partial / "recording.rrd").stat().st_size > 0 and not (partial / "recording.rrd.partial").exists()
     assert leftovers(partial) == []
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGINT") or os.name == "nt", reason="POSIX signals")
-def test_ctrl_c_stops_after_the_current_scan(short_seq, tmp_path):
-    m = run(Interrupting(open_sequence(short_seq), 40, at=20, signals=1), tmp_path / "out")
-    assert m["complete"] is False and m["scans"] == 21  # scan 20 was finished, then the loop stopped
+@pytest.mark.parametrize("process", ["same", "child"])
+def test_ctrl_c_stops_after_the_current_scan(short_seq, tmp_path, process):
+    m = run(Interrupting(open_sequence(short_seq), 40, at=20, signals=1), tmp_path / "out", config=_with_process(process))
+    # the scan being completed when scan 20 was read is finished, then the loop stops
+    assert m["complete"] is False and m["scans"] == _completed_when_read(20, process) + 1
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
@@ -201,13 +217,13 @@ def test_exception_mid_way_leaves_old_output_untouched(short_seq, tmp_path, monk
             raise RuntimeError("odometry exploded")
         return register(self, points, stamps, **kwargs)
 
-    monkeypatch.setattr(Odometry, "register", failing)
+    monkeypatch.setattr(Odometry, "register", failing)  # in this process: the odometry must run here
     with pytest.raises(RuntimeError, match="exploded"):
-        run(scans, out, overwrite=True, rrd=out / "recording.rrd")
+        run(scans, out, overwrite=True, rrd=out / "recording.rrd", config=_with_process("same"))
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"] and leftovers(out) == []
     with pytest.raises(RuntimeError, match="exploded"):
         calls.clear()
-        run(scans, tmp_path / "fresh", rrd=tmp_path / "fresh.rrd")  # a recording outside the output folder
+        run(scans, tmp_path / "fresh", rrd=tmp_path / "fresh.rrd", config=_with_process("same"))  # rrd outside
     assert not (tmp_path / "fresh").exists() and not (tmp_path / "fresh.rrd").exists()
     assert leftovers(tmp_path / "fresh") == []
 
@@ -258,3 +274,15 @@ def test_clean_scan_drops_non_finite_rows_and_keeps_finite_scans_as_they_are():
     points[[2, 7], [0, 2]] = [np.nan, np.inf]
     kept, note = clean_scan(points)
     assert len(kept) == 8 and np.isfinite(kept).all() and note == "2 non-finite points dropped"
+
+
+def test_odometry_in_a_child_process_gives_the_same_run(short_seq, tmp_path):
+    """Scans registered in a child process (read ahead, beside loop closing) or here: the same poses and closures."""
+    runs = {p: run(open_sequence(short_seq), tmp_path / p, config=_with_process(p)) for p in ("same", "child")}
+    poses = {p: np.loadtxt(tmp_path / p / "short_odometry_poses_kitti.txt") for p in runs}
+    assert np.array_equal(poses["same"], poses["child"])
+    for p in runs:
+        assert runs[p]["complete"] and runs[p]["scans"] == 60
+    assert {k: v for k, v in runs["same"]["trajectories"]["descriptor"].items() if "time" not in k} == \
+        {k: v for k, v in runs["child"]["trajectories"]["descriptor"].items() if "time" not in k}
+    assert "odometry_wait" in runs["child"]["timing_s"] and "odometry_wait" not in runs["same"]["timing_s"]

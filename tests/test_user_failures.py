@@ -167,7 +167,12 @@ def test_case5_sigterm_stops_like_ctrl_c(tmp_path, small_seq, fast_config):
     assert proc.returncode == 143, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr and "INTERRUPTED" in proc.stdout + proc.stderr
     metrics = json.loads((tmp_path / "out.partial" / "metrics.json").read_text())
-    assert metrics["complete"] is False and metrics["scans"] in (8, 9)
+    # SIGTERM came while scan 8 was read: the scan being completed then is finished (an odometry in a child
+    # process is handed scans READ_AHEAD ahead, so fewer are completed by then)
+    from pipelines.slam import READ_AHEAD
+
+    completed = 8 if metrics["odometry_process"] == "same" else 8 - (READ_AHEAD - 1)
+    assert metrics["complete"] is False and metrics["scans"] in (completed, completed + 1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.partial"]
 
 
