@@ -80,7 +80,7 @@ def pipeline_worker(spec: dict) -> dict:
         odometry.append(pipeline.front.timings["odometry"] - o0)
         cpu.append(time.process_time() - c0)
         rss.append(rss_mb())
-        progress.update(len(seconds), f"median CPU {np.median(cpu[-50:]):.3f} s a scan (last 50), RSS {rss[-1]:.0f} MB")
+        progress.update(len(seconds), f"median {np.median(seconds[-50:]):.3f} s a scan (last 50), RSS {rss[-1]:.0f} MB")
 
     pipeline._scan = timed_scan
     t0 = previous[0] = time.perf_counter()

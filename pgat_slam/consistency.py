@@ -30,6 +30,7 @@ are chained here, so later graph corrections do not enter the test.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Callable
@@ -65,11 +66,26 @@ class ConsistencyConfig(BaseModel):
 
 
 @lru_cache(maxsize=8)
-def _chi2_bound(probability: float) -> float:
-    """The chi-square quantile with 6 degrees of freedom (scipy's ppf costs ~0.3 ms; PCM asks for it per pair)."""
-    from scipy.stats import chi2
+def _chi2_bound(probability: float, dof: int = 6) -> float:
+    """The chi-square quantile for an even number of degrees of freedom, by bisection on its closed-form CDF,
+    1 - exp(-x/2) * sum_{i < dof/2} (x/2)^i / i! (importing scipy.stats for it costs about a second)."""
+    if dof % 2:
+        raise ValueError(f"the closed form needs an even number of degrees of freedom, got {dof}")
 
-    return float(chi2.ppf(probability, 6))
+    def cdf(x: float) -> float:
+        term, total = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= (x / 2) / i
+            total += term
+        return 1.0 - math.exp(-x / 2) * total
+
+    lo, hi = 0.0, 1.0
+    while cdf(hi) < probability:
+        hi *= 2
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
+    return (lo + hi) / 2
 
 
 def tangent(T: np.ndarray) -> np.ndarray:

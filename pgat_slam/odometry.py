@@ -196,8 +196,9 @@ class OdometryConfig(BaseModel):
                                 "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
     process: Literal["auto", "child", "same"] = Field(
         "auto", description="where scans are registered: a child process, beside loop closing (the same poses; "
-        "pgat_slam.odometry_process), or this process; auto: a child where more than one core is available and the "
-        "keynode clouds do not come from the odometry's local map")
+        "pgat_slam.odometry_process), or this process; auto: a child where more than one core is available, the "
+        "sequence has at least 200 scans (a child takes ~2 s to start) and the keynode clouds do not come from the "
+        "odometry's local map")
 
     def to_kiss(self) -> KISSConfig:
         registration = self.registration.model_dump()

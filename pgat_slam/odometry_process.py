@@ -25,6 +25,11 @@ import numpy as np
 
 from pgat_slam.odometry import Odometry, OdometryConfig, OdometryHealth
 
+# A child costs about 2 s of a core to start (an interpreter, numpy, KISS-ICP) and makes its first scan wait for
+# that; a run this long earns it back (measured: 22 KITTI scans ran at 0.6-0.7x of KISS-ICP with a child, 0.93-0.97x
+# without; 314 hku1 scans 1.5x faster with one).
+AUTO_CHILD_MIN_SCANS = 200
+
 
 class InlineOdometry:
     """``Odometry`` behind the submit / result interface, in this process (a scan is registered by ``result``)."""
@@ -103,13 +108,16 @@ def _portable(e: Exception) -> Exception:
         return RuntimeError(f"{type(e).__name__}: {e}")
 
 
-def open_odometry(config: OdometryConfig, period: float | None, local_map: bool) -> "InlineOdometry | OdometryProcess":
-    """The odometry as ``config.process`` asks (auto: a child process where more than one core is available and
-    ``local_map`` is not needed, since a child registers ahead of the scan whose local map would be asked for)."""
+def open_odometry(config: OdometryConfig, period: float | None, local_map: bool,
+                  scans: int | None = None) -> "InlineOdometry | OdometryProcess":
+    """The odometry as ``config.process`` asks. auto: a child process where more than one core is available, the
+    run has at least AUTO_CHILD_MIN_SCANS ``scans`` (None: unknown, counts as long) and ``local_map`` is not
+    needed (a child registers ahead of the scan whose local map would be asked for)."""
     process = config.process
     if process == "auto":
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        process = "child" if cores > 1 and not local_map else "same"
+        long_enough = scans is None or scans >= AUTO_CHILD_MIN_SCANS
+        process = "child" if cores > 1 and long_enough and not local_map else "same"
     if process == "child" and local_map:
         raise ValueError("odometry.process child cannot give keynodes.cloud local_map (the child registers ahead of "
                          "the keynode's scan): use odometry.process same or auto")

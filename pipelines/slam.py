@@ -172,7 +172,8 @@ class SlamPipeline:
             steps = np.diff(np.asarray(times, dtype=np.float64))
             self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
         # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)
-        self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map")
+        self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map",
+                                       scans=len(sequence))
         shared = SharedDescriptors()
         self.backends = [BackEnd.create(name, config, shared) for name in detectors]
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None

@@ -143,3 +143,15 @@ def test_support_must_come_from_distinct_keynodes():
     plain, _ = checker(np.random.default_rng(4), ConsistencyConfig(distinct_support=False))
     statuses = [plain.add(cl)[0] for cl in same_match + distinct]
     assert statuses[:2] == ["pending", "committed"] and set(statuses[2:]) == {"inconsistent with committed closures"}
+
+
+def test_the_chi_square_bound_is_scipys():
+    from scipy.stats import chi2
+
+    from pgat_slam.consistency import _chi2_bound
+
+    for p in (0.5, 0.9, 0.99, 0.999):
+        for dof in (2, 6):
+            assert _chi2_bound(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-9)
+    with pytest.raises(ValueError, match="even"):
+        _chi2_bound(0.99, 3)

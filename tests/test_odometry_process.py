@@ -67,10 +67,16 @@ def test_the_childs_death_is_raised_here(short_seq):
         child.close()
 
 
-def test_auto_runs_here_when_the_local_map_is_needed():
+def test_auto_runs_here_when_the_local_map_is_needed_or_the_run_is_short():
+    from pgat_slam.odometry_process import AUTO_CHILD_MIN_SCANS
+
     cfg = _config()
-    odometry = open_odometry(cfg, None, local_map=True)
-    assert isinstance(odometry, InlineOdometry)
+    assert isinstance(open_odometry(cfg, None, local_map=True), InlineOdometry)
+    assert isinstance(open_odometry(cfg, None, local_map=False, scans=AUTO_CHILD_MIN_SCANS - 1), InlineOdometry)
+    if len(os.sched_getaffinity(0)) > 1:
+        child = open_odometry(cfg, None, local_map=False, scans=AUTO_CHILD_MIN_SCANS)
+        assert isinstance(child, OdometryProcess)
+        child.close()
     cfg.process = "same"
     assert isinstance(open_odometry(cfg, None, local_map=False), InlineOdometry)
     cfg.process = "child"
