@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 
@@ -64,7 +65,8 @@ class InlineOdometry:
 
 
 def _serve() -> None:
-    """The child (``python -m pgat_slam.odometry_process``): a config, then scans on stdin; poses on stdout.
+    """The child (``python -m pgat_slam.odometry_process``, or ``_serve()`` in a fresh interpreter): a config,
+    then scans on stdin; poses on stdout.
 
     Messages are pickles. Its stdout is kept for them alone (anything printed goes to stderr). It stops at the end
     of its input: when the parent closes the pipe or dies.
@@ -125,8 +127,8 @@ def open_odometry(config: OdometryConfig, period: float | None, local_map: bool,
 
 
 class OdometryProcess:
-    """``Odometry`` in a child interpreter (``python -m pgat_slam.odometry_process``: nothing of this process, its
-    threads, locks or main script, is inherited or re-run).
+    """``Odometry`` in a child interpreter (a fresh ``python`` that imports this package from where this process
+    found it: nothing of this process, its threads, locks or main script, is inherited or re-run).
 
     ``submit`` queues a scan and returns at once (a thread writes it to the child); ``result`` returns the poses in
     submission order, waiting for the child where it has not finished. An error in the child is raised by
@@ -137,8 +139,11 @@ class OdometryProcess:
     in_child = True
 
     def __init__(self, config: OdometryConfig, period: float | None = None):
-        self._process = subprocess.Popen([sys.executable, "-m", "pgat_slam.odometry_process"], stdin=subprocess.PIPE,
-                                         stdout=subprocess.PIPE, start_new_session=True)
+        # this very package, whatever the working directory holds (``-m`` would look there first)
+        root = str(Path(__file__).resolve().parents[1])
+        code = f"import sys; sys.path.insert(0, {root!r}); from pgat_slam.odometry_process import _serve; _serve()"
+        self._process = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         start_new_session=True)
         self._outbox: queue.Queue = queue.Queue()
         self._outbox.put((config.model_dump_json(), period))
         self._writer = threading.Thread(target=self._write, name="pgat-slam odometry feeder", daemon=True)
