@@ -237,8 +237,9 @@ class LoopCloser:
         A committed closure (q', m', T') whose query lies at most ``verification.track_travel_m`` of travel before
         ``q`` and whose match lies within that distance of ``match`` in the graph gives
         ``inv(P_match) P_m' T' inv(P_q') P_q``: its registration chained with the short stretches of graph on both
-        sides (P: graph poses). Its evidence is that closure's registration, which passed the global search and the
-        consistency check, not the odometry's belief about ``q`` and ``match``. The newest such closure is used.
+        sides (P: graph poses). Its evidence is that closure's registration, which passed the acceptance tests and the
+        consistency check (the first closure of a revisit after a global search; later ones may themselves be
+        tracked), not the odometry's belief about ``q`` and ``match``. The newest such closure is used.
 
         Where ICP from that estimate fails, no global search follows: a pose it could find far from the estimate
         would contradict the committed closure over a short odometry cycle, which the consistency check rejects
