@@ -180,10 +180,11 @@ def test_keyboard_interrupt_keeps_partial_results(short_seq, tmp_path, process):
 @pytest.mark.skipif(not hasattr(signal, "SIGINT") or os.name == "nt", reason="POSIX signals")
 @pytest.mark.parametrize("process", ["same", "child"])
 def test_ctrl_c_stops_after_the_current_scan(short_seq, tmp_path, process):
+    before = signal.getsignal(signal.SIGINT)  # the default, or SIG_IGN where the tests run in the background
     m = run(Interrupting(open_sequence(short_seq), 40, at=20, signals=1), tmp_path / "out", config=_with_process(process))
     # the scan being completed when scan 20 was read is finished, then the loop stops
     assert m["complete"] is False and m["scans"] == _completed_when_read(20, process) + 1
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the handler the run found is back
 
 
 def test_interrupt_half_way_through_a_scan_writes_nothing(short_seq, tmp_path, monkeypatch):
