@@ -30,7 +30,6 @@ are chained here, so later graph corrections do not enter the test.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Callable
@@ -67,25 +66,11 @@ class ConsistencyConfig(BaseModel):
 
 @lru_cache(maxsize=8)
 def _chi2_bound(probability: float, dof: int = 6) -> float:
-    """The chi-square quantile for an even number of degrees of freedom, by bisection on its closed-form CDF,
-    1 - exp(-x/2) * sum_{i < dof/2} (x/2)^i / i! (importing scipy.stats for it costs about a second)."""
-    if dof % 2:
-        raise ValueError(f"the closed form needs an even number of degrees of freedom, got {dof}")
+    """The chi-square quantile, 2 P^-1(dof / 2, probability) with scipy.special's inverse regularised gamma
+    function (scipy.stats.chi2.ppf is the same number, but importing scipy.stats costs about a second)."""
+    from scipy.special import gammaincinv
 
-    def cdf(x: float) -> float:
-        term, total = 1.0, 1.0
-        for i in range(1, dof // 2):
-            term *= (x / 2) / i
-            total += term
-        return 1.0 - math.exp(-x / 2) * total
-
-    lo, hi = 0.0, 1.0
-    while cdf(hi) < probability:
-        hi *= 2
-    for _ in range(100):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
-    return (lo + hi) / 2
+    return float(2.0 * gammaincinv(dof / 2.0, probability))
 
 
 def tangent(T: np.ndarray) -> np.ndarray:

@@ -151,7 +151,5 @@ def test_the_chi_square_bound_is_scipys():
     from pgat_slam.consistency import _chi2_bound
 
     for p in (0.5, 0.9, 0.99, 0.999):
-        for dof in (2, 6):
+        for dof in (2, 3, 6):
             assert _chi2_bound(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-9)
-    with pytest.raises(ValueError, match="even"):
-        _chi2_bound(0.99, 3)
