@@ -348,6 +348,49 @@ def rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **
     return Verification(False, reason, np.eye(4) if T is None else T, yaw_init=yaw_init, **metrics)
 
 
+def _search_hypotheses(prepared_query: PreparedCloud, prepared_match: PreparedCloud, config: VerificationConfig,
+                       yaw_guess: float | None) -> list[tuple[float, np.ndarray, np.ndarray, float]]:
+    """The global search's initial alignments as (yaw, initial T, T after ICP, coarse fitness): yaws (the guess,
+    Scan Context shifts) with the BEV correlation's translation; FPFH + RANSAC when configured, or ("auto") when
+    the yaw hypotheses are ambiguous or fit badly. Each gets a few iterations of the widest ICP stage on the
+    coarse clouds."""
+    query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
+    widest = (config.icp_distances[:-1] or config.icp_distances)[0]
+    hypotheses: list[tuple[float, np.ndarray, np.ndarray, float]] = []
+
+    def try_hypothesis(yaw: float, init: np.ndarray) -> None:
+        result = _icp(query_coarse, match_coarse, init, widest, config.hypothesis_iterations)
+        T_i = np.asarray(result.transformation)
+        fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
+        hypotheses.append((float(yaw), init, T_i, fitness))
+
+    if config.initial_alignment in ("scancontext_yaw", "both", "auto"):
+        yaws = [] if yaw_guess is None else [float(yaw_guess)]
+        if yaw_guess is None or config.initial_alignment == "auto":
+            yaws += yaw_hypotheses(prepared_query, prepared_match, config)
+        if config.try_opposite_yaw:
+            yaws.append(yaws[0] + np.pi)
+        xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
+        seen: list[float] = []
+        for yaw in yaws:
+            if any(abs(np.angle(np.exp(1j * (yaw - y)))) < np.radians(1e-3) for y in seen):
+                continue  # the same yaw twice (a guess equal to a Scan Context shift)
+            seen.append(yaw)
+            init = _rz(yaw)
+            init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
+                                          config.bev_radius, config.max_translation)
+            try_hypothesis(yaw, init)
+    used_global = config.initial_alignment in ("fpfh_ransac", "both")
+    if not used_global and config.initial_alignment == "auto":
+        best, second = _best_and_rival(hypotheses, config)
+        used_global = best is None or best[3] < config.min_fitness or (
+            second is not None and second[3] > (1 - config.min_margin) * best[3])
+    if used_global:
+        T_g = _fpfh_ransac(prepared_query, prepared_match, config)
+        try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
+    return hypotheses
+
+
 def verify(
     query_points: np.ndarray,
     match_points: np.ndarray,
@@ -382,49 +425,16 @@ def verify(
         return rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
                         f"{config.min_structure_points} points)")
 
-    # Initial hypotheses, none from odometry: the carried-over estimate alone, where given; else yaws (the
-    # guess, Scan Context shifts) with the BEV correlation's translation; FPFH + RANSAC when configured, or
-    # ("auto") when the yaw hypotheses are ambiguous or fit badly. Each gets a few iterations of the widest
-    # ICP stage on the coarse clouds.
+    # Initial hypotheses, none from odometry: the carried-over estimate alone, where given (no rival: margin 1),
+    # else the global search (_search_hypotheses).
     coarse_stages = config.icp_distances[:-1] or config.icp_distances
-    hypotheses: list[tuple[float, np.ndarray, np.ndarray, float]] = []  # (yaw, initial T, T after ICP, fitness)
-
     if initial is not None:
         initial = np.asarray(initial, dtype=np.float64)
         if initial.shape != (4, 4) or not np.isfinite(initial).all():
             raise ValueError(f"initial must be a finite 4x4 pose, got shape {initial.shape}")
-        hypotheses.append((float(np.arctan2(initial[1, 0], initial[0, 0])), initial, initial, 1.0))
-
-    def try_hypothesis(yaw: float, init: np.ndarray) -> None:
-        result = _icp(query_coarse, match_coarse, init, coarse_stages[0], config.hypothesis_iterations)
-        T_i = np.asarray(result.transformation)
-        fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
-        hypotheses.append((float(yaw), init, T_i, fitness))
-
-    if initial is None and config.initial_alignment in ("scancontext_yaw", "both", "auto"):
-        yaws = [] if yaw_guess is None else [float(yaw_guess)]
-        if yaw_guess is None or config.initial_alignment == "auto":
-            yaws += yaw_hypotheses(prepared_query, prepared_match, config)
-        if config.try_opposite_yaw:
-            yaws.append(yaws[0] + np.pi)
-        xy_query, xy_match = np.asarray(query_coarse.points)[:, :2], np.asarray(match_coarse.points)[:, :2]
-        seen: list[float] = []
-        for yaw in yaws:
-            if any(abs(np.angle(np.exp(1j * (yaw - y)))) < np.radians(1e-3) for y in seen):
-                continue  # the same yaw twice (a guess equal to a Scan Context shift)
-            seen.append(yaw)
-            init = _rz(yaw)
-            init[:2, 3] = bev_translation(xy_query @ init[:2, :2].T, xy_match, config.coarse_voxel_size,
-                                          config.bev_radius, config.max_translation)
-            try_hypothesis(yaw, init)
-    used_global = initial is None and config.initial_alignment in ("fpfh_ransac", "both")
-    if initial is None and not used_global and config.initial_alignment == "auto":
-        best, second = _best_and_rival(hypotheses, config)
-        used_global = best is None or best[3] < config.min_fitness or (
-            second is not None and second[3] > (1 - config.min_margin) * best[3])
-    if used_global:
-        T_g = _fpfh_ransac(prepared_query, prepared_match, config)
-        try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
+        hypotheses = [(float(np.arctan2(initial[1, 0], initial[0, 0])), initial, initial, 1.0)]
+    else:
+        hypotheses = _search_hypotheses(prepared_query, prepared_match, config, yaw_guess)
 
     best, second = _best_and_rival(hypotheses, config)
     yaw_init, T_init, T, coarse_fitness = best
