@@ -99,11 +99,10 @@ def rss_mb() -> float:
 
 def sensor_rate_hz(times: np.ndarray | None, default: float = 10.0) -> float:
     """Scan rate from per-scan times (median interval); ``default`` without usable times."""
-    if times is None or len(times) < 2:
-        return default
-    dt_s = np.diff(np.asarray(times, dtype=np.float64))
-    dt_s = dt_s[dt_s > 0]
-    return float(1.0 / np.median(dt_s)) if len(dt_s) else default
+    from pgat_slam.odometry import scan_period
+
+    period = scan_period(times)
+    return 1.0 / period if period else default
 
 
 def percentile_ms(seconds: list[float], q: float) -> float:

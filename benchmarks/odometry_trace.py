@@ -59,14 +59,12 @@ def registrations(sequence, config, max_scans: int | None = None):
     """Register the sequence's scans with the odometry alone (pgat_slam.odometry.Odometry, the config's
     ``odometry`` section, the scan period taken from the timestamps as the pipeline does); yields, per scan,
     (index, points (N, 3), pose (4, 4), the Odometry, its failure count before the scan)."""
-    from pgat_slam.odometry import Odometry
+    from pgat_slam.odometry import Odometry, scan_period
 
     odo = Odometry(config.odometry)
     times = sequence.times
     n = len(sequence) if max_scans is None else min(max_scans, len(sequence))
-    if times is not None and len(times) > 1:
-        steps = np.diff(np.asarray(times, dtype=np.float64))
-        odo.set_scan_period(float(np.median(steps[steps > 0])) if np.any(steps > 0) else None)
+    odo.set_scan_period(scan_period(times))
     for i in range(n):
         points, stamps = sequence[i]
         failures = odo.health.failures

@@ -218,6 +218,15 @@ class OdometryConfig(BaseModel):
 _process_threads: int | None = None  # KISS-ICP's thread count, fixed by the first KissICP of this process
 
 
+def scan_period(times) -> float | None:
+    """The sensor's nominal scan period: the median positive step of per-scan ``times`` (s), None without one."""
+    if times is None or len(times) < 2:
+        return None
+    steps = np.diff(np.asarray(times, dtype=np.float64))
+    steps = steps[steps > 0]
+    return float(np.median(steps)) if len(steps) else None
+
+
 def pin_threads() -> None:
     """One thread for every library that sums in parallel (Open3D, FAISS, torch): reruns give the same bits."""
     import faiss

@@ -52,10 +52,6 @@ class InlineOdometry:
         pose = self._odometry.register(points, stamps, time=scan_time)
         return pose, time.perf_counter() - t0, self._odometry.health
 
-    @property
-    def pending(self) -> int:
-        return len(self._queue)
-
     def local_map(self) -> np.ndarray:
         """KISS-ICP's local map after the scans registered so far (keynodes.cloud: local_map)."""
         return self._odometry.local_map()
@@ -148,7 +144,6 @@ class OdometryProcess:
         self._outbox.put((config.model_dump_json(), period))
         self._writer = threading.Thread(target=self._write, name="pgat-slam odometry feeder", daemon=True)
         self._writer.start()
-        self.pending = 0
 
     def _write(self) -> None:
         stdin = self._process.stdin
@@ -162,7 +157,6 @@ class OdometryProcess:
 
     def submit(self, points: np.ndarray, stamps: np.ndarray, scan_time: float | None) -> None:
         self._outbox.put((points, stamps, scan_time))
-        self.pending += 1
 
     def result(self) -> tuple[np.ndarray, float, OdometryHealth]:
         """The next submitted scan's pose (4, 4), the seconds its registration took and the health after it."""
@@ -173,7 +167,6 @@ class OdometryProcess:
             raise RuntimeError(f"the odometry process ended unexpectedly (exit code {code})") from e
         if kind == "error":
             raise value
-        self.pending -= 1
         return value
 
     def close(self) -> None:

@@ -23,7 +23,7 @@ from pgat_slam.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
-from pgat_slam.odometry import OdometryHealth, pin_threads
+from pgat_slam.odometry import OdometryHealth, pin_threads, scan_period
 from pgat_slam.odometry_process import open_odometry
 from pgat_slam.output_folder import OutputExistsError  # noqa: F401  (re-exported)
 from pgat_slam.progress import PlainProgress
@@ -166,11 +166,7 @@ class SlamPipeline:
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
         self.sequence = sequence
         self.config = config
-        self._period: float | None = None  # median scan period, s
-        times = sequence.times
-        if times is not None and len(times) > 1:
-            steps = np.diff(np.asarray(times, dtype=np.float64))
-            self._period = float(np.median(steps[steps > 0])) if np.any(steps > 0) else None
+        self._period = scan_period(sequence.times)  # median scan period, s (None without times)
         # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)
         self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map",
                                        scans=len(sequence))
@@ -208,7 +204,8 @@ class SlamPipeline:
                    TextColumn("{task.fields[info]}")]
         live = self.progress and sys.stderr.isatty()
         plain = PlainProgress(self.sequence.name, n) if self.progress and not live else None
-        read: deque[ReadScan] = deque()
+        read: deque[ReadScan] = deque()  # scans read and handed to the odometry, not yet completed
+        next_read = 0
         try:
             with Progress(*columns, disable=not live, transient=False) as bar, self._deferred_stop():
                 task = bar.add_task(f"{self.sequence.name}", total=n, info="")
@@ -216,8 +213,9 @@ class SlamPipeline:
                     try:
                         if self._stop_requested:
                             raise KeyboardInterrupt
-                        while len(read) < ahead and (read[-1].index + 1 if read else i) < n:
-                            read.append(self._read(read[-1].index + 1 if read else i, odometry, times))
+                        while len(read) < ahead and next_read < n:
+                            read.append(self._read(next_read, odometry, times))
+                            next_read += 1
                         self._scan(read.popleft(), odometry, selector, times)
                     except KeyboardInterrupt:
                         if not self._consistent(i):  # raised half-way through a scan: nothing safe to keep

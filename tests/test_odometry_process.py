@@ -33,25 +33,23 @@ def test_poses_and_health_are_the_same_in_a_child_process(short_seq):
     try:
         for points, stamps in scans:  # all handed over before the first pose is taken
             child.submit(points, stamps, None)
-        assert child.pending == len(scans)
         for points, stamps in scans:
             here.submit(points, stamps, None)
             pose, seconds, health = here.result()
             pose_child, seconds_child, health_child = child.result()
             assert np.array_equal(pose, pose_child) and seconds_child > 0
             assert health_child.as_dict() == health.as_dict()
-        assert child.pending == 0
     finally:
         child.close()
 
 
 def test_an_error_in_the_child_is_raised_here():
+    """The child's own exception, type and message, not a report that the child died."""
     child = OdometryProcess(_config())
     try:
-        child.submit(np.zeros((50, 2)), np.array([]), None)  # not (N, 3)
-        with pytest.raises(Exception) as raised:
+        child.submit("not points", np.array([]), None)
+        with pytest.raises(ValueError, match="could not convert string to float"):
             child.result()
-        assert not isinstance(raised.value, (EOFError, KeyboardInterrupt))
     finally:
         child.close()
 
