@@ -89,6 +89,12 @@ def children_peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 
 
+def cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its ended (waited-for) children so far."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def rss_mb() -> float:
     """This process's current resident set size."""
     with contextlib.suppress(OSError, ValueError):
@@ -221,7 +227,7 @@ def bare_kiss_icp(spec: dict) -> dict:
     rss0 = rss_mb()
     poses = np.empty((n, 4, 4))
     pose = np.eye(4)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
     for i in range(n):
         points, stamps = seq[i]
         points = _finite(points)
@@ -229,9 +235,9 @@ def bare_kiss_icp(spec: dict) -> dict:
             odom.register_frame(points, stamps if stamps.size == len(points) else np.array([]))
             pose = odom.last_pose
         poses[i] = pose
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, cpu_s() - c0
     np.save(spec["poses_out"], poses)
-    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb()}
+    return {"scans": n, "wall_s": wall, "cpu_s": cpu, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb()}
 
 
 def kiss_slam_worker(spec: dict) -> dict:
@@ -258,14 +264,14 @@ def kiss_slam_worker(spec: dict) -> dict:
 
         slam.closer.compute = recording_compute
         rss0 = rss_mb()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         for i in range(n):
             points, stamps = seq[i]
             slam.process_scan(_finite(points), stamps if stamps.size == len(points) else np.array([]))
         slam.generate_new_node()
         slam.local_map_graph.erase_last_local_map()
         poses, _ = slam.fine_grained_optimization()
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, cpu_s() - c0
     poses = np.asarray(poses)
     np.save(spec["poses_out"], poses)
     # scan index of each local map's key pose: poses = [I] + traj_0[1:] + traj_1[1:] + ...
@@ -274,7 +280,7 @@ def kiss_slam_worker(spec: dict) -> dict:
         starts[int(local_map.id)] = s
         s += len(local_map.local_trajectory) - 1
     closures = [{"ref_scan": starts[a], "query_scan": starts[b], "T_query_ref": T.tolist()} for a, b, T in accepted]
-    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb(),
+    return {"scans": n, "wall_s": wall, "cpu_s": cpu, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb(),
             "local_maps": len(starts), "closures": closures}
 
 

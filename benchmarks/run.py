@@ -78,7 +78,7 @@ def _time_forward(model) -> list[float]:
 
 def pgat_slam_worker(spec: dict) -> dict:
     """One pipeline run with one back end; returns wall time, stage timings, memory and loop statistics."""
-    from benchmarks.common import children_peak_rss_mb, open_spec_sequence, peak_rss_mb
+    from benchmarks.common import children_peak_rss_mb, cpu_s, open_spec_sequence, peak_rss_mb
     from pgat_slam.assessment import evaluate
     from pgat_slam.config import Config
     from pipelines.slam import SlamPipeline
@@ -100,9 +100,9 @@ def pgat_slam_worker(spec: dict) -> dict:
         tmp = tempfile.TemporaryDirectory(prefix="pgat-bench-rrd-")
         pipeline.logger = PipelineRerunLogger(Path(tmp.name) / "bench.rrd", spawn=False, config=cfg)
     rss0 = rss_mb()
-    t0 = time.perf_counter()
-    pipeline.run(max_scans=n)
-    wall = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), cpu_s()
+    pipeline.run(max_scans=n)  # returns once its odometry process has ended: its CPU time is counted
+    wall, cpu = time.perf_counter() - t0, cpu_s() - c0
     if pipeline.logger is not None:
         pipeline.logger.close()
         tmp.cleanup()
@@ -117,7 +117,7 @@ def pgat_slam_worker(spec: dict) -> dict:
     if forward is not None:
         stages["pgat_forward"] = forward[0]
     # the odometry process has ended (pipeline.run waits for it): its peak is counted with this process's
-    return {"scans": n, "wall_s": wall, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb() + children_peak_rss_mb(),
+    return {"scans": n, "wall_s": wall, "cpu_s": cpu, "rss_start_mb": rss0, "peak_rss_mb": peak_rss_mb() + children_peak_rss_mb(),
             "keynodes": len(front.keynode_scans), "stages_s": stages, "loops": loops}
 
 
@@ -298,6 +298,8 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
         fps = [r["fps"] for r in results]
         last = results[-1]
         row = {"fps_median": float(np.median(fps)), "fps_runs": fps, "realtime_factor": float(np.median(fps)) / rate,
+               "cpu_ms_per_scan": float(np.median([r["cpu_s"] for r in results])) * 1e3 / n
+               if all("cpu_s" in r for r in results) else None,
                "peak_rss_mb": max(r["peak_rss_mb"] for r in results),
                "rss_growth_mb": max(r["peak_rss_mb"] - r["rss_start_mb"] for r in results),
                "trajectory": _trajectory(gt, last["poses"])}
@@ -330,6 +332,8 @@ def _report(seq_name, path, n, rate, machine, runs, gt, cfg, repeats, notes, rer
             "definitions": {
                 "fps": "scans / wall time of the scan loop (reading included, interpreter start and imports excluded)",
                 "realtime_factor": "fps / sensor rate (>1: faster than the sensor)",
+                "cpu_ms_per_scan": "CPU time (user + system, every thread, the odometry process included) of the scan "
+                                   "loop / scans: what the variant costs the machine, whatever the cores",
                 "peak_rss_mb": "peak resident memory of the variant's own process (imports included), plus its odometry "
                                "process's where it has one (odometry.process)",
                 "rss_growth_mb": "peak RSS minus RSS just before the scan loop",
@@ -349,27 +353,30 @@ def summary_rows(report: dict) -> list[list[str]]:
     for name, r in report["variants"].items():
         t, loops = r["trajectory"], r.get("loops", {})
         rows.append([name, _f(r["fps_median"], ".1f"), _f(r["fps_ratio_to_kiss_icp"], ".2f") + "x",
-                     _f(r["realtime_factor"], ".2f"), _f(r["peak_rss_mb"], ".0f"), _f(r["rss_growth_mb"], ".0f"),
+                     _f(r["realtime_factor"], ".2f"), _f(r.get("cpu_ms_per_scan"), ".0f"), _f(r["peak_rss_mb"], ".0f"),
+                     _f(r["rss_growth_mb"], ".0f"),
                      _f(t.get("ate_m")), _f(t.get("rpe_trans_m")), _f(t.get("rpe_trans_pct")),
                      "/".join(_f(loops.get(k), "d") for k in ("kept", "true", "false")) if loops else "-"])
     return rows
 
 
-SUMMARY_COLUMNS = ("variant", "scans/s", "vs KISS-ICP", "real-time x", "peak RSS [MB]", "RSS growth [MB]",
-                   "ATE [m]", "RPE@10m [m]", "RPE [%]", "loops kept/true/false")
+SUMMARY_COLUMNS = ("variant", "scans/s", "vs KISS-ICP", "real-time x", "CPU ms/scan", "peak RSS [MB]",
+                   "RSS growth [MB]", "ATE [m]", "RPE@10m [m]", "RPE [%]", "loops kept/true/false")
 STAGE_ORDER = (*STAGES, "other")
+OPTIONAL_STAGES = {"odometry_wait": "  waiting for the odometry (its own process)",
+                   "pgat_forward": "  of which P-GAT forward"}  # rows shown only where a variant has them
 
 
 def stage_rows(report: dict) -> list[list[str]]:
     names = list(report["stages"])
     rows = []
-    for stage in (*STAGE_ORDER[:2], "odometry_wait", *STAGE_ORDER[2:], "pgat_forward", "total"):
+    order = list(STAGE_ORDER)
+    order.insert(order.index("odometry") + 1, "odometry_wait")
+    for stage in (*order, "pgat_forward", "total"):
         vals = [report["stages"][n].get(stage) for n in names]
-        if stage in ("pgat_forward", "odometry_wait") and all(v is None for v in vals):
+        if stage in OPTIONAL_STAGES and all(v is None for v in vals):
             continue
-        label = {"pgat_forward": "  of which P-GAT forward",
-                 "odometry_wait": "  waiting for the odometry (its own process)"}.get(stage, stage)
-        rows.append([label] + [_f(v, ".2f") for v in vals])
+        rows.append([OPTIONAL_STAGES.get(stage, stage)] + [_f(v, ".2f") for v in vals])
     return rows
 
 
