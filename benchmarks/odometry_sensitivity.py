@@ -15,6 +15,7 @@ nothing is written next to the sequence. Outputs in OUT: odometry_sensitivity.js
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -75,7 +76,9 @@ def sensitivity(sequence, config, replicas: int, noise_m: float, max_scans: int 
         noise = 0.0 if k == 0 else noise_m
         seq = sequence if k == 0 else Perturbed(sequence, noise_m, seed=k)
         console.log(f"run {k + 1}/{replicas + 1}: " + ("the sequence as it is" if k == 0 else f"noise seed {k}"))
+        cpu0 = time.process_time()  # this process's CPU, every thread: the registrations (and reading the scans)
         run = {"replica": k, "noise_mm": noise * 1e3, **summarise(trace(seq, config, max_scans))}
+        run["cpu_ms_per_scan"] = 1e3 * (time.process_time() - cpu0) / max(run["scans"], 1)
         for column, (spec, python) in baselines.items():
             run[column] = worker_ate({**spec, **source, "max_scans": max_scans, "noise_m": noise, "noise_seed": k},
                                      sequence.gt_poses, python)
@@ -94,15 +97,16 @@ def to_markdown(report: dict) -> str:
              f"`{report['command']}`: {m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average "
              f"{m['load_average_1_5_15']} at the start; commit {m['git_commit']}. Config: {report['config'] or 'default'}. Each replica moves every point by "
              f"N(0, {report['noise_mm']:g} mm) per coordinate (its own seed).", "",
-             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations | KISS-SLAM ATE [m] | "
-             "KISS-ICP alone ATE [m] |", "|---|---|---|---|---|---|---|"]
+             "| run | noise [mm] | ATE [m] | largest rotation error [deg] | failed registrations | CPU ms / scan | "
+             "KISS-SLAM ATE [m] | KISS-ICP alone ATE [m] |", "|---|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
         ate = "-" if r["ate_m"] is None else f"{r['ate_m']:.2f}"
         rot = "-" if r["max_rot_deg"] is None else f"{r['max_rot_deg']:.1f}"
         ks = f"{r['kiss_slam_ate_m']:.2f}" if "kiss_slam_ate_m" in r else "-"
         bk = f"{r['bare_kiss_icp_ate_m']:.2f}" if "bare_kiss_icp_ate_m" in r else "-"
+        cpu = f"{r['cpu_ms_per_scan']:.0f}" if "cpu_ms_per_scan" in r else "-"
         lines.append(f"| {'as recorded' if r['replica'] == 0 else 'replica ' + str(r['replica'])} | {r['noise_mm']:g} | "
-                     f"{ate} | {rot} | {r['failures']} | {ks} | {bk} |")
+                     f"{ate} | {rot} | {r['failures']} | {cpu} | {ks} | {bk} |")
     s = report["spread"]
     if s:
         lines += ["", f"ATE {s['ate_m_min']:.2f}-{s['ate_m_max']:.2f} m, largest rotation error "

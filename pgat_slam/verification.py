@@ -312,7 +312,8 @@ def structure_mask(points: np.ndarray, cell: float, height: float) -> np.ndarray
     if len(points) == 0:
         return np.zeros(0, bool)
     ij = np.floor(points[:, :2] / cell).astype(np.int64)
-    _, column = np.unique(ij, axis=0, return_inverse=True)
+    ij -= ij.min(axis=0)
+    _, column = np.unique(ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1], return_inverse=True)  # 1-D: far faster than axis=0
     column = column.ravel()
     lowest = np.full(column.max() + 1, np.inf)
     np.minimum.at(lowest, column, points[:, 2])

@@ -188,7 +188,7 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
     assert 0 < np.abs(a[:, :3] - raw[:, :3]).max() < 1e-3 and not np.array_equal(Perturbed(seq, 1e-4, seed=2)[3][0], a)
     report = sensitivity(seq, load_config(), replicas=1, noise_m=1e-4, max_scans=12)
     assert [r["replica"] for r in report["runs"]] == [0, 1] and all(r["scans"] == 12 for r in report["runs"])
-    assert all(np.isfinite(r["ate_m"]) and r["max_rot_deg"] >= 0 for r in report["runs"])
+    assert all(np.isfinite(r["ate_m"]) and r["max_rot_deg"] >= 0 and r["cpu_ms_per_scan"] > 0 for r in report["runs"])
     assert report["spread"]["ate_m_min"] <= report["spread"]["ate_m_max"]
     md = to_markdown({"sequence": "tiny", "config": None, "noise_mm": 0.1, "command": "x", "machine": machine_info(), **report})
     assert "replica 1" in md and "as recorded" in md
