@@ -1,6 +1,6 @@
 """Place recognition: base descriptor vs P-GAT (AR@1, AR@1%) on held-out simulated worlds and KITTI BEV.
 
-    python -m benchmarks.place_recognition [--quick] [--parts sim,kitti,cross,ablation,throughput]
+    python -m benchmarks.place_recognition [--quick] [--parts sim,kitti,cross,ablation,deviations,throughput]
 
 Parts:
 - ``sim``: the shipped checkpoint (or ``--checkpoint``) on world seeds it never saw (7, 8, and the demo
@@ -10,6 +10,9 @@ Parts:
 - ``cross``: P-GAT trained on simulated BEV descriptors only, tested on KITTI 05 and 06.
 - ``ablation``: short trainings on the simulated training worlds, tested on the held-out worlds:
   positional encoding off, intra only, inter only, both; subgraph travel 50 / 100 / 200 m.
+- ``deviations``: short trainings on the simulated training worlds, tested on the held-out worlds: the
+  ``pgat-slam train`` recipe, and the recipe with one of its departures from the paper's training settings
+  reverted (positive rate, learning rate, batch size, negative distance, loss balancing).
 - ``throughput``: training and inference pairs/s of the small model, peak RSS.
 Every training here is short (``--epochs`` x ``--pairs`` pairs, minutes on 2 CPU cores) and says so in
 the results. Results: ``benchmarks/results/place_recognition.{json,md}``. KITTI parts are skipped with a
@@ -60,16 +63,17 @@ def evaluate(model: PGAT, seqs: list[KeynodeSequence], protocol: str, window: fl
 
 
 def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encoder: str, window: float = 100.0,
-                model: PGATConfig | None = None, one_run: bool = False) -> tuple[PGAT, dict]:
+                model: PGATConfig | None = None, one_run: bool = False, **train: object) -> tuple[PGAT, dict]:
     """A short training with the `pgat-slam train` recipe; ``one_run``: a single run, no cross-run pairs and
-    no validation split."""
+    no validation split; ``train``: other TrainConfig fields to set."""
     out = work / f"{name}.pt"
     t0 = time.perf_counter()
     settings = LearningConfig()
     settings.data.encoder = encoder
-    set_options(settings.train, "train", epochs=args.epochs, pairs_per_epoch=args.pairs, max_travel=window, device="cpu",
-                balanced_loss=args.balanced_loss, threads=args.threads,
-                **({"cross_run": False, "val_fraction": 0.0, "selection": "last"} if one_run else {}))
+    options = {"epochs": args.epochs, "pairs_per_epoch": args.pairs, "max_travel": window, "device": "cpu",
+               "balanced_loss": args.balanced_loss, "threads": args.threads, "seed": args.seed}
+    options |= {"cross_run": False, "val_fraction": 0.0, "selection": "last"} if one_run else {}
+    set_options(settings.train, "train", **(options | train))
     history = train_command(out, settings, sequences=seqs, model=model, progress=False)
     model, _ = load_checkpoint(out)
     info = {"train_s": round(time.perf_counter() - t0, 1), "train_pairs": args.epochs * args.pairs,
@@ -164,6 +168,34 @@ def part_ablation(args, results: dict, work: Path) -> None:
     results["ablation"] = {"train": "worlds 1-6 x sessions 0-2 x variants 0-1 (scancontext)", "test": "worlds 7, 8", "rows": rows}
 
 
+# The `pgat-slam train` recipe's departures from the paper's training settings (Section IV-C; the README's table of
+# deviations), each measured by putting the paper's value (or, where the paper gives none, its reference code's) back
+# into one otherwise unchanged short training.
+DEVIATIONS: list[tuple[str, dict]] = [
+    ("the recipe (positive rate 0.5, lr 5e-4, batch 128, negatives >= 25 m, balanced loss)", {}),
+    ("paper: positive rate 0.3", {"positive_rate": 0.3}),
+    ("paper: learning rate 1e-4", {"lr": 1e-4}),
+    ("paper: batch size 256", {"batch_size": 256}),
+    ("reference code: negatives >= 50 m", {"neg_radius": 50.0}),
+    ("paper: plain BCE (no balancing)", {"balanced_loss": False}),
+]
+
+
+def part_deviations(args, results: dict, work: Path) -> None:
+    """Each deviation from the paper's training settings reverted alone; the model of the last epoch (no selection:
+    the residual head's AR@1 selection would hide a worse training behind the untrained model, which is the base)."""
+    train = sim_sequences(DEFAULT_TRAIN_WORLDS, range(3), range(2))
+    test = sim_sequences(HELD_OUT, range(3), range(2))
+    rows = []
+    for k, (name, overrides) in enumerate(DEVIATIONS):
+        model, info = short_train(work, f"deviation-{k}", train, args, "scancontext", selection="last", **overrides)
+        for protocol in ("multi-session", "single-session"):
+            rows.append(row(f"{name}, {protocol}", evaluate(model, test, protocol, 100.0), **info))
+            log(f"deviations {rows[-1]}")
+    results["deviations"] = {"train": "worlds 1-6 x sessions 0-2 x variants 0-1 (scancontext), the last epoch",
+                             "test": "worlds 7, 8", "seed": args.seed, "rows": rows}
+
+
 def part_throughput(args, results: dict) -> None:
     seqs = sim_sequences(HELD_OUT, range(3), range(1))
     index = SubgraphIndex.build(seqs, 100.0)
@@ -194,7 +226,8 @@ def part_throughput(args, results: dict) -> None:
     results["throughput"] = out
 
 
-PART_KEYS = {"sim": "sim", "kitti": "kitti", "cross": "cross_domain", "ablation": "ablation", "throughput": "throughput"}
+PART_KEYS = {"sim": "sim", "kitti": "kitti", "cross": "cross_domain", "ablation": "ablation", "deviations": "deviations",
+             "throughput": "throughput"}
 PART_KEYS_INV = {v: k for k, v in PART_KEYS.items()}
 
 
@@ -205,7 +238,8 @@ def markdown(results: dict) -> str:
     if "note" in results:  # parts merged from several runs: each part's "run" line says how it was made
         lines[2] = f"Merged results: {results['note']}."
     for key, title in (("sim", "Held-out simulated worlds (shipped checkpoint, Scan Context)"), ("kitti", "KITTI BEV"),
-                       ("cross_domain", "Cross-domain: trained on simulation only, tested on KITTI"), ("ablation", "Ablations (short trainings)")):  # fmt: skip
+                       ("cross_domain", "Cross-domain: trained on simulation only, tested on KITTI"), ("ablation", "Ablations (short trainings)"),
+                       ("deviations", "Deviations from the paper's training settings, each reverted alone (short trainings)")):  # fmt: skip
         if key not in results:
             continue
         part = results[key]
@@ -231,6 +265,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--pairs", type=int, default=1024, help="subgraph pairs per epoch in short trainings")
     p.add_argument("--balanced-loss", action=argparse.BooleanOptionalAction, default=True,
                    help="short trainings weigh positive and negative pairs equally (the shipped recipe; paper: off)")
+    p.add_argument("--seed", type=int, default=0, help="training seed of the short trainings")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest for small batches)")
     p.add_argument("--work", default=None, help="folder for the short trainings' checkpoints (default: a temp folder)")
     p.add_argument("--out", default=str(RESULTS), help="results folder")
@@ -252,6 +287,7 @@ def main(argv: list[str] | None = None) -> dict:
                "skipped": []}  # fmt: skip
     runners = {"sim": lambda: part_sim(args, results), "kitti": lambda: part_kitti(args, results, work),
                "cross": lambda: part_cross(args, results, work), "ablation": lambda: part_ablation(args, results, work),
+               "deviations": lambda: part_deviations(args, results, work),
                "throughput": lambda: part_throughput(args, results)}  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

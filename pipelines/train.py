@@ -114,7 +114,7 @@ def train_command(
     dim = sequences[0].descriptor_dim
     m = settings.model
     model_cfg = model or model_preset(m.preset, dim, m.identity_init, score_head=m.score_head, frame=m.frame,
-                                      correction_init=m.correction_init, context=m.context)
+                                      correction_init=m.correction_init, context=m.context, yaw_invariant=m.yaw_invariant)
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1

@@ -235,3 +235,32 @@ def test_session_drift_compares_error_fields():
     assert same[0]["correlation"] == pytest.approx(1.0)
     assert same[0]["average_rms_m"] == pytest.approx(np.sqrt(np.mean(np.sum(e**2, axis=1))))
     assert opposite[0]["correlation"] == pytest.approx(-1.0) and opposite[0]["average_rms_m"] == pytest.approx(0.0)
+
+
+def test_deviations_part_trains_the_recipe_and_each_paper_setting_alone(monkeypatch, tmp_path):
+    import argparse
+
+    import benchmarks.place_recognition as pr
+
+    seen = []
+
+    def fake_train(out, settings, sequences=None, model=None, progress=True):
+        seen.append(settings.train.model_copy())
+        return {"val_loss": [0.5]}
+
+    monkeypatch.setattr(pr, "sim_sequences", lambda *a, **k: ["a-sequence"])
+    monkeypatch.setattr(pr, "train_command", fake_train)
+    monkeypatch.setattr(pr, "load_checkpoint", lambda out: (None, {}))
+    report = {"ar1": 50.0, "ar1_percent": 60.0, "num_queries": 10}
+    monkeypatch.setattr(pr, "evaluate", lambda model, seqs, protocol, window: {"base": report, "pgat": report})
+    args = argparse.Namespace(epochs=2, pairs=16, balanced_loss=True, threads=1, seed=3)
+    results: dict = {}
+    pr.part_deviations(args, results, tmp_path)
+    assert len(seen) == len(pr.DEVIATIONS) and len(results["deviations"]["rows"]) == 2 * len(pr.DEVIATIONS)
+    recipe = seen[0]
+    assert recipe.selection == "last" and recipe.seed == 3 and (recipe.epochs, recipe.pairs_per_epoch) == (2, 16)
+    for cfg, (name, overrides) in zip(seen[1:], pr.DEVIATIONS[1:]):
+        changed = {k for k in type(cfg).model_fields if getattr(cfg, k) != getattr(recipe, k)}
+        assert changed == set(overrides), name  # one setting reverted, everything else the recipe
+    assert "paper: positive rate 0.3" in pr.markdown({**results, "started": "x", "mode": "full", "epochs": 2, "pairs": 16,
+                                                      "threads": 1, "peak_rss_mb": 1, "skipped": []})

@@ -122,3 +122,25 @@ def test_cli_train_reads_the_config_file_and_its_options_override_it(tmp_path, m
     assert (s.train.epochs, s.train.lr, s.train.balanced_loss, s.data.encoder) == (3, 0.002, False, "bev-polar")
     assert s.train.max_travel == TrainConfig().max_travel  # not given anywhere: the typed default
 
+
+
+def test_the_paper_recipe_file_gives_the_papers_model_and_training_settings(tmp_path):
+    from pathlib import Path
+
+    from pipelines.train import model_preset
+
+    cfg = load_learning_config(Path(__file__).parents[1] / "configs" / "training" / "paper.yaml")
+    t = cfg.train
+    assert (t.positive_rate, t.lr, t.batch_size, t.max_travel, t.balanced_loss, t.selection) == (0.3, 1e-4, 256, 200.0, False, "last")
+    m = model_preset(cfg.model.preset, 256, score_head=cfg.model.score_head, yaw_invariant=cfg.model.yaw_invariant)
+    assert (m.num_layers, m.num_heads, m.width, m.score_head, m.yaw_invariant) == (9, 4, 256, "cosine", False)
+    # train_command builds its model with the choice's yaw_invariant (the paper's features: centred and scaled only)
+    runs = make_synthetic_runs(num_runs=2, length_m=200.0, descriptor_dim=32, seed=1)
+    settings = LearningConfig()
+    settings.data.encoder = "toy"
+    settings.model.yaw_invariant = False
+    settings.train = TrainConfig(epochs=1, pairs_per_epoch=8, batch_size=8, max_travel=60.0, device="cpu", threads=1,
+                                 val_fraction=0.0, selection="last")
+    train_command(tmp_path / "m.pt", settings, sequences=runs, progress=False)
+    model, _ = load_checkpoint(tmp_path / "m.pt", descriptor_dim=32, encoder="toy")
+    assert model.cfg.yaw_invariant is False

@@ -31,11 +31,11 @@ class TrainConfig(BaseModel):
 
     seed: int = Field(0, description="seed of pair sampling, augmentation and initialisation")
     epochs: int = Field(30, ge=1, description="number of epochs")
-    pairs_per_epoch: int = Field(2048, ge=1, description="subgraph pairs sampled per epoch (paper: 4096)")
+    pairs_per_epoch: int = Field(2048, ge=1, description="subgraph pairs sampled per epoch (the paper gives none)")
     batch_size: int = Field(128, ge=1, description="subgraph pairs per step (paper: 256)")
     lr: float = Field(5e-4, gt=0, description="Adam learning rate, no decay (paper: 1e-4)")
-    pos_radius: float = Field(10.0, gt=0, description="metres; keynode pairs closer are positives (paper: 10)")
-    neg_radius: float = Field(25.0, gt=0, description="metres; pairs at least this far are negatives (the evaluation radius; paper: 50)")
+    pos_radius: float = Field(10.0, gt=0, description="metres; keynode pairs closer are positives (the paper gives none; its reference code: 10)")
+    neg_radius: float = Field(25.0, gt=0, description="metres; pairs at least this far are negatives (the evaluation radius; the paper gives none, its reference code: 50)")
     max_travel: float = Field(100.0, gt=0, description="metres of travel per subgraph (the live detector's window_m; paper: 200)")
     max_nodes: int | None = Field(None, ge=1, description="cap on keynodes per subgraph (dense keynodes)")
     positive_rate: float = Field(0.5, ge=0, le=1, description="share of pairs forced to hold a positive (paper: 0.3)")
@@ -127,6 +127,8 @@ class ModelChoice(BaseModel):
     identity_init: bool = Field(False, description="start the model at the base descriptor's scores")
     score_head: Literal["residual", "cosine"] = Field("residual", description="base cosine + learned correction, or the paper's")
     frame: Literal["relative", "principal_axis"] = Field("relative", description="yaw-invariant position features")
+    yaw_invariant: bool = Field(True, description="false: the paper's position features, centred and scaled only "
+                                "(a rotation of the odometry frame changes them; frame is then unused)")
     correction_init: float = Field(0.0, description="residual head: initial weight of P-GAT's correction (0 = the base)")
     context: int = Field(0, ge=0, le=16, description="residual head: aligned neighbours +-1..L the base term compares "
                          "along the subgraphs (pgat_slam.model.aligned_context; learned weights start at 0 = the base)")
