@@ -24,8 +24,10 @@ KITTI_ENCODER = "bev-fourier"
 
 
 class TrainConfig(BaseModel):
-    """How to train P-GAT. The defaults are the ``pgat-slam train`` recipe (the shipped checkpoint's but
-    for its 50 epochs); the paper's values are given where they differ."""
+    """How to train P-GAT. The defaults are the ``pgat-slam train`` recipe; the shipped checkpoint was made in
+    two stages (50 cosine-head epochs, then a residual-head warm start validated on a held-out world: README,
+    "The shipped checkpoint"). The paper's values are given where they differ (where it gives none, its
+    reference code's)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
