@@ -212,6 +212,8 @@ def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, ru
     sel = hist["selection"]
     first = sel["epochs"][0]
     assert first["epoch"] == 0 and first["model"] == first["base"] == sel["base"]  # untrained = base ranking
+    # a validation without single-session queries (the SLAM case) says so in the record
+    assert ("note" in sel) == ("single-session" not in first), sel
     assert [e["epoch"] for e in sel["epochs"]] == [0, 2, 4]
     assert sel["chosen"] == max(sel["base"], *(e["model"] for e in sel["epochs"]))
     model, meta = load_checkpoint(cfg.checkpoint)
@@ -326,3 +328,11 @@ def test_logistic_fit_recovers_a_slope_and_stays_finite_when_the_labels_separate
     assert math.isfinite(a) and a * float(x.std()) < 50
     assert fit_logistic(x, torch.zeros_like(x), torch.ones_like(x)) is None  # one class: nothing to fit
     assert fit_logistic(x, 1 - separated, torch.ones_like(x)) is None  # falling with the cosine: not a base ranking
+
+
+def test_a_selection_blind_to_the_single_session_case_says_so(tmp_path, runs, capsys):
+    """Run tails too short for a revisit 100 m behind: validation holds multi-session queries only."""
+    cfg = tiny_train(tmp_path, epochs=1, selection="ar1", select_every=1, val_fraction=0.05, val_split="time")
+    sel = train(runs, tiny_model(), cfg, progress=False, encoder="toy")["selection"]
+    assert "single-session" not in sel["epochs"][0] and "multi-session" in sel["epochs"][0]
+    assert "no single-session query" in sel["note"] and "no single-session query" in capsys.readouterr().err

@@ -319,6 +319,11 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
         selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
                      "epochs": [*earlier], "chosen_epoch": start, "chosen": -1.0}
+        if "single-session" not in first:  # e.g. run tails (val_split time) too short to hold a revisit
+            selection["note"] = ("the validation keynodes hold no single-session query: the selection sees "
+                                 "multi-session only (val_split 'run' holds out whole runs)")
+            if rank == 0:
+                print(f"warning: {selection['note']}", file=sys.stderr, flush=True)
         best_state = _select(selection, scores, start, model)
     net = model
     if world > 1:
