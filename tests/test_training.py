@@ -123,6 +123,19 @@ def test_splits_share_no_keynode(runs, split):
         assert set(index.window_run[va]) == {2}
 
 
+def test_auto_split_holds_out_whole_runs_once_there_are_enough(runs):
+    """Run tails rarely hold a revisit, so with many runs whole ones are held out (the single-session case is validated)."""
+    from pgat_slam.learning.training import AUTO_RUN_SPLIT_MIN_RUNS
+
+    few = SubgraphIndex.build(runs, 200.0)  # 3 runs: each run's tail
+    assert all((a == b).all() for a, b in zip(split_windows(few, TrainConfig(val_split="auto")),
+                                             split_windows(few, TrainConfig(val_split="time"))))
+    many = SubgraphIndex.build(make_synthetic_runs(num_runs=AUTO_RUN_SPLIT_MIN_RUNS, length_m=400.0, descriptor_dim=DIM,
+                                                   seed=1), 200.0)
+    auto, run = split_windows(many, TrainConfig(val_split="auto")), split_windows(many, TrainConfig(val_split="run"))
+    assert all((a == b).all() for a, b in zip(auto, run)) and set(many.window_run[auto[1]]) == {AUTO_RUN_SPLIT_MIN_RUNS - 1}
+
+
 # -- training, checkpoints, resume ----------------------------------------------------------------------
 
 

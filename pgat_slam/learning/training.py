@@ -61,12 +61,16 @@ def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced:
     return 0.5 * ((bce * y).sum() / pos.sum().clamp_min(1.0) + (bce * (1 - y)).sum() / neg.sum().clamp_min(1.0))
 
 
+# val_split "auto" holds out whole runs from this many runs on (several runs then remain to pair), each run's tail below
+AUTO_RUN_SPLIT_MIN_RUNS = 5
+
+
 def split_windows(index: SubgraphIndex, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
     """(W,) bool masks of training and validation windows (no shared keynodes)."""
     num_runs = int(index.run.max()) + 1
     if cfg.val_fraction == 0:
         val_node = np.zeros(len(index.run), bool)
-    elif cfg.val_split == "run":
+    elif cfg.val_split == "run" or (cfg.val_split == "auto" and num_runs >= AUTO_RUN_SPLIT_MIN_RUNS):
         if num_runs < 2:
             raise ValueError("val_split='run' needs at least 2 runs; use val_split='time'")
         num_val = min(num_runs - 1, max(1, round(cfg.val_fraction * num_runs)))
