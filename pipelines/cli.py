@@ -331,7 +331,7 @@ def train(
     selection: Optional[str] = typer.Option(None, help="ar1: keep the model (untrained included) with the best validation "
                                             f"AR@1; last: the last epoch (default {LEARNING.train.selection})"),
     select_every: Optional[int] = typer.Option(None, help=f"epochs between validation AR@1 measurements (default {LEARNING.train.select_every})"),
-    val_split: Optional[str] = typer.Option(None, help=f"validation: each run's tail (time) or whole runs (run) (default {LEARNING.train.val_split})"),
+    val_split: Optional[str] = typer.Option(None, help=f"validation: each run's tail (time), whole runs (run), or auto: whole runs from 5 runs on (default {LEARNING.train.val_split})"),
     score_head: Optional[str] = typer.Option(None, help=f"residual (base cosine + learned correction) or cosine (paper) (default {LEARNING.model.score_head})"),
     frame: Optional[str] = typer.Option(None, help=f"position features: relative or principal_axis (older checkpoints) (default {LEARNING.model.frame})"),
     correction_init: Optional[float] = typer.Option(None, help=f"residual head: initial correction weight (default {LEARNING.model.correction_init:g}, the base)"),

@@ -52,9 +52,8 @@ class TrainConfig(BaseModel):
     val_fraction: float = Field(0.2, ge=0, lt=1, description="share held out for validation (0 = none)")
     val_split: Literal["auto", "time", "run"] = Field(
         "auto", description="hold out each run's tail (time), or whole runs (run: the last val_fraction of them); auto: "
-        "run where there are at least 5 runs (several then remain to pair), else time. A run's tail rarely holds a revisit 100 m behind, so with "
-        "time the AR@1 selection sees multi-session only (50 epochs on worlds 1-6: 40.2 held-out single-session "
-        "AR@1 with time, 66.8 with run; base 45.3)")
+        "run where there are at least 5 runs (several then remain to pair), else time. A run's tail rarely holds a "
+        "revisit 100 m behind, so with time the AR@1 selection sees multi-session only (README, P-GAT section)")
     val_pairs: int = Field(512, ge=1, description="fixed validation pairs evaluated after each epoch")
     selection: Literal["ar1", "last"] = Field(
         "ar1", description="ar1: keep the model (untrained one included) with the best validation AR@1; last: the last epoch"
