@@ -35,15 +35,23 @@ class KeynodeConfig(BaseModel):
     cloud_range: float = Field(80.0, gt=0, description="m, crop of the keynode cloud around the keynode")
 
 
+def cell_keys(points: np.ndarray, cell: float) -> np.ndarray:
+    """(N,) one int64 per ``cell``-sized grid cell of ``points`` (N, k): equal keys, same cell. np.unique on these
+    is far faster than on the (N, k) cell indices with axis=0. Keys are comparable within one call only."""
+    ijk = np.floor(points / cell).astype(np.int64)  # (N, k)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    flat = ijk[:, 0]
+    for d in range(1, ijk.shape[1]):
+        flat = flat * span[d] + ijk[:, d]
+    return flat
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel (the first one seen), order preserved."""
     if voxel <= 0 or len(points) == 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)  # (N, 3)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]  # one integer per voxel (1-D unique is fast)
-    _, first = np.unique(flat, return_index=True)  # first occurrence of each voxel
+    _, first = np.unique(cell_keys(points, voxel), return_index=True)  # first occurrence of each voxel
     return points[np.sort(first)]
 
 

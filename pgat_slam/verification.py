@@ -53,6 +53,7 @@ from pgat_slam.descriptors import (
     shift_distances,
     shift_to_yaw,
 )
+from pgat_slam.keynodes import cell_keys
 from pgat_slam.lazy import LazyModule
 from pgat_slam.metrics import pose_difference
 from pgat_slam.types import Verification
@@ -311,9 +312,7 @@ def structure_mask(points: np.ndarray, cell: float, height: float) -> np.ndarray
     """
     if len(points) == 0:
         return np.zeros(0, bool)
-    ij = np.floor(points[:, :2] / cell).astype(np.int64)
-    ij -= ij.min(axis=0)
-    _, column = np.unique(ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1], return_inverse=True)  # 1-D: far faster than axis=0
+    _, column = np.unique(cell_keys(points[:, :2], cell), return_inverse=True)
     column = column.ravel()
     lowest = np.full(column.max() + 1, np.inf)
     np.minimum.at(lowest, column, points[:, 2])
