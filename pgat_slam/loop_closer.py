@@ -145,17 +145,17 @@ class LoopCloser:
             out_of_reach = self._out_of_reach(q, match)
             carried = None if out_of_reach else self._carried_over(q, match)
             tracked = None if carried is None else carried[0]
+            on_scans = self.config.verification.refine_on_scans and q in self._scans and match in self._scans
             if out_of_reach:
                 v = rejected(out_of_reach)
             elif carried is not None:  # one ICP from the estimate a committed closure nearby carries over
-                v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
-                           initial=carried[1])
+                v = self._verify_carried(q, match, carried[1], on_scans)
                 if not v.accepted:
                     v = replace(v, reason=f"from the estimate of closure {tracked}: {v.reason}")
             else:
                 v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
                            yaw_guess=cand.yaw_guess)
-            if v.accepted and self.config.verification.refine_on_scans and q in self._scans and match in self._scans:
+            if v.accepted and on_scans:
                 v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), v.T_match_query,
                                     self.config.verification, v.margin, v.yaw_init)
                 if not v.accepted:
@@ -188,6 +188,17 @@ class LoopCloser:
                                       cand.score, cand.detector, v)
                 closures += self._check_pcm(q, match, closure)
         return closures
+
+    def _verify_carried(self, q: int, match: int, estimate: np.ndarray, on_scans: bool) -> Verification:
+        """Registration of the keynode clouds from a carried-over estimate; where the closure must also pass on the
+        keynodes' own scans, that cheaper test (a few thousand points against the submaps' tens of thousands) runs
+        first from the same estimate, so a candidate the scans reject costs no submap registration."""
+        cfg = self.config.verification
+        if on_scans:
+            v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), estimate, cfg)
+            if not v.accepted:
+                return replace(v, reason=f"keynode scans: {v.reason}")
+        return verify(self._ready("cloud", q), self._ready("cloud", match), cfg, initial=estimate)
 
     def _closure_of(self, decision: int, T: np.ndarray) -> tuple[int, LoopClosure]:
         """The consistency key of a verified candidate, rebuilt from its decision record (after load)."""

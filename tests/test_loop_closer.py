@@ -141,9 +141,22 @@ def test_closures_measure_the_place_not_the_drifted_odometry(tiny_sequence):
     assert sum(d.tracked_from is not None for d in closer.decisions if d.accepted) > len(closures) / 2
 
 
-def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence):
+def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeypatch):
     """With ``scan=`` (the keynode's own scan, its cloud being a submap) every accepted closure is re-registered on
-    the scans: scans of another place turn a closure the clouds support into a rejection that names the scans."""
+    the scans: scans of another place turn a closure the clouds support into a rejection that names the scans. A
+    candidate with a carried-over estimate is tried on the scans first: one the scans reject costs no registration
+    of the clouds."""
+    from pgat_slam import loop_closer as lc
+
+    carried_registrations = []
+    original = lc.verify
+
+    def counting(*args, initial=None, **kwargs):
+        if initial is not None:
+            carried_registrations.append(1)
+        return original(*args, initial=initial, **kwargs)
+
+    monkeypatch.setattr(lc, "verify", counting)
     seq = open_sequence(tiny_sequence)
     n = len(range(0, len(seq), STEP))
     plain, checked = LoopCloser(_config()), LoopCloser(_config())
@@ -157,10 +170,15 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence):
     for d in checked.decisions:
         mixed = (d.query_id % 2 == 0) or (d.match_id % 2 == 0)
         if mixed and (d.query_id, d.match_id) in accepted:
-            assert not d.accepted and d.reason.startswith("keynode scans:"), d.reason
+            assert not d.accepted and "keynode scans:" in d.reason, d.reason
         if not mixed and d.accepted:
             T_gt = np.linalg.inv(seq.gt_poses[d.match_id * STEP]) @ seq.gt_poses[d.query_id * STEP]
             assert np.linalg.norm((np.linalg.inv(T_gt) @ d.T_match_query)[:3, 3]) < 0.5
+    tracked = [d for d in checked.decisions if d.tracked_from is not None]
+    stopped = [d for d in tracked if d.reason.startswith(f"from the estimate of closure {d.tracked_from}: keynode scans:")]
+    assert stopped, "some carried-over candidates must meet scans of another place"
+    plain_tracked = sum(d.tracked_from is not None for d in plain.decisions)  # no scans given: every one registered
+    assert len(carried_registrations) == plain_tracked + len(tracked) - len(stopped)
 
 
 def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
