@@ -175,21 +175,31 @@ def _with_normals(pcd: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.Po
 
 class PreparedCloud:
     """One keynode cloud made ready for verification, so that each keynode's share is computed once however
-    many candidates it takes part in (as query or as match): the ``voxel_size`` and ``coarse_voxel_size``
-    clouds with normals, the structure (non-ground) mask and count, and, when first asked for, the
-    Scan Context of the yaw search, the coarse cloud's FPFH features and a k-d tree of the structure points.
+    many candidates it takes part in (as query or as match): the ``voxel_size`` cloud with normals, the
+    structure (non-ground) mask and count, and, when first asked for, the ``coarse_voxel_size`` cloud with
+    normals, the Scan Context of the yaw search, the coarse cloud's FPFH features and a k-d tree of the structure
+    points.
     """
 
     def __init__(self, points: np.ndarray, config: VerificationConfig, name: str = "points"):
         self.voxels = (config.voxel_size, config.coarse_voxel_size, config.ground_cell, config.ground_height)
         self.fine = _with_normals(_downsample(check_points(points, name), config.voxel_size), config.voxel_size)
         self.xyz = np.asarray(self.fine.points)  # (n, 3)
-        self.coarse = _with_normals(self.fine.voxel_down_sample(config.coarse_voxel_size), config.coarse_voxel_size)
         self.structure = structure_mask(self.xyz, config.ground_cell, config.ground_height)  # (n,) bool
         self.n_structure = int(self.structure.sum())
+        self._coarse_voxel = config.coarse_voxel_size
+        self._coarse = None
         self._context: np.ndarray | None = None
         self._fpfh = None
         self._tree = None
+
+    @property
+    def coarse(self) -> o3d.geometry.PointCloud:
+        """The ``coarse_voxel_size`` cloud with normals, made when first asked for (keynode scans, which only
+        refine a registration, never need it)."""
+        if self._coarse is None:
+            self._coarse = _with_normals(self.fine.voxel_down_sample(self._coarse_voxel), self._coarse_voxel)
+        return self._coarse
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -413,8 +423,6 @@ def verify(
     config = config or VerificationConfig()
     prepared_query = prepare(query_points, config, "query_points")
     prepared_match = prepare(match_points, config, "match_points")
-    query, match = prepared_query.fine, prepared_match.fine
-    query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
     nq, nm = len(prepared_query), len(prepared_match)
     if min(nq, nm) < config.min_points:
         return rejected(f"too few points (query {nq}, match {nm} < {config.min_points} after downsampling)")
@@ -425,6 +433,8 @@ def verify(
         return rejected(f"too little structure above the ground (query {nsq}, match {nsm} < "
                         f"{config.min_structure_points} points)")
 
+    query, match = prepared_query.fine, prepared_match.fine
+    query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
     # Initial hypotheses, none from odometry: the carried-over estimate alone, where given (no rival: margin 1),
     # else the global search (_search_hypotheses).
     coarse_stages = config.icp_distances[:-1] or config.icp_distances
