@@ -191,10 +191,9 @@ class LoopCloser:
 
     def _verify_carried(self, q: int, match: int, estimate: np.ndarray, on_scans: bool) -> Verification:
         """Registration of the keynode clouds from a carried-over estimate; where the closure must also pass on the
-        keynodes' own scans, that cheaper test (a few thousand points against the submaps' tens of thousands) runs
-        first from the same estimate, so a candidate the scans reject costs no submap registration."""
+        keynodes' own scans (and ``verification.scans_first``), that cheaper test runs first from the same estimate."""
         cfg = self.config.verification
-        if on_scans:
+        if on_scans and cfg.scans_first:
             v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), estimate, cfg)
             if not v.accepted:
                 return replace(v, reason=f"keynode scans: {v.reason}")

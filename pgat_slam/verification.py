@@ -142,6 +142,10 @@ class VerificationConfig(BaseModel):
     refine_on_scans: bool = Field(
         True, description="where keynode clouds are submaps, re-register an accepted closure on the two keynodes' own "
         "scans (undistorted by the odometry that composed the submaps); it must pass the same tests")
+    scans_first: bool = Field(
+        True, description="with refine_on_scans, a candidate registered from a carried-over estimate is first "
+        "registered on the two keynodes' scans from it (the test it must pass anyway, on a few thousand points "
+        "instead of the submaps' tens of thousands): one the scans reject costs no submap registration")
     sigma_translation: float = Field(
         0.1,
         gt=0,

@@ -179,6 +179,15 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
     assert stopped, "some carried-over candidates must meet scans of another place"
     plain_tracked = sum(d.tracked_from is not None for d in plain.decisions)  # no scans given: every one registered
     assert len(carried_registrations) == plain_tracked + len(tracked) - len(stopped)
+    carried_registrations.clear()  # verification.scans_first off: the clouds first, every carried candidate registered
+    cfg = _config()
+    cfg.verification.scans_first = False
+    clouds_first = LoopCloser(cfg)
+    for k in range(n):
+        i = k * STEP
+        far = seq[i][0] + np.array([1000.0 * (k + 1), 0.0, 0.0])
+        clouds_first.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i), scan=seq[i][0] if k % 2 else far)
+    assert len(carried_registrations) == sum(d.tracked_from is not None for d in clouds_first.decisions) > 0
 
 
 def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
