@@ -145,7 +145,7 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
     """With ``scan=`` (the keynode's own scan, its cloud being a submap) every accepted closure is re-registered on
     the scans: scans of another place turn a closure the clouds support into a rejection that names the scans. A
     candidate with a carried-over estimate is tried on the scans first: one the scans reject costs no registration
-    of the clouds."""
+    of the clouds (``verification.scans_first``; off, every carried-over candidate registers the clouds)."""
     from pgat_slam import loop_closer as lc
 
     carried_registrations = []
@@ -158,13 +158,20 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
 
     monkeypatch.setattr(lc, "verify", counting)
     seq = open_sequence(tiny_sequence)
-    n = len(range(0, len(seq), STEP))
+
+    def feed(closer: LoopCloser, scans: bool) -> int:
+        """Feed every keynode (odd ones with their own scan, even ones with a scan far away that overlaps no other
+        scan); the number of registrations of the clouds from a carried-over estimate it took."""
+        carried_registrations.clear()
+        for k in range(len(range(0, len(seq), STEP))):
+            i = k * STEP
+            far = seq[i][0] + np.array([1000.0 * (k + 1), 0.0, 0.0])
+            closer.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i), scan=(seq[i][0] if k % 2 else far) if scans else None)
+        return len(carried_registrations)
+
     plain, checked = LoopCloser(_config()), LoopCloser(_config())
-    for k in range(n):
-        i = k * STEP
-        far = seq[i][0] + np.array([1000.0 * (k + 1), 0.0, 0.0])  # its own scan far away: overlaps no other scan
-        plain.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i))
-        checked.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i), scan=seq[i][0] if k % 2 else far)
+    feed(plain, scans=False)
+    checked_registrations = feed(checked, scans=True)
     accepted = {(d.query_id, d.match_id) for d in plain.decisions if d.accepted}
     assert accepted, "the tiny world's revisit must be closed"
     for d in checked.decisions:
@@ -177,17 +184,11 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
     tracked = [d for d in checked.decisions if d.tracked_from is not None]
     stopped = [d for d in tracked if d.reason.startswith(f"from the estimate of closure {d.tracked_from}: keynode scans:")]
     assert stopped, "some carried-over candidates must meet scans of another place"
-    plain_tracked = sum(d.tracked_from is not None for d in plain.decisions)  # no scans given: every one registered
-    assert len(carried_registrations) == plain_tracked + len(tracked) - len(stopped)
-    carried_registrations.clear()  # verification.scans_first off: the clouds first, every carried candidate registered
+    assert checked_registrations == len(tracked) - len(stopped)
     cfg = _config()
     cfg.verification.scans_first = False
     clouds_first = LoopCloser(cfg)
-    for k in range(n):
-        i = k * STEP
-        far = seq[i][0] + np.array([1000.0 * (k + 1), 0.0, 0.0])
-        clouds_first.add_keynode(k, seq.gt_poses[i], seq[i][0], float(i), scan=seq[i][0] if k % 2 else far)
-    assert len(carried_registrations) == sum(d.tracked_from is not None for d in clouds_first.decisions) > 0
+    assert feed(clouds_first, scans=True) == sum(d.tracked_from is not None for d in clouds_first.decisions) > 0
 
 
 def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
