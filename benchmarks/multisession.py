@@ -3,7 +3,8 @@
 For each simulated world (default: 0, the demo world, and 9 and 10, which no training (worlds 1-6),
 model choice (held-out worlds 7, 8) or development suite (seeds 0-2 of the sensor profiles) has used):
 1. simulate sessions 0, 1, 2 of its route (``--length`` m; sessions differ by moved parked cars and
-   sensor noise; cached under ``--work``);
+   sensor noise, and with ``--traffic`` sessions 1 and 2 drive the same streets at other speeds, another
+   day's slow-downs; cached under ``--work``);
 2. run session 0 and save its map (the descriptor back end's; ``run --save-map``);
 3. run sessions 1 and 2 against that map with both back ends (``run --map --compare``) and, on the same
    odometry in the same pass, each back end without the map (``<name>_alone``): the single-session
@@ -44,14 +45,16 @@ SWEEP_SPAN_M = (0.0, 10.0, 20.0, 40.0)
 app = typer.Typer(add_completion=False)
 
 
-def simulated(work: Path, world: int, session: int, length: float) -> Path:
-    """The simulated session (cached: a finished one is kept by its marker)."""
+def simulated(work: Path, world: int, session: int, length: float, traffic: int = 0) -> Path:
+    """The simulated session (cached: a finished one is kept by its marker); ``traffic`` > 0 draws the route's
+    slow-downs anew (``route.traffic``)."""
     from pgat_slam.config import load_simulation_config
     from pgat_slam.simulation import simulate
 
-    path = work / "sim" / f"w{world}s{session}_{length:g}m"
+    path = work / "sim" / (f"w{world}s{session}_{length:g}m" + (f"_t{traffic}" if traffic else ""))
     if not (path / ".benchmark-done").is_file():
-        cfg = load_simulation_config(None, tiny=False, seed=world, session=session, variant=None, length=length)
+        cfg = load_simulation_config(None, tiny=False, seed=world, session=session, variant=None, length=length,
+                                     traffic=traffic)
         simulate(path, cfg, overwrite=True, progress=False)
         (path / ".benchmark-done").write_text("")
     return path
@@ -274,8 +277,9 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
 
 
 def world_case(work: Path, world: int, sessions: list[int], length: float, threads: int,
-               reuse: bool = False, prior_mode: str = "fixed") -> tuple[list[dict], list]:
-    """Session 0 of one world mapped, each of ``sessions`` run against the map: (rows, cases)."""
+               reuse: bool = False, prior_mode: str = "fixed", traffic: bool = False) -> tuple[list[dict], list]:
+    """Session 0 of one world mapped, each of ``sessions`` run against the map: (rows, cases). With ``traffic``
+    session s drives the route at other speeds (``route.traffic`` s: another day's slow-downs)."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
 
@@ -287,8 +291,9 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
     prior = load_map(map_path, cfg, both)
     rows, cases = [], []
     for s in sessions:
-        seq = simulated(work, world, s, length)
-        d = work / "runs" / f"w{world}" / (f"s{s}" if prior_mode == "fixed" else f"s{s}-{prior_mode}")
+        seq = simulated(work, world, s, length, s if traffic else 0)
+        d = work / "runs" / f"w{world}" / (f"s{s}" + ("" if prior_mode == "fixed" else f"-{prior_mode}")
+                                           + ("-traffic" if traffic else ""))
         m = run(seq, d, cfg, both, prior=prior, map_path=map_path, single_session_too=True,
                 rrd=d / "recording.rrd" if (world, s) == (0, 1) else None)
         rows += session_rows(f"world {world} session {s}", m, None)
@@ -348,6 +353,8 @@ def main(
                               "joins the session's)"),
     reuse: bool = typer.Option(False, help="read back complete runs already in --work instead of running them again "
                                "(the table marks them; only for runs of the same code)"),
+    traffic: bool = typer.Option(False, "--traffic", help="the simulated sessions after 0 drive the same streets at "
+                                 "other speeds (route.traffic: another day's slow-downs), not session 0's"),
 ) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -361,7 +368,8 @@ def main(
     if prior not in modes:  # checked here: the worlds run in other processes
         raise typer.BadParameter(f"--prior must be one of {', '.join(modes)}, not '{prior}'")
     session_list = [int(x) for x in sessions.split(",") if x]
-    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior)) for w in worlds.split(",") if w]
+    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior, traffic))
+             for w in worlds.split(",") if w]
     if hku1:
         tasks.append((hku1_case, (work, threads, reuse, prior)))
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
@@ -377,7 +385,7 @@ def main(
             plot_case(out / png, d, name, map_path, "descriptor", cfg, case)
     command = "python -m benchmarks.multisession " + " ".join(sys.argv[1:])
     result = {"command": command, "machine": machine, "worlds": worlds, "sessions": sessions,
-              "length_m": length, "rows": rows, "checks": checks(rows), "replay": replay,
+              "length_m": length, "traffic": traffic, "rows": rows, "checks": checks(rows), "replay": replay,
               "wall_s": time.perf_counter() - t0}
     (out / "multisession.json").write_text(json.dumps(result, indent=1, default=str))
     (out / "multisession.md").write_text(markdown(result))

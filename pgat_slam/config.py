@@ -184,6 +184,7 @@ def load_simulation_config(
     session: int | None = None,
     variant: int | None = None,
     length: float | None = None,
+    traffic: int | None = None,
 ) -> SimulationConfig:
     """The simulator's configuration: defaults (or the tiny preset), a YAML file, then CLI overrides."""
     from pgat_slam.simulation.config import SimulationConfig
@@ -206,6 +207,8 @@ def load_simulation_config(
         data["route"]["variant"] = variant
     if length is not None:
         data["route"]["length"] = length
+    if traffic is not None:
+        data["route"]["traffic"] = traffic
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as e:

@@ -230,11 +230,22 @@ def test_session_drift_compares_error_fields():
     """Identical drifts correlate at 1 and average to themselves; opposite ones at -1 and cancel."""
     from benchmarks.session_drift import compare
 
-    e = np.random.default_rng(0).normal(size=(50, 3))
-    same, opposite = compare({0: e, 1: e.copy()}), compare({0: e, 2: -e})
+    e, s = np.random.default_rng(0).normal(size=(50, 3)), np.arange(50.0)
+    same, opposite = compare({0: (e, s), 1: (e.copy(), s)}), compare({0: (e, s), 2: (-e, s)})
     assert same[0]["correlation"] == pytest.approx(1.0)
     assert same[0]["average_rms_m"] == pytest.approx(np.sqrt(np.mean(np.sum(e**2, axis=1))))
     assert opposite[0]["correlation"] == pytest.approx(-1.0) and opposite[0]["average_rms_m"] == pytest.approx(0.0)
+
+
+def test_session_drift_pairs_scans_by_travel():
+    """A session driven at other speeds samples the same error field at other scans: paired by travel it still
+    correlates at 1, paired by index it would not."""
+    from benchmarks.session_drift import compare
+
+    field = lambda s: np.stack([np.sin(s / 7.0), np.cos(s / 11.0), 0.1 * s], axis=1)  # noqa: E731
+    s_slow, s_fast = np.linspace(0, 100, 201), 100 * np.linspace(0, 1, 81) ** 1.5
+    pair = compare({0: (field(s_slow), s_slow), 1: (field(s_fast), s_fast)})[0]
+    assert pair["correlation"] == pytest.approx(1.0, abs=1e-3) and pair["scans"] == 201
 
 
 def test_deviations_part_trains_the_recipe_and_each_paper_setting_alone(monkeypatch, tmp_path):

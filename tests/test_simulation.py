@@ -244,3 +244,16 @@ def test_tiny_route_revisits_its_start_within_the_first_half():
     revisiting = [i for i in range(len(xy)) if s[i] > 60.0
                   and np.min(np.linalg.norm(xy[: np.searchsorted(s, s[i] - 60.0)] - xy[i], axis=1)) < 3.0]
     assert s[revisiting[-1]] - s[revisiting[0]] > 30.0
+
+
+def test_another_days_traffic_drives_the_same_streets_at_other_speeds():
+    day0 = SimulationConfig(route=RouteConfig(length=400.0))  # the default drive's slow-downs (no meshes built)
+    day1 = day0.model_copy(update={"route": day0.route.model_copy(update={"traffic": 1})})
+    a, b = route_poses(day0)[:, :3, 3], route_poses(day1)[:, :3, 3]
+    assert day0.route.traffic == 0
+    speed_a, speed_b = (np.linalg.norm(np.diff(p, axis=0), axis=1) for p in (a, b))
+    n = min(len(speed_a), len(speed_b))
+    assert np.max(np.abs(speed_a[:n] - speed_b[:n])) > 0.05  # m per scan: the slow-downs are elsewhere
+    # every position of one day lies on the other day's path (its scans are at most a step apart)
+    gap = np.min(np.linalg.norm(b[:, None] - a[None], axis=2), axis=1)
+    assert np.max(gap) <= 0.6 * max(speed_a.max(), speed_b.max())

@@ -120,6 +120,12 @@ def test_case1_simulate_overwrite_refuses_a_user_folder(tmp_path):
     assert (out / "keep.txt").read_text() == "keep me"
 
 
+def test_simulate_refuses_a_negative_traffic_draw_in_one_line(tmp_path):
+    code, output = invoke(tmp_path / "sim", "--tiny", "--traffic", "-1", command="simulate")
+    assert code == 2 and len(error_lines(output)) == 1 and "traffic" in output, output
+    assert not (tmp_path / "sim").exists()
+
+
 def test_case1_stale_staging_of_a_dead_process_is_cleaned(tmp_path, small_seq, fast_config):
     out = tmp_path / "out"
     dead = tmp_path / ".out.partial-999999999"  # no such pid

@@ -104,6 +104,10 @@ class RouteConfig(BaseModel):
         description="What is driven: 'town' = a lap of 2x2 blocks, then its middle streets, both directions and "
         "both lanes; 'block' = laps around one block in the kerb lane (the first revisit after one perimeter).",
     )
+    traffic: int = Field(
+        0, ge=0, description="Draw of the slow-downs along the road (another day's traffic): 0 = the route's own; "
+        "the streets, lanes and corners driven stay the same."
+    )
     length: float = Field(2000.0, gt=10.0, description="Total driven length, m.")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="Scan rate, Hz.")
     cruise_speed: float = Field(15.0, gt=0.0, le=40.0, description="Speed on straights, m/s.")

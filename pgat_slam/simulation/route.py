@@ -164,7 +164,8 @@ def _smooth_path(vertices: np.ndarray, radius: float, step: float = 0.2,
 def _speed_profile(s: np.ndarray, curvature: np.ndarray, config: SimulationConfig) -> np.ndarray:
     """Speed (P,) along the dense path: from 1 m/s up to cruise with smooth random slow-downs, slower in turns."""
     rc = config.route
-    rng = np.random.default_rng([config.seed, _ROUTE_STREAM, rc.variant, 1])
+    stream = [config.seed, _ROUTE_STREAM, rc.variant, 1] + ([rc.traffic] if rc.traffic else [])
+    rng = np.random.default_rng(stream)
     lam, phase = rng.uniform([150.0, 50.0], [300.0, 110.0]), rng.uniform(0, 2 * np.pi, 2)
     slow = np.clip(
         0.5 + 0.35 * np.sin(2 * np.pi * s / lam[0] + phase[0]) + 0.25 * np.sin(2 * np.pi * s / lam[1] + phase[1]), 0, 1
