@@ -277,23 +277,27 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
 
 
 def world_case(work: Path, world: int, sessions: list[int], length: float, threads: int,
-               reuse: bool = False, prior_mode: str = "fixed", traffic: bool = False) -> tuple[list[dict], list]:
-    """Session 0 of one world mapped, each of ``sessions`` run against the map: (rows, cases). With ``traffic``
-    session s drives the route at other speeds (``route.traffic`` s: another day's slow-downs)."""
+               reuse: bool = False, prior_mode: str = "fixed", traffic: bool = False,
+               map_length: float | None = None) -> tuple[list[dict], list]:
+    """Session 0 of one world mapped (``map_length`` m of the route, default ``length``), each of ``sessions``
+    (``length`` m) run against the map: (rows, cases). With ``traffic`` session s drives the route at other speeds
+    (``route.traffic`` s: another day's slow-downs)."""
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
 
     _setup(threads, reuse)
     cfg, both = with_prior(load_config(None), prior_mode), ["none", "descriptor", "pgat"]
-    d0 = work / "runs" / f"w{world}" / "s0"
-    map_path = work / "runs" / f"w{world}" / "s0_map.npz"
-    run(simulated(work, world, 0, length), d0, cfg, ["none", "descriptor"], save_map=map_path)
+    map_length = length if map_length is None else map_length
+    d0 = work / "runs" / f"w{world}" / ("s0" if map_length == length else f"s0_{map_length:g}m")
+    map_path = d0.parent / f"{d0.name}_map.npz"
+    run(simulated(work, world, 0, map_length), d0, cfg, ["none", "descriptor"], save_map=map_path)
     prior = load_map(map_path, cfg, both)
     rows, cases = [], []
     for s in sessions:
         seq = simulated(work, world, s, length, s if traffic else 0)
         d = work / "runs" / f"w{world}" / (f"s{s}" + ("" if prior_mode == "fixed" else f"-{prior_mode}")
-                                           + ("-traffic" if traffic else ""))
+                                           + ("-traffic" if traffic else "")
+                                           + ("" if map_length == length else f"-map{map_length:g}m"))
         m = run(seq, d, cfg, both, prior=prior, map_path=map_path, single_session_too=True,
                 rrd=d / "recording.rrd" if (world, s) == (0, 1) else None)
         rows += session_rows(f"world {world} session {s}", m, None)
@@ -355,6 +359,9 @@ def main(
                                "(the table marks them; only for runs of the same code)"),
     traffic: bool = typer.Option(False, "--traffic", help="the simulated sessions after 0 drive the same streets at "
                                  "other speeds (route.traffic: another day's slow-downs), not session 0's"),
+    map_length: Optional[float] = typer.Option(None, help="metres of the route session 0 maps (default: --length); "
+                                               "longer than the first revisit (about 1.0-1.1 km on worlds 0, 9, 10), "
+                                               "the map holds loop closures over the streets the sessions drive"),
 ) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -368,7 +375,7 @@ def main(
     if prior not in modes:  # checked here: the worlds run in other processes
         raise typer.BadParameter(f"--prior must be one of {', '.join(modes)}, not '{prior}'")
     session_list = [int(x) for x in sessions.split(",") if x]
-    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior, traffic))
+    tasks = [(world_case, (work, int(w), session_list, length, threads, reuse, prior, traffic, map_length))
              for w in worlds.split(",") if w]
     if hku1:
         tasks.append((hku1_case, (work, threads, reuse, prior)))
@@ -385,7 +392,7 @@ def main(
             plot_case(out / png, d, name, map_path, "descriptor", cfg, case)
     command = "python -m benchmarks.multisession " + " ".join(sys.argv[1:])
     result = {"command": command, "machine": machine, "worlds": worlds, "sessions": sessions,
-              "length_m": length, "traffic": traffic, "rows": rows, "checks": checks(rows), "replay": replay,
+              "length_m": length, "map_length_m": map_length or length, "traffic": traffic, "rows": rows, "checks": checks(rows), "replay": replay,
               "wall_s": time.perf_counter() - t0}
     (out / "multisession.json").write_text(json.dumps(result, indent=1, default=str))
     (out / "multisession.md").write_text(markdown(result))
