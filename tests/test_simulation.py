@@ -257,3 +257,9 @@ def test_another_days_traffic_drives_the_same_streets_at_other_speeds():
     # every position of one day lies on the other day's path (its scans are at most a step apart)
     gap = np.min(np.linalg.norm(b[:, None] - a[None], axis=2), axis=1)
     assert np.max(gap) <= 0.6 * max(speed_a.max(), speed_b.max())
+
+
+def test_the_routes_own_traffic_is_not_written_so_cache_keys_stay_as_they_were():
+    assert "traffic" not in SimulationConfig().model_dump()["route"]  # the demo's cache key hashes this dump
+    other = SimulationConfig(route=RouteConfig(traffic=2))
+    assert SimulationConfig.model_validate(json.loads(other.model_dump_json())).route.traffic == 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 
 class LidarConfig(BaseModel):
@@ -127,6 +127,15 @@ class RouteConfig(BaseModel):
         "changes at most this fast (KITTI odometry 05/06: 99.9th percentile 36-38 deg/s^2). None: circular arcs "
         "straight off the road, so the yaw rate jumps at a corner's start and end.",
     )
+
+    @model_serializer(mode="wrap")
+    def _own_traffic_unwritten(self, handler):
+        """The route's own traffic (0) is left out of the dump, so a sequence's metadata and every cache key made
+        from a config (demo, development suite, keynode caches) read as before the field existed."""
+        data = handler(self)
+        if isinstance(data, dict) and data.get("traffic") == 0:
+            data.pop("traffic")
+        return data
 
     @property
     def transition_length(self) -> float:
