@@ -25,6 +25,13 @@ for a name starting with "bev"). ``encode(points)`` rasterises a LiDAR cloud int
   per-ring DFT magnitudes along the sectors as for ``"bev-polar"`` (yaw-invariant), frequency-major, the
   lowest ``dim`` kept, L2-normalised. It matches views of a place from another lane, which the polar
   descriptor does not (see the README's KITTI tables).
+- ``"bev-fourier-views"`` (training-free): ``"bev-fourier"`` of the image as seen from ``LATERAL_VIEWS_M``
+  to the sensor's left and right as well as from the sensor (the image shifted sideways, what leaves it
+  replaced by zeros), each view's vector L2-normalised and scaled by 1 / sqrt(V), concatenated: the
+  descriptor's cosine is the mean of the views' cosines, and ``PGAT`` with ``views = V`` can also compare
+  the views one by one (their max). A road driven the other way a lane or two across is seen from the
+  middle of the road by one view of each pass: the views meet where one centred window never does.
+  ``dim`` is the whole length (V x the per-view length; its default, ``default_dim``, is V x 256).
 - ``"bev-cnn"`` (learned, :class:`PolarBEVNet`, 73 k parameters): the image sampled on a 24 x 64 polar grid, four
   convolutions with circular padding along the sectors (yaw-equivariant up to one sector), GeM pooling
   over the sectors (yaw-invariant), a linear map to ``dim``. Trained by
@@ -196,6 +203,45 @@ class BEVFourierEncoder(_RingSpectrumEncoder):
         return ring_spectrum(polar, self.dim)
 
 
+LATERAL_VIEWS_M = (-8.0, 0.0, 8.0)  # metres to the sensor's left (+) of the views of "bev-fourier-views"
+
+
+def lateral_view(image: np.ndarray, left_m: float, bev: BEVConfig) -> np.ndarray:
+    """The BEV image (size, size) re-centred ``left_m`` metres to the sensor's left (negative: right), float32;
+    pixels shifted in from outside the image are 0. Columns grow with -y, so the content ``left_m`` to the
+    left (lower columns) moves right by ``left_m / resolution`` columns."""
+    img = np.asarray(image, dtype=np.float32)
+    k = int(round(left_m / bev.resolution))
+    out = np.zeros_like(img)
+    if k >= 0:
+        out[:, k:] = img[:, : img.shape[1] - k]
+    else:
+        out[:, :k] = img[:, -k:]
+    return out
+
+
+class BEVFourierViewsEncoder(BEVEncoder):
+    """Training-free: ``"bev-fourier"`` of lateral views of the image, concatenated (module docstring)."""
+
+    name = "bev-fourier-views"
+    views_m = LATERAL_VIEWS_M
+    views = len(LATERAL_VIEWS_M)
+    default_dim = 256 * len(LATERAL_VIEWS_M)
+
+    def __init__(self, cfg: DescriptorConfig, bev: BEVConfig | None = None):
+        super().__init__(bev)
+        if cfg.dim % self.views:
+            raise ValueError(f"{self.name} dim {cfg.dim} must be a multiple of its {self.views} views "
+                             f"(default {self.default_dim})")
+        self.cfg, self.dim = cfg, cfg.dim
+        self.view_encoder = BEVFourierEncoder(cfg.model_copy(update={"dim": cfg.dim // self.views}), self.bev)
+
+    def encode_image(self, image: np.ndarray) -> np.ndarray:
+        image = check_image(image, self.bev)
+        parts = [self.view_encoder.encode_image(lateral_view(image, m, self.bev)) for m in self.views_m]
+        return (np.concatenate(parts) / math.sqrt(self.views)).astype(np.float32)
+
+
 class _CircularConv(nn.Module):
     """3x3 conv, circular padding along sectors (width), zero padding along rings, then BatchNorm + ReLU."""
 
@@ -283,3 +329,4 @@ def load_bev_cnn(path: str | Path) -> PolarBEVNet:
 register_encoder("bev-polar", BEVPolarEncoder, overwrite=True)
 register_encoder("bev-fourier", BEVFourierEncoder, overwrite=True)
 register_encoder("bev-cnn", BEVCNNEncoder, overwrite=True)
+register_encoder("bev-fourier-views", BEVFourierViewsEncoder, overwrite=True)

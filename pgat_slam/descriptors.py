@@ -279,6 +279,26 @@ def register_encoder(name: str, factory: EncoderFactory, overwrite: bool = False
     _REGISTRY[name] = factory
 
 
+def _factory(name: str) -> EncoderFactory:
+    if name not in _REGISTRY and name.startswith("bev"):
+        import pgat_slam.bev_encoders  # noqa: F401  (registers the BEV encoders; imports torch)
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown encoder {name!r}; available: {', '.join(available_encoders())}")
+    return _REGISTRY[name]
+
+
+def encoder_config(name: str, **fields) -> DescriptorConfig:
+    """A DescriptorConfig for the encoder ``name`` with its own default length (``default_dim`` of its
+    factory, e.g. V x 256 for the multi-view "bev-fourier-views"; else DescriptorConfig's)."""
+    default = getattr(_factory(name), "default_dim", None)
+    return DescriptorConfig(encoder=name, **({"dim": default} if default is not None else {}), **fields)
+
+
+def encoder_views(name: str) -> int:
+    """How many equal views the encoder's vector concatenates (1 for all but multi-view encoders)."""
+    return int(getattr(_factory(name), "views", 1))
+
+
 def available_encoders() -> list[str]:
     return sorted(_REGISTRY)
 
@@ -286,11 +306,7 @@ def available_encoders() -> list[str]:
 def make_encoder(cfg: DescriptorConfig | None = None) -> Encoder:
     """Build the encoder named by ``cfg.encoder`` (default: Scan Context) and check its dim."""
     cfg = cfg or DescriptorConfig()
-    if cfg.encoder not in _REGISTRY and cfg.encoder.startswith("bev"):
-        import pgat_slam.bev_encoders  # noqa: F401  (registers the BEV encoders; imports torch)
-    if cfg.encoder not in _REGISTRY:
-        raise ValueError(f"unknown encoder {cfg.encoder!r}; available: {', '.join(available_encoders())}")
-    encoder = _REGISTRY[cfg.encoder](cfg)
+    encoder = _factory(cfg.encoder)(cfg)
     if encoder.dim != cfg.dim:
         raise ValueError(f"encoder {cfg.encoder!r} has dim {encoder.dim}, config asks for dim {cfg.dim}")
     return encoder

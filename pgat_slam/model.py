@@ -32,6 +32,12 @@ Differences from the reference code, on purpose:
   paper leaves it to attention to find that the neighbours of a matching pair match too; this gives the
   model that comparison directly (on KITTI the mean cosine of +-3-5 aligned neighbours alone raises the
   bev-polar base's AR@1 on 05 by 15-20 points, README).
+- ``views`` V > 1 (residual head only): the descriptors concatenate V equal views of each place (the
+  ``"bev-fourier-views"`` encoder: the scene seen from the sensor and from a few metres to either side, each
+  view's vector scaled to norm 1 / sqrt(V)), so their cosine is the mean of the views' cosines. The base
+  term is then ``cos + u (max_v - cos)`` with a learned weight u that starts at 0 (the untrained model
+  is still exactly the base): training learns how far to trust the best-agreeing view, which is how a road
+  driven the other way a lane or two across is recognised (README, KITTI).
 Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
 runs in the positions' dtype before the cast to the feature dtype.
 """
@@ -84,6 +90,8 @@ class PGATConfig(BaseModel):
     base_scale_init: float = Field(10.0, gt=0, description="residual head: initial weight a of the base cosine")
     context: int = Field(0, ge=0, le=16, description="residual head: aligned neighbours +-1..L compared along the "
                          "subgraphs' travel order (aligned_context); 0 = the pair's own cosine only")
+    views: int = Field(1, ge=1, description="residual head: equal views the descriptors concatenate (multi-view "
+                       "encoders); V > 1 lets the base term move from the views' mean cosine towards their max")
     identity_init: bool = Field(
         False, description="start as the base descriptor: untrained, p_ij = 0.5 cos(d_i, d_j) + 0.5 (see PGAT)"
     )
@@ -268,8 +276,12 @@ class PGAT(nn.Module):
             self.logit_bias = nn.Parameter(torch.tensor(-0.5 * cfg.base_scale_init))
             if cfg.context:
                 self.context_weights = nn.Parameter(torch.zeros(cfg.context))  # w_1..w_L, 0 = the base
-        elif cfg.context:
-            raise ValueError("context needs the residual score head")
+            if cfg.views > 1:
+                if cfg.descriptor_dim % cfg.views:
+                    raise ValueError(f"descriptor_dim {cfg.descriptor_dim} is not a multiple of views {cfg.views}")
+                self.view_weight = nn.Parameter(torch.zeros(()))  # u, 0 = the views' mean = the base
+        elif cfg.context or cfg.views > 1:
+            raise ValueError("context and views need the residual score head")
         if cfg.identity_init:
             self._init_as_identity()
 
@@ -301,8 +313,20 @@ class PGAT(nn.Module):
                 nn.init.orthogonal_(lin.weight) if lin.weight.shape[0] != lin.weight.shape[1] else nn.init.eye_(lin.weight)
                 nn.init.zeros_(lin.bias)
 
+    def base_terms(self, desc_a: torch.Tensor, desc_b: torch.Tensor) -> torch.Tensor:
+        """What the residual head's base term is made of: the descriptors' cosine (B,N,M), or with ``views``
+        V > 1 the views' cosines and then the descriptors' cosine (B,N,M,V+1). desc_* (B,N,E) / (B,M,E)."""
+        base = base_similarity(desc_a, desc_b)
+        if self.cfg.views == 1:
+            return base
+        return torch.cat([view_similarities(desc_a, desc_b, self.cfg.views), base[..., None]], -1)
+
     def logit(self, base: torch.Tensor, sim: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor) -> torch.Tensor:
-        """Residual head: a C_ij + g sim_ij + b; C = base, or its aligned context. (B,N,M) x 2, (B,N), (B,M) -> (B,N,M)."""
+        """Residual head: a C_ij + g sim_ij + b; C = base (``base_terms``; with views, cos + u (max_v - cos)), or
+        its aligned context. (B,N,M) or (B,N,M,V+1), (B,N,M), (B,N), (B,M) -> (B,N,M)."""
+        if base.dim() == 4:
+            cos = base[..., -1]
+            base = cos + self.view_weight * (base[..., :-1].amax(-1) - cos)
         if self.cfg.context:
             base = aligned_context(base, mask_a, mask_b, self.context_weights)
         return self.log_base_scale.exp() * base + self.correction * sim + self.logit_bias
@@ -352,7 +376,7 @@ class PGAT(nn.Module):
         sim = torch.where(valid, fa @ fb.transpose(1, 2), 0.0)
         eps = self.cfg.prob_eps
         if self.cfg.score_head == "residual":
-            prob = torch.sigmoid(self.logit(base_similarity(desc_a, desc_b), sim, mask_a, mask_b))
+            prob = torch.sigmoid(self.logit(self.base_terms(desc_a, desc_b), sim, mask_a, mask_b))
         else:
             prob = 0.5 * sim + 0.5
         prob = torch.where(valid, prob.clamp(eps, 1 - eps), 0.0)
@@ -388,7 +412,8 @@ class PGAT(nn.Module):
         """``forward`` from two prepared states: xa (B,N,W), xb (B,M,W) from ``prepare``; same outputs.
 
         The residual score head also needs the input descriptors' cosine similarity, which the prepared
-        states no longer hold: pass it as ``base`` (B,N,M), ``base_similarity(desc_a, desc_b)``.
+        states no longer hold: pass it as ``base``, ``self.base_terms(desc_a, desc_b)`` ((B,N,M), or (B,N,M,V+1)
+        with views).
 
         Both subgraphs go through each block in one call: they are padded to P = max(N, M) nodes and stacked
         on the batch axis, A then B, (2B,P,W). An intra block then attends within each half, an inter block
@@ -461,6 +486,15 @@ def base_similarity(desc_a: torch.Tensor, desc_b: torch.Tensor) -> torch.Tensor:
     da = F.normalize(torch.nan_to_num(desc_a), dim=-1)
     db = F.normalize(torch.nan_to_num(desc_b), dim=-1)
     return da @ db.transpose(1, 2)
+
+
+def view_similarities(desc_a: torch.Tensor, desc_b: torch.Tensor, views: int) -> torch.Tensor:
+    """Cosine similarity view by view of descriptors that concatenate ``views`` equal views:
+    (B,N,E), (B,M,E) -> (B,N,M,V). With each view scaled to norm 1 / sqrt(V) their mean is ``base_similarity``."""
+    B, N, E = desc_a.shape
+    da = F.normalize(torch.nan_to_num(desc_a).reshape(B, N, views, E // views), dim=-1)
+    db = F.normalize(torch.nan_to_num(desc_b).reshape(desc_b.shape[0], desc_b.shape[1], views, E // views), dim=-1)
+    return torch.einsum("bnve,bmve->bnmv", da, db)
 
 
 def _masks(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -50,7 +50,7 @@ import torch
 from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
-from pgat_slam.model import PGAT, base_similarity, load_checkpoint
+from pgat_slam.model import PGAT, load_checkpoint
 from pgat_slam.types import LoopCandidate
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
@@ -351,7 +351,7 @@ class PGATDetector(LoopDetector):
         if self.model.cfg.score_head != "cosine":  # the residual head adds the input descriptors' cosine
             da = tensors([window], [np.zeros((len(window), 3))])[1]  # (1,N,E)
             dbd = tensors([np.arange(lo, hi) for lo, hi in windows], [np.zeros((hi - lo, 3)) for lo, hi in windows])[1]
-            base = base_similarity(da.expand(len(windows), -1, -1), dbd)  # (B,N,M)
+            base = self.model.base_terms(da.expand(len(windows), -1, -1), dbd)  # (B,N,M), (B,N,M,V+1) with views
         out = self.model.match(xa.expand(len(windows), -1, -1), xb, ma, mb, return_attention=self.keep_attention,
                                base=base)
         prob = out["prob"].cpu().numpy()

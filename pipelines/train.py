@@ -19,7 +19,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from pgat_slam.descriptors import DescriptorConfig, make_encoder
+from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.learning.settings import LearningConfig
@@ -46,7 +46,7 @@ def simulated_data(
     """Keynode sequences of worlds x sessions 0..sessions-1 x variants 0..variants-1 (cached)."""
     if sessions < 1 or variants < 1 or not worlds:
         raise ValueError(f"need at least one world, session and variant, got {list(worlds)}, {sessions}, {variants}")
-    enc = make_encoder(DescriptorConfig(encoder=encoder))
+    enc = make_encoder(encoder_config(encoder))
     return simulated_sessions(
         list(worlds), range(sessions), range(variants), enc, keynodes, cache_dir or default_cache_dir(), base, progress
     )
@@ -114,7 +114,8 @@ def train_command(
     dim = sequences[0].descriptor_dim
     m = settings.model
     model_cfg = model or model_preset(m.preset, dim, m.identity_init, score_head=m.score_head, frame=m.frame,
-                                      correction_init=m.correction_init, context=m.context, yaw_invariant=m.yaw_invariant)
+                                      correction_init=m.correction_init, context=m.context, yaw_invariant=m.yaw_invariant,
+                                      views=encoder_views(encoder))
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1
@@ -162,7 +163,7 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     from pgat_slam.learning.settings import set_options
 
     aug = KittiAugmentConfig(copies=copies)
-    enc = make_encoder(DescriptorConfig(encoder=encoder))
+    enc = make_encoder(encoder_config(encoder))
     runs = kitti_training_runs(list(dirs), enc, aug)
     settings = settings.model_copy(deep=True)
     set_options(settings.data, "data", encoder=encoder)

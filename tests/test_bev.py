@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.bev_encoders import BEVCNNEncoder, PolarBEVNet, rasterise
-from pgat_slam.descriptors import DescriptorConfig, available_encoders, make_encoder
+from pgat_slam.bev_encoders import LATERAL_VIEWS_M, BEVCNNEncoder, BEVConfig, PolarBEVNet, lateral_view, rasterise
+from pgat_slam.descriptors import DescriptorConfig, available_encoders, encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, save_bev_cnn, train_bev_cnn
 
 KITTI = Path(__file__).resolve().parents[1] / "../shared/data/real/kitti_bev"
@@ -84,6 +84,39 @@ def test_bev_fourier_finds_a_place_seen_from_a_few_metres_aside_and_is_exact_und
     np.testing.assert_allclose(fourier.encode_image(np.rot90(img)), fourier.encode_image(img), atol=1e-5)
     with pytest.raises(ValueError, match="dim"):
         make_encoder(DescriptorConfig(encoder="bev-fourier", dim=5000))
+
+
+def test_lateral_view_moves_the_content_to_the_side_into_the_centre():
+    bev = BEVConfig()
+    img = np.zeros((bev.size, bev.size), np.uint8)
+    img[bev.centre, bev.centre - 20] = 255  # 8 m to the sensor's left (columns grow with -y)
+    left = lateral_view(img, 8.0, bev)
+    assert left[bev.centre, bev.centre] == 255 and left.sum() == 255
+    right = lateral_view(img, -8.0, bev)  # re-centred 8 m to the right: the point is now 16 m to the left
+    assert right[bev.centre, bev.centre - 40] == 255 and right.sum() == 255
+    assert lateral_view(img, 0.0, bev).tolist() == img.astype(np.float32).tolist()
+
+
+def test_views_encoder_cosine_is_the_mean_of_its_views_and_one_view_meets_the_other_lane():
+    """A place passed the other way 16 m across: the sensor-centred views differ, the view of each pass
+    from the middle of the road (8 m to its left) sees the same window, rotated by 180 degrees."""
+    views = make_encoder(encoder_config("bev-fourier-views"))
+    assert views.dim == 256 * len(LATERAL_VIEWS_M) and encoder_views("bev-fourier-views") == len(LATERAL_VIEWS_M) == 3
+    assert encoder_views("bev-fourier") == 1 and encoder_config("bev-fourier").dim == 256
+    rng = np.random.default_rng(5)
+    gains = []
+    for _ in range(4):
+        a = scene(rng, n=60)
+        other_lane = rotate(a - np.array([0.0, 16.0, 0.0]), np.pi)  # the sensor 16 m to the left, facing back
+        da, db = views.encode(a), views.encode(other_lane)
+        assert np.isclose(np.linalg.norm(da), 1.0)
+        per_view = (da.reshape(3, -1) * db.reshape(3, -1)).sum(1) * 3  # each view's cosine
+        assert np.isclose(float(da @ db), per_view.mean(), atol=1e-5)
+        gains.append(per_view.max() - per_view[LATERAL_VIEWS_M.index(0.0)])
+        assert per_view.argmax() == LATERAL_VIEWS_M.index(8.0), per_view
+    assert min(gains) > 0, gains
+    with pytest.raises(ValueError, match="multiple of its 3 views"):
+        make_encoder(DescriptorConfig(encoder="bev-fourier-views", dim=256))
 
 
 def test_bev_cnn_forward_one_training_step_and_encoder(tmp_path):

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.model import PGAT, MaskedNorm, PGATConfig, aligned_context, base_similarity, count_parameters, normalise_positions
+from pgat_slam.model import (PGAT, MaskedNorm, PGATConfig, aligned_context, base_similarity, count_parameters,
+                             normalise_positions, view_similarities)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -276,3 +277,33 @@ def test_aligned_context_by_hand_and_untrained_context_is_the_base():
     torch.testing.assert_close(ctx, plain, atol=0, rtol=0)
     with pytest.raises(ValueError, match="residual"):
         PGAT(tiny(score_head="cosine", context=2))
+
+
+def views_descriptors(d: torch.Tensor, views: int) -> torch.Tensor:
+    """(B,N,E) -> the same split into ``views`` blocks, each scaled to norm 1 / sqrt(views) (as bev-fourier-views)."""
+    B, N, E = d.shape
+    return (torch.nn.functional.normalize(d.reshape(B, N, views, E // views), dim=-1) / views ** 0.5).reshape(B, N, E)
+
+
+def test_views_base_term_starts_at_the_mean_and_learns_towards_the_max():
+    pa, da, ma, pb, db, mb = inputs(seed=5)
+    da, db = views_descriptors(da, 4), views_descriptors(db, 4)
+    per_view = view_similarities(da, db, 4)  # (B,N,M,4)
+    assert per_view.shape == (3, 7, 5, 4)
+    torch.testing.assert_close(per_view.mean(-1), base_similarity(da, db), atol=1e-6, rtol=0)
+    # untrained (u = 0) the model with views scores exactly as the one without: the base is the plain cosine
+    plain = model(seed=2, correction_init=0.0)(pa, da, ma, pb, db, mb)["prob"]
+    net = model(seed=2, correction_init=0.0, views=4)
+    torch.testing.assert_close(net(pa, da, ma, pb, db, mb)["prob"], plain, atol=1e-6, rtol=0)
+    with torch.no_grad():
+        net.view_weight.fill_(1.0)  # u = 1: the best-agreeing view alone
+    sim = torch.zeros(3, 7, 5)
+    logit = net.logit(net.base_terms(da, db), sim, ma, mb)
+    expected = net.log_base_scale.exp() * per_view.amax(-1) + net.logit_bias
+    torch.testing.assert_close(logit, expected, atol=1e-5, rtol=0)
+    net(pa, da, ma, pb, db, mb)["prob"].sum().backward()
+    assert net.view_weight.grad is not None and float(net.view_weight.grad.abs()) > 0
+    with pytest.raises(ValueError, match="multiple of views"):
+        PGAT(tiny(views=3))
+    with pytest.raises(ValueError, match="residual"):
+        PGAT(tiny(score_head="cosine", views=2))

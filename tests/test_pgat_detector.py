@@ -132,14 +132,14 @@ def test_match_of_the_residual_head_needs_the_base_similarity():
         model.match(x, x, mask, mask)
 
 
-@pytest.mark.parametrize("head", ["cosine", "residual", "context"])
+@pytest.mark.parametrize("head", ["cosine", "residual", "context", "views"])
 def test_match_equals_forward_with_padding(head):
     """PGAT.prepare + PGAT.match (the detector's fused path) equals PGAT.forward, padding on either side,
     also after the weights change in place (the merged weights ``match`` keeps are rebuilt)."""
     torch.manual_seed(1)
-    head, context = ("residual", 2) if head == "context" else (head, 0)
+    head, context, views = {"context": ("residual", 2, 1), "views": ("residual", 2, 4)}.get(head, (head, 0, 1))
     model = PGAT(PGATConfig(descriptor_dim=16, hidden_dim=8, num_layers=3, num_heads=2, pos_mlp_hidden=[8],
-                            score_head=head, correction_init=1.0, context=context)).eval()
+                            score_head=head, correction_init=1.0, context=context, views=views)).eval()
     pa, pb = torch.rand(3, 5, 3, dtype=torch.float64) * 50, torch.rand(3, 7, 3, dtype=torch.float64) * 50
     da, db = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
     ma, mb = torch.ones(3, 5, dtype=torch.bool), torch.ones(3, 7, dtype=torch.bool)
@@ -152,7 +152,7 @@ def test_match_equals_forward_with_padding(head):
                     p.add_(0.1 * torch.randn_like(p))
         with torch.no_grad():
             ref = model(pa, da, ma, pb, db, mb, return_attention=True)
-            base = base_similarity(da, db) if head == "residual" else None
+            base = model.base_terms(da, db) if head == "residual" else None
             out = model.match(model.prepare(pa, da, ma), model.prepare(pb, db, mb), ma, mb, return_attention=True,
                               base=base)
         assert ref.keys() == out.keys()

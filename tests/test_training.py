@@ -255,6 +255,30 @@ def test_correction_grid_selects_the_correction_weight_on_validation(tmp_path, r
     assert model.correction.item() == pytest.approx(sel["chosen_correction"])
 
 
+def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_head_term(tmp_path, runs):
+    """A multi-view model (views = 2: the toy descriptors read as two halves) scored at each ``view_grid``
+    value of u too; the checkpoint holds the chosen u. When nothing beats the base, the checkpoint ranks as
+    the base: correction, context and views weights all 0."""
+    from pgat_slam.learning.training import BASE_RANKING_ZEROS
+
+    grid = [0.0, 1.0]
+    cfg = tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1, val_fraction=0.3, view_grid=grid,
+                     correction_grid=[1.0])
+    hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
+    sel = hist["selection"]
+    settings = [(e["epoch"], e.get("correction"), e.get("view_weight")) for e in sel["epochs"]]
+    assert settings == [(ep, *s) for ep in (0, 1, 2) for s in ((None, None), (1.0, None), (None, 0.0), (None, 1.0))]
+    model, _ = load_checkpoint(cfg.checkpoint)
+    if sel["chosen_epoch"] == "base":
+        assert all(float(getattr(model, k).abs().sum()) == 0 for k in BASE_RANKING_ZEROS)
+    else:
+        assert model.view_weight.item() == pytest.approx(sel["chosen_view_weight"])
+    # a model that never leaves the base (a vanishing learning rate) ties with it and ships as the base
+    cfg = tiny_train(tmp_path / "b", epochs=1, selection="ar1", select_every=1, val_fraction=0.3, lr=1e-12)
+    hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
+    assert hist["selection"]["chosen_epoch"] == "base"
+
+
 @pytest.mark.parametrize("feature_loss", [0.0, 1.0])
 def test_the_residual_head_trains_the_network_only_with_the_feature_loss(runs, feature_loss):
     """At the start (correction g = 0) the residual head's loss passes no gradient into P-GAT's layers;

@@ -70,8 +70,13 @@ class TrainConfig(BaseModel):
         [], description="residual head, selection ar1: at every measurement also score the model with its correction "
         "weight g set to each of these values (the base cosine's weight is about 10) and keep the best (model, g) on "
         "validation; [] = the learned g only")
+    view_grid: list[float] = Field(
+        [], description="residual head with views (multi-view encoders), selection ar1: at every measurement also "
+        "score the model with its views weight u set to each of these values (0: the views' mean, the base; 1: their "
+        "max) and keep the best on validation; [] = the learned u only")
     head_lr_scale: float = Field(
-        20.0, gt=0, description="learning-rate factor of the residual head's three scalars (a, g, b), so g leaves 0 in a short run"
+        20.0, gt=0, description="learning-rate factor of the residual head's weights (a, g, b, the context's and the views'), so g leaves 0 in a "
+        "short run"
     )
     calibrate_head: bool = Field(
         False, description="residual head: before training, fit the base term's weight a and bias b to the training "

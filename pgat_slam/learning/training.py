@@ -17,7 +17,8 @@ what the checkpoint holds when no measured model beats the base on validation, s
 model below its base there. The checkpoint's ``selection`` records the base's, the starting model's and
 every measured epoch's validation AR@1. ``correction_grid`` adds, at every measurement, the same model with
 its correction weight g set to each grid value, so the selection also picks how much of P-GAT's similarity to
-add to the base (``chosen_correction``).
+add to the base (``chosen_correction``); ``view_grid`` does the same for the views weight u of a multi-view
+model (``chosen_view_weight``), which a short run moves little from its start at 0.
 
 Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
 equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files. Rank r takes
@@ -44,7 +45,10 @@ from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pa
 from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, base_similarity, load_checkpoint
 from pgat_slam.progress import PlainProgress
 
-HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights")  # the residual score head
+HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights", "view_weight")  # the residual score head
+# With these at 0 the residual head ranks exactly as the base descriptor: no correction, context or views' max.
+BASE_RANKING_ZEROS = ("correction", "context_weights", "view_weight")
+GRID_PARAMETERS = {"correction_grid": "correction", "view_grid": "view_weight"}  # TrainConfig grid -> parameter
 
 
 def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:
@@ -396,7 +400,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
                                 {"selection": selection} if selecting else None)
                 plot_history(history, cfg.checkpoint.with_suffix(".png"))
     if selecting and model_cfg.score_head == "residual" and selection["chosen"] <= selection["base"]:
-        best_state = {**best_state, "correction": torch.zeros_like(best_state["correction"])}  # = the base ranking
+        best_state = {k: torch.zeros_like(v) if k in BASE_RANKING_ZEROS else v for k, v in best_state.items()}
         selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
         selection["chosen_correction"] = 0.0
     if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
@@ -411,33 +415,41 @@ def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int
     """Record the scores of one measurement in ``selection``; the model's state (with g set where a grid
     value won) if one of them beats the chosen model so far (ties keep the earlier one), else None."""
     best = None
-    for g, score in scores:
-        selection["epochs"].append({"epoch": epoch, **({} if g is None else {"correction": g}), **score})
+    for setting, score in scores:
+        selection["epochs"].append({"epoch": epoch, **(setting or {}), **score})
         if score["model"] > selection["chosen"]:
             selection["chosen_epoch"], selection["chosen"] = epoch, score["model"]
             best = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            if g is not None:
-                best["correction"] = torch.full_like(best["correction"], g)
+            for name, value in (setting or {}).items():
+                best[name] = torch.full_like(best[name], value)
             selection["chosen_correction"] = float(best["correction"]) if "correction" in best else None
+            if "view_weight" in best:
+                selection["chosen_view_weight"] = float(best["view_weight"])
     return best
 
 
 @torch.no_grad()
-def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[float | None, dict]]:
-    """Validation AR@1 of the model as trained (g None) and, for the residual head, with its correction
-    weight g set to each value of ``cfg.correction_grid``: [(g, validation_ar1 dict)]. The model is left as
-    it was. The grid lets the selection find how much of P-GAT's trained similarity to add to the base when a
-    short run has not moved g far from 0 (the base cosine's weight starts at 10, g at 0)."""
+def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[dict | None, dict]]:
+    """Validation AR@1 of the model as trained (setting None) and, for the residual head, with one head weight
+    set to each value of its grid (``cfg.correction_grid``: the correction weight g; ``cfg.view_grid``: the
+    views weight u of a multi-view model): [({parameter: value} or None, validation_ar1 dict)]. The model is
+    left as it was. A grid lets the selection find how much of a term to use when a short run has not moved
+    its weight far from 0 (the base cosine's weight starts at 10, g and u at 0)."""
     out = [(None, validation_ar1(model, val_seqs, cfg, device))]
-    if model.cfg.score_head != "residual" or not cfg.correction_grid:
+    if model.cfg.score_head != "residual":
         return out
-    learned = model.correction.detach().clone()
-    try:
-        for g in cfg.correction_grid:
-            model.correction.fill_(float(g))
-            out.append((float(g), validation_ar1(model, val_seqs, cfg, device)))
-    finally:
-        model.correction.copy_(learned)
+    params = dict(model.named_parameters())
+    for grid_name, name in GRID_PARAMETERS.items():
+        grid = getattr(cfg, grid_name)
+        if not grid or name not in params:
+            continue
+        learned = params[name].detach().clone()
+        try:
+            for value in grid:
+                params[name].fill_(float(value))
+                out.append(({name: float(value)}, validation_ar1(model, val_seqs, cfg, device)))
+        finally:
+            params[name].copy_(learned)
     return out
 
 

@@ -1,0 +1,14 @@
+# KITTI BEV route with the multi-view encoder (`pgat-slam train --kitti-bev DIR --kitti-sim --encoder
+# bev-fourier-views ...`): kitti_context.yaml's recipe (positives up to 25 m, +-5 aligned neighbours, AR@1
+# selection every 2 epochs on held-out simulated worlds, the correction weight g tried on a grid), and the
+# views weight u (0: the views' mean cosine, the base; 1: their max) tried on a grid as well, since four
+# short epochs move it little from 0.
+model:
+  context: 5
+train:
+  pairs_per_epoch: 1024
+  select_every: 2
+  correction_grid: [0.5, 1, 2, 4]
+  view_grid: [0.25, 0.5, 1]
+  pos_radius: 25
+  neg_radius: 25
