@@ -8,7 +8,9 @@ base cosine rank of its nearest true match, whether that match was driven in the
 direction (heading difference under / over 90 degrees) and its distance, and for the failed ones how far the
 first retrieval lies and whether it was driven the way the match was; then AR@1 of a SeqSLAM-like
 similarity, the mean cosine over +-L aligned neighbours (same direction, or the better of both), which
-tells how much context alone (what P-GAT's subgraphs add) can change.
+tells how much context alone (what P-GAT's subgraphs add) can change. For a multi-view encoder
+(``bev-fourier-views``) also AR@1 of the views' best cosine (max over views, the base term of a P-GAT with
+views weight u = 1) and of that with the aligned context: the training-free ceiling of those two terms.
 
     python -m benchmarks.kitti_revisits ../shared/data/real/kitti_bev/05 ../shared/data/real/kitti_bev/06
 """
@@ -24,9 +26,23 @@ import numpy as np
 from benchmarks.common import one_line_errors
 
 
+def aligned_means(sim: np.ndarray, L: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n,n) similarity -> the sum over +-L aligned neighbours, same direction and the other way (n,n) x 2."""
+    n = len(sim)
+    idx = np.arange(n)
+    fw, bw = np.zeros_like(sim), np.zeros_like(sim)
+    for k in range(-L, L + 1):
+        q = np.clip(idx + k, 0, n - 1)
+        fw += sim[q][:, np.clip(idx + k, 0, n - 1)]
+        bw += sim[q][:, np.clip(idx - k, 0, n - 1)]
+    return fw, bw
+
+
 def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarray, travel: np.ndarray,
-                  radius: float = 25.0, gap_m: float = 100.0, context: tuple[int, ...] = (1, 2, 3, 5)) -> dict:
-    """positions (n,3), yaw (n,) rad, descriptors (n,E), travel (n,) metres -> the report (see module docstring)."""
+                  radius: float = 25.0, gap_m: float = 100.0, context: tuple[int, ...] = (1, 2, 3, 5),
+                  views: int = 1) -> dict:
+    """positions (n,3), yaw (n,) rad, descriptors (n,E), travel (n,) metres -> the report (see module docstring);
+    ``views``: the number of equal views the descriptors concatenate."""
     d = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True)
     n = len(d)
     sim = d @ d.T  # (n,n) cosine
@@ -70,16 +86,18 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
         groups[f"nearest {lo}-{hi:g} m"] = {"queries": int(m.sum()),
                                              "base_ar1": round(100 * float(np.mean(rank[m] == 0)), 1) if m.any() else None}
     seq = {}
-    idx = np.arange(n)
     for L in context:
-        fw, bw = np.zeros_like(sim), np.zeros_like(sim)
-        for k in range(-L, L + 1):
-            q = np.clip(idx + k, 0, n - 1)
-            fw += sim[q][:, np.clip(idx + k, 0, n - 1)]
-            bw += sim[q][:, np.clip(idx - k, 0, n - 1)]
+        fw, bw = aligned_means(sim, L)
         seq[f"L={L}"] = {"same direction": ar1(fw), "either direction": ar1(np.maximum(fw, bw))}
+    extra = {}
+    if views > 1:
+        per_view = descriptors.reshape(n, views, -1)
+        per_view = per_view / np.linalg.norm(per_view, axis=2, keepdims=True)
+        best = np.einsum("ive,jve->ijv", per_view, per_view).max(-1)  # (n,n) the best-agreeing view
+        extra = {"views_max_ar1": ar1(best),
+                 "views_max_context_ar1": {f"L={L}": ar1(np.maximum(*aligned_means(best, L))) for L in context}}
     pairs = sim[np.triu_indices(n, 1)]
-    return {"queries": int(len(queries)), "base_ar1": ar1(sim),
+    return {"queries": int(len(queries)), "base_ar1": ar1(sim), **extra,
             # how the descriptor's cosines spread over all keynode pairs (a learned head on them must be scaled to it)
             "cosine_percentiles_5_50_95": [round(float(v), 4) for v in np.percentile(pairs, [5, 50, 95])] if len(pairs) else None,
             "base_recall_at": {str(k): round(100 * float(np.mean(rank < k)), 1) for k in (1, 5, 25)},
@@ -88,7 +106,7 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
 
 @one_line_errors
 def main(argv: list[str] | None = None) -> None:
-    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
     from pgat_slam.learning.bev import load_kitti_bev
     from pgat_slam.learning.sim_keynodes import keynode_indices
     from pgat_slam.metrics import path_distances
@@ -101,14 +119,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--gap", type=float, default=100.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the reports here")
     args = ap.parse_args(argv)
-    enc = make_encoder(DescriptorConfig(encoder=args.encoder))
+    enc = make_encoder(encoder_config(args.encoder))
     out = {}
     for folder in args.dirs:
         images, poses = load_kitti_bev(folder)
         idx = keynode_indices(poses, args.spacing)
         pos = poses[idx, :3, 3]
         yaw = np.arctan2(poses[idx, 1, 0], poses[idx, 0, 0])
-        out[folder.name] = revisit_table(pos, yaw, enc.encode_images(images[idx]), path_distances(pos), args.radius, args.gap)
+        out[folder.name] = revisit_table(pos, yaw, enc.encode_images(images[idx]), path_distances(pos), args.radius, args.gap,
+                                         views=encoder_views(args.encoder))
         print(folder.name, json.dumps(out[folder.name], indent=1))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

@@ -8,6 +8,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
+from pgat_slam.learning.settings import KITTI_ENCODER
 from pipelines.cli import app
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -59,7 +60,7 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
                                  "--config", str(cfg), "--device", "cpu", "--out", str(ckpt)])
     assert r.exit_code == 0, r.output
     info = json.loads(ckpt.with_suffix(".json").read_text())
-    assert info["encoder"] == "bev-fourier" and info["data"]["kind"] == "kitti-bev"  # the route's default
+    assert info["encoder"] == KITTI_ENCODER and info["data"]["kind"] == "kitti-bev"  # the route's default
     assert info["train_config"]["cross_run"] is False and info["selection"]["base"] >= 0
     assert info["train_config"]["calibrate_head"] is True
     assert info["train_config"]["select_protocols"] == "single-session"  # copies of one drive share their scans
@@ -81,14 +82,14 @@ def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_ru
     """``--kitti-sim``: the simulated drives follow the KITTI copies, so whole-run validation holds out
     simulated runs (never a keynode draw of the training drive)."""
     import pipelines.train as train_mod
-    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.descriptors import encoder_config, make_encoder
 
     asked = {}
     sim_folder = fake_kitti(tmp_path / "sim")  # stands in for simulated drives (they too hold revisits)
 
     def fake_simulated_data(worlds, sessions, variants, encoder, **kw):
         asked.update(worlds=list(worlds), sessions=sessions, variants=variants, encoder=encoder)
-        runs = kitti_training_runs([sim_folder], make_encoder(DescriptorConfig(encoder=encoder)), KittiAugmentConfig(copies=3, seed=5))
+        runs = kitti_training_runs([sim_folder], make_encoder(encoder_config(encoder)), KittiAugmentConfig(copies=3, seed=5))
         for k, run in enumerate(runs):
             run.name = run.run_id = f"sim-seed{worlds[-1]}-session0-variant{k}"
         return runs
@@ -102,7 +103,7 @@ def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_ru
                                  "--sessions", "1", "--variants", "1", "--epochs", "1", "--config", str(cfg),
                                  "--device", "cpu", "--out", str(ckpt)])
     assert r.exit_code == 0, r.output
-    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": "bev-fourier"}
+    assert asked == {"worlds": [3, 4], "sessions": 1, "variants": 1, "encoder": KITTI_ENCODER}
     info = json.loads(ckpt.with_suffix(".json").read_text())
     names = [s["name"] for s in info["sequences"]]
     assert names[:2] == ["kitti-00-aug0", "kitti-00-aug1"] and not names[-1].startswith("kitti")
@@ -138,3 +139,22 @@ def test_revisit_table_splits_queries_by_direction_and_distance():
     same_place = np.stack([np.cos(angle), np.sin(angle), np.cos(3 * angle), np.sin(3 * angle)], 1)
     rep = revisit_table(pos, yaw, same_place, path_distances(pos), radius=25.0, gap_m=100.0, context=(1,))
     assert rep["by_match"]["opposite direction"]["base_ar1"] > 90.0
+
+
+def test_revisit_table_reports_the_best_view_of_multi_view_descriptors():
+    """Two views per keynode: the first is noise, the second marks the place. The views' mean (the plain
+    cosine) is diluted by the noise view; their max finds every revisit."""
+    from benchmarks.kitti_revisits import revisit_table
+    from pgat_slam.metrics import path_distances
+
+    a = np.linspace(0, 2 * np.pi, 80, endpoint=False)
+    pos = np.concatenate([np.stack([40 * np.cos(a), 40 * np.sin(a), 0 * a], 1)] * 2)
+    yaw = np.concatenate([a + np.pi / 2] * 2)
+    angle = np.concatenate([a, a])
+    place = np.stack([np.cos(angle), np.sin(angle), np.cos(5 * angle), np.sin(5 * angle)], 1)
+    noise = np.random.default_rng(1).normal(size=(160, 4)) * 3
+    desc = np.concatenate([noise, place], 1)
+    rep = revisit_table(pos, yaw, desc, path_distances(pos), radius=25.0, gap_m=100.0, context=(1,), views=2)
+    assert rep["views_max_ar1"] > 90.0 and rep["base_ar1"] < rep["views_max_ar1"] - 20, rep
+    assert set(rep["views_max_context_ar1"]) == {"L=1"}
+    assert "views_max_ar1" not in revisit_table(pos, yaw, desc, path_distances(pos), context=(1,))

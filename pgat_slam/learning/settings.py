@@ -19,8 +19,9 @@ DEFAULT_EVAL_WORLDS = (7, 8)  # never seen by the shipped checkpoint; the demo w
 
 # The encoder of the KITTI BEV route (`pgat-slam train --kitti-bev` without --encoder): bev-fourier matches a
 # place seen from another lane, which bev-polar does not (README, KITTI tables: base AR@1 76.0 / 54.4 on 05 / 06
-# against 53.1 / 48.8).
-KITTI_ENCODER = "bev-fourier"
+# against 53.1 / 48.8); its lateral views (bev-fourier-views) let P-GAT meet a road driven the other way two
+# lanes across (README, "Lateral views").
+KITTI_ENCODER = "bev-fourier-views"
 
 
 class TrainConfig(BaseModel):
