@@ -344,7 +344,7 @@ def train(
     init_from: Optional[Path] = typer.Option(None, help="start the attention layers from this checkpoint (same preset and frame)"),
     kitti_bev: Optional[List[Path]] = typer.Option(None, help="KITTI BEV folders (imgs/, pose.txt) to train on, each drawn "
                                                    "into augmented runs (see --kitti-copies); --encoder default " + KITTI_ENCODER),
-    kitti_copies: int = typer.Option(8, min=1, help="augmented runs per KITTI BEV folder (own spacing, offset, drops, drift)"),
+    kitti_copies: int = typer.Option(8, min=1, help="augmented runs per KITTI BEV folder (own spacing, offset, drops, drift); without --kitti-sim two more, drawn like the evaluation's keynodes, are held out for validation"),
     kitti_sim: bool = typer.Option(False, "--kitti-sim/--no-kitti-sim", help="with --kitti-bev: also train on the simulated "
                                    "worlds (--worlds, --sessions, --variants), same encoder; validation holds out the last "
                                    "simulated runs"),

@@ -22,7 +22,7 @@ from pathlib import Path
 from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
-from pgat_slam.learning.settings import LearningConfig
+from pgat_slam.learning.settings import KITTI_VAL_COPIES, LearningConfig
 from pgat_slam.learning.training import train
 from pgat_slam.model import PGATConfig
 from pgat_slam.simulation import SimulationConfig
@@ -156,19 +156,23 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     uses revisits within a run only (``train.cross_run`` off), the single-session case it is evaluated on.
     Validation (and AR@1 selection) holds out whole copies (``val_split="run"``): a run's tail rarely holds
     a revisit; its AR@1 is single-session only (``select_protocols``): across copies, multi-session would
-    retrieve the same scans. A held-out copy is another keynode draw of a training drive, so its AR@1
+    retrieve the same scans. Without simulation the held-out copies are ``KITTI_VAL_COPIES`` further draws
+    per folder with the evaluation's keynodes (every 5 m, no drops or drift), after the ``copies`` augmented
+    ones that training uses. A held-out copy is another keynode draw of a training drive, so its AR@1
     measures the fit to that drive, not generalisation; test on another sequence.
     """
     from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
     from pgat_slam.learning.settings import set_options
 
-    aug = KittiAugmentConfig(copies=copies)
+    aug = KittiAugmentConfig(copies=copies, val_copies=0 if simulation else KITTI_VAL_COPIES)
     enc = make_encoder(encoder_config(encoder))
     runs = kitti_training_runs(list(dirs), enc, aug)
     settings = settings.model_copy(deep=True)
     set_options(settings.data, "data", encoder=encoder)
     set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session",
                 calibrate_head=True)
+    if aug.val_copies:  # hold out exactly the evaluation-like copies
+        set_options(settings.train, "train", val_fraction=aug.val_copies * len(dirs) / len(runs))
     source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
     if simulation:
         d = settings.data

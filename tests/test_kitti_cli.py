@@ -51,6 +51,27 @@ def test_augmented_runs_differ_in_spacing_drops_and_drift(tmp_path):
     assert 0.05 < err.mean() < 5.0  # drift-shaped error, metres, bounded
 
 
+def test_validation_copies_are_drawn_like_the_evaluation(tmp_path):
+    """The held-out copies come last and take keynodes as ``eval --kitti-bev`` does: every 5 m of
+    travel, none dropped, ground-truth positions."""
+    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.learning.bev import load_kitti_bev
+    from pgat_slam.learning.sim_keynodes import keynode_indices
+
+    seq = fake_kitti(tmp_path / "00")
+    enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
+    runs = kitti_training_runs([seq], enc, KittiAugmentConfig(copies=3, val_copies=2, seed=1))
+    assert [r.name for r in runs] == ["kitti-00-aug0", "kitti-00-aug1", "kitti-00-aug2", "kitti-00-val0", "kitti-00-val1"]
+    assert [r.name for r in kitti_training_runs([seq], enc, KittiAugmentConfig(copies=3, seed=1))] == [r.name for r in runs[:3]]
+    _, poses = load_kitti_bev(seq)
+    every_5m = len(keynode_indices(poses, 5.0))
+    for run in runs[3:]:
+        frames = np.round(run.timestamps * 10).astype(int)
+        np.testing.assert_allclose(run.positions, poses[frames, :3, 3])  # no drift
+        assert abs(len(run) - every_5m) <= 1  # none dropped, the evaluation's spacing
+    assert any(abs(len(r) - every_5m) > 1 for r in runs[:3])  # the augmented ones are thinned or spaced apart
+
+
 def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     seq = fake_kitti(tmp_path / "00")
     cfg = tmp_path / "learn.yaml"
@@ -65,6 +86,9 @@ def test_train_and_eval_from_kitti_bev_folders(tmp_path):
     assert info["train_config"]["calibrate_head"] is True
     assert info["train_config"]["select_protocols"] == "single-session"  # copies of one drive share their scans
     assert all("multi-session" not in e for e in info["selection"]["epochs"])
+    names = [s["name"] for s in info["sequences"]]  # two augmented copies, then the held-out evaluation-like ones
+    assert names == ["kitti-00-aug0", "kitti-00-aug1", "kitti-00-val0", "kitti-00-val1"]
+    assert round(info["train_config"]["val_fraction"] * len(names)) == 2
     out = tmp_path / "report.json"
     r = CliRunner().invoke(app, ["eval", str(ckpt), "--kitti-bev", str(seq), "--protocol", "single-session",
                                  "--json", str(out), "--out", str(tmp_path / "ev")])

@@ -279,6 +279,25 @@ def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_h
     assert hist["selection"]["chosen_epoch"] == "base"
 
 
+def test_context_grid_is_tried_alone_and_with_every_views_weight(tmp_path, runs):
+    """``context_grid`` t sets every aligned-context weight to t / (2L + 1), alone and together with each
+    ``view_grid`` value; the checkpoint holds the chosen weights."""
+    cfg = tiny_train(tmp_path, epochs=1, selection="ar1", select_every=1, val_fraction=0.3, view_grid=[1.0],
+                     context_grid=[0.5, 1.0])
+    hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
+    sel = hist["selection"]
+    third = pytest.approx(1 / 3)
+    got = [(e["epoch"], e.get("view_weight"), e.get("context_weights")) for e in sel["epochs"]]
+    want = [(None, None), (1.0, None), (None, 0.5 / 3), (None, third), (1.0, 0.5 / 3), (1.0, third)]
+    assert got == [(ep, *w) for ep in (0, 1) for w in want]
+    scores = {(e["epoch"], e.get("view_weight"), e.get("context_weights")): e["model"] for e in sel["epochs"]}
+    assert len(set(scores.values())) > 1  # the settings rank differently
+    model, _ = load_checkpoint(cfg.checkpoint)
+    if sel["chosen_epoch"] != "base" and "chosen_context_weights" in sel:
+        np.testing.assert_allclose(model.context_weights.detach().numpy(), sel["chosen_context_weights"], atol=1e-4)
+    assert sel["chosen"] == max([sel["base"]] + list(scores.values()))
+
+
 @pytest.mark.parametrize("feature_loss", [0.0, 1.0])
 def test_the_residual_head_trains_the_network_only_with_the_feature_loss(runs, feature_loss):
     """At the start (correction g = 0) the residual head's loss passes no gradient into P-GAT's layers;

@@ -59,6 +59,8 @@ class KittiAugmentConfig(BaseModel):
     spacing_jitter: float = Field(0.3, ge=0, lt=1, description="each run's spacing is spacing_m x U(1 - j, 1 + j)")
     drop_rate: float = Field(0.1, ge=0, lt=1, description="share of keynodes dropped at random (the first kept)")
     drift: DriftConfig = Field(default_factory=DriftConfig, description="odometry-like position error per run")
+    val_copies: int = Field(0, ge=0, description="further runs per sequence drawn as the evaluation draws keynodes "
+                            "(spacing_m exactly, a random offset, no drops, no drift), listed after every augmented run")
     seed: int = Field(0, description="seed of spacings, offsets, drops and drift")
 
 
@@ -67,9 +69,14 @@ def kitti_training_runs(
 ) -> list[KeynodeSequence]:
     """Augmented keynode runs of KITTI BEV sequences: per sequence ``cfg.copies`` runs, each with its own
     spacing, random offset in [0, spacing), random drops and smooth drift of the positions (every frame can
-    be a keynode). Yaw augmentation happens in training. Every frame is encoded once per sequence."""
+    be a keynode). Yaw augmentation happens in training. Every frame is encoded once per sequence.
+
+    Then ``cfg.val_copies`` runs per sequence drawn like the evaluation's keynodes (every ``spacing_m`` from
+    a random offset, ground-truth positions), all after the augmented ones, so that holding out the last
+    runs validates on the protocol the model is tested with: the augmentations misalign the neighbours that
+    the aligned context compares, and dropped keynodes thin out the revisits a held-out copy can score."""
     cfg = cfg or KittiAugmentConfig()
-    runs = []
+    runs, clean = [], []
     for k, seq_dir in enumerate(seq_dirs):
         images, poses = load_kitti_bev(seq_dir)
         desc = encoder.encode_images(images)  # (N, E), every frame
@@ -85,7 +92,11 @@ def kitti_training_runs(
             pos = pos + drift_error(travel, cfg.drift, rng)
             name = f"kitti-{Path(seq_dir).name}-aug{c}"
             runs.append(KeynodeSequence(name, pos, desc[idx], idx / 10.0, run_id=name))
-    return runs
+        for c in range(cfg.val_copies):
+            idx = keynode_indices(poses, cfg.spacing_m, rng.uniform(0, cfg.spacing_m))
+            name = f"kitti-{Path(seq_dir).name}-val{c}"
+            clean.append(KeynodeSequence(name, poses[idx, :3, 3], desc[idx], idx / 10.0, run_id=name))
+    return runs + clean
 
 
 def save_bev_cnn(path: Path, net: PolarBEVNet, meta: dict) -> None:

@@ -22,6 +22,9 @@ DEFAULT_EVAL_WORLDS = (7, 8)  # never seen by the shipped checkpoint; the demo w
 # against 53.1 / 48.8); its lateral views (bev-fourier-views) let P-GAT meet a road driven the other way two
 # lanes across (README, "Lateral views").
 KITTI_ENCODER = "bev-fourier-views"
+# Held-out copies per folder of the KITTI BEV route without simulation, drawn with the evaluation's keynodes
+# (every 5 m, no drops or drift): the selection then scores models on the protocol they are tested with.
+KITTI_VAL_COPIES = 2
 
 
 class TrainConfig(BaseModel):
@@ -75,6 +78,11 @@ class TrainConfig(BaseModel):
         [], description="residual head with views (multi-view encoders), selection ar1: at every measurement also "
         "score the model with its views weight u set to each of these values (0: the views' mean, the base; 1: their "
         "max) and keep the best on validation; [] = the learned u only")
+    context_grid: list[float] = Field(
+        [], description="residual head with aligned context (model.context L > 0), selection ar1: at every measurement "
+        "also score the model with every context weight set to t / (2L + 1) for each t listed (t = 1: each pair's "
+        "cosine becomes the mean over its 2L + 1 aligned pairs, SeqSLAM's sequence score), alone and with each "
+        "view_grid value, and keep the best on validation; [] = the learned weights only")
     head_lr_scale: float = Field(
         20.0, gt=0, description="learning-rate factor of the residual head's weights (a, g, b, the context's and the views'), so g leaves 0 in a "
         "short run"

@@ -18,7 +18,8 @@ model below its base there. The checkpoint's ``selection`` records the base's, t
 every measured epoch's validation AR@1. ``correction_grid`` adds, at every measurement, the same model with
 its correction weight g set to each grid value, so the selection also picks how much of P-GAT's similarity to
 add to the base (``chosen_correction``); ``view_grid`` does the same for the views weight u of a multi-view
-model (``chosen_view_weight``), which a short run moves little from its start at 0.
+model (``chosen_view_weight``), which a short run moves little from its start at 0, and ``context_grid`` for
+the aligned-context weights (all set to one value; ``chosen_context_weights``), alone and with every u.
 
 Multi-GPU: launch with ``torchrun --nproc_per_node K``; with WORLD_SIZE > 1 each rank trains on its own
 equal share of every epoch's pairs under DistributedDataParallel and only rank 0 writes files. Rank r takes
@@ -48,7 +49,10 @@ from pgat_slam.progress import PlainProgress
 HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights", "view_weight")  # the residual score head
 # With these at 0 the residual head ranks exactly as the base descriptor: no correction, context or views' max.
 BASE_RANKING_ZEROS = ("correction", "context_weights", "view_weight")
-GRID_PARAMETERS = {"correction_grid": "correction", "view_grid": "view_weight"}  # TrainConfig grid -> parameter
+GRID_PARAMETERS = {"correction_grid": "correction", "view_grid": "view_weight", "context_grid": "context_weights"}
+# The base-term grids also tried together (a place met from another lane gains from both the best view and its
+# aligned neighbours; one at a time, the other weight would stay near its start at 0).
+JOINT_GRIDS = ("view_grid", "context_grid")
 
 
 def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:
@@ -425,31 +429,46 @@ def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int
             selection["chosen_correction"] = float(best["correction"]) if "correction" in best else None
             if "view_weight" in best:
                 selection["chosen_view_weight"] = float(best["view_weight"])
+            if "context_weights" in best:
+                selection["chosen_context_weights"] = [round(float(w), 4) for w in best["context_weights"]]
     return best
+
+
+def _grid_value(model: PGAT, name: str, value: float) -> float:
+    """A grid value -> the parameter value it stands for (context grid: t -> t / (2L + 1) per neighbour)."""
+    return float(value) / (2 * model.cfg.context + 1) if name == "context_weights" else float(value)
 
 
 @torch.no_grad()
 def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[dict | None, dict]]:
     """Validation AR@1 of the model as trained (setting None) and, for the residual head, with one head weight
     set to each value of its grid (``cfg.correction_grid``: the correction weight g; ``cfg.view_grid``: the
-    views weight u of a multi-view model): [({parameter: value} or None, validation_ar1 dict)]. The model is
-    left as it was. A grid lets the selection find how much of a term to use when a short run has not moved
-    its weight far from 0 (the base cosine's weight starts at 10, g and u at 0)."""
+    views weight u of a multi-view model; ``cfg.context_grid``: every aligned-context weight, as t / (2L + 1)),
+    and with u and the context weights set together for each pair of their grids' values:
+    [({parameter: value, ...} or None, validation_ar1 dict)]. The model is left as it was. A grid lets the
+    selection find how much of a term to use when a short run has not moved its weight far from 0 (the base
+    cosine's weight starts at 10, g, u and the context weights at 0)."""
     out = [(None, validation_ar1(model, val_seqs, cfg, device))]
     if model.cfg.score_head != "residual":
         return out
     params = dict(model.named_parameters())
-    for grid_name, name in GRID_PARAMETERS.items():
-        grid = getattr(cfg, grid_name)
-        if not grid or name not in params:
-            continue
-        learned = params[name].detach().clone()
-        try:
-            for value in grid:
-                params[name].fill_(float(value))
-                out.append(({name: float(value)}, validation_ar1(model, val_seqs, cfg, device)))
-        finally:
-            params[name].copy_(learned)
+    grids = {name: [_grid_value(model, name, v) for v in getattr(cfg, grid_name)]
+             for grid_name, name in GRID_PARAMETERS.items() if getattr(cfg, grid_name) and name in params}
+    settings = [{name: v} for name, values in grids.items() for v in values]
+    joint = [GRID_PARAMETERS[g] for g in JOINT_GRIDS if GRID_PARAMETERS[g] in grids]
+    if len(joint) == 2:
+        settings += [{joint[0]: a, joint[1]: b} for a in grids[joint[0]] for b in grids[joint[1]]]
+    learned = {name: params[name].detach().clone() for name in grids}
+    try:
+        for setting in settings:
+            for name, value in setting.items():
+                params[name].fill_(value)
+            out.append((setting, validation_ar1(model, val_seqs, cfg, device)))
+            for name in setting:
+                params[name].copy_(learned[name])
+    finally:
+        for name, value in learned.items():
+            params[name].copy_(value)
     return out
 
 
