@@ -271,6 +271,7 @@ def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_h
     model, _ = load_checkpoint(cfg.checkpoint)
     if sel["chosen_epoch"] == "base":
         assert all(float(getattr(model, k).abs().sum()) == 0 for k in BASE_RANKING_ZEROS)
+        assert sel.get("chosen_view_weight", 0.0) == 0.0 and sel["chosen_correction"] == 0.0
     else:
         assert model.view_weight.item() == pytest.approx(sel["chosen_view_weight"])
     # a model that never leaves the base (a vanishing learning rate) ties with it and ships as the base

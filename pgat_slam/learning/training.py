@@ -407,6 +407,9 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
         best_state = {k: torch.zeros_like(v) if k in BASE_RANKING_ZEROS else v for k, v in best_state.items()}
         selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
         selection["chosen_correction"] = 0.0
+        for key, name in (("chosen_view_weight", "view_weight"), ("chosen_context_weights", "context_weights")):
+            if key in selection:
+                selection[key] = [0.0] * len(best_state[name]) if name == "context_weights" else 0.0
     if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
         save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history, encoder,
                         {"selection": selection}, state_dict=best_state)
