@@ -295,8 +295,13 @@ def encoder_config(name: str, **fields) -> DescriptorConfig:
 
 
 def encoder_views(name: str) -> int:
-    """How many equal views the encoder's vector concatenates (1 for all but multi-view encoders)."""
-    return int(getattr(_factory(name), "views", 1))
+    """How many equal views the encoder's vector concatenates (1 for all but multi-view encoders, and for a
+    name not registered here: keynode files may hold descriptors of an encoder of the user's own)."""
+    try:
+        factory = _factory(name)
+    except ValueError:
+        return 1
+    return int(getattr(factory, "views", 1))
 
 
 def available_encoders() -> list[str]:

@@ -103,6 +103,7 @@ def test_views_encoder_cosine_is_the_mean_of_its_views_and_one_view_meets_the_ot
     views = make_encoder(encoder_config("bev-fourier-views"))
     assert views.dim == 256 * len(LATERAL_VIEWS_M) and encoder_views("bev-fourier-views") == len(LATERAL_VIEWS_M) == 3
     assert encoder_views("bev-fourier") == 1 and encoder_config("bev-fourier").dim == 256
+    assert encoder_views("my-own-encoder") == 1  # descriptors of an unregistered encoder (keynode files): one view
     rng = np.random.default_rng(5)
     gains = []
     for _ in range(4):
