@@ -7,7 +7,7 @@
 model:
   context: 5
 train:
-  epochs: 4  # the README's KITTI runs (Lateral views); the selection there ships the start anyway
+  epochs: 4  # as in the README's KITTI runs ("Lateral views")
   pairs_per_epoch: 1024
   select_every: 2
   correction_grid: [0.5, 1, 2, 4]
