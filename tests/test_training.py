@@ -393,3 +393,13 @@ def test_a_selection_blind_to_the_single_session_case_says_so(tmp_path, runs, ca
     sel = train(runs, tiny_model(), cfg, progress=False, encoder="toy")["selection"]
     assert "single-session" not in sel["epochs"][0] and "multi-session" in sel["epochs"][0]
     assert "no single-session query" in sel["note"] and "no single-session query" in capsys.readouterr().err
+
+
+def test_the_progress_line_names_the_best_grid_setting():
+    from pgat_slam.learning.training import _best_setting
+
+    trained = (None, {"model": 56.8, "base": 58.0})
+    assert _best_setting([trained]) == ""
+    assert _best_setting([trained, ({"view_weight": 1.0}, {"model": 50.0, "base": 58.0})]) == ""
+    line = _best_setting([trained, ({"view_weight": 1.0, "context_weights": 1 / 11}, {"model": 74.0, "base": 58.0})])
+    assert line == "; with u = 1, context w = 0.0909: 74.0"

@@ -397,7 +397,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
                            if val_loss is not None else "-")
                 if plain is not None:
                     print(f"P-GAT epoch {epoch + 1}: validation AR@1 {scores[0][1]['model']:.1f} (base "
-                          f"{scores[0][1]['base']:.1f})", file=sys.stderr, flush=True)
+                          f"{scores[0][1]['base']:.1f}{_best_setting(scores)})", file=sys.stderr, flush=True)
             history["seconds"].append(time.perf_counter() - t0)
             if rank == 0:
                 save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder,
@@ -435,6 +435,16 @@ def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int
             if "context_weights" in best:
                 selection["chosen_context_weights"] = [round(float(w), 4) for w in best["context_weights"]]
     return best
+
+
+def _best_setting(scores: list[tuple[dict | None, dict]]) -> str:
+    """'; with <setting>: <AR@1>' for the best grid setting of one measurement where it beats the model as
+    trained (the progress line then shows what the selection sees), else ''."""
+    setting, best = max(scores, key=lambda s: s[1]["model"])
+    if setting is None or best["model"] <= scores[0][1]["model"]:
+        return ""
+    names = {"correction": "g", "view_weight": "u", "context_weights": "context w"}
+    return "; with " + ", ".join(f"{names.get(k, k)} = {v:.3g}" for k, v in setting.items()) + f": {best['model']:.1f}"
 
 
 def _grid_value(model: PGAT, name: str, value: float) -> float:
