@@ -35,9 +35,10 @@ Differences from the reference code, on purpose:
 - ``views`` V > 1 (residual head only): the descriptors concatenate V equal views of each place (the
   ``"bev-fourier-views"`` encoder: the scene seen from the sensor and from a few metres to either side, each
   view's vector scaled to norm 1 / sqrt(V)), so their cosine is the mean of the views' cosines. The base
-  term is then ``cos + u (max_v - cos)`` with a learned weight u that starts at 0 (the untrained model
-  is still exactly the base): training learns how far to trust the best-agreeing view, which is how a road
-  driven the other way a lane or two across is recognised (README, KITTI).
+  term is then ``cos + u (max_v - cos)`` with a weight u that starts at 0 (the untrained model is still
+  exactly the base): how far to trust the best-agreeing view, which is how a road driven the other way a
+  lane or two across is recognised. Short trainings move u little; the selection can set it from a grid
+  (``train.view_grid``; README, "Lateral views").
 Positions are world-frame metres with z up; pass float64 for large (e.g. UTM) coordinates: normalisation
 runs in the positions' dtype before the cast to the feature dtype.
 """
@@ -324,7 +325,7 @@ class PGAT(nn.Module):
     def logit(self, base: torch.Tensor, sim: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor) -> torch.Tensor:
         """Residual head: a C_ij + g sim_ij + b; C = base (``base_terms``; with views, cos + u (max_v - cos)), or
         its aligned context. (B,N,M) or (B,N,M,V+1), (B,N,M), (B,N), (B,M) -> (B,N,M)."""
-        if base.dim() == 4:
+        if self.cfg.views > 1:
             cos = base[..., -1]
             base = cos + self.view_weight * (base[..., :-1].amax(-1) - cos)
         if self.cfg.context:

@@ -271,7 +271,7 @@ def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_h
     model, _ = load_checkpoint(cfg.checkpoint)
     if sel["chosen_epoch"] == "base":
         assert all(float(getattr(model, k).abs().sum()) == 0 for k in BASE_RANKING_ZEROS)
-        assert sel.get("chosen_view_weight", 0.0) == 0.0 and sel["chosen_correction"] == 0.0
+        assert sel["chosen_view_weight"] == 0.0 and sel["chosen_correction"] == 0.0
     else:
         assert model.view_weight.item() == pytest.approx(sel["chosen_view_weight"])
     # a model that never leaves the base (a vanishing learning rate) ties with it and ships as the base
@@ -294,8 +294,8 @@ def test_context_grid_is_tried_alone_and_with_every_views_weight(tmp_path, runs)
     scores = {(e["epoch"], e.get("view_weight"), e.get("context_weights")): e["model"] for e in sel["epochs"]}
     assert len(set(scores.values())) > 1  # the settings rank differently
     model, _ = load_checkpoint(cfg.checkpoint)
-    if sel["chosen_epoch"] != "base" and "chosen_context_weights" in sel:
-        np.testing.assert_allclose(model.context_weights.detach().numpy(), sel["chosen_context_weights"], atol=1e-4)
+    np.testing.assert_allclose(model.context_weights.detach().numpy(), sel["chosen_context_weights"], atol=1e-4)
+    assert model.view_weight.item() == pytest.approx(sel["chosen_view_weight"])
     assert sel["chosen"] == max([sel["base"]] + list(scores.values()))
 
 

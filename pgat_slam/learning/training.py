@@ -326,7 +326,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     selection = None
     if selecting:
         # the starting weights (untrained, warm-started or resumed from) compete first
-        scores = _scores_over_correction(model, val_seqs, cfg, device)
+        scores = _scores_over_grids(model, val_seqs, cfg, device)
         first = scores[0][1]
         earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
         selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
@@ -391,7 +391,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             history["train_loss"].append(total / steps)
             history["val_loss"].append(val_loss)
             if selecting and ((epoch + 1) % cfg.select_every == 0 or epoch + 1 == cfg.epochs):
-                scores = _scores_over_correction(model, val_seqs, cfg, device)
+                scores = _scores_over_grids(model, val_seqs, cfg, device)
                 best_state = _select(selection, scores, epoch + 1, model) or best_state
                 bar.update(task, val=f"{val_loss:.4f} AR@1 {scores[0][1]['model']:.1f} (base {scores[0][1]['base']:.1f})"
                            if val_loss is not None else "-")
@@ -406,10 +406,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     if selecting and model_cfg.score_head == "residual" and selection["chosen"] <= selection["base"]:
         best_state = {k: torch.zeros_like(v) if k in BASE_RANKING_ZEROS else v for k, v in best_state.items()}
         selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
-        selection["chosen_correction"] = 0.0
-        for key, name in (("chosen_view_weight", "view_weight"), ("chosen_context_weights", "context_weights")):
-            if key in selection:
-                selection[key] = [0.0] * len(best_state[name]) if name == "context_weights" else 0.0
+        selection.update(_head_weights(best_state))
     if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
         save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history, encoder,
                         {"selection": selection}, state_dict=best_state)
@@ -429,12 +426,19 @@ def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int
             best = {k: v.detach().clone() for k, v in model.state_dict().items()}
             for name, value in (setting or {}).items():
                 best[name] = torch.full_like(best[name], value)
-            selection["chosen_correction"] = float(best["correction"]) if "correction" in best else None
-            if "view_weight" in best:
-                selection["chosen_view_weight"] = float(best["view_weight"])
-            if "context_weights" in best:
-                selection["chosen_context_weights"] = [round(float(w), 4) for w in best["context_weights"]]
+            selection.update(_head_weights(best))
     return best
+
+
+def _head_weights(state: dict) -> dict:
+    """The selection's record of a state's residual-head weights: ``chosen_correction`` (None without the
+    residual head), and ``chosen_view_weight`` / ``chosen_context_weights`` where the model has them."""
+    out = {"chosen_correction": float(state["correction"]) if "correction" in state else None}
+    if "view_weight" in state:
+        out["chosen_view_weight"] = float(state["view_weight"])
+    if "context_weights" in state:
+        out["chosen_context_weights"] = [round(float(w), 4) for w in state["context_weights"]]
+    return out
 
 
 def _best_setting(scores: list[tuple[dict | None, dict]]) -> str:
@@ -453,7 +457,7 @@ def _grid_value(model: PGAT, name: str, value: float) -> float:
 
 
 @torch.no_grad()
-def _scores_over_correction(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[dict | None, dict]]:
+def _scores_over_grids(model: PGAT, val_seqs, cfg: TrainConfig, device) -> list[tuple[dict | None, dict]]:
     """Validation AR@1 of the model as trained (setting None) and, for the residual head, with one head weight
     set to each value of its grid (``cfg.correction_grid``: the correction weight g; ``cfg.view_grid``: the
     views weight u of a multi-view model; ``cfg.context_grid``: every aligned-context weight, as t / (2L + 1)),
