@@ -78,29 +78,35 @@ class BEVConfig(BaseModel):
 
 
 # -- images ------------------------------------------------------------------------------------------
-def rasterise(points: np.ndarray, cfg: BEVConfig | None = None) -> np.ndarray:
-    """BEV density image of a cloud: (N, 3) (or (N, >=3), extra columns ignored) sensor frame -> (size, size) uint8."""
+def column_counts(points: np.ndarray, cfg: BEVConfig | None = None) -> np.ndarray:
+    """Occupied voxels per BEV column of a cloud, capped at max_count, min_count or fewer set to 0:
+    (N, 3) (or (N, >=3), extra columns ignored) sensor frame -> (size, size) int64."""
     cfg = cfg or BEVConfig()
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
     pts = check_points(pts[:, :3])
-    image = np.zeros((cfg.size, cfg.size), np.uint8)
+    counts = np.zeros(cfg.size * cfg.size, np.int64)
     keys = np.floor(pts / cfg.resolution + 0.5).astype(np.int64)  # voxel (ix, iy, iz), voxel 0 centred on the sensor
     c = cfg.centre
     row, col = c - keys[:, 0], c - keys[:, 1]
     inside = (row >= 0) & (row < cfg.size) & (col >= 0) & (col < cfg.size)
-    if not inside.any():
-        return image
-    pixel = row[inside] * cfg.size + col[inside]
-    iz = keys[inside, 2] - keys[inside, 2].min()
-    voxel = np.unique(pixel * (int(iz.max()) + 1) + iz)  # one entry per occupied voxel
-    counts = np.bincount(voxel // (int(iz.max()) + 1), minlength=cfg.size * cfg.size)
-    counts = np.minimum(counts, cfg.max_count)
-    counts[counts <= cfg.min_count] = 0
-    if counts.max() > 0:
-        image = np.rint(counts * (255.0 / counts.max())).astype(np.uint8).reshape(cfg.size, cfg.size)
-    return image
+    if inside.any():
+        pixel = row[inside] * cfg.size + col[inside]
+        iz = keys[inside, 2] - keys[inside, 2].min()
+        voxel = np.unique(pixel * (int(iz.max()) + 1) + iz)  # one entry per occupied voxel
+        counts = np.minimum(np.bincount(voxel // (int(iz.max()) + 1), minlength=cfg.size * cfg.size), cfg.max_count)
+        counts[counts <= cfg.min_count] = 0
+    return counts.reshape(cfg.size, cfg.size)
+
+
+def rasterise(points: np.ndarray, cfg: BEVConfig | None = None) -> np.ndarray:
+    """BEV density image of a cloud: (N, 3) (or (N, >=3), extra columns ignored) sensor frame -> (size, size) uint8,
+    the column counts scaled so that the image maximum is 255 (as the KITTI BEV images are)."""
+    counts = column_counts(points, cfg)
+    if counts.max() == 0:
+        return np.zeros(counts.shape, np.uint8)
+    return np.rint(counts * (255.0 / counts.max())).astype(np.uint8)
 
 
 def check_image(image: np.ndarray, cfg: BEVConfig) -> np.ndarray:

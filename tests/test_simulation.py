@@ -263,3 +263,35 @@ def test_the_routes_own_traffic_is_not_written_so_cache_keys_stay_as_they_were()
     assert "traffic" not in SimulationConfig().model_dump()["route"]  # the demo's cache key hashes this dump
     other = SimulationConfig(route=RouteConfig(traffic=2))
     assert SimulationConfig.model_validate(json.loads(other.model_dump_json())).route.traffic == 2
+
+
+def _beyond_outer_street(world: World) -> int:
+    """Returns of a horizontal ring of rays cast from the middle of the outer street at the lowest y that land
+    beyond that street's outer frontage line (in the margin), within 25 m."""
+    grid = world.grid
+    x = 0.5 * (grid.xs[0] + grid.xs[1])
+    origin = np.array([x, grid.ys[0], world.ground.height(np.array([[x, grid.ys[0]]]))[0] + 1.8])
+    angles = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    rays = np.concatenate([np.tile(origin, (len(angles), 1)), np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)], 1)
+    hit = world.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    hit = np.where(np.isfinite(hit), hit, 1e3)  # no hit: far away
+    y = origin[1] + hit * np.sin(angles)
+    return int(((hit < 25.0) & (y < grid.ys[0] - grid.half_width + 0.5)).sum())
+
+
+def test_margin_frontage_lines_the_outer_streets_and_keeps_them_clear():
+    """With margin_frontage the outer side of an outer street is built up (a facade within 25 m straight across);
+    without, it is open land; the street itself stays clear (no hit closer than its half width straight across);
+    nothing inside the modelled blocks moves."""
+    base = SimulationConfig.tiny(seed=3).world
+    worlds = {on: World(base.model_copy(update={"margin_frontage": on}), seed=3) for on in (False, True)}
+    assert _beyond_outer_street(worlds[True]) > 20 > _beyond_outer_street(worlds[False])
+    assert worlds[True].num_triangles > worlds[False].num_triangles
+    grid = worlds[True].grid
+    x = 0.5 * (grid.xs[0] + grid.xs[1])
+    origin = np.array([[x, grid.ys[0], worlds[True].ground.height(np.array([[x, grid.ys[0]]]))[0] + 1.8, 0, -1, 0]])
+    t = worlds[True].scene.cast_rays(o3d.core.Tensor(origin.astype(np.float32)))["t_hit"].numpy()[0]
+    assert grid.half_width - 0.5 < t < grid.half_width + 30.0
+    inner = np.array([[x, grid.ys[0], origin[0, 2], 0, 1, 0]], np.float32)  # across into the block: same in both
+    hits = [w.scene.cast_rays(o3d.core.Tensor(inner))["t_hit"].numpy()[0] for w in worlds.values()]
+    assert hits[0] == pytest.approx(hits[1])

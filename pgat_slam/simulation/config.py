@@ -49,6 +49,9 @@ class WorldConfig(BaseModel):
     parking_width: float = Field(2.5, ge=0.0, description="Parking strip between lanes and sidewalk, m.")
     sidewalk_width: float = Field(3.0, ge=0.0, description="Sidewalk between parking strip and frontage, m.")
     open_band: bool = Field(True, description="Make one whole row or column of blocks open fields (feature-poor).")
+    margin_frontage: bool = Field(
+        False, description="Line the outer side of the outer streets with buildings (the town goes on beyond them)."
+    )
     walled_fraction: float = Field(
         0.4, ge=0.0, le=1.0, description="Probability that a non-field block is a compound behind a long uniform wall."
     )

@@ -28,8 +28,20 @@ hdl64_car
     The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
     KITTI), steering like a car (corners along clothoids: the yaw rate, up to 3.1 deg per scan as KITTI's 3.4-4.2,
     changes by at most 0.37 deg per scan, KITTI's by at most 0.76), in a town of 45-60 m blocks so that a 0.5 km
-    route revisits streets (a lap is about 420 m; then the first street again, same direction). Default 500 m
-    (about 650 scans, 430 MB).
+    route revisits streets (a lap is about 420 m; then the first street again, same direction). The town is
+    furnished like KITTI's residential streets: one lane each way, cars parked along both kerbs, trees along every
+    street, buildings on both sides of every street (also the outer ones), no open field band. Measured by
+    ``python -m benchmarks.scene_realism`` (per scan, BEV columns with 2 m of something upright within 20 m, 5th /
+    25th / 50th percentile; read from BEV images as KITTI 05 / 06 allow): KITTI 05 148 / 256 / 306, 06 145 / 190 /
+    223, this town 91-108 / 124-163 / 167-190, the town before it was furnished 0-62 / 8-71 / 45-86, where
+    KISS-ICP's heading drifted 6.5-7.5 deg in 500 m (1-1.4 deg in 1 km here). Still sparser than KITTI; counted
+    from the points, KITTI's raw and loop-pair scans 199 / 244 / 273, this town 71-81 / 108-112 / 126-153.
+    Default 500 m (about 650 scans, 430 MB); the development suite drives 1 km.
+
+The ouster_keyframes profile keeps the unfurnished town. Its one real recording, riverside, lies between the two
+(counted from the points, tall columns 5 / 30 / 156 against 0-26 / 4-61 / 39-78 unfurnished and 114-135 /
+141-156 / 165-186 furnished); in the furnished town the keyframe odometry drifted 23-27 m on two of three seeds
+(benchmarks/results/suite_ouster_furnished_town), against 1.4-2.3 m in its own.
 """
 
 from __future__ import annotations
@@ -72,12 +84,18 @@ VERSION = 3  # bump when a profile's output changes for the same config (caches 
 CAR_MAX_YAW_ACCEL_DPS2 = 35.0
 
 
-def _compact_town(tiny: bool, block_min: float, block_max: float) -> WorldConfig:
+def _compact_town(tiny: bool, block_min: float, block_max: float, furnished: bool = False) -> WorldConfig:
     """A town of small blocks, so that a 0.5-1 km route revisits streets (a lap of the route's figure is about
-    eight blocks)."""
+    eight blocks). ``furnished``: residential streets as KITTI's (one lane each way, cars parked along both kerbs,
+    trees along every street, buildings on both sides of every street, no open field band); see STRUCTURE."""
     if tiny:
         return SimulationConfig.tiny().world
-    return WorldConfig(block_min=block_min, block_max=block_max, margin=50.0, building_height_max=25.0)
+    town = WorldConfig(block_min=block_min, block_max=block_max, margin=50.0, building_height_max=25.0)
+    if furnished:
+        town = town.model_copy(update={"open_band": False, "margin_frontage": True, "lanes_per_direction": 1,
+                                       "sidewalk_width": 2.0, "street_tree_probability": 1.0,
+                                       "parking_probability": 0.9})
+    return WorldConfig.model_validate(town.model_dump())
 
 
 def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: bool = False):
@@ -102,7 +120,7 @@ def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: 
     route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 500.0)
     route = route.model_copy(update={"max_yaw_accel_dps2": CAR_MAX_YAW_ACCEL_DPS2})
     lidar = SimulationConfig.tiny().lidar if tiny else LidarConfig()
-    return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny, 45.0, 60.0), lidar=lidar,
+    return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny, 45.0, 60.0, True), lidar=lidar,
                                                                      route=route))
 
 

@@ -13,7 +13,7 @@ from pgat_slam.simulation.lidar import Lidar
 URBAN, FIELD, WALLED = 0, 1, 2
 
 # Random streams, each derived from (seed, stream) so one part never shifts the draws of another.
-_LAYOUT, _GROUND, _BUILDINGS, _TREES, _PARKING = 1, 2, 3, 4, 5
+_LAYOUT, _GROUND, _BUILDINGS, _TREES, _PARKING, _MARGIN = 1, 2, 3, 4, 5, 6
 _SESSION = 1000  # + session number
 
 # Diffuse reflectivity per category; the LiDAR intensity is reflectivity * |cos(incidence)|.
@@ -198,35 +198,57 @@ def _build_block(builder: _Builder, grid: StreetGrid, i: int, j: int, rng: np.ra
     for k, (origin, u, n, length) in enumerate(sides):
         s = 0.0 if k < 2 else depth_max  # the x-running frontages own the block corners
         end = length - (0.0 if k < 2 else depth_max)
-        while s < end - 6.0:
-            width = min(rng.uniform(12.0, 40.0), end - s)
-            depth = rng.uniform(min(10.0, depth_max), depth_max)
-            setback = rng.uniform(0.0, 3.0) * (rng.random() < 0.6)
-            height = rng.uniform(cfg.building_height_min, cfg.building_height_max)
-            builder.box("building", origin, u, n, s, s + width, setback, setback + depth, height)
-            for s_p in np.arange(s + 0.5, s + width - 0.5, rng.uniform(3.0, 6.0)):  # pilasters: facade relief
-                builder.box("building", origin, u, n, s_p, s_p + 0.5, setback - 0.4, setback, height)
-            shape = rng.random()
-            if shape < 0.2 and width > 16.0:  # L-shape: a deeper, lower wing at one end
-                wing = rng.uniform(6.0, 0.5 * width)
-                s_w = s if rng.random() < 0.5 else s + width - wing
-                builder.box("building", origin, u, n, s_w, s_w + wing, setback, setback + 1.6 * depth, 0.8 * height)
-            elif shape < 0.4 and height > 10.0:  # setback upper storeys
-                inset = rng.uniform(2.0, 4.0)
-                roof = builder.ground.height((origin + (s + width / 2) * np.asarray(u))[None])[0] + height
-                builder.box(
-                    "building",
-                    origin,
-                    u,
-                    n,
-                    s + inset,
-                    s + width - inset,
-                    setback + inset,
-                    setback + depth - inset / 2,
-                    rng.uniform(4.0, 12.0),
-                    z0=roof - 1.0,
-                )
-            s += width + (rng.uniform(2.0, 10.0) if rng.random() < 0.5 else 0.0)
+        _build_frontage(builder, origin, u, n, s, end, depth_max, rng, cfg)
+
+
+def _build_frontage(builder: _Builder, origin, u, n, s: float, end: float, depth_max: float,
+                    rng: np.random.Generator, cfg: WorldConfig) -> None:
+    """A row of buildings from s to end along u, fronts on the frontage line (d = 0), depth along n."""
+    while s < end - 6.0:
+        width = min(rng.uniform(12.0, 40.0), end - s)
+        depth = rng.uniform(min(10.0, depth_max), depth_max)
+        setback = rng.uniform(0.0, 3.0) * (rng.random() < 0.6)
+        height = rng.uniform(cfg.building_height_min, cfg.building_height_max)
+        builder.box("building", origin, u, n, s, s + width, setback, setback + depth, height)
+        for s_p in np.arange(s + 0.5, s + width - 0.5, rng.uniform(3.0, 6.0)):  # pilasters: facade relief
+            builder.box("building", origin, u, n, s_p, s_p + 0.5, setback - 0.4, setback, height)
+        shape = rng.random()
+        if shape < 0.2 and width > 16.0:  # L-shape: a deeper, lower wing at one end
+            wing = rng.uniform(6.0, 0.5 * width)
+            s_w = s if rng.random() < 0.5 else s + width - wing
+            builder.box("building", origin, u, n, s_w, s_w + wing, setback, setback + 1.6 * depth, 0.8 * height)
+        elif shape < 0.4 and height > 10.0:  # setback upper storeys
+            inset = rng.uniform(2.0, 4.0)
+            roof = builder.ground.height((origin + (s + width / 2) * np.asarray(u))[None])[0] + height
+            builder.box(
+                "building",
+                origin,
+                u,
+                n,
+                s + inset,
+                s + width - inset,
+                setback + inset,
+                setback + depth - inset / 2,
+                rng.uniform(4.0, 12.0),
+                z0=roof - 1.0,
+            )
+        s += width + (rng.uniform(2.0, 10.0) if rng.random() < 0.5 else 0.0)
+
+
+def _build_margin_frontages(builder: _Builder, grid: StreetGrid, rng: np.random.Generator, cfg: WorldConfig) -> None:
+    """Buildings on the outer side of the outer streets, as where a town goes on beyond the modelled blocks."""
+    nx, ny = grid.kind.shape
+    hw = grid.half_width
+    depth_max = min(25.0, max(grid.margin - hw - 5.0, 0.0))
+    if depth_max < 6.0:
+        return
+    for a, b, u, n, _ in _street_sides(grid):
+        # outer sides only: the normal points out of the modelled land
+        outside = (n[0] < 0 and a[0] == grid.xs[0]) or (n[0] > 0 and a[0] == grid.xs[-1]) or (
+            n[1] < 0 and a[1] == grid.ys[0]) or (n[1] > 0 and a[1] == grid.ys[-1])
+        if outside:
+            origin = a + hw * n
+            _build_frontage(builder, origin, u, n, hw, np.linalg.norm(b - a) - hw, depth_max, rng, cfg)
 
 
 def _open_trees(builder: _Builder, area: tuple[float, float, float, float], rng: np.random.Generator, density: float):
@@ -345,6 +367,8 @@ class World:
         rng = _rng(self.seed, _BUILDINGS)
         for i, j in np.ndindex(*grid.kind.shape):
             _build_block(builder, grid, i, j, rng, cfg)
+        if cfg.margin_frontage:
+            _build_margin_frontages(builder, grid, _rng(self.seed, _MARGIN), cfg)
 
         rng = _rng(self.seed, _TREES)
         hw = grid.half_width
