@@ -4,7 +4,9 @@ LiDAR odometry is held by what stands around the sensor: a scan that sees mostly
 with the sensor) pulls point-to-point ICP towards no motion and no turn. This benchmark counts, per scan, the
 structure a KITTI-style bird's-eye view shows: 0.4 m columns with at least 5 occupied 0.4 m voxels (about 2 m
 of something upright: facades, trees, poles, tall vehicles) within 20 m of the sensor, and columns with at
-least 3 voxels within 10 m. It reports the 5th, 25th and 50th percentile over the scans of:
+least 3 voxels within 10 m; and, where there are points, how evenly the scan's surfaces pin down its rotation
+(the weakest / strongest eigenvalue of its point-to-plane rotation information, and the share of its normals
+that are oblique). It reports the 5th, 25th and 50th percentile over the scans of:
 
 - real recordings: KITTI odometry 05 and 06 (every 3rd BEV image of ../shared/data/real/kitti_bev, whose
   pixels are these very counts scaled so that the image maximum is 255, read with the maximum as the cap of
@@ -70,13 +72,38 @@ def structure(counts: np.ndarray) -> tuple[int, int]:
     return tall, near
 
 
-def both_readings(points: np.ndarray) -> tuple[int, int, int, int]:
-    """(tall, near) as read from the cloud's BEV image (like KITTI 05 / 06), then (tall, near) of its true counts."""
-    return (*structure(image_counts(rasterise(points))), *structure(column_counts(points)))
+def rotation_information(points: np.ndarray, voxel: float = 0.5, radius: float = 1.0,
+                         max_range: float = 100.0) -> tuple[float, float]:
+    """How evenly a scan's surfaces pin down its rotation, as point-to-plane ICP sees them: the rotation block of
+    the information sum(J^T J), J = [p x n, n] over 0.5 m voxels and their normals, with the translation
+    marginalised out. Returns (weakest / strongest eigenvalue, share of normals that are oblique: 0.3 <= |n_z|
+    <= 0.8, neither ground-like nor wall-like)."""
+    import open3d as o3d
+
+    p = np.asarray(points, np.float64)[:, :3]
+    p = p[np.einsum("ij,ij->i", p, p) <= max_range ** 2]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel)
+    if len(cloud.points) < 20:
+        return np.nan, np.nan
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=20))
+    q, n = np.asarray(cloud.points), np.asarray(cloud.normals)
+    J = np.concatenate([np.cross(q, n), n], 1)  # (M, 6): d residual / d (rotation, translation)
+    H = J.T @ J
+    S = H[:3, :3] - H[:3, 3:] @ np.linalg.solve(H[3:, 3:], H[:3, 3:].T)
+    w = np.linalg.eigvalsh(S)
+    nz = np.abs(n[:, 2])
+    return float(w[0] / w[2]) if w[2] > 0 else 0.0, float(((nz >= 0.3) & (nz <= 0.8)).mean())
 
 
-def _image_only(image: np.ndarray) -> tuple[float, float, float, float]:
-    return (*structure(image_counts(image)), np.nan, np.nan)
+def both_readings(points: np.ndarray) -> tuple[float, ...]:
+    """(tall, near) as read from the cloud's BEV image (like KITTI 05 / 06), (tall, near) of its true counts, and
+    its rotation information (ratio, oblique share)."""
+    return (*structure(image_counts(rasterise(points))), *structure(column_counts(points)),
+            *rotation_information(points))
+
+
+def _image_only(image: np.ndarray) -> tuple[float, ...]:
+    return (*structure(image_counts(image)), np.nan, np.nan, np.nan, np.nan)
 
 
 def _load_points(path: Path) -> np.ndarray:
@@ -154,8 +181,8 @@ def simulated_rows(seeds=(0, 1, 2)) -> list[tuple[str, str, list[tuple]]]:
 
 def summary(counts: list[tuple]) -> dict:
     c = np.asarray(counts, float)
-    pct = lambda a: None if np.isnan(a).all() else [float(np.percentile(a, q)) for q in (5, 25, 50)]  # noqa: E731
-    names = ("tall_image", "near_image", "tall_true", "near_true")
+    pct = lambda a: None if np.isnan(a).all() else [float(np.nanpercentile(a, q)) for q in (5, 25, 50)]  # noqa: E731
+    names = ("tall_image", "near_image", "tall_true", "near_true", "rotation_ratio", "oblique_share")
     return {"scans": len(c), **{f"{k}_p5_p25_p50": pct(c[:, j]) for j, k in enumerate(names)}}
 
 
@@ -169,18 +196,21 @@ def main(out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", hel
               "rows": [{"name": n, "sensor": s, **r} for n, s, r in rows]}
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "scene_realism.json", report)
-    fmt = lambda v: "-" if v is None else " / ".join(f"{x:.0f}" for x in v)  # noqa: E731
+    fmt = lambda v, d=0: "-" if v is None else " / ".join(f"{x:.{d}f}" for x in v)  # noqa: E731
     lines = ["# Structure around the sensor: real recordings and the simulator", "",
              f"`{report['command']}`: {report['date']}, {report['seconds'] / 60:.1f} min. Per scan, BEV columns "
              f"(0.4 m) with {report['tall']} (tall) and with {report['near']} (near); 5th / 25th / 50th "
              "percentile over the scans. *image*: as read back from the scan's BEV image taking its maximum for "
              "the cap of 10 voxels, the only reading KITTI 05 / 06's images allow (it inflates a scan with no "
-             "column of 4 m); *true*: counted from the points.", "",
-             "| recording | sensor | scans | tall, image | tall, true | near, image | near, true |",
-             "|---|---|---|---|---|---|---|"]
+             "column of 4 m); *true*: counted from the points. *rotation*: weakest / strongest eigenvalue of the "
+             "scan's point-to-plane rotation information (0.5 m voxels, translation marginalised; near 0: a rotation "
+             "the scan barely constrains); *oblique*: share of its normals neither ground- nor wall-like.", "",
+             "| recording | sensor | scans | tall, image | tall, true | near, image | near, true | rotation | oblique |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for n, s, r in rows:
         lines.append(f"| {n} | {s} | {r['scans']} | {fmt(r['tall_image_p5_p25_p50'])} | {fmt(r['tall_true_p5_p25_p50'])} | "
-                     f"{fmt(r['near_image_p5_p25_p50'])} | {fmt(r['near_true_p5_p25_p50'])} |")
+                     f"{fmt(r['near_image_p5_p25_p50'])} | {fmt(r['near_true_p5_p25_p50'])} | "
+                     f"{fmt(r['rotation_ratio_p5_p25_p50'], 2)} | {fmt(r['oblique_share_p5_p25_p50'], 2)} |")
     write_text_atomic(out / "scene_realism.md", "\n".join(lines) + "\n")
     typer.echo(f"wrote {out / 'scene_realism.md'}")
 

@@ -25,3 +25,16 @@ def test_counts_tall_columns_near_the_sensor_only():
     assert structure(column_counts(np.concatenate([ground, _wall(25.0, 3.0)])))[0] == 0  # beyond 20 m
     assert structure(column_counts(np.concatenate([ground, _wall(8.0, 1.0)]))) == (0, 11)  # low: near, not tall
     assert structure(column_counts(ground)) == (0, 0)  # ground alone: one voxel per column
+
+
+def test_rotation_information_is_near_zero_for_one_plane_and_not_for_a_corner():
+    from benchmarks.scene_realism import rotation_information
+
+    ground = _ground(15.0)
+    ratio, oblique = rotation_information(ground)
+    assert ratio < 1e-3 and oblique < 0.05  # a plane cannot pin the rotation about its normal
+    y, z = np.meshgrid(np.arange(-15, 15, 0.2), np.arange(-1.7, 6.0, 0.2))
+    side = np.stack([y.ravel() * 0 + 10.0, y.ravel(), z.ravel()], 1)  # a wall ahead
+    left = np.stack([y.ravel(), y.ravel() * 0 + 8.0, z.ravel()], 1)  # and one to the left
+    ratio, _ = rotation_information(np.concatenate([ground, side, left]))
+    assert ratio > 0.05
