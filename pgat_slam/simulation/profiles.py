@@ -34,7 +34,7 @@ hdl64_car
     ``python -m benchmarks.scene_realism`` (per scan, BEV columns with 2 m of something upright within 20 m, 5th /
     25th / 50th percentile; read from BEV images as KITTI 05 / 06 allow): KITTI 05 148 / 256 / 306, 06 145 / 190 /
     223, this town 91-108 / 124-163 / 167-190, the town before it was furnished 0-62 / 8-71 / 45-86, where
-    KISS-ICP's heading drifted 6.5-7.5 deg in 500 m (1-1.4 deg in 1 km here). Still sparser than KITTI; counted
+    KISS-ICP's heading drifted 6.5-7.5 deg in 500 m (1.2-1.4 deg in 1 km here). Still sparser than KITTI; counted
     from the points, KITTI's raw and loop-pair scans 199 / 244 / 273, this town 71-81 / 108-112 / 126-153.
     Default 500 m (about 650 scans, 430 MB); the development suite drives 1 km.
 
