@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.bev_encoders import LATERAL_VIEWS_M, BEVCNNEncoder, BEVConfig, PolarBEVNet, lateral_view, rasterise
+from pgat_slam.bev_encoders import (LATERAL_VIEWS_M, BEVCNNEncoder, BEVConfig, PolarBEVNet, column_counts, lateral_view,
+                                    rasterise)
 from pgat_slam.descriptors import DescriptorConfig, available_encoders, encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, save_bev_cnn, train_bev_cnn
 
@@ -48,6 +49,17 @@ def test_rasterise_format_orientation_cap_and_ground_removal():
     assert rasterise(np.c_[cloud, np.ones(len(cloud))]).tolist() == img.tolist()  # x y z intensity works too
     with pytest.raises(ValueError, match="shape"):
         rasterise(np.zeros((4, 2)))
+
+
+def test_column_counts_are_the_unscaled_image():
+    """The counts behind a BEV image: capped, one-voxel columns zeroed, not scaled to the image maximum."""
+    cloud = np.concatenate([pole(10.0, 4.0, 12.0), pole(-6.0, -2.0, 1.8), np.array([[3.0, 3.0, 0.0]])])
+    counts = column_counts(cloud)
+    assert counts.dtype == np.int64 and counts[75 - 25, 75 - 10] == 10 and counts[75 + 15, 75 + 5] == 5
+    assert np.count_nonzero(counts) == 2
+    low = column_counts(pole(-6.0, -2.0, 1.8))  # alone, this column is the image maximum: 255, but 5 voxels
+    assert low.max() == 5 and rasterise(pole(-6.0, -2.0, 1.8)).max() == 255
+    assert not column_counts(np.zeros((0, 3))).any()
 
 
 @pytest.mark.parametrize("name", ["bev-polar", "bev-fourier"])
