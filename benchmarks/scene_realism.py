@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from pgat_slam.bev_encoders import BEVConfig, column_counts, rasterise
+from pgat_slam.bev_encoders import BEVConfig, column_counts, counts_image
 from pgat_slam.poses_io import write_json_atomic, write_text_atomic
 from pgat_slam.progress import PlainProgress
 
@@ -98,8 +98,8 @@ def rotation_information(points: np.ndarray, voxel: float = 0.5, radius: float =
 def both_readings(points: np.ndarray) -> tuple[float, ...]:
     """(tall, near) as read from the cloud's BEV image (like KITTI 05 / 06), (tall, near) of its true counts, and
     its rotation information (ratio, oblique share)."""
-    return (*structure(image_counts(rasterise(points))), *structure(column_counts(points)),
-            *rotation_information(points))
+    counts = column_counts(points)
+    return (*structure(image_counts(counts_image(counts))), *structure(counts), *rotation_information(points))
 
 
 def _image_only(image: np.ndarray) -> tuple[float, ...]:

@@ -84,8 +84,8 @@ REAL = (
 )
 SEEDS, QUICK_SEEDS = (0, 1, 2), (0,)
 # Route lengths, m (None: the profile's default). --quick: shorter routes, and real recordings cut short.
-# hdl64_car: 1 km, two laps' worth of revisits in both directions; its default 500 m revisits only the last
-# ~80 m (2 revisit keynodes), which leaves loop closure nothing to do on a route that drifts ~0.3 m.
+# hdl64_car: 1 km (about 33 revisit keynodes); its default 500 m revisits only the last ~80 m (2-3 revisit
+# keynodes), which leaves loop closure almost nothing to do on a route that drifts ~0.3 m.
 LENGTHS: dict[str, float | None] = {"livox_handheld": 60.0, "ouster_keyframes": None, "hdl64_car": 1000.0}
 QUICK_LENGTHS: dict[str, float] = {"livox_handheld": 20.0, "ouster_keyframes": 200.0, "hdl64_car": 60.0}
 QUICK_REAL_MAX_SCANS = 30

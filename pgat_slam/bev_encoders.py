@@ -103,7 +103,11 @@ def column_counts(points: np.ndarray, cfg: BEVConfig | None = None) -> np.ndarra
 def rasterise(points: np.ndarray, cfg: BEVConfig | None = None) -> np.ndarray:
     """BEV density image of a cloud: (N, 3) (or (N, >=3), extra columns ignored) sensor frame -> (size, size) uint8,
     the column counts scaled so that the image maximum is 255 (as the KITTI BEV images are)."""
-    counts = column_counts(points, cfg)
+    return counts_image(column_counts(points, cfg))
+
+
+def counts_image(counts: np.ndarray) -> np.ndarray:
+    """Column counts (size, size) -> the uint8 BEV image: scaled so that the maximum is 255 (all 0 stays 0)."""
     if counts.max() == 0:
         return np.zeros(counts.shape, np.uint8)
     return np.rint(counts * (255.0 / counts.max())).astype(np.uint8)

@@ -34,7 +34,7 @@ hdl64_car
     ``python -m benchmarks.scene_realism`` (per scan, BEV columns with 2 m of something upright within 20 m, 5th /
     25th / 50th percentile; read from BEV images as KITTI 05 / 06 allow): KITTI 05 148 / 256 / 306, 06 145 / 190 /
     223, this town 91-108 / 124-163 / 167-190, the town before it was furnished 0-62 / 8-71 / 45-86, where
-    KISS-ICP's heading drifted 6.5-7.5 deg in 500 m (1.2-1.4 deg in 1 km here). Still sparser than KITTI; counted
+    KISS-ICP's heading drifted 6.5-7.7 deg in 500 m (1.2-1.4 deg in 1 km here). Still sparser than KITTI; counted
     from the points, KITTI's raw and loop-pair scans 199 / 244 / 273, this town 71-81 / 108-112 / 126-153.
     Default 500 m (about 650 scans, 430 MB); the development suite drives 1 km.
 
@@ -87,7 +87,7 @@ CAR_MAX_YAW_ACCEL_DPS2 = 35.0
 def _compact_town(tiny: bool, block_min: float, block_max: float, furnished: bool = False) -> WorldConfig:
     """A town of small blocks, so that a 0.5-1 km route revisits streets (a lap of the route's figure is about
     eight blocks). ``furnished``: residential streets as KITTI's (one lane each way, cars parked along both kerbs,
-    trees along every street, buildings on both sides of every street, no open field band); see STRUCTURE."""
+    trees along every street, buildings on both sides of every street, no open field band); see the hdl64_car profile above."""
     if tiny:
         return SimulationConfig.tiny().world
     town = WorldConfig(block_min=block_min, block_max=block_max, margin=50.0, building_height_max=25.0)
@@ -95,7 +95,7 @@ def _compact_town(tiny: bool, block_min: float, block_max: float, furnished: boo
         town = town.model_copy(update={"open_band": False, "margin_frontage": True, "lanes_per_direction": 1,
                                        "sidewalk_width": 2.0, "street_tree_probability": 1.0,
                                        "parking_probability": 0.9})
-    return WorldConfig.model_validate(town.model_dump())
+    return WorldConfig.model_validate(town.model_dump())  # model_copy does not run the size checks
 
 
 def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: bool = False):

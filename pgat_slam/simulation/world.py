@@ -237,7 +237,6 @@ def _build_frontage(builder: _Builder, origin, u, n, s: float, end: float, depth
 
 def _build_margin_frontages(builder: _Builder, grid: StreetGrid, rng: np.random.Generator, cfg: WorldConfig) -> None:
     """Buildings on the outer side of the outer streets, as where a town goes on beyond the modelled blocks."""
-    nx, ny = grid.kind.shape
     hw = grid.half_width
     depth_max = min(25.0, max(grid.margin - hw - 5.0, 0.0))
     if depth_max < 6.0:
