@@ -74,7 +74,7 @@ def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encode
                "balanced_loss": args.balanced_loss, "threads": args.threads, "seed": args.seed}
     options |= {"cross_run": False, "val_fraction": 0.0, "selection": "last"} if one_run else {}
     set_options(settings.train, "train", **(options | train))
-    history = train_command(out, settings, sequences=seqs, model=model, progress=False)
+    history = train_command(out, settings, sequences=seqs, model=model, progress=False, overwrite=True)
     model, _ = load_checkpoint(out)
     info = {"train_s": round(time.perf_counter() - t0, 1), "train_pairs": args.epochs * args.pairs,
             "final_val_loss": history["val_loss"][-1]}  # fmt: skip

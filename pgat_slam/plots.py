@@ -31,11 +31,21 @@ def _xyz(name: str, x: np.ndarray) -> np.ndarray:
     raise ValueError(f"trajectory {name!r} must be (N, 4, 4) poses or (N, 3) positions, got shape {x.shape}")
 
 
-def _save(fig: Figure, path: str | os.PathLike) -> None:
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 150, **kwargs) -> None:
+    """Write ``fig`` atomically; a PNG carries pgat-slam's Software text, by which a later ``--overwrite``
+    recognises it as a file pgat-slam wrote (``pgat_slam.output_files``)."""
+    from pgat_slam.output_files import PNG_SOFTWARE
+
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    metadata = {"Software": PNG_SOFTWARE} if fmt == "png" else None
     with atomic_write(path, "wb") as f:
-        fig.savefig(f, format=fmt, dpi=150, bbox_inches="tight")
+        fig.savefig(f, format=fmt, dpi=dpi, metadata=metadata, **kwargs)
+
+
+def _save(fig: Figure, path: str | os.PathLike) -> None:
+    save_figure(fig, path, dpi=150, bbox_inches="tight")
 
 
 def plot_trajectories(

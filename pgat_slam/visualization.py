@@ -9,8 +9,9 @@ Entity layout (timeline "frame"):
 - ``pgat/graph``: the same subgraphs side by side as a 2-D graph; ``pgat/similarity``: the (N, M) similarity
   image; ``scores/best_prob``: the best pair probability per decision.
 
-A recording goes to ``<rrd_path>.partial`` and is renamed to ``rrd_path`` by ``close()``, so an interrupted
-run never leaves an .rrd that looks complete.
+A recording is written under a hidden name beside ``rrd_path`` and renamed by ``close()``: to ``rrd_path``
+when complete, else to ``<stem>.partial.rrd`` (``pgat_slam.output_files.partial_file``), so an interrupted
+run never leaves, nor replaces, an .rrd that looks complete.
 """
 
 from __future__ import annotations
@@ -118,7 +119,7 @@ class RerunLogger:
     """Logs a run to an .rrd file and/or a spawned viewer (app id "pgat-slam").
 
     Use as a context manager, or call ``close()``; ``close(complete=False)`` (or an exception inside the
-    ``with``) keeps the recording only as ``<rrd_path>.partial``.
+    ``with``) keeps the recording only as ``<stem>.partial.rrd``.
     """
 
     def __init__(
@@ -140,14 +141,23 @@ class RerunLogger:
             sinks.append(rr.GrpcSink())
         if self.rrd_path is not None:
             self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.partial_path)))
+            sinks.append(rr.FileSink(str(self.writing_path)))
         self.rec.set_sinks(*sinks)
         self.rec.send_blueprint(self.blueprint())
 
     @property
-    def partial_path(self) -> Path:
+    def writing_path(self) -> Path:
+        """Where the recording is written until ``close()``."""
         assert self.rrd_path is not None
-        return self.rrd_path.with_name(self.rrd_path.name + ".partial")
+        return self.rrd_path.with_name(f".{self.rrd_path.name}.writing-{os.getpid()}")
+
+    @property
+    def partial_path(self) -> Path:
+        """Where an incomplete recording is left."""
+        from pgat_slam.output_files import partial_file
+
+        assert self.rrd_path is not None
+        return partial_file(self.rrd_path)
 
     @staticmethod
     def blueprint() -> rrb.Blueprint:
@@ -309,7 +319,7 @@ class RerunLogger:
     # -- end -----------------------------------------------------------------------------------------------
 
     def close(self, complete: bool = True) -> None:
-        """Flush and close the sinks; rename the .partial recording to rrd_path when ``complete``."""
+        """Flush and close the sinks; the recording becomes ``rrd_path`` when ``complete``, else ``partial_path``."""
         if self._closed:
             return
         self._closed = True
@@ -318,8 +328,8 @@ class RerunLogger:
         except RuntimeError as e:  # e.g. the spawned viewer was closed; the file sink is still flushed below
             log.warning("Rerun flush failed: %s", e)
         self.rec.disconnect()
-        if complete and self.rrd_path is not None:
-            os.replace(self.partial_path, self.rrd_path)
+        if self.rrd_path is not None and self.writing_path.exists():
+            os.replace(self.writing_path, self.rrd_path if complete else self.partial_path)
 
     def __enter__(self) -> RerunLogger:
         return self

@@ -65,8 +65,10 @@ def _guard(fn, *args, **kwargs):
     try:
         return fn(*args, **kwargs)
     except KeyboardInterrupt as e:
-        signal_name = "SIGTERM" if isinstance(e, Terminated) else "SIGINT (Ctrl-C)"
-        fail(f"interrupted by {signal_name}; nothing was published", code=143 if isinstance(e, Terminated) else 130)
+        sigterm = isinstance(e, Terminated) or getattr(e, "signal_name", None) == "SIGTERM"
+        signal_name = "SIGTERM" if sigterm else "SIGINT (Ctrl-C)"
+        fail(f"interrupted by {signal_name}; {getattr(e, 'note', None) or 'nothing was published'}",
+             code=143 if sigterm else 130)
     except OSError as e:  # before ValueError's relatives: FileNotFoundError & co. name their file here
         fail(_os_error(e))
     except ValueError as e:
@@ -148,7 +150,7 @@ def print_summary(metrics: dict) -> None:
     if len(lines) > 10:
         say(f"... {len(lines) - 10} more events in metrics.json")
     if not complete:
-        say(f"INTERRUPTED by {metrics.get('interrupted_by') or 'the user'}: partial results in {metrics['out_dir']} "
+        say(f"INTERRUPTED by {metrics.get('interrupted_by') or 'SIGINT'}: partial results in {metrics['out_dir']} "
             f"(not a complete run; see its INCOMPLETE file)", style="bold yellow")
     else:
         say(f"outputs: {metrics['out_dir']}", style="none")
@@ -184,7 +186,7 @@ def run(
     rrd: Optional[Path] = typer.Option(None, help="write a Rerun recording to this file"),
     viewer: bool = typer.Option(False, "--viewer", help="stream to a spawned Rerun viewer"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing output folder"),
-    max_scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
+    max_scans: Optional[int] = typer.Option(None, min=1, help="stop after this many scans"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     deterministic: bool = typer.Option(False, "--deterministic", help="bit-identical reruns: one thread for KISS-ICP, "
                                        "Open3D, FAISS and torch (odometry.deterministic; slower on multi-core machines)"),
@@ -201,6 +203,7 @@ def run(
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
     from pgat_slam.detectors import available_detectors
+    from pgat_slam.output_files import Input
     from pipelines.run import compared_detectors, run_sequence
 
     cfg = _guard(load_config, config)
@@ -229,7 +232,8 @@ def run(
         prior = _guard(load_map, prior_map, cfg, detectors)
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
-                     progress=progress, max_scans=max_scans, prior_map=prior, map_path=prior_map, save_map=save_map)
+                     progress=progress, max_scans=max_scans, prior_map=prior, map_path=prior_map, save_map=save_map,
+                     inputs=[Input(config, "--config"), Input(gt, "--gt")])
     print_summary(metrics)
     if "multisession" in metrics:
         print_multisession(metrics["multisession"])
@@ -348,9 +352,15 @@ def train(
     kitti_sim: bool = typer.Option(False, "--kitti-sim/--no-kitti-sim", help="with --kitti-bev: also train on the simulated "
                                    "worlds (--worlds, --sessions, --variants), same encoder; validation holds out the last "
                                    "simulated runs"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing checkpoint (and its .png / .json) "
+                                   "that pgat-slam wrote"),
 ) -> None:
-    """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG)."""
+    """Train P-GAT (progress bar, validation split, checkpoint every epoch, loss curve PNG).
+
+    While training runs, the files are OUT with .partial before the suffix (model.partial.pt); they take
+    their names when training completes. Interrupted, model.partial.pt holds the last complete epoch."""
     from pgat_slam.descriptors import available_encoders
+    from pgat_slam.output_files import Input
     from pgat_slam.learning.settings import load_learning_config, set_options
     from pipelines.train import train_command
 
@@ -370,11 +380,12 @@ def train(
         if data:
             fail("give either --data or --kitti-bev, not both")
         history = _guard(kitti_train_command, out, settings, kitti_bev, encoder or KITTI_ENCODER, kitti_copies,
-                         simulation=kitti_sim)
+                         simulation=kitti_sim, overwrite=overwrite, inputs=[Input(config, "--config")])
     else:
         if kitti_sim:
             fail("--kitti-sim needs --kitti-bev")
-        history = _guard(train_command, out, settings, data=data or None)
+        history = _guard(train_command, out, settings, data=data or None, overwrite=overwrite,
+                         inputs=[Input(config, "--config")])
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
                   f"{history['train_loss'][-1]:.4f}", highlight=False, soft_wrap=True)
 
@@ -395,8 +406,11 @@ def evaluate(
     encoder: Optional[str] = typer.Option(None, help="encoder of the KITTI BEV descriptors (must be the checkpoint's; default: it)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report (base and P-GAT AR@1, AR@1%, "
                                             "queries, protocol settings) to this JSON file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace this protocol's report and plot in --out (and "
+                                   "--json) when pgat-slam wrote them"),
 ) -> None:
     """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
+    from pgat_slam.output_files import Input
     from pgat_slam.learning.settings import load_learning_config, set_options
     from pgat_slam.pgat_detector import default_checkpoint
     from pipelines.evaluate import eval_command
@@ -416,13 +430,8 @@ def evaluate(
             fail("give either --data or --kitti-bev, not both")
         sequences = _guard(kitti_eval_sequences, checkpoint, kitti_bev, encoder, spacing)
     report = _guard(eval_command, checkpoint, out, settings, data=data or None, protocol=protocol, calibrate=calibrate,
-                    sequences=sequences)
-    if json_out is not None:
-        import json
-
-        from pgat_slam.poses_io import write_text_atomic
-
-        write_text_atomic(json_out, json.dumps(report, indent=2))
+                    sequences=sequences, overwrite=overwrite, json_out=json_out,
+                    inputs=[Input(config, "--config"), *(Input(d, "--kitti-bev") for d in kitti_bev or ())])
     table = Table(title=f"place recognition ({protocol})")
     for col in ("method", "AR@1 [%]", "AR@1% [%]"):
         table.add_column(escape(col))
@@ -442,18 +451,21 @@ def evaluate(
 def dump_config_cmd(
     out: Optional[Path] = typer.Argument(None, help="file to write (default: stdout)"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="start from this YAML instead of the defaults"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT when pgat-slam wrote it"),
 ) -> None:
     """Print (or write) the full configuration with every default."""
     from pgat_slam.config import dump_config, load_config
+    from pgat_slam.output_files import YAML_HEADER, Input, Output, claim_outputs
     from pgat_slam.poses_io import write_text_atomic
 
     text = dump_config(_guard(load_config, config))
     if out is None:
         sys.stdout.write(text)
-    elif out.is_dir():
+        return
+    if out.is_dir():
         fail(f"{out} is a folder; give a file name such as {out / 'config.yaml'}")
-    else:
-        _guard(write_text_atomic, out, text)
+    with _guard(claim_outputs, [Output(out, "OUT", kind="config")], [Input(config, "--config")], overwrite):
+        _guard(write_text_atomic, out, f"{YAML_HEADER} (pgat-slam dump-config)\n{text}")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ candidates above it are false (> 25 m from the query).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -24,6 +25,8 @@ from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.settings import LearningConfig
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.model import load_checkpoint
+from pgat_slam.output_files import JSON_KEY, Input, Output, claim_outputs
+from pgat_slam.poses_io import write_text_atomic
 from pgat_slam.simulation import SimulationConfig
 from pipelines.train import default_cache_dir
 
@@ -48,6 +51,9 @@ def eval_command(
     sequences: list[KeynodeSequence] | None = None,
     calibrate: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
+    json_out: Path | None = None,
+    inputs: Sequence[Input] = (),
 ) -> dict:
     """Evaluate ``checkpoint``: base vs P-GAT AR@1 / AR@1%; writes ``out/recall_<protocol>.png`` and
     ``out/report_<protocol>.json`` and returns the report dict.
@@ -55,8 +61,21 @@ def eval_command(
     ``settings.eval``: how (its ``max_travel`` only when set explicitly; otherwise the checkpoint's
     training window). Data: ``sequences``, else keynode files ``data``, else simulated
     ``data.eval_worlds`` x ``data.sessions`` x ``data.variants`` made with the checkpoint's encoder.
-    ``calibrate`` adds the live detector's threshold table (single sessions).
+    ``calibrate`` adds the live detector's threshold table (single sessions). ``json_out``: the report also
+    there. Every output is checked before any work (``pgat_slam.output_files``): an existing one is
+    replaced only with ``overwrite`` and when pgat-slam wrote it; ``inputs``: further files the command reads.
     """
+    out = Path(out)
+    outputs = [Output(out / f"report_{protocol}.json", "--out", kind="report"),
+               Output(out / f"recall_{protocol}.png", "--out", kind="figure"), Output(json_out, "--json", kind="report")]
+    reads = [Input(checkpoint, "CHECKPOINT"), *(Input(p, "--data") for p in data or ()), *inputs]
+    with claim_outputs(outputs, reads, overwrite):
+        return _evaluate(checkpoint, out, settings, data, protocol, keynodes, sim_base, cache_dir, sequences,
+                         calibrate, progress, json_out)
+
+
+def _evaluate(checkpoint, out: Path, settings, data, protocol, keynodes, sim_base, cache_dir, sequences, calibrate,
+              progress, json_out) -> dict:
     settings = settings or LearningConfig()
     model, meta = load_checkpoint(checkpoint)
     d = settings.data
@@ -73,10 +92,10 @@ def eval_command(
         cfg = cfg.model_copy(update={"max_travel": meta["train_config"]["max_travel"]})
     window = cfg.max_travel
     report = evaluate_sequences(model, sequences, protocol, cfg)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plot_recall(report, out / f"recall_{protocol}.png")
     result = {
+        JSON_KEY: "pgat-slam",
         "checkpoint": str(checkpoint),
         "encoder": meta["encoder"],
         "sequences": [{"name": s.name, "keynodes": len(s)} for s in sequences],
@@ -85,5 +104,7 @@ def eval_command(
     }
     if calibrate:
         result["detector_calibration"] = detector_calibration(model, sequences, window_m=window)
-    (out / f"report_{protocol}.json").write_text(json.dumps(result, indent=2))
+    write_text_atomic(out / f"report_{protocol}.json", json.dumps(result, indent=2))
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(result, indent=2))
     return result

@@ -25,18 +25,23 @@ import numpy as np
 
 from pgat_slam.assessment import assessed_decisions, evaluate
 from pgat_slam.config import Config, dump_config
-from pgat_slam.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
+from pgat_slam.output_files import Input, Output, claim_outputs, partial_file
+from pgat_slam.output_folder import clean_stale, is_ours, make_staging, partial_path, publish, remove_staging
 from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
 from pipelines.slam import SlamPipeline
 
 
-def prepare_output(out_dir: Path, overwrite: bool, sequence: Path | None = None,
-                   reference: Path | None = None) -> tuple[Path, list[str]]:
-    """Check OUT_DIR (see pgat_slam.output_folder), clean stale staging folders; returns the marked staging
-    folder to write into and notes about what was cleaned."""
-    check_output(out_dir, overwrite, sequence=sequence, reference=reference)
-    notes = clean_stale(out_dir)
-    return make_staging(out_dir), notes
+def run_outputs(out_dir: Path, rrd: Path | None = None, save_map: Path | None = None) -> list[Output]:
+    """The paths ``run`` writes, named by their options."""
+    return [Output(Path(out_dir), "--out", folder=True), Output(rrd, "--rrd", kind="recording"),
+            Output(save_map, "--save-map", kind="map")]
+
+
+def run_inputs(sequence, map_path: Path | None = None, extra: list[Input] = ()) -> list[Input]:
+    """The paths ``run`` reads: the sequence (its folder or file), its times and reference files, the map."""
+    reference = (getattr(sequence, "reference", None) or {}).get("file")
+    return [Input(getattr(sequence, "source", None), "SEQUENCE"), Input(reference, "reference (--gt)"),
+            Input(getattr(sequence, "times_file", None), "times"), Input(map_path, "--map"), *extra]
 
 
 def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
@@ -173,20 +178,28 @@ def _staged(path: Path | None, out_dir: Path, staging: Path) -> Path | None:
 def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], overwrite: bool = False,
                  rrd: Path | None = None, spawn_viewer: bool = False, progress: bool = True,
                  max_scans: int | None = None, prior_map=None, map_path: Path | None = None,
-                 save_map: Path | None = None, single_session_too: bool = False) -> dict:
+                 save_map: Path | None = None, single_session_too: bool = False, inputs: list[Input] = ()) -> dict:
     """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json).
 
     ``prior_map`` (a ``pgat_slam.multisession.PriorMap`` read from ``map_path``): the session is run against
     it (``pipelines.multisession``); ``save_map``: the run's map (merged with the prior one) is written there;
     ``single_session_too``: with a prior map, every loop-closing back end also runs without it (``<name>_alone``).
+    ``inputs``: further files the command read (``--config``), never to be written over.
 
-    A run stopped by Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.output_folder);
-    ``metrics["out_dir"]`` says where the files went.
+    Every output path is checked and locked before the run (``pgat_slam.output_files``). A run stopped by
+    Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.output_folder) and its files outside
+    OUT_DIR under their partial names (``map.partial.npz``); ``metrics["out_dir"]`` says where the files went.
     """
     out_dir = Path(out_dir)
-    reference = (getattr(sequence, "reference", None) or {}).get("file")
-    staging, notes = prepare_output(out_dir, overwrite, sequence=getattr(sequence, "source", None),
-                                    reference=reference)
+    with claim_outputs(run_outputs(out_dir, rrd, save_map), run_inputs(sequence, map_path, inputs), overwrite):
+        notes = clean_stale(out_dir)
+        staging = make_staging(out_dir)
+        return _run_into(staging, notes, sequence, out_dir, config, detectors, rrd, spawn_viewer, progress, max_scans,
+                         prior_map, map_path, save_map, single_session_too)
+
+
+def _run_into(staging: Path, notes: list[str], sequence, out_dir: Path, config: Config, detectors: list[str],
+              rrd, spawn_viewer, progress, max_scans, prior_map, map_path, save_map, single_session_too) -> dict:
     logger = None
     try:
         if rrd is not None or spawn_viewer:
@@ -201,23 +214,32 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
         t0 = time.perf_counter()
         pipeline.run(max_scans=max_scans)
         wall = time.perf_counter() - t0
+        front = pipeline.front
+        complete = not front.interrupted
         metrics = write_outputs(pipeline, staging, wall)
         if prior_map is not None or save_map is not None:
             from pipelines.multisession import write_multisession_outputs
 
-            write_multisession_outputs(pipeline, staging, metrics, prior_map, map_path,
-                                       _staged(save_map, out_dir, staging), save_map)
+            map_to = _staged(save_map, out_dir, staging)
+            if map_to is not None and not complete and map_to == Path(save_map):  # outside OUT_DIR: not the real name
+                map_to = partial_file(save_map)
+            write_multisession_outputs(pipeline, staging, metrics, prior_map, map_path, map_to,
+                                       _published(save_map, out_dir, complete, map_to))
         if logger is not None:
             logger.finish(pipeline)
             if prior_map is not None:
                 from pipelines.multisession import log_prior_map
 
                 log_prior_map(logger.rr, pipeline, prior_map)
-            logger.close()
+            # a recording inside OUT_DIR is complete within OUT_DIR.partial; one outside keeps its partial name
+            logger.close(complete=complete or _staged(rrd, out_dir, staging) != Path(rrd or ""))
             logger = None
-        front = pipeline.front
         why = f"stopped by {front.stop_signal} after {len(front.odom_poses)} of {len(sequence)} scans"
-        final = publish(staging, out_dir, complete=not front.interrupted, why=why)
+        earlier_partial = partial_path(out_dir)
+        if complete and is_ours(earlier_partial):
+            notes.append(f"removed {earlier_partial}, the partial results of an earlier interrupted run, now "
+                         f"superseded by this complete run")
+        final = publish(staging, out_dir, complete=complete, why=why)
     except BaseException:
         if logger is not None:
             logger.close(complete=False)
@@ -226,3 +248,13 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
     metrics["out_dir"] = str(final)
     metrics["notes"] = notes
     return metrics
+
+
+def _published(path: Path | None, out_dir: Path, complete: bool, written: Path | None) -> Path | None:
+    """Where a file written to ``written`` is once the run is published (inside OUT_DIR or OUT_DIR.partial)."""
+    if path is None:
+        return None
+    if Path(written) != Path(path) and Path(written) != partial_file(path):  # staged inside OUT_DIR
+        rel = Path(path).resolve().relative_to(out_dir.resolve())
+        return (out_dir if complete else partial_path(out_dir)) / rel
+    return Path(written)

@@ -223,7 +223,7 @@ class SlamPipeline:
                         front.interrupted = True
                         front.stop_signal = front.stop_signal or "SIGINT"
                         front.events = [e for e in front.events if e["scan"] < i]  # not of scans read ahead
-                        front.events.append({"scan": i, "kind": "interrupted", "event": "interrupted by the user"})
+                        front.events.append({"scan": i, "kind": "interrupted", "event": f"interrupted by {front.stop_signal}"})
                         break
                     info = f"{len(front.keynode_scans)} keynodes" + "".join(
                         f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none")

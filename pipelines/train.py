@@ -2,7 +2,11 @@
 
 Outputs next to ``out`` (the checkpoint, e.g. ``model.pt``): ``model.png`` (loss curves, written by
 ``training.train`` after every epoch) and ``model.json`` (the command, the data it was trained on, the
-configurations, the final losses and the wall time).
+configurations, the final losses and the wall time). All three are checked before any work (an existing
+one is replaced only with ``overwrite`` and when pgat-slam wrote it, see ``pgat_slam.output_files``) and
+written under their partial names (``model.partial.pt``, ``.png``, ``.json``) while training runs; they take
+the real names only when training is complete, so an interrupted run leaves the last complete epoch in
+``model.partial.pt`` (continue with ``--resume``) and the old ``model.pt`` as it was.
 
 Simulated data (``LearningConfig.data``): worlds ``train_worlds`` x sessions ``0..sessions-1`` x route
 variants ``0..variants-1`` of ``SimulationConfig()`` (2 km drives), keynodes every 10 m with odometry-like
@@ -13,10 +17,12 @@ training to evaluate on them (``pgat-slam eval`` defaults to worlds 7 and 8; the
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
@@ -25,6 +31,8 @@ from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.learning.settings import KITTI_VAL_COPIES, LearningConfig
 from pgat_slam.learning.training import train
 from pgat_slam.model import PGATConfig
+from pgat_slam.output_files import JSON_KEY, Input, Output, claim_outputs, partial_file
+from pgat_slam.poses_io import write_text_atomic
 from pgat_slam.simulation import SimulationConfig
 
 def default_cache_dir() -> Path:
@@ -61,6 +69,44 @@ def model_preset(preset: str, descriptor_dim: int, identity_init: bool = False, 
     raise ValueError(f"unknown preset {preset!r}; choose 'small' or 'paper'")
 
 
+def checkpoint_outputs(out: Path) -> list[Path]:
+    """The files ``train`` writes for checkpoint ``out``: itself, its loss curve and its provenance."""
+    return [out, out.with_suffix(".png"), out.with_suffix(".json")]
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during training; ``note`` says what was kept and where."""
+
+    def __init__(self, note: str, signal_name: str = "SIGINT"):
+        super().__init__(note)
+        self.note, self.signal_name = note, signal_name
+
+
+@contextmanager
+def publishing_checkpoint(out: Path, overwrite: bool, inputs: Sequence[Input] = ()) -> Iterator[Path]:
+    """Claim ``out`` and its companions (checked and locked, ``pgat_slam.output_files``), yield the partial
+    checkpoint path to train into; when the block completes, the partial files take the real names."""
+    out = Path(out)
+    if out.suffix != ".pt":
+        raise ValueError(f"checkpoint path must end in .pt, got {out}")
+    names = ("--out", "--out (its loss curve)", "--out (its provenance)")
+    kinds = ("checkpoint", "figure", "report")
+    outputs = [Output(p, n, kind=k) for p, n, k in zip(checkpoint_outputs(out), names, kinds)]
+    with claim_outputs(outputs, list(inputs), overwrite):
+        partial = partial_file(out)
+        try:
+            yield partial
+        except KeyboardInterrupt as e:
+            kept = (f"the last complete epoch is in {partial} (continue with --resume {partial})"
+                    if partial.exists() else "no epoch was complete")
+            signal_name = getattr(e, "signal_name", None) or ("SIGTERM" if type(e).__name__ == "Terminated" else "SIGINT")
+            raise TrainingInterrupted(f"{kept}; {out} was not changed", signal_name) from None
+        for final in checkpoint_outputs(out):  # the checkpoint last: a complete .pt means complete companions
+            if final != out and partial_file(final).exists():
+                os.replace(partial_file(final), final)
+        os.replace(partial, out)
+
+
 def train_command(
     out: Path,
     settings: LearningConfig | None = None,
@@ -73,6 +119,8 @@ def train_command(
     progress: bool = True,
     command: str | None = None,
     source: dict | None = None,
+    overwrite: bool = False,
+    inputs: Sequence[Input] = (),
 ) -> dict:
     """Train P-GAT and write ``out`` (checkpoint), ``out.png`` (loss curve), ``out.json`` (provenance).
 
@@ -81,13 +129,25 @@ def train_command(
     given, else the keynode files ``data`` (their descriptors were made by ``settings.data.encoder``),
     else simulated ``data.train_worlds`` x ``data.sessions`` x ``data.variants``. ``model``: a full model
     configuration instead of ``settings.model``'s preset. ``command`` is recorded in the JSON (default:
-    this process's argv), ``source`` describes given ``sequences`` there. Returns the history.
+    this process's argv), ``source`` describes given ``sequences`` there. ``overwrite``: an existing ``out``
+    (pgat-slam's) may be replaced; ``inputs``: further files the command reads. Returns the history.
     """
     settings = settings or LearningConfig()
-    out = Path(out)
-    if out.suffix != ".pt":
-        raise ValueError(f"checkpoint path must end in .pt, got {out}")
-    train_cfg = settings.train.model_copy(update={"checkpoint": out})
+    with publishing_checkpoint(Path(out), overwrite, _reads(settings, data, inputs)) as partial:
+        return _train(Path(out), partial, settings, data, model, sequences, keynodes, sim_base, cache_dir, progress,
+                      command, source)
+
+
+def _reads(settings: LearningConfig, data: Sequence[Path] | None, inputs: Sequence[Input]) -> list[Input]:
+    """What ``train`` reads, besides ``inputs``: keynode files, the checkpoints it resumes or starts from."""
+    t = settings.train
+    return [*inputs, *(Input(p, "--data") for p in data or ()), Input(t.resume, "--resume", resumable=True),
+            Input(t.init_from, "--init-from")]
+
+
+def _train(out: Path, partial: Path, settings: LearningConfig, data, model, sequences, keynodes, sim_base, cache_dir,
+           progress, command, source) -> dict:
+    train_cfg = settings.train.model_copy(update={"checkpoint": partial})
     encoder, d = settings.data.encoder, settings.data
     if train_cfg.threads is not None:
         import torch
@@ -122,6 +182,7 @@ def train_command(
     from pgat_slam.model import PGAT, count_parameters
 
     info = {
+        JSON_KEY: "pgat-slam",
         "command": command or shlex.join(sys.argv),
         "checkpoint": out.name,
         "encoder": encoder,
@@ -131,7 +192,7 @@ def train_command(
         "data": source,
         "sequences": [{"name": s.name, "keynodes": len(s), "travel_m": round(float(s.travel()[-1]), 1)} for s in sequences],
         "model_config": model_cfg.model_dump(mode="json"),
-        "train_config": train_cfg.model_dump(mode="json"),
+        "train_config": train_cfg.model_copy(update={"checkpoint": out}).model_dump(mode="json"),
         "final_train_loss": history["train_loss"][-1],
         "final_val_loss": history["val_loss"][-1],
         "selection": history.get("selection"),
@@ -139,12 +200,13 @@ def train_command(
         "train_seconds": round(train_seconds, 1),
         "recommended_window_m": train_cfg.max_travel,
     }
-    out.with_suffix(".json").write_text(json.dumps(info, indent=2))
+    write_text_atomic(partial_file(out.with_suffix(".json")), json.dumps(info, indent=2))
     return history
 
 
 def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
-                        progress: bool = True, simulation: bool = False, cache_dir: Path | None = None) -> dict:
+                        progress: bool = True, simulation: bool = False, cache_dir: Path | None = None,
+                        overwrite: bool = False, inputs: Sequence[Input] = ()) -> dict:
     """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
 
     ``simulation``: also train on the simulated drives of ``settings.data`` (worlds x sessions x variants,
@@ -164,20 +226,22 @@ def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], e
     from pgat_slam.learning.bev import KittiAugmentConfig, kitti_training_runs
     from pgat_slam.learning.settings import set_options
 
-    aug = KittiAugmentConfig(copies=copies, val_copies=0 if simulation else KITTI_VAL_COPIES)
-    enc = make_encoder(encoder_config(encoder))
-    runs = kitti_training_runs(list(dirs), enc, aug)
-    settings = settings.model_copy(deep=True)
-    set_options(settings.data, "data", encoder=encoder)
-    set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session",
-                calibrate_head=True)
-    if aug.val_copies:  # hold out exactly the evaluation-like copies
-        set_options(settings.train, "train", val_fraction=aug.val_copies * len(dirs) / len(runs))
-    source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
-    if simulation:
-        d = settings.data
-        runs += simulated_data(d.train_worlds, d.sessions, d.variants, encoder, cache_dir=cache_dir, progress=progress)
-        source["simulation"] = {"worlds": list(d.train_worlds), "sessions": list(range(d.sessions)),
-                                "variants": list(range(d.variants))}
-    return train_command(out, settings, sequences=runs, source=source, progress=progress)
-
+    reads = _reads(settings, None, [*inputs, *(Input(d, "--kitti-bev") for d in dirs)])
+    with publishing_checkpoint(Path(out), overwrite, reads) as partial:
+        aug = KittiAugmentConfig(copies=copies, val_copies=0 if simulation else KITTI_VAL_COPIES)
+        enc = make_encoder(encoder_config(encoder))
+        runs = kitti_training_runs(list(dirs), enc, aug)
+        settings = settings.model_copy(deep=True)
+        set_options(settings.data, "data", encoder=encoder)
+        set_options(settings.train, "train", cross_run=False, val_split="run", select_protocols="single-session",
+                    calibrate_head=True)
+        if aug.val_copies:  # hold out exactly the evaluation-like copies
+            set_options(settings.train, "train", val_fraction=aug.val_copies * len(dirs) / len(runs))
+        source = {"kind": "kitti-bev", "dirs": [str(d) for d in dirs], "augment": aug.model_dump(mode="json")}
+        if simulation:
+            d = settings.data
+            runs += simulated_data(d.train_worlds, d.sessions, d.variants, encoder, cache_dir=cache_dir,
+                                   progress=progress)
+            source["simulation"] = {"worlds": list(d.train_worlds), "sessions": list(range(d.sessions)),
+                                    "variants": list(range(d.variants))}
+        return _train(Path(out), partial, settings, None, None, runs, None, None, cache_dir, progress, None, source)

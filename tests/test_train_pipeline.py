@@ -113,7 +113,7 @@ def test_cli_train_reads_the_config_file_and_its_options_override_it(tmp_path, m
 
     seen = {}
     monkeypatch.setattr(pipelines.train, "train_command",
-                        lambda out, settings, data=None: seen.update(settings=settings) or {"train_loss": [0.0]})
+                        lambda out, settings, data=None, **kw: seen.update(settings=settings) or {"train_loss": [0.0]})
     (tmp_path / "l.yaml").write_text("train:\n  epochs: 3\n  lr: 0.001\n")
     res = CliRunner().invoke(app, ["train", "-o", str(tmp_path / "m.pt"), "-c", str(tmp_path / "l.yaml"), "--lr", "0.002",
                                    "--encoder", "bev-polar", "--no-balanced-loss"])

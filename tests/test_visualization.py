@@ -48,8 +48,8 @@ def test_recording_reads_back(tmp_path, rerun_cli):
     cfg = RerunConfig(max_scan_points=100, top_k_edges=4)
     with RerunLogger(rrd, config=cfg) as logger:
         log_session(logger, frames=3)
-        assert logger.partial_path.exists() and not rrd.exists()  # not final until closed
-    assert rrd.exists() and not logger.partial_path.exists()
+        assert logger.writing_path.exists() and not rrd.exists()  # not final until closed
+    assert rrd.exists() and not logger.writing_path.exists() and not logger.partial_path.exists()
     rerun_cli("rrd", "verify", str(rrd))
 
     found = chunks(rerun_cli("rrd", "print", "-vvv", str(rrd)))
@@ -105,7 +105,7 @@ def test_interrupted_run_leaves_only_partial(tmp_path, rerun_cli):
         with RerunLogger(rrd) as logger:
             log_session(logger, frames=1)
             raise RuntimeError("interrupted")
-    assert not rrd.exists() and logger.partial_path.exists()
+    assert not rrd.exists() and logger.partial_path.exists() and logger.partial_path.name == "run.partial.rrd"
     assert "/world/loops/accepted" in chunks(rerun_cli("rrd", "print", str(logger.partial_path)))
 
 

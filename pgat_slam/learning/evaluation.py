@@ -234,9 +234,9 @@ def plot_recall(report: EvalReport, path: str | Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    from pgat_slam.plots import save_figure
+
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
 
 

@@ -252,8 +252,9 @@ def plot_history(history: dict, path: Path) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    from pgat_slam.plots import save_figure
+
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
 
 
