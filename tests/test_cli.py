@@ -141,7 +141,7 @@ def test_interrupted_run_exits_130(tmp_path, small_seq, monkeypatch):
     interrupt_at(monkeypatch, 10)
     code, output = invoke(small_seq, "-o", tmp_path / "out", "-c", write_config(cfg, tmp_path))
     assert code == 130, output
-    assert "INTERRUPTED" in output and "scan 10: interrupted by the user" in output
+    assert "INTERRUPTED" in output and "scan 10: interrupted by SIGINT" in output
     partial = tmp_path / "out.partial"  # never under the final name
     metrics = json.loads((partial / "metrics.json").read_text())
     assert metrics["complete"] is False and metrics["scans"] == 10

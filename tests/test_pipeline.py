@@ -171,7 +171,7 @@ def test_keyboard_interrupt_keeps_partial_results(short_seq, tmp_path, process):
     saved = json.loads((partial / "metrics.json").read_text())
     kept = _completed_when_read(20, process)  # the interrupt came while scan 20 was read
     assert saved["complete"] is False and saved["scans"] == kept and m["complete"] is False
-    assert saved["events"][-1] == {"scan": kept, "kind": "interrupted", "event": "interrupted by the user"}
+    assert saved["events"][-1] == {"scan": kept, "kind": "interrupted", "event": "interrupted by SIGINT"}
     assert len(np.loadtxt(partial / "short_odometry_poses_kitti.txt")) == kept
     assert (partial / "recording.rrd").stat().st_size > 0 and not (partial / "recording.rrd.partial").exists()
     assert leftovers(partial) == []

@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 from rich.progress import Progress
 
+from pgat_slam.output_files import Output, OutputLocks
 from pgat_slam.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
 from pgat_slam.simulation.config import SimulationConfig
 from pgat_slam.simulation.route import route_poses
@@ -70,6 +71,12 @@ def write_sequence(
     ``out_dir`` (see pgat_slam.output_folder), removed on any error or interrupt.
     """
     out_dir = check_out_dir(out_dir, overwrite)
+    with OutputLocks() as locks:  # a second simulate into the same folder refuses while this one writes
+        locks.acquire(Output(out_dir, "the output folder", folder=True))
+        return _write_sequence(out_dir, poses, times, scan, meta, progress)
+
+
+def _write_sequence(out_dir: Path, poses, times, scan, meta: dict, progress: bool) -> Path:
     for note in clean_stale(out_dir):
         log.warning(note)
     tmp = make_staging(out_dir)
