@@ -6,6 +6,7 @@ graph -> output. Unknown keys are rejected by name at every level.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Optional
 
@@ -47,8 +48,17 @@ class PGATDetectorConfig(BaseModel):
     candidates: Literal["union", "pgat"] = Field(
         "union", description="union: the base descriptor detector's candidates (as `descriptor` proposes them) and "
         "P-GAT's own, so P-GAT never sends fewer revisits to verification than its base; pgat: P-GAT's own only (the paper)")
-    device: str = Field("cpu", description="torch device for P-GAT")
+    device: str = Field("cpu", description="torch device for P-GAT: cpu, cuda, cuda:N or mps")
     threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); 1 is fastest for small batches")
+
+    @field_validator("device")
+    @classmethod
+    def _torch_device(cls, device: str) -> str:
+        """Checked here: torch would reject it only when the checkpoint is loaded, and blame the checkpoint. No
+        'auto': the detector hands the name to torch as it is."""
+        if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
+            raise ValueError(f"{device!r} is not a device (cpu, cuda, cuda:N, mps)")
+        return device
 
 
 class DetectorConfig(BaseModel):
@@ -144,7 +154,7 @@ def describe_error(error: ValidationError) -> str:
         return f"bad configuration: {first['msg'].removeprefix('Value error, ')}"
     if first["type"] == "extra_forbidden":
         return f"unknown configuration key '{key}'"
-    return f"bad value for '{key}': {first['msg']}"
+    return f"bad value for '{key}': {first['msg'].removeprefix('Value error, ')}"
 
 
 def read_sections(path: Path | str | None) -> dict:

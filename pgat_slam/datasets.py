@@ -7,6 +7,12 @@ written by ``pgat-slam simulate`` (a ``pgat_sim.json`` marker, ``velodyne/*.bin`
 ``times.txt``) is recognised and its ground truth attached automatically, and so is a KITTI-layout folder
 (``velodyne/`` with ``poses.txt`` / ``times.txt`` beside or above it). A folder of scans in several formats
 is read with one kiss-icp reader per format (or refused when one scan exists in two formats).
+
+Input that is still usable although something was off is noted in the sequence's ``load_events`` (dicts
+``{"scan": i, "kind": ..., "event": one line}``, like the pipeline's events): .bin scans that are float64 (read
+as such), dangling symlinks among the scan files (skipped). Input that would give wrong results is refused with
+a one-line SequenceError naming the file: .bin scans that are neither float32 nor float64 x y z intensity, a
+``times.txt`` that does not give one time per scan.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import io
+import math
 import os
 import sys
 from pathlib import Path
@@ -55,6 +62,11 @@ class ScanSequence:
         self.gt_poses = gt_poses
         self.source = source
         self.reference: dict | None = None  # {"file": where the reference poses came from, "align": method}
+        # Notes about input that was off but usable, {"scan": i, "kind": ..., "event": one line}; the reader's own
+        # list, so it may grow while scans are read (a float64 scan found in the middle of a sequence).
+        self.load_events: list[dict] = getattr(dataset, "load_events", None)
+        if self.load_events is None:
+            self.load_events = []
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -62,6 +74,8 @@ class ScanSequence:
     def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         try:
             frame = self.dataset[i]
+        except ScanReadError:  # already one line naming the file
+            raise
         except Exception as e:  # noqa: BLE001  (readers raise anything on a broken file: name the file)
             files = getattr(self.dataset, "scan_files", None)
             where = Path(files[i]).name if files is not None and i < len(files) else f"scan {i}"
@@ -71,17 +85,44 @@ class ScanSequence:
         return np.asarray(points, dtype=np.float64)[:, :3], np.asarray(stamps, dtype=np.float64).ravel()
 
 
-def _find_times(scan_dir: Path, n: int) -> np.ndarray | None:
-    """A ``times.txt`` (one time per scan) in the scan folder, beside it or one above, if it has n rows."""
+TIMES_FIX = "fix it or remove it to run without times"
+
+
+def _find_times(scan_dir: Path, n: int, skipped: list[int] | tuple = ()) -> np.ndarray | None:
+    """The times (s) of the nearest ``times.txt`` in the scan folder, beside it or one above; None without one.
+
+    It must hold one time per scan: a wrong row count or a line that is not a number raises SequenceError (a
+    times.txt passed over would leave the outputs with times 0, 1, 2 s). A file with a row for every scan file,
+    the ``skipped`` ones (dangling symlinks: positions in the natural order of all scan files) included, loses
+    the rows of those.
+    """
     for candidate in (scan_dir / "times.txt", scan_dir.parent / "times.txt", scan_dir.parent.parent / "times.txt"):
         if candidate.is_file():
-            try:
-                times = np.loadtxt(candidate, ndmin=1, dtype=np.float64)
-            except ValueError:
-                continue
-            if times.ndim == 1 and len(times) == n:
-                return times
+            times = _read_times(candidate)
+            if skipped and len(times) == n + len(skipped):
+                times = np.delete(times, list(skipped))
+            if len(times) != n:
+                raise SequenceError(f"{candidate}: {len(times)} rows for {n} scans; {TIMES_FIX}")
+            return times
     return None
+
+
+def _read_times(path: Path) -> np.ndarray:
+    """One time (s) per line; blank lines and ``#`` comments are skipped (as np.loadtxt does)."""
+    times = []
+    for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            t = float(text)
+        except ValueError:
+            t = math.nan
+        if not math.isfinite(t):
+            shown = text if len(text) <= 40 else text[:37] + "..."
+            raise SequenceError(f"{path}: line {number} is not a time in seconds ({shown!r}); {TIMES_FIX}")
+        times.append(t)
+    return np.asarray(times, dtype=np.float64)
 
 
 GENERIC_SCAN_FOLDERS = {"scans", "velodyne", "velodyne_points", "data", "pointclouds", "points", "lidar", "clouds"}
@@ -98,18 +139,75 @@ def sequence_name(path: Path) -> str:
     return name or "sequence"
 
 
-def _scan_files(path: Path) -> dict[str, list[str]]:
-    """The scan files of a folder by format: {extension: [file names]} (kiss-icp's extensions)."""
+def _list_scans(path: Path) -> tuple[dict[str, list[str]], list[str]]:
+    """The scan files of a folder by format, {extension: [file names]} (kiss-icp's extensions), and the names
+    with those extensions that are dangling symlinks (naturally sorted)."""
+    import natsort
+
     by_ext: dict[str, list[str]] = {}
+    dangling = []
     exts = supported_file_extensions()
     for f in os.listdir(path):
         ext = f.rsplit(".", 1)[-1] if "." in f else ""
-        if ext in exts and (path / f).is_file():
-            by_ext.setdefault(ext, []).append(f)
-    return by_ext
+        if ext in exts:
+            if (path / f).is_file():
+                by_ext.setdefault(ext, []).append(f)
+            elif (path / f).is_symlink() and not (path / f).exists():
+                dangling.append(f)
+    return by_ext, natsort.natsorted(dangling)
+
+
+def _scan_files(path: Path) -> dict[str, list[str]]:
+    """The scan files of a folder by format: {extension: [file names]} (kiss-icp's extensions)."""
+    return _list_scans(path)[0]
 
 
 READER_GUESSES = 20  # files of one format tried in turn until kiss-icp's generic loader finds a reader
+
+# .bin scans: KITTI's velodyne layout, float32 x y z intensity (16 bytes a point). The same bytes read with the
+# wrong layout (float64 read as float32) give coordinates with random exponents: far beyond any LiDAR range, or
+# tiny non-zero values. Such a scan is recognised from a strided sample of its points (microseconds a scan).
+BIN_POINT_BYTES = 16
+MAX_COORDINATE_M = 1.0e5  # |x|, |y| or |z| beyond this (100 km) is no LiDAR point in metres
+MIN_COORDINATE_M = 1.0e-20  # non-zero |x|, |y| or |z| below this is no LiDAR point either
+MISREAD_SHARE = 0.01  # a scan with more than this share of such values was read with the wrong layout
+CHECKED_POINTS = 1024  # points of a scan sampled for the check
+
+
+def _misread(xyz: np.ndarray) -> bool:
+    """True when (N, 3) coordinates are the bits of another layout: more than MISREAD_SHARE of the finite values
+    of a strided sample beyond MAX_COORDINATE_M or tiny non-zero, or every x and z exactly 0 while y is not (the
+    zero low words of integer-valued float64 read as float32). Non-finite values are left to the pipeline."""
+    sample = xyz[:: max(1, len(xyz) // CHECKED_POINTS)]
+    size = np.abs(sample)
+    finite = np.isfinite(size)
+    n = int(np.count_nonzero(finite))
+    if n == 0:
+        return False
+    wild = finite & ((size > MAX_COORDINATE_M) | ((size < MIN_COORDINATE_M) & (size > 0)))
+    if np.count_nonzero(wild) > MISREAD_SHARE * n:
+        return True
+    return not sample[:, 0].any() and not sample[:, 2].any() and bool(sample[:, 1].any())
+
+
+def read_bin(file: str) -> tuple[np.ndarray, bool]:
+    """(N, 3) float32 or float64 points of a .bin scan and whether it was float64 x y z intensity.
+
+    Float32 x y z intensity (KITTI) is read as kiss-icp reads it; a file whose float32 reading is implausible
+    but whose float64 reading is plausible is read as float64; anything else raises ScanReadError naming the file.
+    """
+    size = os.path.getsize(file)
+    why = f"size {size} bytes is not a multiple of {BIN_POINT_BYTES}"
+    if size % BIN_POINT_BYTES == 0:
+        xyz = np.fromfile(file, dtype=np.float32).reshape((-1, 4))[:, :3]
+        if not _misread(xyz):
+            return xyz, False
+        if size % (2 * BIN_POINT_BYTES) == 0:
+            xyz = np.fromfile(file, dtype=np.float64).reshape((-1, 4))[:, :3]
+            if np.isfinite(xyz).any() and not _misread(xyz):
+                return xyz, True
+        why = "values out of range"
+    raise ScanReadError(f"{Path(file).name}: not float32 x y z intensity ({why})")
 
 
 def _generic_reader(path: Path, ext: str, files: list[str]) -> GenericDataset:
@@ -136,28 +234,70 @@ def _generic_reader(path: Path, ext: str, files: list[str]) -> GenericDataset:
 
 class FolderScans:
     """A folder of scans through kiss-icp's generic loader: one reader per format, all files in natural order
-    (kiss-icp alone picks one reader from the first file and misreads or skips the files of other formats)."""
+    (kiss-icp alone picks one reader from the first file and misreads or skips the files of other formats).
+    .bin scans are read by ``read_bin`` (float32 x y z intensity, or float64 when that is what they hold).
 
-    def __init__(self, path: Path, by_ext: dict[str, list[str]]):
+    ``load_events`` notes what was off but usable: dangling symlinks skipped, float64 .bin scans (noted once, at
+    the first one read). ``skipped`` are the positions of the dangling symlinks among all scan files."""
+
+    def __init__(self, path: Path, by_ext: dict[str, list[str]], dangling: list[str] = ()):
         import natsort
 
         self.sequence_id = path.name
+        self.load_events: list[dict] = []
+        self._float64_noted = False
         self.readers = {ext: _generic_reader(path, ext, natsort.natsorted(str(path / n) for n in names))
-                        for ext, names in by_ext.items()}
+                        for ext, names in by_ext.items() if ext != "bin"}
         self.scan_files = natsort.natsorted(str(path / n) for names in by_ext.values() for n in names)
+        position = {name: k for k, name in enumerate(natsort.natsorted([*(Path(f).name for f in self.scan_files),
+                                                                        *dangling]))}
+        self.skipped = [position[name] for name in dangling]
+        if dangling:
+            n, first = len(dangling), dangling[0]
+            self.load_events.append({"scan": self.skipped[0], "kind": "dangling_symlinks", "event": (
+                f"{n} scan files are dangling symlinks and were skipped (first: {first})" if n > 1
+                else f"1 scan file is a dangling symlink and was skipped ({first})")})
+        if "bin" in by_ext:
+            self._check_bin(path)
+
+    def _check_bin(self, path: Path) -> None:
+        """The first readable .bin scan (of the first READER_GUESSES), or SequenceError naming the first file:
+        no .bin scan of the folder is float32 (or float64) x y z intensity."""
+        errors = []
+        for i in [i for i, f in enumerate(self.scan_files) if f.endswith(".bin")][:READER_GUESSES]:
+            try:
+                self[i]
+                return
+            except ScanReadError as e:
+                errors.append(e)
+        more = f" (and so are the next {len(errors) - 1} .bin files)" if len(errors) > 1 else ""
+        raise SequenceError(f"{path / str(errors[0])}{more}")  # the message starts with the file's name
 
     def __len__(self) -> int:
         return len(self.scan_files)
 
     def __getitem__(self, i: int):
         file = self.scan_files[i]
-        return self.readers[file.rsplit(".", 1)[-1]].read_point_cloud(file)
+        ext = file.rsplit(".", 1)[-1]
+        if ext != "bin":
+            return self.readers[ext].read_point_cloud(file)
+        points, is_float64 = read_bin(file)
+        if is_float64 and not self._float64_noted:
+            self._float64_noted = True
+            self.load_events.append({"scan": i, "kind": "scan_format", "event": (
+                f"scans are float64 x y z intensity, not KITTI's float32: read as such (first: {Path(file).name})")})
+        return points.astype(np.float64), np.array([])
 
 
-def _check_generic(path: Path) -> dict[str, list[str]]:
+def _check_generic(path: Path) -> tuple[dict[str, list[str]], list[str]]:
+    """The scan files of folder ``path`` by format and its dangling symlinks; SequenceError when no scan is
+    there, or when one scan exists in two formats."""
     if not path.is_dir():
         raise SequenceError(f"sequence folder does not exist: {path}")
-    by_ext = _scan_files(path)
+    by_ext, dangling = _list_scans(path)
+    if not by_ext and dangling:
+        raise SequenceError(f"all {len(dangling)} scan files in {path} are dangling symlinks (first: {dangling[0]} "
+                            f"-> {os.readlink(path / dangling[0])})")
     if not by_ext:
         exts = " ".join("." + e for e in supported_file_extensions())
         raise SequenceError(f"no readable scans in {path} (looked for {exts})")
@@ -171,7 +311,17 @@ def _check_generic(path: Path) -> dict[str, list[str]]:
             found = ", ".join(f"{len(v)} .{k}" for k, v in sorted(by_ext.items()))
             raise SequenceError(f"{path} mixes scan formats ({found}) and {len(twice)} scans exist in more than one "
                                 f"(e.g. {twice[0]}); keep one format per folder")
-    return by_ext
+    return by_ext, dangling
+
+
+def _one_scan(path: Path) -> FolderScans:
+    """A scan file given as the sequence: a sequence of that one scan (SequenceError for another kind of file)."""
+    ext = path.suffix.lstrip(".")
+    if ext not in supported_file_extensions():
+        exts = " ".join("." + e for e in supported_file_extensions())
+        raise SequenceError(f"{path} is a file, not a scan ({exts}) nor a recording (.bag .pcap .mcap); give a "
+                            f"folder of scans, one scan file, or --dataloader")
+    return FolderScans(path.parent, {ext: [path.name]})
 
 
 _NEEDS = {"sequence": "--sequence (the sequence id, e.g. 00)", "topic": "--topic (the point-cloud topic)"}
@@ -204,7 +354,7 @@ def _load_kiss_dataset(dataloader: str, path: Path, **kwargs):
     if dataloader not in available_dataloaders():
         raise SequenceError(f"unknown dataloader '{dataloader}'; available: {', '.join(available_dataloaders())}")
     if dataloader == "generic":
-        return FolderScans(path, _check_generic(path))
+        return _one_scan(path) if path.is_file() else FolderScans(path, *_check_generic(path))
     kwargs = _loader_kwargs(dataloader, kwargs)
     printed = io.StringIO()
     error = None
@@ -266,7 +416,7 @@ def open_sequence(
     layout = kitti_layout(path) if dataloader in ("auto", "generic") and not (path / SIM_MARKER).is_file() else None
     if (path / SIM_MARKER).is_file():  # the project's synthetic layout
         dataset = _load_kiss_dataset("generic", path / "velodyne")
-        times = _find_times(path / "velodyne", len(dataset))
+        times = _find_times(path / "velodyne", len(dataset), dataset.skipped)
         sim_gt, _ = read_poses(path / "poses.txt")
         if len(sim_gt) != len(dataset):
             raise SequenceError(f"{path / 'poses.txt'} has {len(sim_gt)} poses but {path / 'velodyne'} has {len(dataset)} scans")
@@ -275,7 +425,8 @@ def open_sequence(
     elif layout is not None:  # KITTI layout: velodyne/ with poses.txt and times.txt beside or above it
         scans, poses_file = layout
         dataset = _load_kiss_dataset("generic", scans)
-        seq = ScanSequence(dataset, sequence_name(path), _find_times(scans, len(dataset)), None, path)
+        times = _find_times(scans, len(dataset), dataset.skipped)
+        seq = ScanSequence(dataset, sequence_name(path), times, None, path)
         if poses_file is not None and gt is None:
             gt = poses_file
     else:
@@ -284,7 +435,7 @@ def open_sequence(
         dataset = _load_kiss_dataset(loader, path, **kwargs)
         if len(dataset) == 0:
             raise SequenceError(f"no scans in {path}")
-        times = _find_times(path, len(dataset)) if path.is_dir() else None
+        times = _find_times(path, len(dataset), getattr(dataset, "skipped", ())) if path.is_dir() else None
         own_gt = getattr(dataset, "gt_poses", None)
         name = sequence_name(path) if loader == "generic" else str(getattr(dataset, "sequence_id", path.stem))
         seq = ScanSequence(dataset, name, times, None if own_gt is None else np.asarray(own_gt), path)

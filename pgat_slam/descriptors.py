@@ -304,8 +304,14 @@ def encoder_views(name: str) -> int:
     return int(getattr(factory, "views", 1))
 
 
+# The encoders of pgat_slam.bev_encoders, registered when that module is first imported (it imports torch, so
+# only when one of them is asked for); named here so that the list of encoders is complete before that.
+BEV_ENCODERS = ("bev-polar", "bev-fourier", "bev-cnn", "bev-fourier-views")
+
+
 def available_encoders() -> list[str]:
-    return sorted(_REGISTRY)
+    """Every encoder name ``make_encoder`` builds: the registered ones and the built-in BEV encoders."""
+    return sorted(set(_REGISTRY) | set(BEV_ENCODERS))
 
 
 def make_encoder(cfg: DescriptorConfig | None = None) -> Encoder:

@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 import numpy as np
+from pydantic import ValidationError
 
-from pgat_slam.config import Config, MultisessionConfig
+from pgat_slam.config import Config, MultisessionConfig, describe_error
 from pgat_slam.consistency import Closure, ConsistencyChecker, tangent
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import KeynodeDatabase
@@ -50,7 +52,8 @@ SESSION_TRAVEL_GAP_M = 1.0e5  # travel added between sessions of a merged map: n
 
 
 class MapMismatchError(ValueError):
-    """A prior map that the configuration cannot use; the message names the mismatch."""
+    """A prior map that cannot be used (not a map, damaged, or built with another configuration); the message
+    names what is wrong, in one line."""
 
 
 def file_sha256(path: Path | str | None) -> str:
@@ -145,22 +148,96 @@ def merge(prior: PriorMap, session: KeynodeDatabase, session_poses: dict[int, np
     return out, ids
 
 
-def load_map(path: Path | str, config: Config, detectors: list[str] | None = None) -> PriorMap:
-    """Read a map and check it fits ``config`` (and the P-GAT checkpoint, when ``config.detector.name`` or one of
-    ``detectors`` is pgat); a mismatch raises MapMismatchError naming it (one line)."""
-    path = Path(path)
+DAMAGED = "the file is damaged or not a pgat-slam map"
+MAP_TEXTS = ("config_json", "encoder", "checkpoint_sha256")  # strings (0-d arrays) of a map besides its version
+# (K, ...) arrays of a map with K keynodes: the trailing shape of each (None: any)
+MAP_PER_KEYNODE = {"ids": (), "poses": (4, 4), "travel": (), "timestamps": (), "descriptors": (None,),
+                   "contexts": None, "cloud_sizes": (), "sessions": ()}
+
+
+def _map_arrays_disagree(a: dict[str, np.ndarray]) -> list[str]:
+    """What is inconsistent about the arrays of a map file (empty when nothing is): each a few words."""
+    n = len(a["ids"]) if a["ids"].ndim == 1 else None
+    if n is None:
+        return [f"ids of shape {a['ids'].shape}"]
+    wrong = []
+    for name, tail in MAP_PER_KEYNODE.items():
+        x = a[name]
+        rows = len(x) if x.ndim else 0
+        fits = tail is None or (x.ndim == 1 + len(tail) and all(t in (None, s) for t, s in zip(tail, x.shape[1:])))
+        if rows != n:
+            wrong.append(f"{name}: {rows} rows for {n} keynodes")
+        elif not fits or x.dtype.kind not in "iuf":
+            wrong.append(f"{name} of shape {x.shape}, dtype {x.dtype}")
+    if not wrong:
+        if a["clouds"].ndim != 2 or a["clouds"].shape[1] != 3:
+            wrong.append(f"clouds of shape {a['clouds'].shape}")
+        elif np.any(a["cloud_sizes"] < 0) or int(a["cloud_sizes"].sum()) != len(a["clouds"]):
+            wrong.append(f"cloud_sizes sum to {int(a['cloud_sizes'].sum())} points, clouds hold {len(a['clouds'])}")
+        if len(np.unique(a["ids"])) != n:
+            wrong.append("ids repeat")
+        if not np.all(np.isfinite(a["poses"])):
+            wrong.append("poses not finite")
+    ref = a["reference"]
+    if ref.ndim != 3 or ref.shape[1:] != (4, 4) or len(ref) not in (0, n):
+        wrong.append(f"reference of shape {ref.shape} for {n} keynodes")
+    if a["T_world_map"].shape != (4, 4):
+        wrong.append(f"T_world_map of shape {a['T_world_map'].shape}")
+    ids, poses = a["closure_ids"], a["closure_poses"]
+    if ids.ndim != 2 or ids.shape[1] != 2 or poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(ids) != len(poses):
+        wrong.append(f"closure_ids of shape {ids.shape}, closure_poses of shape {poses.shape}")
+    elif not np.isin(ids, a["ids"]).all():
+        wrong.append("closure_ids name keynodes the map does not hold")
+    return wrong
+
+
+def _read_map_file(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a map file, checked to be a pgat-slam map of this version with all its arrays; one-line
+    MapMismatchError otherwise."""
+    if path.is_dir():
+        raise MapMismatchError(f"{path} is a folder; give the .npz file written by --save-map")
     if not path.is_file():
         raise MapMismatchError(f"map file does not exist: {path}")
+    if not zipfile.is_zipfile(path):  # np.load would try it as .npy or pickle and say so
+        raise MapMismatchError(f"{path}: not an .npz (no complete zip archive); {DAMAGED}")
     try:
         with np.load(path, allow_pickle=False) as f:
             a = {k: f[k] for k in f.files}
-    except Exception as e:  # not an npz at all
-        raise MapMismatchError(f"{path} is not a pgat-slam map ({type(e).__name__})") from None
+    except Exception as e:  # noqa: BLE001  (a broken member: numpy and zipfile raise anything)
+        text = str(e).splitlines()[0] if str(e) else ""
+        raise MapMismatchError(f"{path}: not a readable .npz ({type(e).__name__}" + (f": {text[:80]}" if text else "")
+                               + f"); {DAMAGED}") from None
+    not_arrays = [k for k, v in a.items() if not isinstance(v, np.ndarray)]  # numpy hands a non-.npy member over as bytes
+    if not_arrays:
+        raise MapMismatchError(f"{path}: {', '.join(not_arrays)} is not an array; {DAMAGED}")
     if str(a.get("format", "")) != MAP_FORMAT or "multisession_version" not in a:
         raise MapMismatchError(f"{path} is not a pgat-slam map (format {MAP_FORMAT}, {MULTISESSION_VERSION})")
     if str(a["multisession_version"]) != MULTISESSION_VERSION:
         raise MapMismatchError(f"{path}: map version {a['multisession_version']}, this version reads {MULTISESSION_VERSION}")
-    map_config = Config.model_validate_json(str(a["config_json"]))
+    missing = [k for k in (*MAP_TEXTS, *MAP_PER_KEYNODE, "clouds", "reference", "T_world_map", "closure_ids",
+                           "closure_poses") if k not in a]
+    if missing:
+        raise MapMismatchError(f"{path}: map arrays missing ({', '.join(missing)}); {DAMAGED}")
+    texts = [k for k in MAP_TEXTS if a[k].ndim != 0 or a[k].dtype.kind != "U"]
+    if texts:
+        raise MapMismatchError(f"{path}: map arrays disagree ({', '.join(texts)} not text); {DAMAGED}")
+    return a
+
+
+def load_map(path: Path | str, config: Config, detectors: list[str] | None = None) -> PriorMap:
+    """Read a map and check it fits ``config`` (and the P-GAT checkpoint, when ``config.detector.name`` or one of
+    ``detectors`` is pgat); a mismatch, a damaged file or one that is no map raises MapMismatchError naming it
+    (one line)."""
+    path = Path(path)
+    a = _read_map_file(path)
+    try:
+        map_config = Config.model_validate_json(str(a["config_json"]))
+    except ValidationError as e:
+        raise MapMismatchError(f"{path}: the map's configuration cannot be read ({describe_error(e)}); {DAMAGED}") from None
+    wrong = _map_arrays_disagree(a)
+    if wrong:
+        shown = "; ".join(wrong[:3]) + (f"; {len(wrong) - 3} more" if len(wrong) > 3 else "")
+        raise MapMismatchError(f"{path}: map arrays disagree ({shown}); {DAMAGED}")
     from pgat_slam.descriptors import make_encoder
 
     encoder = make_encoder(config.descriptor).name
