@@ -232,6 +232,10 @@ class SlamPipeline:
                         plain.update(i + 1, info)
         finally:
             odometry.close()
+        # what the loader noticed while reading (float64 scans, dangling symlinks), among the scan events
+        loaded = [dict(e) for e in getattr(self.sequence, "load_events", [])
+                  if not front.interrupted or e["scan"] < len(front.odom_poses)]
+        front.events = sorted(loaded + front.events, key=lambda e: e["scan"])
         if not front.keynode_scans:
             why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
             raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")

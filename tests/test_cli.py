@@ -130,7 +130,7 @@ def test_corrupt_scan_file_is_reported(tmp_path, small_seq, fast_config):
     (broken / "velodyne" / "000012.bin").write_bytes(b"\x00" * 10)  # not a whole number of float32 x4 points
     code, output = invoke(broken, "-o", tmp_path / "out", "-c", fast_config)
     assert code == 0, output
-    assert "scan 12: unreadable scan 000012.bin: ValueError" in output
+    assert "scan 12: unreadable scan 000012.bin: not float32 x y z intensity (size 10 bytes is not a multiple of 16)" in output
     events = json.loads((tmp_path / "out" / "metrics.json").read_text())["events"]
     assert [(e["scan"], e["kind"]) for e in events] == [(12, "unreadable"), (12, "too_few_points")]
 
