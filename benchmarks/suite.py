@@ -9,6 +9,11 @@ of that run), and KISS-SLAM on the same scans (its defaults; on hand-held walks 
 every 10 m, no deskew), through ``--kiss-slam-python`` as benchmarks/run.py does. Flags: odometry diverged
 (rotation error over 5 deg), a kept closure that is false, loop-closed ATE above KISS-SLAM's.
 
+Every row is run again with its scans' times removed (``<name>_notimes``: a plain folder of links to the scan
+files, the reference given with --gt), since many users export scans without times; the ``times`` and
+``flagged`` columns say where pgat-slam's times came from and whether it called its odometry untrusted, and the
+flags name a diverged run it did not flag and a flag on a run that did not diverge (a false alarm).
+
 Cached (under ~/.cache/pgat-slam/suite, or $PGAT_SLAM_CACHE/suite): simulated sequences, keyed by profile, seed
 and the hash of their simulation config; KISS-SLAM's results, keyed by sequence, scan count and its config.
 pgat-slam always runs afresh (that is what the suite measures); its output folders stay in the cache's runs/.
@@ -90,6 +95,8 @@ LENGTHS: dict[str, float | None] = {"livox_handheld": 60.0, "ouster_keyframes": 
 QUICK_LENGTHS: dict[str, float] = {"livox_handheld": 20.0, "ouster_keyframes": 200.0, "hdl64_car": 60.0}
 QUICK_REAL_MAX_SCANS = 30
 DIVERGED_DEG = 5.0
+DIVERGED_ATE_RATIO = 2.0  # odometry ATE over this many times KISS-SLAM's: diverged too
+FALSE_ALARM_RATIO = 1.5  # flagged untrusted with an odometry ATE within this many times KISS-SLAM's: a false alarm
 DETECTORS = ("descriptor", "pgat")
 
 # How the suite starts pgat-slam: the CLI module, run in a fresh interpreter (retarget here if the CLI moves).
@@ -124,10 +131,30 @@ class Row:
     profile: str | None = None
     seed: int | None = None
     length: float | None = None
+    times: bool = True  # False: the same scans with their times removed (a plain folder of the scan files)
     result: dict = field(default_factory=dict)
 
 
-def suite_rows(quick: bool) -> list[Row]:
+NO_TIMES = "_notimes"  # suffix of the rows whose scans are fed without times
+
+
+def suite_rows(quick: bool, times_removed: bool = True) -> list[Row]:
+    """Every real recording and simulator seed; with ``times_removed`` each again without its times (the rows
+    of a real recording without times of its own are not repeated)."""
+    rows = _rows_with_times(quick)
+    if times_removed:
+        rows += [Row(**{**r.__dict__, "name": r.name + NO_TIMES, "times": False, "result": {}}) for r in rows
+                 if r.kind == "sim" or (r.scans_dir is not None and _has_times(r.scans_dir))]
+    return rows
+
+
+def _has_times(scans: Path) -> bool:
+    from pgat_slam.datasets import open_sequence
+
+    return open_sequence(scans).times is not None
+
+
+def _rows_with_times(quick: bool) -> list[Row]:
     from pgat_slam.simulation.profiles import PROFILES, SENSOR_CLASS
 
     rows = []
@@ -165,6 +192,24 @@ def simulated_sequence(row: Row, cache: Path) -> Path:
     return path
 
 
+def timeless_view(sequence: Path, cache: Path, name: str) -> Path:
+    """The sequence's scan files as a plain folder of symbolic links with nothing else beside them: no
+    times.txt, no simulator marker (its reference is then given with --gt), the way many users export scans."""
+    from pgat_slam.datasets import open_sequence
+
+    seq = open_sequence(sequence)
+    files = [Path(f) for f in seq.dataset.scan_files]
+    view = cache / "notimes" / name / "scans"
+    if view.is_dir() and sorted(p.name for p in view.iterdir()) == sorted(f.name for f in files):
+        return view
+    view.mkdir(parents=True, exist_ok=True)
+    for old in view.iterdir():
+        old.unlink()
+    for f in files:
+        (view / f.name).symlink_to(f.resolve())
+    return view
+
+
 def _sequence_identity(path: Path) -> dict:
     """What a KISS-SLAM result depends on: the scan files (names and sizes) of the sequence."""
     scan_dir = path / "velodyne" if (path / "velodyne").is_dir() else path
@@ -179,7 +224,7 @@ def run_kiss_slam(row: Row, sequence: Path, gt_poses: np.ndarray | None, python:
 
     config = kiss_slam_config(row.sensor)
     key = _hash({"sequence": _sequence_identity(sequence), "max_scans": row.max_scans, "config": config})
-    entry = cache / "kiss_slam" / f"{row.name}-{key}"
+    entry = cache / "kiss_slam" / f"{row.name.removesuffix(NO_TIMES)}-{key}"
     if (entry / "result.json").is_file():
         result = json.loads((entry / "result.json").read_text())
         poses = np.load(entry / "poses.npy")
@@ -264,6 +309,15 @@ def flags(result: dict) -> list[str]:
         worse = [det for det in DETECTORS if traj.get(det, {}).get("ate_m") is not None and traj[det]["ate_m"] > ks]
         if worse:
             out.append(f"ATE > KISS-SLAM ({', '.join(worse)})")
+    health = pg.get("odometry_health") or {}
+    untrusted = health.get("trusted") is False
+    odom_ate = traj.get("odometry", {}).get("ate_m")
+    diverged = (drift is not None and drift > DIVERGED_DEG) or (
+        ks is not None and odom_ate is not None and odom_ate > DIVERGED_ATE_RATIO * ks)
+    if diverged and not untrusted and pg:
+        out.append("diverged, not flagged untrusted")
+    elif untrusted and not diverged and ks is not None and odom_ate is not None and odom_ate <= FALSE_ALARM_RATIO * ks:
+        out.append(f"flagged untrusted, odometry ATE within {FALSE_ALARM_RATIO:g}x KISS-SLAM's (false alarm)")
     if result.get("odometry_vs_kiss_slam_m") is not None:
         out.append(f"no reference: odometry within {result['odometry_vs_kiss_slam_m']:.2f} m of KISS-SLAM's (ATE)")
     if result.get("errors"):
@@ -283,8 +337,12 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
         sequence = simulated_sequence(row, cache)
     else:
         sequence = row.scans_dir
+    reference = row.reference if row.kind == "real" else Path(sequence) / "poses.txt"
+    kiss_sequence = sequence  # KISS-SLAM reads no scan times: the time-less rows share its result
+    if not row.times:
+        sequence = timeless_view(sequence, cache, row.name)
     result["sequence"] = str(sequence)
-    seq = open_sequence(sequence, gt=row.reference)
+    seq = open_sequence(sequence, gt=reference if not row.times else row.reference)
     n = len(seq) if row.max_scans is None else min(row.max_scans, len(seq))
     result["scans"] = n
     gt_poses = None if seq.gt_poses is None else np.asarray(seq.gt_poses)
@@ -295,8 +353,10 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
 
     log(f"{row.name}: pgat-slam --compare on {n} scans ({result['config']})")
     try:
-        metrics = run_pgat_slam(sequence, cache / "runs" / row.name, config, row.reference, row.max_scans, timeout_s)
+        gt = row.reference if row.times else reference
+        metrics = run_pgat_slam(sequence, cache / "runs" / row.name, config, gt, row.max_scans, timeout_s)
         result["pgat_slam"] = _pgat_summary(metrics)
+        result["times"] = (metrics.get("times") or {}).get("source")
         odom = _odometry_poses(cache / "runs" / row.name)
         if gt_poses is not None and odom is not None:
             result["pgat_slam"]["odometry_rotation_drift_deg"] = rotation_drift_deg(gt_poses[: len(odom)], odom)
@@ -306,7 +366,7 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
     if kiss_python is not None:
         log(f"{row.name}: KISS-SLAM (or cached)")
         try:
-            result["kiss_slam"], kiss_poses = run_kiss_slam(row, sequence, gt_poses, kiss_python, cache, timeout_s)
+            result["kiss_slam"], kiss_poses = run_kiss_slam(row, kiss_sequence, gt_poses, kiss_python, cache, timeout_s)
             if gt_poses is None and "pgat_slam" in result:
                 result["odometry_vs_kiss_slam_m"] = _odometry_vs(cache / "runs" / row.name, kiss_poses)
         except (WorkerError, subprocess.TimeoutExpired, OSError, ValueError, KeyError) as e:
@@ -319,7 +379,7 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
 
 
 # -- the table -------------------------------------------------------------------------------------------
-COLUMNS = ("sequence", "class", "scans", "odom ATE [m]", "odom rot [deg]", "desc ATE [m]", "desc k/t/f",
+COLUMNS = ("sequence", "class", "scans", "times", "flagged", "odom ATE [m]", "odom rot [deg]", "desc ATE [m]", "desc k/t/f",
            "desc recall", "P-GAT ATE [m]", "P-GAT k/t/f", "P-GAT recall", "scans/s", "KISS-SLAM ATE [m]",
            "KISS-SLAM k/t/f", "KISS-SLAM scans/s", "flags")
 
@@ -340,7 +400,10 @@ def table_rows(results: list[dict]) -> list[list[str]]:
         pg = r.get("pgat_slam") or {}
         traj, loops = pg.get("trajectories") or {}, pg.get("loops") or {}
         ks = r.get("kiss_slam") or {}
-        cells = [r["name"], r["sensor"], _f(r.get("scans"), "d"), _f(traj.get("odometry", {}).get("ate_m")),
+        trusted = (pg.get("odometry_health") or {}).get("trusted")
+        cells = [r["name"], r["sensor"], _f(r.get("scans"), "d"), r.get("times") or "-",
+                 "-" if trusted is None else ("untrusted" if trusted is False else "no"),
+                 _f(traj.get("odometry", {}).get("ate_m")),
                  _f(pg.get("odometry_rotation_drift_deg"), ".1f")]
         for det in DETECTORS:
             recall = loops.get(det, {}).get("recall")
@@ -381,6 +444,13 @@ DEFINITIONS = {
     "recall": "share of reference revisit keynodes with a kept closure (pgat-slam's own definition)",
     "scans/s": "pgat-slam: scans / wall time of the --compare pass (three back ends share one odometry); "
                "KISS-SLAM: its scan loop",
+    "times": "where pgat-slam's scan times came from (file: times.txt; none: the row's scans fed as a plain folder "
+             "of the scan files, `_notimes` rows); KISS-SLAM reads no scan times, so both variants share its run",
+    "flagged": "pgat-slam's own verdict on its odometry (metrics.json odometry_health.trusted; untrusted = exit 3)",
+    "flags": f"diverged (rotation error over {DIVERGED_DEG:g} deg or odometry ATE over {DIVERGED_ATE_RATIO:g}x "
+             f"KISS-SLAM's) but not flagged untrusted; flagged untrusted although not diverged and the odometry ATE "
+             f"is within {FALSE_ALARM_RATIO:g}x KISS-SLAM's (a false alarm); false kept closures; loop-closed ATE "
+             "above KISS-SLAM's",
     "KISS-SLAM": "kiss-slam 0.0.2 with its defaults; hand-held walks: max_range 40 m, splitting_distance 10 m, "
                  "no deskew",
 }
@@ -431,12 +501,12 @@ def print_table(report: dict) -> None:
 
 def run_suite(quick: bool = False, only: list[str] | None = None, kiss_slam_python: str | None = None,
               out: Path = RESULTS, cache: Path | None = None, jobs: int = 1, timeout_s: float = 3600.0,
-              command: str = "python -m benchmarks.suite") -> dict:
+              command: str = "python -m benchmarks.suite", times_removed: bool = True) -> dict:
     from pgat_slam.poses_io import write_json_atomic, write_text_atomic
 
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
-    rows = suite_rows(quick)
+    rows = suite_rows(quick, times_removed)
     if only:
         names = {r.name for r in rows}
         unknown = [n for n in only if n not in names]
@@ -472,7 +542,11 @@ def run_suite(quick: bool = False, only: list[str] | None = None, kiss_slam_pyth
               "summary": {"rows_flagged": sum(bool(r["flags"]) for r in results),
                           "false_closures": sum(((r.get("pgat_slam") or {}).get("loops") or {}).get(d, {}).get("false") or 0
                                                 for r in results for d in DETECTORS),
-                          "diverged": [r["name"] for r in results if any("diverged" in f for f in r["flags"])]}}
+                          "diverged": [r["name"] for r in results if any("diverged" in f for f in r["flags"])],
+                          "flagged_untrusted": [r["name"] for r in results if ((r.get("pgat_slam") or {}).get(
+                              "odometry_health") or {}).get("trusted") is False],
+                          "false_alarms": [r["name"] for r in results if any("false alarm" in f for f in r["flags"])],
+                          "missed": [r["name"] for r in results if any("not flagged" in f for f in r["flags"])]}}
     stem = "suite" + ("_quick" if quick else "") + (f"_only_{'+'.join(only)}" if only else "")
     out = Path(out)
     write_json_atomic(out / f"{stem}.json", report)
@@ -496,12 +570,14 @@ def main(
     cache: Optional[Path] = typer.Option(None, help="cache folder (default ~/.cache/pgat-slam; suite/ inside)"),
     jobs: int = typer.Option(1, help="rows run at once (each pgat-slam run is single-threaded odometry)"),
     timeout: float = typer.Option(3600.0, help="seconds allowed per pgat-slam or KISS-SLAM run"),
+    times_removed: bool = typer.Option(True, "--times-removed/--with-times-only", help="also every row again with "
+                                       "its scans' times removed (rows named *_notimes)"),
 ) -> None:
     """pgat-slam (--compare) and KISS-SLAM on every real recording and simulator seed, one table."""
     names = [n.strip() for n in only.split(",") if n.strip()] if only else None
     command = "python -m benchmarks.suite" + (" --quick" if quick else "") + (f" --only {only}" if only else "")
     try:
-        report = run_suite(quick, names, kiss_slam_python, out, cache, jobs, timeout, command)
+        report = run_suite(quick, names, kiss_slam_python, out, cache, jobs, timeout, command, times_removed)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
         raise typer.Exit(code=2)

@@ -62,6 +62,8 @@ class ScanSequence:
         self.gt_poses = gt_poses
         self.source = source
         self.reference: dict | None = None  # {"file": where the reference poses came from, "align": method}
+        # where ``times`` came from: {"source": "file" (with "file"), "file names", "point field", or "none"}
+        self.times_source: dict = {"source": "none" if times is None else "given"}
         # Notes about input that was off but usable, {"scan": i, "kind": ..., "event": one line}; the reader's own
         # list, so it may grow while scans are read (a float64 scan found in the middle of a sequence).
         self.load_events: list[dict] = getattr(dataset, "load_events", None)
@@ -88,8 +90,9 @@ class ScanSequence:
 TIMES_FIX = "fix it or remove it to run without times"
 
 
-def _find_times(scan_dir: Path, n: int, skipped: list[int] | tuple = ()) -> np.ndarray | None:
-    """The times (s) of the nearest ``times.txt`` in the scan folder, beside it or one above; None without one.
+def _find_times(scan_dir: Path, n: int, skipped: list[int] | tuple = ()) -> tuple[np.ndarray | None, Path | None]:
+    """The times (s) of the nearest ``times.txt`` in the scan folder, beside it or one above, and that file;
+    (None, None) without one.
 
     It must hold one time per scan: a wrong row count or a line that is not a number raises SequenceError (a
     times.txt passed over would leave the outputs with times 0, 1, 2 s). A file with a row for every scan file,
@@ -103,8 +106,114 @@ def _find_times(scan_dir: Path, n: int, skipped: list[int] | tuple = ()) -> np.n
                 times = np.delete(times, list(skipped))
             if len(times) != n:
                 raise SequenceError(f"{candidate}: {len(times)} rows for {n} scans; {TIMES_FIX}")
-            return times
-    return None
+            return times, candidate
+    return None, None
+
+
+# Stamps written as integers: their unit from their size (unix time in s is about 1.7e9 today).
+_INTEGER_STAMP_UNITS = ((1e17, 1e-9, "ns"), (1e14, 1e-6, "us"), (1e11, 1e-3, "ms"), (1e8, 1.0, "s"))
+
+
+def _as_seconds(values: np.ndarray, integer: bool) -> tuple[np.ndarray, str] | None:
+    """Increasing stamps -> (seconds, unit); None when they are not stamps (frame numbers, not increasing)."""
+    if len(values) < 2 or not np.all(np.isfinite(values)) or not np.all(np.diff(values) > 0):
+        return None
+    if not integer:
+        return values, "s"
+    for floor, scale, unit in _INTEGER_STAMP_UNITS:
+        if values.min() >= floor:
+            return values * scale, unit
+    return None  # 000000, 000001, ...: frame numbers
+
+
+def times_from_names(files: list[str]) -> tuple[np.ndarray, str] | None:
+    """Scan times from numeric file names (``1577836980.099.pcd`` in s, ``1577836980099104000.bin`` in ns, ...),
+    with their unit; None when the names are not all increasing stamps (``000000.bin`` are frame numbers)."""
+    stems = [Path(f).name.rsplit(".", 1)[0] for f in files]
+    try:
+        values = np.asarray([float(s) for s in stems], dtype=np.float64)
+    except ValueError:
+        return None
+    return _as_seconds(values, integer=not any("." in s or "e" in s.lower() for s in stems))
+
+
+PCD_TIME_FIELDS = ("timestamp", "time", "t", "stamps", "timestamps")  # per-point time fields, by name
+
+
+def _pcd_first_point_time(path: str) -> tuple[float, str, bool] | None:
+    """(value, field, integer) of the first point's time field of a PCD file (ascii or binary), None without one."""
+    with open(path, "rb") as f:
+        header: dict[str, list[str]] = {}
+        while True:
+            line = f.readline()
+            if not line:
+                return None
+            words = line.decode("ascii", "replace").split()
+            if words and not words[0].startswith("#"):
+                header[words[0].upper()] = words[1:]
+            if words and words[0].upper() == "DATA":
+                break
+        fields = header.get("FIELDS", [])
+        name = next((n for n in PCD_TIME_FIELDS if n in fields), None)
+        if name is None:
+            return None
+        k = fields.index(name)
+        sizes = [int(v) for v in header.get("SIZE", [])]
+        types = header.get("TYPE", [])
+        counts = [int(v) for v in header.get("COUNT", ["1"] * len(fields))]
+        kind = header["DATA"][0].lower()
+        if kind == "ascii":
+            first = f.readline().split()
+            column = sum(counts[:k])
+            return float(first[column]), name, types[k] != "F"
+        if kind != "binary" or len(sizes) != len(fields) or len(types) != len(fields):
+            return None  # binary_compressed: not read here
+        offset = sum(s * c for s, c in zip(sizes[:k], counts[:k]))
+        record = f.read(sum(s * c for s, c in zip(sizes, counts)))
+        code = {"F": "f", "U": "u", "I": "i"}[types[k]] + str(sizes[k])
+        return float(np.frombuffer(record, dtype="<" + code, count=1, offset=offset)[0]), name, types[k] != "F"
+
+
+def times_from_point_field(files: list[str]) -> tuple[np.ndarray, str] | None:
+    """Scan times from an absolute per-point time field of PCD scans (the first point of each), with the field's
+    name; None when there is none, or its values restart every scan (times relative to the scan's start)."""
+    if not files or not all(f.lower().endswith(".pcd") for f in files):
+        return None
+    found = []
+    for f in files:
+        try:
+            first = _pcd_first_point_time(f)
+        except (OSError, ValueError, KeyError, IndexError):
+            return None
+        if first is None:
+            return None
+        found.append(first)
+    values = np.asarray([v for v, _, _ in found], dtype=np.float64)
+    integer = found[0][2]
+    if not integer and values.min() < _INTEGER_STAMP_UNITS[-1][0]:
+        return None  # seconds since the scan's start (or since the recording's): not absolute times
+    seconds = _as_seconds(values, integer)
+    return None if seconds is None else (seconds[0], found[0][1])
+
+
+def scan_times(scan_dir: Path | None, dataset, skipped: list[int] | tuple = ()) -> tuple[np.ndarray | None, dict]:
+    """The scans' times (s) and where they came from, in this order: a ``times.txt`` (see ``_find_times``),
+    numeric stamps in the file names, an absolute per-point time field of PCD scans; else none, and the
+    odometry reasons per frame. The source is ``{"source": "file" | "file names" | "point field" | "none", ...}``."""
+    n = len(dataset)
+    if scan_dir is not None:
+        times, file = _find_times(scan_dir, n, skipped)
+        if times is not None:
+            return times, {"source": "file", "file": str(file)}
+    files = [str(f) for f in getattr(dataset, "scan_files", [])]
+    if len(files) == n and n >= 2:
+        named = times_from_names(files)
+        if named is not None:
+            return named[0], {"source": "file names", "unit": named[1]}
+        field = times_from_point_field(files)
+        if field is not None:
+            return field[0], {"source": "point field", "field": field[1]}
+    return None, {"source": "none"}
 
 
 def _read_times(path: Path) -> np.ndarray:
@@ -416,7 +525,7 @@ def open_sequence(
     layout = kitti_layout(path) if dataloader in ("auto", "generic") and not (path / SIM_MARKER).is_file() else None
     if (path / SIM_MARKER).is_file():  # the project's synthetic layout
         dataset = _load_kiss_dataset("generic", path / "velodyne")
-        times = _find_times(path / "velodyne", len(dataset), dataset.skipped)
+        times, times_source = scan_times(path / "velodyne", dataset, dataset.skipped)
         sim_gt, _ = read_poses(path / "poses.txt")
         if len(sim_gt) != len(dataset):
             raise SequenceError(f"{path / 'poses.txt'} has {len(sim_gt)} poses but {path / 'velodyne'} has {len(dataset)} scans")
@@ -425,7 +534,7 @@ def open_sequence(
     elif layout is not None:  # KITTI layout: velodyne/ with poses.txt and times.txt beside or above it
         scans, poses_file = layout
         dataset = _load_kiss_dataset("generic", scans)
-        times = _find_times(scans, len(dataset), dataset.skipped)
+        times, times_source = scan_times(scans, dataset, dataset.skipped)
         seq = ScanSequence(dataset, sequence_name(path), times, None, path)
         if poses_file is not None and gt is None:
             gt = poses_file
@@ -435,13 +544,14 @@ def open_sequence(
         dataset = _load_kiss_dataset(loader, path, **kwargs)
         if len(dataset) == 0:
             raise SequenceError(f"no scans in {path}")
-        times = _find_times(path, len(dataset), getattr(dataset, "skipped", ())) if path.is_dir() else None
+        times, times_source = scan_times(path if path.is_dir() else None, dataset, getattr(dataset, "skipped", ()))
         own_gt = getattr(dataset, "gt_poses", None)
         name = sequence_name(path) if loader == "generic" else str(getattr(dataset, "sequence_id", path.stem))
         seq = ScanSequence(dataset, name, times, None if own_gt is None else np.asarray(own_gt), path)
         if own_gt is not None:
             seq.reference = {"file": f"the '{loader}' loader's reference", "align": "index"}
 
+    seq.times_source = times_source
     if gt is not None:
         ref_poses, ref_times = read_poses(Path(gt))
         alignment = align_reference(ref_poses, ref_times, len(seq), seq.times, by=gt_align,

@@ -8,7 +8,8 @@ alignment to the previous scan) and the result whose structure fits the local ma
 (:class:`OdometryPriorsConfig`). Then the result is checked:
 
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
-  bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``);
+  bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``); without
+  a time step (no scan times), a multiple of the recent trusted steps (``health.frame_step_growth``);
 - *registration support*: the share of the scan's points that land near the previous scan (inliers), and the
   same share of its structure above the ground (which, unlike the ground, does not fit under a wrong heading),
   must not collapse against their recent level (``health.inlier_collapse_ratio``);
@@ -17,7 +18,7 @@ alignment to the previous scan) and the result whose structure fits the local ma
   stretches they form.
 
 A scan that fails either check is registered again from other motion priors: no motion, the constant
-velocity scaled by the actual time step, and a coarse yaw search around the previous pose and around the
+velocity scaled by the actual time step (without one: by a few fixed factors), and a coarse yaw search around the previous pose and around the
 constant velocity. Every candidate is scored by its inliers against the local map; the best plausible one
 is kept (when none passes both checks, KISS-ICP's own result stays unless its motion was implausible; then
 the candidate whose step is closest to the last trusted one). Failures,
@@ -47,6 +48,7 @@ INLIER_WINDOW = 20  # recent scans whose median inlier share is the reference fo
 MIN_INLIER_HISTORY = 5  # scans needed before a collapse can be judged
 SWITCH_MARGIN = 0.02  # a recovery candidate must beat the first registration's inlier share by this much
 MAX_FAILURE_RECORDS = 50  # failures listed one by one in the health report (all are counted)
+FRAME_VELOCITY_SCALES = (0.5, 2.0, 3.0)  # recovery without a time step: the previous step stretched by these
 _IDENTITY = np.eye(4)
 
 
@@ -121,6 +123,16 @@ class OdometryHealthConfig(BaseModel):
                                                  "under a worse fit is a wrong rotation, not a recovery (when the best "
                                                  "fits all overstate the step, the scene lets ICP slide and the "
                                                  "rotation they agree on is kept); None: any plausible candidate")
+    frame_step_growth: Optional[float] = Field(3.0, gt=1, description="without a time step (no scan times, or "
+                                               "times that do not increase): a step may reach this many times the "
+                                               "largest of the recent trusted steps, plus step_slack_m / "
+                                               "step_slack_deg, and a failed one is retried from the previous step "
+                                               "stretched by fixed factors; None: no step bound without times")
+    untrusted_degenerate_m: Optional[float] = Field(100.0, gt=0, description="m; a stretch of consecutive "
+                                                    "degenerate scans (degenerate_ratio) longer than this makes the "
+                                                    "run untrusted: along it the translation in the weak direction "
+                                                    "rests on the motion prior alone; None: degenerate stretches are "
+                                                    "only reported")
     degenerate_ratio: Optional[float] = Field(0.3, gt=0, lt=1, description="a scan whose surfaces constrain its "
                                               "horizontal translation this many times less in the weakest direction "
                                               "than in the strongest is degenerate (a street between blank walls, an "
@@ -390,16 +402,26 @@ class OdometryHealth:
     still: bool = False  # set by the pipeline: the trajectory never moved while the scans changed
     degenerate_scans: int = 0  # scans whose surfaces constrain the horizontal translation weakly in one direction
     degenerate_stretches: list[dict] = field(default_factory=list)  # runs of consecutive ones, longest travel first
+    degenerate_limit_m: float | None = None  # a stretch longer than this makes the run untrusted (None: never)
+
+    @property
+    def long_degenerate(self) -> dict | None:
+        """The longest degenerate stretch when it is beyond ``degenerate_limit_m``, else None."""
+        if self.degenerate_limit_m is None or not self.degenerate_stretches:
+            return None
+        longest = self.degenerate_stretches[0]
+        return longest if longest["travel_m"] > self.degenerate_limit_m else None
 
     @property
     def trusted(self) -> bool:
-        return self.unrecovered == 0 and not self.still
+        return self.unrecovered == 0 and not self.still and self.long_degenerate is None
 
     def as_dict(self) -> dict:
         return {"trusted": self.trusted, "scans": self.scans, "failures": self.failures, "recovered": self.recovered,
                 "unrecovered": self.unrecovered, "path_m": self.path_m, "turn_deg": self.turn_deg, "still": self.still,
                 "worst_step": self.worst_step, "failure_records": self.records,
-                "degenerate_scans": self.degenerate_scans, "degenerate_stretches": self.degenerate_stretches}
+                "degenerate_scans": self.degenerate_scans, "degenerate_stretches": self.degenerate_stretches,
+                "long_degenerate_stretch": self.long_degenerate, "degenerate_limit_m": self.degenerate_limit_m}
 
 
 class Odometry:
@@ -408,7 +430,7 @@ class Odometry:
     def __init__(self, config: Optional[OdometryConfig] = None):
         self.config = config or OdometryConfig()
         self._kiss = _make_kiss(self.config.to_kiss(), self.config.deterministic)
-        self.health = OdometryHealth()
+        self.health = OdometryHealth(degenerate_limit_m=self.config.health.untrusted_degenerate_m)
         self._voxel = float(self._kiss.config.mapping.voxel_size)
         self._last_time: float | None = None
         self._last_dt: float | None = None  # time step of the previous registration, s
@@ -418,6 +440,7 @@ class Odometry:
         self._structure_inliers: list[float] = []  # the same for the points above the ground
         self._map_fits: list[float] = []  # recent fits to the local map (health.map_fit_drop)
         self._trusted_step = np.eye(4)  # the last step that passed the checks (or was recovered)
+        self._trusted_sizes: list[tuple[float, float]] = []  # (m, deg) of the recent trusted steps
         self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
         self.last_prior = "velocity"  # the first guess the last registration started from
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor) of one scan
@@ -585,10 +608,14 @@ class Odometry:
 
     # -- the failure check ---------------------------------------------------------------------------------
     def _bounds(self, dt: float | None) -> tuple[float, float] | None:
-        """(m, deg) a step may reach in time ``dt``; None without a time step (no bound)."""
+        """(m, deg) a step may reach in time ``dt``; without a time step, from the frames themselves: a multiple
+        of the recent trusted steps (``health.frame_step_growth``); None until there are enough of them."""
         h = self.config.health
         if dt is None:
-            return None
+            if h.frame_step_growth is None or len(self._trusted_sizes) < MIN_INLIER_HISTORY:
+                return None
+            m, deg = np.max(np.asarray(self._trusted_sizes), axis=0)
+            return h.frame_step_growth * m + h.step_slack_m, h.frame_step_growth * deg + h.step_slack_deg
         return h.max_speed_mps * dt + h.step_slack_m, h.max_turn_rate_dps * dt + h.step_slack_deg
 
     def _plausible(self, step: np.ndarray, bounds) -> tuple[bool, float]:
@@ -670,8 +697,9 @@ class Odometry:
         trusted = ok_motion and ok_inliers and ok_fit
         if not trusted:
             m, deg = step_size(step)
+            span = f"for {dt:.3f} s" if dt is not None else "for one frame (no scan times)"
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
-                                        f"for {dt:.3f} s"]
+                                        f"{span}"]
             if recent is not None and share < h.inlier_collapse_ratio * recent:
                 why.append(f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}")
             if recent_structure is not None and s_share < h.inlier_collapse_ratio * recent_structure:
@@ -688,6 +716,10 @@ class Odometry:
             ok = ok_motion and ok_inliers and fits(fit)
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
+            elif not ok and dt is None and h.frame_step_growth is not None:
+                # bounds read from the frames are a guess, not physics: the candidate that fits the map best
+                score = self._map_score(source, last_pose)
+                chosen, pose = max(candidates, key=lambda c: score(c[1]))
             elif not ok:  # nothing passes and KISS-ICP's motion is implausible: the candidate whose step is
                 # closest to the last step that passed (the best-fitting one was no evidence: it failed a check)
                 chosen, pose = min(candidates, key=lambda c: self._step_change(c[1], last_pose, bounds))
@@ -711,6 +743,7 @@ class Odometry:
                                  "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
         if trusted:  # this scan passed or was recovered
             self._trusted_step = np.linalg.inv(last_pose) @ pose
+            self._trusted_sizes = (self._trusted_sizes + [step_size(self._trusted_step)])[-INLIER_WINDOW:]
         if fit is not None:
             self._map_fits = (self._map_fits + [fit])[-INLIER_WINDOW:]
         if share is not None and not gap:
@@ -735,6 +768,9 @@ class Odometry:
         priors = {"identity": last_pose}
         if dt is not None and self._last_dt:
             priors["velocity_x_dt"] = last_pose @ scale_motion(last_delta, min(dt / self._last_dt, 10.0))
+        elif dt is None and h.frame_step_growth is not None:  # no time step: the previous step shorter and longer
+            for s in FRAME_VELOCITY_SCALES:
+                priors[f"velocity_x{s:g}"] = last_pose @ scale_motion(last_delta, s)
         for y in h.yaw_search_deg:
             for sign in (1, -1):
                 priors[f"yaw{sign * y:+g}"] = last_pose @ _yaw(sign * y)

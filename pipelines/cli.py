@@ -134,6 +134,12 @@ def print_summary(metrics: dict) -> None:
     if warning:
         say(warning, "bold red")
 
+    times = metrics.get("times") or {}
+    if times.get("source") not in (None, "file", "given"):
+        say("scan times: " + {"file names": f"from the file names ({times.get('unit', 's')})",
+                              "point field": f"from the scans' per-point field '{times.get('field')}'",
+                              "none": "none found (no times.txt, no stamps in the file names or points): the "
+                                      "odometry works per frame"}.get(times["source"], times["source"]), "none")
     for note in metrics.get("notes", []):
         say(note)
     for name, loops in metrics["loops"].items():

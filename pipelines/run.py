@@ -41,7 +41,7 @@ def run_inputs(sequence, map_path: Path | None = None, extra: list[Input] = ()) 
     """The paths ``run`` reads: the sequence (its folder or file), its times and reference files, the map."""
     reference = (getattr(sequence, "reference", None) or {}).get("file")
     return [Input(getattr(sequence, "source", None), "SEQUENCE"), Input(reference, "reference (--gt)"),
-            Input(getattr(sequence, "times_file", None), "times"), Input(map_path, "--map"), *extra]
+            Input((getattr(sequence, "times_source", None) or {}).get("file"), "times"), Input(map_path, "--map"), *extra]
 
 
 def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
@@ -68,6 +68,11 @@ def odometry_warning(metrics: dict) -> str | None:
     if h.get("still"):
         return (f"odometry UNTRUSTED: the trajectory never moved over {h['scans']} registered scans although the scans "
                 "changed (check units, range limits and the scan frame)")
+    long = h.get("long_degenerate_stretch")
+    if long and not h.get("unrecovered"):
+        return (f"odometry UNTRUSTED: scans {long['first_scan']}-{long['last_scan']} ({long['travel_m']:.0f} m) leave the "
+                f"horizontal translation weakly constrained in one direction (more than "
+                f"{h.get('degenerate_limit_m'):g} m in a row): ICP may slide along it there")
     first = next((r for r in h.get("failure_records", []) if not r["recovered"]), None)
     where = f" (first at scan {first['scan']}: {first['why']})" if first else ""
     return (f"odometry UNTRUSTED: {h['unrecovered']} of {h['scans']} registrations failed and could not be recovered"
@@ -139,6 +144,8 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     metrics = {"schema_version": SCHEMA_VERSION, "pgat_slam_version": _package_version(), "command": list(sys.argv),
                "config_sha256": hashlib.sha256(config_text.encode()).hexdigest()}
     metrics.update(evaluate(pipeline, trajectories, decisions))
+    metrics["notes"] = list(pipeline.notes)
+    metrics["times"] = dict(getattr(seq, "times_source", None) or {"source": "none" if seq.times is None else "given"})
     write_json_atomic(staging / "loop_candidates.json", {
         b.name: decision_records(decisions[b.name], front.keynode_scans, b.rejected_by_gnc, times)
         for b in pipeline.backends if b.name != "none"})
@@ -246,7 +253,7 @@ def _run_into(staging: Path, notes: list[str], sequence, out_dir: Path, config: 
         remove_staging(staging)
         raise
     metrics["out_dir"] = str(final)
-    metrics["notes"] = notes
+    metrics["notes"] = pipeline.notes + notes
     return metrics
 
 

@@ -165,6 +165,15 @@ class SlamPipeline:
 
     def __init__(self, sequence, config: Config, detectors: list[str], logger=None, progress: bool = True):
         self.sequence = sequence
+        self.notes: list[str] = []  # what the run decided about its input, for the console and metrics.json
+        if sequence.times is None and config.detector.exclude_recent_s > 0:
+            # without scan times a keynode's time is its index: a time window would count frames, not seconds
+            config = config.model_copy(deep=True)
+            self.notes.append(f"no scan times: detector.exclude_recent_s ({config.detector.exclude_recent_s:g} s) "
+                              f"does not apply; recent keynodes are excluded by travel "
+                              f"({config.detector.exclude_recent_m:g} m) and count "
+                              f"({config.detector.exclude_recent_keynodes})")
+            config.detector.exclude_recent_s = 0.0
         self.config = config
         self._period = scan_period(sequence.times)  # median scan period, s (None without times)
         # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)

@@ -255,7 +255,7 @@ def test_deviations_part_trains_the_recipe_and_each_paper_setting_alone(monkeypa
 
     seen = []
 
-    def fake_train(out, settings, sequences=None, model=None, progress=True):
+    def fake_train(out, settings, sequences=None, model=None, progress=True, **kwargs):
         seen.append(settings.train.model_copy())
         return {"val_loss": [0.5]}
 
