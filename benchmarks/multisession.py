@@ -16,8 +16,8 @@ sessions (each run starts from the identity; the reference is used for assessmen
 Besides the runs' own outputs (under ``--work``) it writes ``OUT/multisession.json`` and ``.md`` (the
 table, with date, machine and commit), ``OUT/multisession_w0s1.png`` (the world 0 session 1 run: prior
 map, new session, inter-session edges, drawn with matplotlib from the run's outputs) and, per case, how
-the localisation rule's thresholds (``multisession.min_agreeing`` x ``min_span_m``) would have decided
-on the same verified closures (``replay_localisation``).
+the consistency check's support (``consistency.min_support``) would have decided the first localisation on the
+same verified closures (``replay_localisation``).
 """
 
 from __future__ import annotations
@@ -38,9 +38,8 @@ from benchmarks.common import REPO, machine_info
 WORLDS = "0,9,10"
 HKU1 = REPO.parent / "shared" / "data" / "real" / "hku1_livox_loop"
 LIVOX_CONFIG = REPO / "configs" / "livox_handheld.yaml"
-SWEEP_AGREEING = (2, 3, 4)
+SWEEP_SUPPORT = (2, 3, 4)
 REUSE = False  # --reuse: complete runs already in --work are read back (set in each worker process)
-SWEEP_SPAN_M = (0.0, 10.0, 20.0, 40.0)
 
 app = typer.Typer(add_completion=False)
 
@@ -127,7 +126,8 @@ def session_rows(case: str, metrics: dict, map_metrics: dict | None) -> list[dic
 
 
 def replay_rows(case: str, run_dir: Path, seq_name: str, map_path: Path, config) -> list[dict]:
-    """How every (min_agreeing, min_span_m) of the sweep decides on this run's verified inter-session closures."""
+    """How every ``consistency.min_support`` of the sweep decides the first localisation on this run's verified
+    inter-session closures."""
     from pgat_slam.multisession import load_map, replay_localisation
     from pgat_slam.poses_io import read_poses
 
@@ -140,16 +140,15 @@ def replay_rows(case: str, run_dir: Path, seq_name: str, map_path: Path, config)
         session_gt, _ = read_poses(sim_poses)
     rows = []
     for name, recs in records.items():
-        for agreeing in SWEEP_AGREEING:
-            for span in SWEEP_SPAN_M:
-                cfg = config.model_copy(deep=True)
-                cfg.multisession.min_agreeing, cfg.multisession.min_span_m = agreeing, span
-                got = replay_localisation(recs, odom, prior, cfg)
-                row = {"case": case, "backend": name, "min_agreeing": agreeing, "min_span_m": span,
-                       "relocalised_after_m": got["travel_m"], "localising_closures": len(got["closures"])}
-                if session_gt is not None:
-                    row["localising_false"] = sum(not _true(r, prior, session_gt) for r in got["closures"])
-                rows.append(row)
+        for support in SWEEP_SUPPORT:
+            cfg = config.model_copy(deep=True)
+            cfg.consistency.min_support = support
+            got = replay_localisation(recs, odom, prior, cfg)
+            row = {"case": case, "backend": name, "min_support": support,
+                   "relocalised_after_m": got["travel_m"], "localising_closures": len(got["closures"])}
+            if session_gt is not None:
+                row["localising_false"] = sum(not _true(r, prior, session_gt) for r in got["closures"])
+            rows.append(row)
     return rows
 
 
@@ -192,23 +191,22 @@ def markdown(result: dict) -> str:
     for c in result["checks"]:
         lines.append(f"- {c}")
     if result.get("replay"):
-        lines += ["", "## The localisation rule on the same verified closures",
+        lines += ["", "## The consistency check's support on the same verified closures",
                   "(`replay_localisation`: metres of travel before localisation, and false closures among those that "
-                  "localised it, for each `min_agreeing` x `min_span_m`; '-' = never localised)", ""]
-        spans = SWEEP_SPAN_M
-        lines += ["| case | back end | min_agreeing | " + " | ".join(f"span {s:g} m" for s in spans) + " |",
-                  "| --- | --- | --- | " + " | ".join("---" for _ in spans) + " |"]
+                  "localised it, for each `consistency.min_support`; '-' = never localised)", ""]
+        lines += ["| case | back end | " + " | ".join(f"min_support {s}" for s in SWEEP_SUPPORT) + " |",
+                  "| --- | --- | " + " | ".join("---" for _ in SWEEP_SUPPORT) + " |"]
         groups: dict[tuple, dict] = {}
         for r in result["replay"]:
-            groups.setdefault((r["case"], r["backend"], r["min_agreeing"]), {})[r["min_span_m"]] = r
-        for (case, backend, agreeing), by_span in groups.items():
+            groups.setdefault((r["case"], r["backend"]), {})[r["min_support"]] = r
+        for (case, backend), by_support in groups.items():
             cells = []
-            for s in spans:
-                r = by_span[s]
+            for s in SWEEP_SUPPORT:
+                r = by_support[s]
                 cells.append("-" if r["relocalised_after_m"] is None else
                              f"{r['relocalised_after_m']:.0f} m" + (f", {r['localising_false']} false"
                                                                     if r.get("localising_false") else ""))
-            lines.append(f"| {case} | {backend} | {agreeing} | " + " | ".join(cells) + " |")
+            lines.append(f"| {case} | {backend} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -39,6 +39,3 @@ verification:
   bev_radius: 30.0
 graph:
   odom_trans_sigma_floor: 0.01
-multisession:
-  min_span_m: 2.0         # two keynode spacings, like the default's 20 m with its 10 m keynodes: agreeing
-                          # inter-session closures must come from at least three distinct keynode places

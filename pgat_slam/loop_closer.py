@@ -145,23 +145,12 @@ class LoopCloser:
             out_of_reach = self._out_of_reach(q, match)
             carried = None if out_of_reach else self._carried_over(q, match)
             tracked = None if carried is None else carried[0]
-            on_scans = self.config.verification.refine_on_scans and q in self._scans and match in self._scans
             if out_of_reach:
                 v = rejected(out_of_reach)
-            elif carried is not None:  # one ICP from the estimate a committed closure nearby carries over
-                v = self._verify_carried(q, match, carried[1], on_scans)
-                if not v.accepted:
+            else:  # from the estimate a committed closure nearby carries over (one ICP), or a global search
+                v = self.register(q, match, yaw_guess=cand.yaw_guess, estimate=None if carried is None else carried[1])
+                if carried is not None and not v.accepted:
                     v = replace(v, reason=f"from the estimate of closure {tracked}: {v.reason}")
-            else:
-                v = verify(self._ready("cloud", q), self._ready("cloud", match), self.config.verification,
-                           yaw_guess=cand.yaw_guess)
-            if v.accepted and on_scans:
-                v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), v.T_match_query,
-                                    self.config.verification, v.margin, v.yaw_init)
-                if not v.accepted:
-                    v = replace(v, reason=f"keynode scans: {v.reason}")
-            if v.accepted:
-                v = self._check_consistency(q, match, v)
             self.decisions.append(
                 LoopDecision(
                     query_id=cand.query_id,
@@ -189,15 +178,34 @@ class LoopCloser:
                 closures += self._check_pcm(q, match, closure)
         return closures
 
-    def _verify_carried(self, q: int, match: int, estimate: np.ndarray, on_scans: bool) -> Verification:
-        """Registration of the keynode clouds from a carried-over estimate; where the closure must also pass on the
-        keynodes' own scans (and ``verification.scans_first``), that cheaper test runs first from the same estimate."""
-        cfg = self.config.verification
-        if on_scans and cfg.scans_first:
-            v = refine_on_scans(self._ready("scan", q), self._ready("scan", match), estimate, cfg)
+    def register(self, q: int, match: int, yaw_guess: float | None = None, estimate: np.ndarray | None = None,
+                 other: "LoopCloser | None" = None) -> Verification:
+        """The registration and acceptance of every closure, within a session or between two: keynode ``q``'s cloud
+        against keynode ``match``'s (of this closer, or of ``other``: a prior map's keynodes).
+
+        The keynode clouds are registered from no pose guess (``verify``: the detector's yaw, FPFH + RANSAC when
+        needed), or from ``estimate``, the pose a committed closure nearby carries over (one ICP; where the keynodes'
+        own scans are there and ``verification.scans_first``, the cheaper registration of the scans runs first from
+        it). Where both keynodes have their own scans (their clouds are submaps) and ``verification.refine_on_scans``,
+        an accepted registration is refined on the scans and must pass the same tests there: a submap warped by
+        short-range odometry can register to a wrong rotation that agrees with the equally wrong odometry.
+        """
+        cfg, other = self.config.verification, other or self
+        on_scans = cfg.refine_on_scans and q in self._scans and match in other._scans
+        if estimate is not None:
+            if on_scans and cfg.scans_first:
+                v = refine_on_scans(self._ready("scan", q), other._ready("scan", match), estimate, cfg)
+                if not v.accepted:
+                    return replace(v, reason=f"keynode scans: {v.reason}")
+            v = verify(self._ready("cloud", q), other._ready("cloud", match), cfg, initial=estimate)
+        else:
+            v = verify(self._ready("cloud", q), other._ready("cloud", match), cfg, yaw_guess=yaw_guess)
+        if v.accepted and on_scans:
+            v = refine_on_scans(self._ready("scan", q), other._ready("scan", match), v.T_match_query, cfg, v.margin,
+                                v.yaw_init)
             if not v.accepted:
-                return replace(v, reason=f"keynode scans: {v.reason}")
-        return verify(self._ready("cloud", q), self._ready("cloud", match), cfg, initial=estimate)
+                v = replace(v, reason=f"keynode scans: {v.reason}")
+        return v
 
     def _closure_of(self, decision: int, T: np.ndarray) -> tuple[int, LoopClosure]:
         """The consistency key of a verified candidate, rebuilt from its decision record (after load)."""
@@ -233,14 +241,6 @@ class LoopCloser:
             out.append(lc)
         return out
 
-    def _correction_limit(self, q: int, match: int) -> tuple[np.ndarray, float, float]:
-        """The graph's relative pose of keynode ``q`` in ``match``'s frame (4, 4), the travel between them (m) and
-        the largest correction a closure between them may imply (m)."""
-        cfg = self.config.verification
-        T_graph = np.linalg.inv(self.db.poses[match]) @ self.db.poses[q]
-        travel = self.db.travel[q] - self.db.travel[match]
-        return T_graph, travel, max(cfg.min_correction_m, cfg.max_correction_rate * travel)
-
     def _carried_over(self, q: int, match: int) -> tuple[int, np.ndarray] | None:
         """The query keynode id of a committed closure nearby and the estimate of T_match_query it carries over, or None.
 
@@ -259,7 +259,7 @@ class LoopCloser:
         if limit <= 0:
             return None
         poses, travel = self.db.poses, self.db.travel
-        for c in reversed(self.consistency.committed[-TRACK_LOOKBACK:]):
+        for c in reversed(self.consistency.group(None)[-TRACK_LOOKBACK:]):  # the session's own closures
             if not 0 <= travel[q] - travel[c.query] <= limit:
                 continue
             T_match_source = np.linalg.inv(poses[match]) @ poses[c.match]
@@ -270,34 +270,23 @@ class LoopCloser:
         return None
 
     def _out_of_reach(self, q: int, match: int) -> str | None:
-        """Why no registration of this pair could pass :meth:`_check_consistency`, from the graph alone, or None.
+        """Why no registration of this pair could pass the consistency check's unary test, from the odometry alone, or None.
 
         An accepted registration moves the query by at most ``max_translation``, so a closure between keynodes
-        ``d`` metres apart in the graph implies a correction of at least ``d - max_translation``; when that is over
-        the limit, registering them (FPFH + RANSAC included, the costliest part of verification) would end in the
-        same rejection. Only ever rejects: it decides nothing that the check after registration would not.
+        ``d`` metres apart in the odometry differs from it by at least ``d - max_translation``; when that is over the
+        unary test's reach (``ConsistencyChecker.unary_reach``), registering them (FPFH + RANSAC included, the
+        costliest part of verification) would end in the same rejection. Only ever rejects what that test would.
         """
-        T_graph, travel, limit = self._correction_limit(q, match)
-        least = float(np.linalg.norm(T_graph[:3, 3])) - self.config.verification.max_translation
-        if least <= limit:
+        if not self.config.consistency.enabled:
             return None
-        return (f"inconsistent with the graph before registration: at least a {least:.1f} m correction over "
-                f"{travel:.0f} m of travel (> {limit:.1f} m)")
-
-    def _check_consistency(self, q: int, match: int, v: Verification) -> Verification:
-        """Reject a registration that would move the graph by more than drift can explain.
-
-        The coarse alignment never uses the poses; this is only a plausibility bound: the correction
-        ``|t(inv(T_graph) T_icp)|`` must stay within ``max_correction_rate`` x travel between the two
-        keynodes (or ``min_correction_m``). Perceptual aliasing (a similar street elsewhere) implies
-        corrections of tens of percent of the travel; real drift a few percent.
-        """
-        T_graph, travel, limit = self._correction_limit(q, match)
-        correction = float(np.linalg.norm((np.linalg.inv(T_graph) @ v.T_match_query)[:3, 3]))
-        if correction <= limit:
-            return v
-        return replace(v, accepted=False, reason=f"inconsistent with the graph: a {correction:.1f} m correction "
-                       f"over {travel:.0f} m of travel (> {limit:.1f} m)")
+        d = float(np.linalg.norm(self.consistency.relative(match, q)[:3, 3]))
+        least = d - self.config.verification.max_translation
+        reach = self.consistency.unary_reach(q, match)
+        if least <= reach:
+            return None
+        travel = self.consistency.travel[q] - self.consistency.travel[match]
+        return (f"inconsistent with odometry before registration: at least {least:.1f} m off over {travel:.0f} m "
+                f"of travel (> {reach:.1f} m)")
 
     def _information(self, q: int, match: int, v: Verification) -> np.ndarray:
         """The closure's 6x6 information: the registration's (``graph.loop_information: icp``) or the fixed sigmas'."""

@@ -11,16 +11,20 @@ A new session against a map (``SessionLocaliser``):
   prior map (no recent-travel exclusion: two sessions share no travel) by the base descriptor's
   shortlist (FAISS, then Scan Context's yaw search), re-scored by P-GAT's multi-session comparison
   (the session's query subgraph against the map subgraphs around the shortlist) when the P-GAT
-  detector is selected; at most ``max_candidates`` are verified by ICP, so the cost per keynode is
+  detector is selected; at most ``max_candidates`` are verified per keynode, so the cost per keynode is
   bounded by the shortlist, not the map;
-- each verified inter-session closure goes through the same consistency check as intra-session ones
-  (PCM, ``pgat_slam.consistency``; ``InterSessionConsistency`` uses the prior map as the second chain):
-  the session is localised only when ``min_agreeing`` mutually consistent closures from different
-  keynodes, spread over at least ``min_span_m`` of the session's travel, exist: one look-alike place, or
-  a few neighbouring keynodes registered to one look-alike corridor, cannot relocalise it;
-- from then on its keynodes live in the map frame, later inter-session closures must agree with the
-  joint graph (the same correction bound as intra-session closures), and everything goes into one
-  graph (``JointGraph``) that holds both sessions, the map's poses fixed or loosely held (``prior``).
+- every closure between the sessions passes the verification intra-session closures pass
+  (``LoopCloser.register``: the keynodes' own clouds, no pose guess, the keynodes' own scans where their clouds
+  are submaps, the same acceptance tests) and the same consistency check (``pgat_slam.consistency``, the
+  session loop closer's checker, with the map as a fixed chain): two inter-session closures are consistent
+  when they imply the same map-to-session transform within their covariances and the session's odometry
+  between them; a closure enters the graph only with the support of a consistent set of ``consistency.min_support``
+  (distinct keynodes);
+- the first committed set is the session's frame in the map: its keynodes move into the map frame; every
+  later inter-session closure is checked against the committed set, and when a consistent set that contradicts
+  it outweighs it, the frame is re-decided (the contradicted closures leave the graph, the event is logged);
+- everything goes into one graph (``JointGraph``) that holds both sessions, the map's poses fixed or loosely
+  held (``prior``).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from pgat_slam.config import Config, MultisessionConfig, describe_error
-from pgat_slam.consistency import Closure, ConsistencyChecker, tangent
+from pgat_slam.consistency import Closure
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import KeynodeDatabase
 from pgat_slam.graph import GraphConfig, X, loop_noise, odometry_noise
@@ -42,12 +46,12 @@ from pgat_slam.lazy import LazyModule
 from pgat_slam.loop_closer import MAP_FORMAT, LoopCloser
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision
-from pgat_slam.verification import verify
 
 gtsam = LazyModule("gtsam")
 
 MULTISESSION_VERSION = "pgat-slam-multisession/1"
 AWAITING = "verified, awaiting an agreeing inter-session closure"
+MAP_CHAIN = "map"  # the prior map's chain in the session's consistency check
 SESSION_TRAVEL_GAP_M = 1.0e5  # travel added between sessions of a merged map: no subgraph window spans two
 
 
@@ -88,6 +92,7 @@ class PriorMap:
     sessions: np.ndarray  # (K,) int64 session number of each keynode
     reference: np.ndarray | None  # (K, 4, 4) reference poses of the keynodes (a world frame), or None
     T_world_map: np.ndarray | None  # (4, 4) the map frame in the reference's world frame, or None
+    scans: list[np.ndarray | None] = field(default_factory=list)  # per keynode: its own scan where its cloud is a submap
 
     @property
     def poses(self) -> np.ndarray:
@@ -97,15 +102,19 @@ class PriorMap:
 def save_map(path: Path | str, db: KeynodeDatabase, config: Config, encoder: str, *,
              decisions: list[LoopDecision] = (), closures: list[tuple[int, int, np.ndarray]] = (),
              sessions: np.ndarray | None = None, reference: np.ndarray | None = None,
-             T_world_map: np.ndarray | None = None, checkpoint_sha256: str | None = None) -> None:
+             T_world_map: np.ndarray | None = None, checkpoint_sha256: str | None = None,
+             scans: list[np.ndarray | None] | None = None) -> None:
     """Write a keynode database (its poses the optimised ones, map frame) as a map, atomically.
 
     The arrays are those of ``LoopCloser.save`` plus: ``closure_ids`` (C, 2) and ``closure_poses``
     (C, 4, 4) of the pose graph's kept closures (query id, match id, T_match_query), ``sessions`` (K,),
     ``reference`` (K, 4, 4) reference poses of the keynodes (NaN without), ``T_world_map`` (4, 4) the
-    map frame in the reference's frame (NaN without), the checkpoint's SHA-256 and the version.
+    map frame in the reference's frame (NaN without), the checkpoint's SHA-256 and the version; ``scan_sizes``
+    (K,) and ``scans`` (the keynodes' own downsampled scans where their clouds are submaps, -1 where none), which
+    inter-session verification re-registers on as intra-session verification does.
     """
     n = len(db)
+    scans = list(scans or [None] * n)
     arrays = db.to_arrays()
     arrays.update({
         "format": np.array(MAP_FORMAT),
@@ -119,17 +128,21 @@ def save_map(path: Path | str, db: KeynodeDatabase, config: Config, encoder: str
         "sessions": np.zeros(n, np.int64) if sessions is None else np.asarray(sessions, dtype=np.int64),
         "reference": np.full((n, 4, 4), np.nan) if reference is None else np.asarray(reference, dtype=np.float64),
         "T_world_map": np.full((4, 4), np.nan) if T_world_map is None else np.asarray(T_world_map, dtype=np.float64),
+        "scan_sizes": np.asarray([-1 if x is None else len(x) for x in scans], dtype=np.int64),
+        "scans": np.concatenate([np.zeros((0, 3), np.float32)] + [np.asarray(x, np.float32).reshape(-1, 3)
+                                                                  for x in scans if x is not None]),
     })
     save_npz_atomic(Path(path), **arrays)
 
 
 def save_closer_map(path: Path | str, closer: LoopCloser, **kwargs) -> None:
     """``save_map`` of a ``LoopCloser``'s database, configuration, encoder and decisions."""
-    save_map(path, closer.db, closer.config, closer.encoder.name, decisions=closer.decisions, **kwargs)
+    scans = [closer._scans.get(k) for k in range(len(closer.db))]
+    save_map(path, closer.db, closer.config, closer.encoder.name, decisions=closer.decisions, scans=scans, **kwargs)
 
 
 def merge(prior: PriorMap, session: KeynodeDatabase, session_poses: dict[int, np.ndarray],
-          map_poses: dict[int, np.ndarray]) -> tuple[KeynodeDatabase, dict[int, int]]:
+          map_poses: dict[int, np.ndarray]) -> tuple[KeynodeDatabase, dict[int, int]]:  # scans: ``merged_scans``
     """The prior map's keynodes (at ``map_poses``) followed by the session's (at ``session_poses``, map
     frame), the session's ids offset past the map's and its travel past the map's by a large gap (no
     subgraph window spans two sessions); returns the database and session id -> merged id."""
@@ -260,7 +273,28 @@ def load_map(path: Path | str, config: Config, detectors: list[str] | None = Non
     reference = a["reference"] if np.all(np.isfinite(a["reference"])) and len(a["reference"]) else None
     T_world_map = a["T_world_map"] if np.all(np.isfinite(a["T_world_map"])) else None
     return PriorMap(db, map_config, str(a["encoder"]), str(a["checkpoint_sha256"]), a["closure_ids"],
-                    a["closure_poses"], a["sessions"], reference, T_world_map)
+                    a["closure_poses"], a["sessions"], reference, T_world_map, _map_scans(a, path))
+
+
+def _map_scans(a: dict[str, np.ndarray], path: Path) -> list[np.ndarray | None]:
+    """The keynodes' own scans of a map file (None where a keynode has none, or all None for a map without them)."""
+    n = len(a["ids"])
+    if "scan_sizes" not in a or "scans" not in a:
+        return [None] * n
+    sizes, scans = a["scan_sizes"], a["scans"]
+    if sizes.shape != (n,) or scans.ndim != 2 or scans.shape[1] != 3 or int(sizes[sizes > 0].sum()) != len(scans):
+        raise MapMismatchError(f"{path}: map arrays disagree (scan_sizes of shape {sizes.shape}, scans of shape "
+                               f"{scans.shape}); {DAMAGED}")
+    out, offset = [], 0
+    for size in sizes:
+        out.append(None if size < 0 else scans[offset: offset + size])
+        offset += max(int(size), 0)
+    return out
+
+
+def merged_scans(prior: PriorMap, session_scans: list[np.ndarray | None]) -> list[np.ndarray | None]:
+    """The keynodes' own scans of ``merge``'s database: the map's, then the session's."""
+    return list(prior.scans or [None] * len(prior.db)) + list(session_scans)
 
 
 # -- detection against the map -------------------------------------------------------------------------------
@@ -380,53 +414,6 @@ class MapDetector:
         return [prob[b, : len(window), : hi - lo] for b, (lo, hi) in enumerate(windows)]
 
 
-class InterSessionConsistency(ConsistencyChecker):
-    """PCM (``pgat_slam.consistency``) over inter-session closures, with the prior map as the second chain.
-
-    A closure's ``query`` is a position in the session's odometry chain (``add_keynode`` as in the parent),
-    its ``match`` a position in the prior map. Two closures a, b and the session's odometry between their
-    queries and the map's relative pose between their matches form the cycle
-    ``T_ma_qa @ O_qa_qb @ inv(T_mb_qb) @ inv(P_mb) @ P_ma`` (identity when both are right), weighted as
-    intra-session cycles are: twice the registration noise plus odometry drift over the session travel
-    between the queries and over the straight-line distance between the matches (the map is loop-closed:
-    its error between two keynodes grows with their distance, not with the path between them).
-
-    There is no unary test: nothing relates the two sessions' frames before the first closure (once
-    localised, ``SessionLocaliser`` bounds each closure's correction against the joint graph). The first
-    commit needs ``min_support`` (``multisession.min_agreeing``) mutually consistent closures whose
-    session keynodes span ``min_span_m`` of travel; after that one consistent closure is enough.
-    """
-
-    def __init__(self, config: Config, prior: PriorMap):
-        ms = config.multisession
-        super().__init__(config.consistency.model_copy(update={"min_support": ms.min_agreeing, "enabled": True}))
-        self.map_poses = prior.poses  # (K, 4, 4)
-        self.min_span_m = ms.min_span_m
-
-    def unary_distance(self, c: Closure) -> float:
-        return 0.0
-
-    def pair_distance(self, a: Closure, b: Closure) -> float:
-        P_a, P_b = self.map_poses[a.match], self.map_poses[b.match]
-        cycle = a.T_match_query @ self.relative(a.query, b.query) @ np.linalg.inv(b.T_match_query) \
-            @ np.linalg.inv(P_b) @ P_a  # maps match_a into itself
-        travel = abs(self.travel[a.query] - self.travel[b.query]) + float(np.linalg.norm(P_a[:3, 3] - P_b[:3, 3]))
-        return float(np.sum(tangent(cycle) ** 2 / self._sigmas2(travel, 2)))
-
-    def _enough(self, clique: list[Closure]) -> bool:
-        if self.committed:
-            return True
-        span = [self.travel[c.query] for c in clique]
-        return (len({c.query for c in clique}) >= self.config.min_support
-                and max(span) - min(span) >= self.min_span_m)
-
-    def drop_older_than(self, query: int) -> list[Closure]:
-        """Forget pending closures whose session keynode precedes position ``query``; returns them."""
-        old = [c for c in self.pending if c.query < query]
-        self.pending = [c for c in self.pending if c.query >= query]
-        return old
-
-
 # -- the joint graph ----------------------------------------------------------------------------------------
 def M(i: int) -> int:
     """The GTSAM key of prior-map keynode ``i``."""
@@ -480,12 +467,15 @@ class JointGraph:
             self._loops += closures
             self._solve()
 
-    def add_inter_closures(self, closures: list[LoopClosure], T_map_session: np.ndarray | None = None) -> None:
-        """Add inter-session closures; ``T_map_session`` moves the session into the map frame (localisation)."""
-        if T_map_session is not None and not self.localised:
+    def add_inter_closures(self, closures: list[LoopClosure], T_map_session: np.ndarray | None = None,
+                           retracted: list[LoopClosure] = ()) -> None:
+        """Add inter-session closures, take ``retracted`` ones out; ``T_map_session`` moves the session (as it is
+        now) into the map frame: on localisation, and when the frame is re-decided."""
+        if T_map_session is not None:
             self._estimate = {k: T_map_session @ p for k, p in self._estimate.items()}
             self.localised = True
-        self.inter += closures
+        gone = {id(c) for c in retracted}
+        self.inter = [c for c in self.inter if id(c) not in gone] + list(closures)
         self._solve()
 
     def odometry_step(self, keynode_id: int) -> np.ndarray:
@@ -594,16 +584,15 @@ class JointGraph:
 # -- the relocalisation logic ---------------------------------------------------------------------------------
 @dataclass
 class SessionLocaliser:
-    """Inter-session detection, verification, consistency (PCM) and the first localisation.
+    """Inter-session detection, verification and consistency, and the session's frame in the map.
 
-    ``step(session_db, query)`` after the session keynode ``query`` was added to the session's loop
-    closer; returns the inter-session closures to add to the joint graph now and, on localisation, the
-    frame change (else None). Each verified closure is offered to ``InterSessionConsistency``: before
-    localisation it waits ("pending") until ``min_agreeing`` mutually consistent closures of distinct
-    session keynodes spanning ``min_span_m`` of travel exist, which then localise the session together;
-    pending closures older than ``hypothesis_keynodes`` keynodes are dropped. Once localised, a closure
-    must bound its correction against the joint graph (the intra-session plausibility bound) and be
-    consistent with every committed inter-session closure.
+    ``step(closer, query)`` after the session keynode at position ``query`` was added to the session's loop
+    closer ``closer``; returns the inter-session closures to add to the joint graph now, those to take out of it,
+    and the frame change to apply to the session (else None). Each candidate is verified as an intra-session
+    one is (``LoopCloser.register`` with the map's keynodes as the match side) and offered to the session's own
+    consistency check (``closer.consistency``, the map a fixed chain ``MAP_CHAIN``). The first committed set
+    localises the session; a later committed closure joins it; a re-decision replaces the contradicted closures
+    and moves the session to the frame of the set that outweighed them (``events``).
     """
 
     prior: PriorMap
@@ -611,101 +600,90 @@ class SessionLocaliser:
     graph: JointGraph
     detector: MapDetector
     decisions: list[LoopDecision] = field(default_factory=list)  # every verified inter-session candidate
-    localised_at: int | None = None  # session keynode id at which the session was localised
-    pcm: InterSessionConsistency | None = None
-    _last_inter_travel: float = 0.0
-    _awaiting: set[int] = field(default_factory=set)  # decisions whose closure PCM holds as pending
+    localised_at: int | None = None  # session keynode id at which the session was first localised
+    events: list[dict] = field(default_factory=list)  # localisation and re-decisions of the frame
+    _map: LoopCloser | None = None  # the map's keynodes as the match side of verification
 
-    def __post_init__(self) -> None:
-        if self.pcm is None:
-            self.pcm = InterSessionConsistency(self.config, self.prior)
+    def _ready(self, closer: LoopCloser) -> None:
+        if MAP_CHAIN not in closer.consistency.chains:
+            closer.consistency.add_chain(MAP_CHAIN, self.prior.poses)
+        if self._map is None:
+            self._map = LoopCloser(self.config, encoder=closer.encoder, detector=closer.detector)
+            self._map.db = self.prior.db
+            self._map._scans = {k: x for k, x in enumerate(self.prior.scans) if x is not None}
 
-    def step(self, session: KeynodeDatabase, query: int) -> tuple[list[LoopClosure], np.ndarray | None]:
-        ms, vcfg = self.config.multisession, self.config.verification
-        self.pcm.add_keynode(self.graph.odometry_step(session.ids[query]))
-        if not self.graph.localised:
-            for old in self.pcm.drop_older_than(query - ms.hypothesis_keynodes + 1):
-                self._settle(old, False, f"rejected: no consistent set of {ms.min_agreeing} inter-session closures "
-                                         f"within {ms.hypothesis_keynodes} keynodes")
+    def step(self, closer: LoopCloser, query: int) -> tuple[list[LoopClosure], list[LoopClosure], np.ndarray | None]:
+        self._ready(closer)
+        session, pcm = closer.db, closer.consistency
         out: list[LoopClosure] = []
+        retracted: list[LoopClosure] = []
         T_frame = None
         for cand in self.detector.detect(session, query):
             q, j = session.index_of(cand.query_id), self.prior.db.index_of(cand.match_id)
-            v = verify(session.clouds[q], self.prior.db.clouds[j], vcfg, yaw_guess=cand.yaw_guess)
-            T_session_query = self.graph.pose(cand.query_id)
-            reason = v.reason
-            if v.accepted and self.graph.localised:
-                # the same plausibility bound as intra-session closures, against the joint graph
-                T_pred = np.linalg.inv(self.graph.map_poses()[cand.match_id]) @ T_session_query
-                correction = float(np.linalg.norm((np.linalg.inv(T_pred) @ v.T_match_query)[:3, 3]))
-                travel = session.travel[query] - self._last_inter_travel
-                limit = max(vcfg.min_correction_m, vcfg.max_correction_rate * travel)
-                if correction > limit:
-                    v, reason = replace(v, accepted=False), (f"inconsistent with the joint graph: a {correction:.1f} m "
-                                                 f"correction over {travel:.0f} m of travel (> {limit:.1f} m)")
+            v = closer.register(q, j, yaw_guess=cand.yaw_guess, other=self._map)
             self.decisions.append(LoopDecision(
                 query_id=cand.query_id, match_id=cand.match_id, detector=cand.detector, score=float(cand.score),
                 extras={**{k: float(x) for k, x in cand.extras.items()}, "icp_accepted": float(v.accepted),
                         "query_travel_m": float(session.travel[q]),
-                        "step_keynode": float(session.ids[query]), "step_travel_m": float(session.travel[query])}, yaw_init_deg=float(np.degrees(v.yaw_init)),
-                fitness=float(v.fitness), inlier_rmse=float(v.inlier_rmse), overlap=float(v.overlap),
-                accepted=False, reason=reason, T_match_query=np.asarray(v.T_match_query).round(6),
-                query_time=session.timestamps[q], match_time=self.prior.db.timestamps[j]))
+                        "step_keynode": float(session.ids[query]), "step_travel_m": float(session.travel[query])},
+                yaw_init_deg=float(np.degrees(v.yaw_init)), fitness=float(v.fitness),
+                inlier_rmse=float(v.inlier_rmse), overlap=float(v.overlap), accepted=False, reason=v.reason,
+                T_match_query=np.asarray(v.T_match_query).round(6), query_time=session.timestamps[q],
+                match_time=self.prior.db.timestamps[j], margin=float(v.margin)))
             if not v.accepted:
                 continue
+            n = len(self.decisions) - 1
             info = np.diag([self.config.graph.loop_rot_sigma**-2] * 3 + [self.config.graph.loop_trans_sigma**-2] * 3)
             closure = LoopClosure(cand.query_id, cand.match_id, v.T_match_query, info, cand.score, cand.detector, v)
-            T_map_session = self.prior.db.poses[j] @ v.T_match_query @ np.linalg.inv(T_session_query)
-            status, committed = self.pcm.add(Closure((len(self.decisions) - 1, closure, T_map_session), q, j,
-                                                     v.T_match_query))
-            if status == "pending":
-                self._set(len(self.decisions) - 1, False, AWAITING)
-            elif not committed:
-                self._set(len(self.decisions) - 1, False, f"rejected: {status} (inter-session)")
+            status, committed = pcm.add(Closure((n, closure), q, j, v.T_match_query, chain=MAP_CHAIN))
+            self._set(n, False, AWAITING if status == "pending" else f"rejected: {status} (inter-session)")
+            for c in pcm.retracted:
+                self._set(c.key[0], False, f"retracted: contradicted by the set closure {n} joined (frame re-decided)")
+                retracted.append(c.key[1])
             for c in committed:
-                self._settle(c, True, "accepted")
+                self._set(c.key[0], True, "accepted")
                 out.append(c.key[1])
-            waiting = {c.key[0] for c in self.pcm.pending}
-            for n in [n for n in self._awaiting if n not in waiting]:  # dropped by PCM as inconsistent with a commit
-                if self.decisions[n].reason == AWAITING:
-                    self._set(n, False, "rejected: inconsistent with the committed inter-session closures")
-            self._awaiting = waiting
-            if committed:
-                if not self.graph.localised and T_frame is None:
-                    T_frame = committed[-1].key[2]  # the newest closure's frame change; the graph refines it
+            if committed and (status == "re-decided" or not self.graph.localised):
+                # the frame of the newest closure of the set, from the session's pose now (the graph refines it)
+                c = committed[-1]
+                T_frame = self.prior.poses[c.match] @ c.T_match_query @ np.linalg.inv(self.graph.pose(c.key[1].query_id))
+                event = "localised" if self.localised_at is None else "re-decided"
+                if self.localised_at is None:
                     self.localised_at = session.ids[query]
-                self._last_inter_travel = session.travel[query]
+                self.events.append({"event": event, "at_keynode": int(session.ids[query]),
+                                    "travel_m": float(session.travel[query]), "decisions": [d.key[0] for d in committed],
+                                    "retracted": [d.key[0] for d in pcm.retracted],
+                                    "frame_change_m": float(np.linalg.norm(T_frame[:3, 3]))})
+            if committed:
                 break  # one committed inter-session step per keynode, like max_closures_per_keynode
-        if T_frame is not None:
-            return out, T_frame
-        return (out if self.graph.localised else []), None
+        return out, retracted, T_frame
 
     def _set(self, n: int, accepted: bool, reason: str) -> None:
         self.decisions[n] = replace(self.decisions[n], accepted=accepted, reason=reason)
 
-    def _settle(self, c: Closure, accepted: bool, reason: str) -> None:
-        self._set(c.key[0], accepted, reason)
-
-    def finish(self) -> None:
+    def finish(self, closer: LoopCloser) -> None:
         """Closures still waiting when the session ends were never confirmed: recorded as rejected."""
-        for c in self.pcm.pending:
+        for c in closer.consistency.group(MAP_CHAIN, closer.consistency.pending):
             if self.decisions[c.key[0]].reason == AWAITING:
-                self._settle(c, False, "rejected: no consistent set of inter-session closures (session not localised)"
-                             if not self.graph.localised else "rejected: never consistent with enough closures")
+                self._set(c.key[0], False, "rejected: no consistent set of inter-session closures (session not localised)"
+                          if not self.graph.localised else "rejected: never consistent with enough closures")
 
 
 def replay_localisation(records: list[dict], odometry: np.ndarray, prior: PriorMap, config: Config) -> dict:
-    """The first localisation ``SessionLocaliser``'s rule makes under ``config.multisession`` on a run's recorded
-    inter-session candidates (``inter_session_candidates.json`` of one back end, in order), so other
-    thresholds can be judged on the same verified closures without re-running the session.
+    """The first localisation the consistency check makes under ``config.consistency`` on a run's recorded
+    inter-session candidates (``inter_session_candidates.json`` of one back end, in order), so other settings
+    (``min_support``, the noise model) can be judged on the same verified closures without re-running the session.
 
     ``odometry`` (S, 4, 4): the session's odometry poses per scan (its ``odometry`` trajectory file); the
     records give each closure's query scan, keynode travel, ICP verdict and the keynode of the step it was
-    found at. Exact up to localisation (verification does not depend on the rule); returns
-    ``{"at_keynode", "travel_m", "closures"}`` (the records that localised it), or None values and [].
+    found at. Exact up to localisation when the session's intra-session closures did not crowd the checker's
+    pending list (verification does not depend on the rule); returns ``{"at_keynode", "travel_m", "closures"}``
+    (the records that localised it), or None values and [].
     """
-    ms = config.multisession
-    pcm = InterSessionConsistency(config, prior)
+    from pgat_slam.consistency import ConsistencyChecker
+
+    pcm = ConsistencyChecker(config.consistency)
+    pcm.add_chain(MAP_CHAIN, prior.poses)
     chain: dict[int, int] = {}  # session keynode id -> position in the replayed chain
     for r in sorted(records, key=lambda r: r["query_id"]):
         if r["query_id"] not in chain:
@@ -715,12 +693,10 @@ def replay_localisation(records: list[dict], odometry: np.ndarray, prior: PriorM
     for n, r in enumerate(records):
         if not r.get("icp_accepted"):
             continue
-        step = int(r["step_keynode"])
-        oldest = step - ms.hypothesis_keynodes + 1
-        pcm.pending = [c for c in pcm.pending if records[c.key]["query_id"] >= oldest]
-        closure = Closure(n, chain[r["query_id"]], prior.db.index_of(r["match_id"]), np.asarray(r["T_match_query"]))
+        closure = Closure(n, chain[r["query_id"]], prior.db.index_of(r["match_id"]), np.asarray(r["T_match_query"]),
+                          chain=MAP_CHAIN)
         _, committed = pcm.add(closure)
         if committed:
-            return {"at_keynode": step, "travel_m": float(r["step_travel_m"]),
+            return {"at_keynode": int(r["step_keynode"]), "travel_m": float(r["step_travel_m"]),
                     "closures": [records[c.key] for c in committed]}
     return {"at_keynode": None, "travel_m": None, "closures": []}

@@ -12,8 +12,8 @@ import numpy as np
 
 from pgat_slam.assessment import keynode_reference
 from pgat_slam.metrics import pose_difference
-from pgat_slam.multisession import (JointGraph, MapDetector, PriorMap, SessionLocaliser, merge, save_closer_map,
-                                    save_map)
+from pgat_slam.multisession import (JointGraph, MapDetector, PriorMap, SessionLocaliser, merge, merged_scans,
+                                    save_closer_map, save_map)
 from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
 from pipelines.slam import BackEnd
 
@@ -38,14 +38,14 @@ class MultiSessionBackEnd(BackEnd):
     def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float,
                     scan: np.ndarray | None = None):
         closures = super().add_keynode(keynode_id, pose, cloud, timestamp, scan=scan)  # odometry, intra-session closures
-        inter, T_map_session = self.localiser.step(self.closer.db, len(self.closer.db) - 1)
-        if inter:
-            self.graph.add_inter_closures(inter, T_map_session)
+        inter, retracted, T_map_session = self.localiser.step(self.closer, len(self.closer.db) - 1)
+        if inter or retracted:
+            self.graph.add_inter_closures(inter, T_map_session, retracted)
             self.closer.update_poses(self.graph.poses())
         return closures
 
     def finish(self) -> None:
-        self.localiser.finish()
+        self.localiser.finish(self.closer)
         super().finish()
         self.closer.update_poses(self.graph.poses())
 
@@ -93,11 +93,14 @@ def multisession_metrics(pipeline, prior: PriorMap, trajectories: dict[str, np.n
                "inter_candidates_verified": len(loc.decisions),
                "inter_accepted": len(g.inter), "inter_rejected_by_gnc": len(g.inter_rejected_by_gnc),
                "inter_kept": len(g.inter_closures), "relocalised_at_keynode": loc.localised_at,
-               "relocalised_after_keynodes": None, "relocalised_after_m": None}
+               "relocalised_after_keynodes": None, "relocalised_after_m": None,
+               "frame_events": list(loc.events),
+               "frame_redecided": sum(e["event"] == "re-decided" for e in loc.events)}
         if loc.localised_at is not None:
             k = b.closer.db.index_of(loc.localised_at)
             row["relocalised_after_keynodes"] = k + 1
             row["relocalised_after_m"] = float(b.closer.db.travel[k])
+            row["relocalised_at_scan"] = int(front.keynode_scans[k])
         if session_gt is not None and prior.reference is not None:
             def true(c) -> bool:
                 T_gt = np.linalg.inv(prior.reference[prior.db.index_of(c.match_id)]) @ session_gt[c.query_id]
@@ -170,10 +173,11 @@ def write_map(path: Path, pipeline, prior: PriorMap | None = None) -> dict:
         save_map(path, prior.db, prior.config, prior.encoder,
                  closures=[(int(q), int(m), T) for (q, m), T in zip(prior.closures, prior.closure_poses)],
                  sessions=prior.sessions, reference=prior.reference, T_world_map=prior.T_world_map,
-                 checkpoint_sha256=prior.checkpoint_sha256)
+                 checkpoint_sha256=prior.checkpoint_sha256, scans=prior.scans or None)
         return {"path": str(path), "keynodes": len(prior.db), "merged": False,
                 "note": "the session was not localised; the prior map is written unchanged"}
     db, ids = merge(prior, b.closer.db, b.graph.poses(), b.graph.map_poses())
+    scans = merged_scans(prior, [b.closer._scans.get(k) for k in range(len(b.closer.db))])
     closures = [(int(q), int(m), T) for (q, m), T in zip(prior.closures, prior.closure_poses)]
     closures += [(ids[q], ids[m], T) for q, m, T in intra]
     closures += [(ids[c.query_id], c.match_id, c.T_match_query) for c in b.graph.inter_closures]
@@ -182,7 +186,7 @@ def write_map(path: Path, pipeline, prior: PriorMap | None = None) -> dict:
     if prior.reference is not None and session_gt is not None:
         reference = np.concatenate([prior.reference, session_gt])
     save_map(path, db, b.closer.config, b.closer.encoder.name, closures=closures, sessions=sessions,
-             reference=reference, T_world_map=prior.T_world_map)
+             reference=reference, T_world_map=prior.T_world_map, scans=scans)
     return {"path": str(path), "keynodes": len(db), "merged": True}
 
 

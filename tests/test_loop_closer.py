@@ -240,11 +240,12 @@ def test_closures_per_keynode_count_per_query_keynode(monkeypatch):
     assert [(d.query_id, d.match_id) for d in closer.decisions] == [(5, 0), (4, 2)]
 
 
-def test_pairs_out_of_the_graphs_reach_are_rejected_before_registration(monkeypatch):
-    """A candidate whose keynodes lie so far apart in the graph that any acceptable registration (at most
-    max_translation) would imply a correction over the consistency limit is rejected without registering; one
-    within reach is registered. The bound is the same as the consistency check's after registration."""
+def test_pairs_out_of_the_odometrys_reach_are_rejected_before_registration(monkeypatch):
+    """A candidate whose keynodes lie so far apart in the odometry that any acceptable registration (at most
+    max_translation) would fail the consistency check's unary test is rejected without registering; one within
+    reach is registered. The bound is the unary test's (PCM's covariance), the only gate against the odometry."""
     from pgat_slam import loop_closer as lc
+    from pgat_slam.consistency import Closure
     from pgat_slam.detectors import LoopDetector
     from pgat_slam.types import LoopCandidate, Verification
 
@@ -263,22 +264,87 @@ def test_pairs_out_of_the_graphs_reach_are_rejected_before_registration(monkeypa
     monkeypatch.setattr(lc, "verify", fake_verify)
     cfg = Config()
     cfg.detector.exclude_recent_m, cfg.detector.exclude_recent_s, cfg.detector.exclude_recent_keynodes = 0.0, 0.0, 1
-    v = cfg.verification  # min_correction_m 10, max_correction_rate 0.1, max_translation 30
     closer = LoopCloser(cfg, detector=Proposer())
     points = np.random.default_rng(0).normal(size=(500, 3)) * 10
-    # keynodes 1-3 drive 10 m each along x; keynode 4 is 35 m from keynode 0 (reach: 30 + 10), keynode 5 is 45 m
-    xs = [0.0, 10.0, 20.0, 30.0, 35.0, 45.0]
+    # keynode 4 lies 32 m from keynode 0 (a registration of at most 30 m leaves 2 m), keynode 5 45 m (15 m)
+    xs = [0.0, 10.0, 20.0, 30.0, 32.0, 45.0]
     for k, x in enumerate(xs):
         pose = np.eye(4)
         pose[0, 3] = x
         closer.add_keynode(k, pose, points, float(k))
     reasons = {d.query_id: d.reason for d in closer.decisions}
-    assert len(registered) == 1 and reasons[4] == "fitness 0.1 < 0.5"  # 35 m apart: registered
-    travel = closer.db.travel[5] - closer.db.travel[0]
-    limit = max(v.min_correction_m, v.max_correction_rate * travel)
-    assert 45.0 - v.max_translation > limit
-    assert reasons[5].startswith("inconsistent with the graph before registration: at least a 15.0 m correction")
+    assert len(registered) == 1 and reasons[4] == "fitness 0.1 < 0.5"
+    assert reasons[5].startswith("inconsistent with odometry before registration: at least 15.0 m off")
     assert not any(d.accepted for d in closer.decisions)
+    # the reach is the unary test's: a registration just inside passes it, one just outside fails it
+    pcm = closer.consistency
+    reach = pcm.unary_reach(5, 0)
+    for extra, passes in ((-0.05, True), (0.05, False)):
+        T = pcm.relative(0, 5)
+        T[1, 3] += reach + extra
+        assert (pcm.unary_distance(Closure(None, 5, 0, T)) <= pcm.bound) is passes
+
+
+def test_no_gate_but_the_consistency_check_decides(monkeypatch):
+    """The one mechanism: a recorded candidate list replayed through the loop closer gets exactly the decisions the
+    consistency check alone makes on the same registrations. The graph estimate of the older keynodes is moved
+    12 m (as a correction would move it), which the removed graph gate (a correction over max(10 m, 10 % of the
+    travel)) rejected true closures for; the check judges against the odometry and keeps them, and rejects the
+    false registrations."""
+    from pgat_slam import loop_closer as lc
+    from pgat_slam.consistency import Closure, ConsistencyChecker
+    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.types import LoopCandidate, Verification
+
+    n = 30
+    odometry = []
+    for k in range(n):  # a line out and back, 2 m to the side: keynodes k and n - 1 - k share a place
+        T = np.eye(4)
+        T[0, 3] = 5.0 * min(k, n - 1 - k)
+        T[1, 3] = 0.0 if k < n / 2 else 2.0
+        odometry.append(T)
+    recorded = {}  # query -> (match, registered T_match_query, true or not)
+    for q in range(n // 2 + 3, n):
+        m = n - 1 - q
+        T = np.linalg.inv(odometry[m]) @ odometry[q]
+        false = q % 3 == 0
+        if false:  # metres off
+            T[:2, 3] += [12.0, -9.0]
+        recorded[q] = (m, T, not false)
+
+    class Replay(LoopDetector):
+        name = "replay"
+
+        def detect(self, db, query):
+            return [LoopCandidate(query, recorded[query][0], 1.0, self.name)] if query in recorded else []
+
+    monkeypatch.setattr(lc, "verify", lambda q, m, cfg, yaw_guess=None, initial=None: Verification(
+        True, "accepted", recorded[len(closer.db) - 1][1], 0.9, 0.1, 0.9))
+    cfg = Config()
+    cfg.detector.exclude_recent_m, cfg.detector.exclude_recent_s, cfg.detector.exclude_recent_keynodes = 0.0, 0.0, 1
+    cfg.verification.track_travel_m = 0.0
+    closer = LoopCloser(cfg, detector=Replay())
+    points = np.random.default_rng(3).normal(size=(200, 3))
+    moved = np.eye(4)
+    moved[1, 3] = 12.0
+    for k, T in enumerate(odometry):
+        closer.add_keynode(k, T, points, float(k))
+        if k == n // 2 + 1:  # the graph moves the keynodes the closures will match, not the newer ones
+            closer.update_poses({i: moved @ odometry[i] for i in range(n // 2 - 4)})
+    alone = ConsistencyChecker(cfg.consistency)
+    for k, T in enumerate(odometry):
+        alone.add_keynode(np.linalg.inv(odometry[k - 1]) @ T if k else np.eye(4))
+    for q, (m, T, _) in recorded.items():
+        alone.add(Closure((q, m), q, m, T))
+    kept = {(d.query_id, d.match_id) for d in closer.decisions if d.accepted}
+    assert kept == {c.key for c in alone.committed}
+    assert kept == {(q, m) for q, (m, _, true) in recorded.items() if true}
+    def old_gate_rejects(q: int, m: int) -> bool:
+        correction = np.linalg.inv(np.linalg.inv(closer.db.poses[m]) @ closer.db.poses[q]) @ recorded[q][1]
+        travel = closer.db.travel[q] - closer.db.travel[m]
+        return np.linalg.norm(correction[:3, 3]) > max(10.0, 0.1 * travel)
+
+    assert sum(old_gate_rejects(q, m) for q, m in kept) >= 2
 
 
 def test_closures_after_a_committed_one_start_from_its_estimate(tiny_sequence):

@@ -249,47 +249,132 @@ def test_maps_of_another_encoder_checkpoint_or_version_are_refused(tmp_path):
 
 
 # -- inter-session consistency (PCM), the P-GAT map detector, replay, single-session twins ----------------------
-def _pcm_case(min_span_m: float = 20.0):
+def _pcm_case(min_support: int = 3):
     """A prior map on a line (10 m apart) and a session on the same line, 3 m to the side, in its own frame
-    (starting at the identity); returns (checker, exact closure of session keynode k to map keynode k + 2)."""
-    from pgat_slam.consistency import Closure
-    from pgat_slam.multisession import InterSessionConsistency, PriorMap
+    (starting at the identity), the map a chain of the session's consistency check; returns (checker, exact closure
+    of session keynode k to map keynode k + 2, with ``error_m`` added across the line)."""
+    from pgat_slam.consistency import Closure, ConsistencyChecker
+    from pgat_slam.multisession import MAP_CHAIN
 
     cfg = _config()
-    cfg.multisession.min_span_m = min_span_m
-    db = _line_db(8)
-    prior = PriorMap(db, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(8, np.int64), None, None)
+    cfg.consistency.min_support = min_support
+    db = _line_db(12)
     T_map_session = np.eye(4)
     T_map_session[:3, 3] = [20.0, 3.0, 0.0]
-    session = _line_db(6)
-    pcm = InterSessionConsistency(cfg, prior)
-    for k in range(6):
+    session = _line_db(10)
+    pcm = ConsistencyChecker(cfg.consistency)
+    pcm.add_chain(MAP_CHAIN, np.asarray(db.poses))
+    for k in range(10):
         pcm.add_keynode(np.eye(4) if k == 0 else np.linalg.inv(session.poses[k - 1]) @ session.poses[k])
 
-    def closure(k: int, error_m: float = 0.0) -> Closure:
+    def closure(k: int, error_m: float = 0.0, key=None) -> Closure:
         T = np.linalg.inv(db.poses[k + 2]) @ T_map_session @ session.poses[k]
         T[1, 3] += error_m
-        return Closure(k, k, k + 2, T)
+        return Closure(k if key is None else key, k, k + 2, T, chain=MAP_CHAIN)
 
     return pcm, closure
 
 
-def test_inter_session_closures_commit_only_as_a_consistent_spread_set():
+def test_inter_session_closures_commit_only_as_a_consistent_set():
     pcm, closure = _pcm_case()
     assert pcm.add(closure(0))[0] == "pending"
     assert pcm.add(closure(1, error_m=6.0))[0] == "pending"  # a false one: alone in its disagreement
-    assert pcm.add(closure(2))[0] == "pending"  # two true closures: not yet min_agreeing (3)
+    assert pcm.add(closure(2))[0] == "pending"  # two true closures: not yet min_support (3)
     status, committed = pcm.add(closure(3))
     assert status == "committed" and sorted(c.key for c in committed) == [0, 2, 3]
-    assert pcm.add(closure(4, error_m=6.0))[0] == "inconsistent with committed closures"
-    assert pcm.add(closure(5))[0] == "committed"  # once localised one consistent closure is enough
+    assert pcm.add(closure(5))[0] == "committed"  # the frame committed: one consistent closure is enough
 
 
-def test_agreeing_closures_within_the_span_do_not_localise():
-    pcm, closure = _pcm_case(min_span_m=40.0)
-    for k in range(4):  # 4 exact closures, 30 m of session travel
-        assert pcm.add(closure(k))[0] == "pending"
-    assert pcm.add(closure(4))[0] == "committed"  # 40 m
+def test_inter_session_closure_inconsistent_with_the_committed_frame_is_rejected():
+    """Once the frame is committed, a closure that implies another map-to-session transform (3 m across, next to a
+    committed closure: 10 m of session travel and 10 m on the map, the cycle does not close) stays out of the
+    graph, as does a second one agreeing with it: together they do not outweigh the committed set. The bound
+    grows with the travel between the closures: far from the committed ones the same 3 m is within it."""
+    pcm, closure = _pcm_case(min_support=2)
+    pcm.add(closure(3))
+    assert pcm.add(closure(4))[0] == "committed"
+    for k in (5, 2):
+        status, committed = pcm.add(closure(k, error_m=3.0))
+        assert status == "inconsistent with committed closures" and committed == [] and pcm.retracted == []
+    assert sorted(c.key for c in pcm.committed) == [3, 4]
+    assert pcm.add(closure(8, error_m=3.0))[0] == "committed"  # 40 m of travel from the nearest committed one
+    # within a session the same check holds closures against the odometry (the unary test), and the map's chain
+    # never enters it: a closure of the session's own group is judged as before
+    from pgat_slam.consistency import Closure
+
+    T = pcm.relative(0, 6)
+    assert pcm.add(Closure("intra", 6, 0, T))[0] == "pending"
+    T[1, 3] += 10.0
+    assert pcm.add(Closure("intra, false", 7, 1, T))[0] == "inconsistent with odometry"
+
+
+def test_a_contradicted_frame_is_re_decided():
+    """Two false closures agreeing with each other commit a wrong frame (6 m across); three true ones contradict it:
+    once their consistent set outweighs the committed one, it replaces it, the false pair is retracted and waits as
+    a rival."""
+    pcm, closure = _pcm_case(min_support=2)
+    pcm.add(closure(0, error_m=6.0, key="false 0"))
+    status, committed = pcm.add(closure(1, error_m=6.0, key="false 1"))
+    assert status == "committed" and {c.key for c in committed} == {"false 0", "false 1"}
+    assert pcm.add(closure(2))[0] == "inconsistent with committed closures"
+    assert pcm.add(closure(3))[0] == "inconsistent with committed closures"  # 2 against 2: the frame holds
+    status, committed = pcm.add(closure(4))
+    assert status == "re-decided" and sorted(c.key for c in committed) == [2, 3, 4]
+    assert {c.key for c in pcm.retracted} == {"false 0", "false 1"}
+    assert sorted(str(c.key) for c in pcm.committed) == ["2", "3", "4"]
+    assert pcm.add(closure(5))[0] == "committed"
+
+
+def test_the_localiser_moves_the_session_when_its_frame_is_re_decided(monkeypatch):
+    """End to end through ``SessionLocaliser`` and ``JointGraph``: a recorded candidate list whose first two
+    verified closures are false (the map 6 m to the side) localises the session in the wrong frame; the true
+    closures that follow re-decide it: the false ones leave the graph, the event is logged, and the session ends in
+    the true frame."""
+    from pgat_slam import loop_closer as lc
+    from pgat_slam.multisession import JointGraph, PriorMap, SessionLocaliser
+    from pgat_slam.types import LoopCandidate, Verification
+
+    cfg = _config()
+    cfg.consistency.min_support = 2
+    mdb = _line_db(12)
+    prior = PriorMap(mdb, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(12, np.int64), None, None)
+    T_map_session = np.eye(4)
+    T_map_session[:3, 3] = [20.0, 3.0, 0.0]
+    session_poses = list(_line_db(9).poses)
+    wrong = {0: 6.0, 1: 6.0}  # session keynode -> metres across of its registration
+
+    def registered(k: int) -> np.ndarray:
+        T = np.linalg.inv(mdb.poses[k + 2]) @ T_map_session @ session_poses[k]
+        T[1, 3] += wrong.get(k, 0.0)
+        return T
+
+    class Recorded:
+        name = "descriptor"
+
+        def detect(self, session, query):
+            return [LoopCandidate(session.ids[query], query + 2, 1.0, "descriptor", 0.0, {"inter_session": 1.0})]
+
+    closer = LoopCloser(cfg)
+    monkeypatch.setattr(closer, "register", lambda q, j, yaw_guess=None, other=None: Verification(
+        True, "accepted", registered(q), 0.9, 0.1, 0.9))
+    graph = JointGraph(cfg.graph, cfg.multisession, prior)
+    loc = SessionLocaliser(prior, cfg, graph, Recorded())
+    points = np.random.default_rng(0).normal(size=(300, 3)) * 5
+    for k, pose in enumerate(session_poses):
+        graph.add_keynode(k, pose)
+        closer.consistency.add_keynode(np.linalg.inv(closer.db.poses[-1]) @ pose if k else np.eye(4))
+        closer.db.add(k, pose, float(k), np.zeros(closer.encoder.dim), np.zeros((1, 1)), points.astype(np.float32))
+        inter, retracted, T = loc.step(closer, k)
+        if inter or retracted:
+            graph.add_inter_closures(inter, T, retracted)
+    events = [e["event"] for e in loc.events]
+    assert events[0] == "localised" and "re-decided" in events
+    assert loc.localised_at == 1
+    assert {c.query_id for c in graph.inter} == set(range(2, 9))
+    assert all(d.reason.startswith("retracted") for d in loc.decisions if d.query_id in wrong)
+    truth = np.asarray([T_map_session @ p for p in session_poses])
+    est = np.asarray([graph.pose(k) for k in range(len(session_poses))])
+    assert np.abs(est[:, :3, 3] - truth[:, :3, 3]).max() < 0.05
 
 
 def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
@@ -345,7 +430,7 @@ def test_replay_reproduces_the_live_localisation(tiny_sequence, tiny_session1, t
     assert {(r["query_id"], r["match_id"]) for r in got["closures"]} <= {(d.query_id, d.match_id)
                                                                             for d in b.localiser.decisions if d.accepted}
     stricter = _config()
-    stricter.multisession.min_agreeing = 10**6
+    stricter.consistency.min_support = 10**6
     assert replay_localisation(records, odometry, prior, stricter)["at_keynode"] is None
 
 
