@@ -9,7 +9,7 @@ alignment to the previous scan) and the result whose structure fits the local ma
 
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
   bounds for the actual time step between the scans (``health.max_speed_mps``, ``max_turn_rate_dps``); without
-  a time step (no scan times), a multiple of the recent trusted steps (``health.frame_step_growth``);
+  a time step (no scan times), a multiple of the recent trusted steps' median (``health.frame_step_growth``);
 - *registration support*: the share of the scan's points that land near the previous scan (inliers), and the
   same share of its structure above the ground (which, unlike the ground, does not fit under a wrong heading),
   must not collapse against their recent level (``health.inlier_collapse_ratio``);
@@ -125,7 +125,7 @@ class OdometryHealthConfig(BaseModel):
                                                  "rotation they agree on is kept); None: any plausible candidate")
     frame_step_growth: Optional[float] = Field(3.0, gt=1, description="without a time step (no scan times, or "
                                                "times that do not increase): a step may reach this many times the "
-                                               "largest of the recent trusted steps, plus step_slack_m / "
+                                               "median of the recent trusted steps, plus step_slack_m / "
                                                "step_slack_deg, and a failed one is retried from the previous step "
                                                "stretched by fixed factors; None: no step bound without times")
     untrusted_degenerate_m: Optional[float] = Field(100.0, gt=0, description="m; a stretch of consecutive "
@@ -609,12 +609,12 @@ class Odometry:
     # -- the failure check ---------------------------------------------------------------------------------
     def _bounds(self, dt: float | None) -> tuple[float, float] | None:
         """(m, deg) a step may reach in time ``dt``; without a time step, from the frames themselves: a multiple
-        of the recent trusted steps (``health.frame_step_growth``); None until there are enough of them."""
+        of the recent trusted steps' median (``health.frame_step_growth``); None until there are enough of them."""
         h = self.config.health
         if dt is None:
             if h.frame_step_growth is None or len(self._trusted_sizes) < MIN_INLIER_HISTORY:
                 return None
-            m, deg = np.max(np.asarray(self._trusted_sizes), axis=0)
+            m, deg = np.median(np.asarray(self._trusted_sizes), axis=0)
             return h.frame_step_growth * m + h.step_slack_m, h.frame_step_growth * deg + h.step_slack_deg
         return h.max_speed_mps * dt + h.step_slack_m, h.max_turn_rate_dps * dt + h.step_slack_deg
 

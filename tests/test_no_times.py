@@ -115,7 +115,7 @@ def test_frame_bounds_catch_a_step_far_beyond_the_recent_ones():
     odo._trusted_sizes = [(0.3, 2.0)] * 10
     m, deg = odo._bounds(None)
     h = odo.config.health
-    assert m == pytest.approx(h.frame_step_growth * 0.3 + h.step_slack_m)
+    assert m == pytest.approx(h.frame_step_growth * 0.3 + h.step_slack_m)  # the median of the recent steps
     assert deg == pytest.approx(h.frame_step_growth * 2.0 + h.step_slack_deg)
     assert odo._bounds(0.1)[0] == pytest.approx(h.max_speed_mps * 0.1 + h.step_slack_m)
     off = Odometry(OdometryConfig(health={"frame_step_growth": None}))
