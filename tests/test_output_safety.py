@@ -378,3 +378,9 @@ def test_random_path_collisions_never_change_an_input_nor_replace_without_overwr
         leftovers = [p.name for p in root.rglob("*") if ".partial-" in p.name or p.name.endswith(".lock")]
         assert not leftovers, (args, leftovers)
     assert codes.count(2) >= 10 and codes.count(2) <= len(codes) - 6, codes  # both refusals and real runs drawn
+
+
+def test_max_scans_zero_is_a_bad_option_not_a_failed_registration(tmp_path, seq):
+    code, out = invoke(seq, "--out", tmp_path / "o", "--max-scans", "0")
+    assert code == 2 and "--max-scans" in out and "registered" not in out
+    assert not (tmp_path / "o").exists()
