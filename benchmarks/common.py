@@ -183,6 +183,36 @@ def can_import(python: str, module: str) -> bool:
         return False
 
 
+# -- trajectory and closure figures shared by benchmarks.run and benchmarks.suite -------------------------
+def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
+    """KISS-SLAM's closures join local maps; one is true when its measured T_query_ref agrees with the
+    reference's relative pose of the two local maps' key scans (pgat-slam's criterion: 1 m and 3 deg)."""
+    from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
+    from pgat_slam.metrics import pose_difference
+
+    true = false = unknown = 0
+    for c in closures:
+        a, b = gt[c["ref_scan"]], gt[c["query_scan"]]
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            unknown += 1
+            continue
+        err_m, err_deg = pose_difference(np.linalg.inv(b) @ a, c["T_query_ref"])
+        if err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG:
+            true += 1
+        else:
+            false += 1
+    return {"kept": len(closures), "true": true, "false": false, "unknown": unknown}
+
+
+def _trajectory(gt: np.ndarray | None, poses: np.ndarray) -> dict:
+    from pgat_slam.metrics import trajectory_metrics
+
+    if gt is None or len(poses) != len(gt):
+        return {}
+    valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
+    return trajectory_metrics(gt[valid], poses[valid]) if valid.sum() >= 3 else {}
+
+
 # -- workers that need no project pipeline -------------------------------------------------------------
 def _finite(points: np.ndarray) -> np.ndarray:
     return points[np.all(np.isfinite(points), axis=1)]

@@ -27,9 +27,13 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+# `_trajectory` and `kiss_slam_closure_truth` live in benchmarks.common, so that benchmarks.suite can import them
+# without importing this module (which imports benchmarks.suite); the names stay importable from here too.
 from benchmarks.common import (
     WorkerError,
+    _trajectory,
     can_import,
+    kiss_slam_closure_truth,
     machine_info,
     rss_mb,
     run_worker,
@@ -150,35 +154,6 @@ def kiss_slam_settings(cfg, splitting_m: float = 100.0, sensor_class: str | None
                          "mapping": kiss["mapping"], "adaptive_threshold": kiss["adaptive_threshold"]},
             "local_mapper": {"splitting_distance": splitting_m},
             "occupancy_mapper": {"max_range": kiss["data"]["max_range"]}}
-
-
-def kiss_slam_closure_truth(closures: list[dict], gt: np.ndarray) -> dict:
-    """KISS-SLAM's closures join local maps; one is true when its measured T_query_ref agrees with the
-    reference's relative pose of the two local maps' key scans (pgat-slam's criterion: 1 m and 3 deg)."""
-    from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
-    from pgat_slam.metrics import pose_difference
-
-    true = false = unknown = 0
-    for c in closures:
-        a, b = gt[c["ref_scan"]], gt[c["query_scan"]]
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-            unknown += 1
-            continue
-        err_m, err_deg = pose_difference(np.linalg.inv(b) @ a, c["T_query_ref"])
-        if err_m <= POSE_CONSISTENT_M and err_deg <= POSE_CONSISTENT_DEG:
-            true += 1
-        else:
-            false += 1
-    return {"kept": len(closures), "true": true, "false": false, "unknown": unknown}
-
-
-def _trajectory(gt: np.ndarray | None, poses: np.ndarray) -> dict:
-    from pgat_slam.metrics import trajectory_metrics
-
-    if gt is None or len(poses) != len(gt):
-        return {}
-    valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
-    return trajectory_metrics(gt[valid], poses[valid]) if valid.sum() >= 3 else {}
 
 
 def run_benchmark(
