@@ -35,11 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pgat_slam.learning.device import resolve_device
 from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.settings import EvalConfig
 from pgat_slam.learning.recall import RecallResult, one_percent_n, recall_from_ranking, true_matches
 from pgat_slam.learning.subgraphs import ScoreAccumulator, SubgraphIndex, collate
-from pgat_slam.learning.training import resolve_device
 from pgat_slam.model import PGAT
 
 

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pgat_slam.learning.device import resolve_device
 from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
 from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
@@ -125,13 +126,6 @@ def validation_ar1(model: PGAT, sequences: list[KeynodeSequence], cfg: TrainConf
     for who in ("base", "model"):
         out[who] = round(float(np.mean([out[p][who] for p in protocols if p in out])), 2)
     return out
-
-
-def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
-    """'auto' -> cuda:<local_rank> if CUDA is available, else cpu; anything else as torch.device(spec)."""
-    if spec == "auto":
-        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    return torch.device(spec)
 
 
 def _pair_loss(model, index, wa, wb, cfg: TrainConfig, rng, device) -> tuple[torch.Tensor, float]:
