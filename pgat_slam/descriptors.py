@@ -33,6 +33,7 @@ The built-in training-free encoder ``"scancontext"``:
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
@@ -281,7 +282,7 @@ def register_encoder(name: str, factory: EncoderFactory, overwrite: bool = False
 
 def _factory(name: str) -> EncoderFactory:
     if name not in _REGISTRY and name.startswith("bev"):
-        import pgat_slam.bev_encoders  # noqa: F401  (registers the BEV encoders; imports torch)
+        importlib.import_module(BEV_ENCODERS_MODULE)  # registers the BEV encoders; imports torch
     if name not in _REGISTRY:
         raise ValueError(f"unknown encoder {name!r}; available: {', '.join(available_encoders())}")
     return _REGISTRY[name]
@@ -305,8 +306,10 @@ def encoder_views(name: str) -> int:
 
 
 # The encoders of pgat_slam.bev_encoders, registered when that module is first imported (it imports torch, so
-# only when one of them is asked for); named here so that the list of encoders is complete before that.
+# only when one of them is asked for); named here so that the list of encoders is complete before that. The
+# module is looked up by its name: it imports this one (the Encoder interface), never the reverse.
 BEV_ENCODERS = ("bev-polar", "bev-fourier", "bev-cnn", "bev-fourier-views")
+BEV_ENCODERS_MODULE = "pgat_slam.bev_encoders"
 
 
 def available_encoders() -> list[str]:

@@ -18,6 +18,7 @@ baseline every run has; it needs no descriptor.
 from __future__ import annotations
 
 import bisect
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -270,16 +271,19 @@ def _descriptor_detector(config: Config) -> DescriptorDetector:
     return DescriptorDetector.from_config(config)
 
 
-def _pgat_detector(config: Config) -> LoopDetector:
-    from pgat_slam.pgat_detector import PGATDetector  # torch is only imported when P-GAT is used
+# The P-GAT detector is built on this module's classes and imports torch: it is looked up by its module's name when
+# first used, so pgat_slam.pgat_detector imports this module and never the reverse.
+PGAT_DETECTOR_MODULE = "pgat_slam.pgat_detector"
 
-    return PGATDetector.from_config(config)
+
+def _pgat_detector(config: Config) -> LoopDetector:
+    return importlib.import_module(PGAT_DETECTOR_MODULE).PGATDetector.from_config(config)
 
 
 def _pgat_unavailable(config: Config) -> str | None:
     try:
-        from pgat_slam.pgat_detector import default_checkpoint
-    except ImportError as e:
+        default_checkpoint = importlib.import_module(PGAT_DETECTOR_MODULE).default_checkpoint
+    except (ImportError, AttributeError) as e:
         return f"cannot import the P-GAT detector ({e})"
 
     if config.detector.pgat.checkpoint is None and default_checkpoint() is None:

@@ -43,15 +43,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from pgat_slam.config import Config
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
 from pgat_slam.model import PGAT, load_checkpoint
 from pgat_slam.types import LoopCandidate
+
+if TYPE_CHECKING:  # annotations only: pgat_slam.config checks detector names against pgat_slam.detectors
+    from pgat_slam.config import Config
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small_residual.pt"  # warm-started from pgat_sim_small.pt (its card)
