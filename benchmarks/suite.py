@@ -220,7 +220,7 @@ def _sequence_identity(path: Path) -> dict:
 def run_kiss_slam(row: Row, sequence: Path, gt_poses: np.ndarray | None, python: str, cache: Path,
                   timeout_s: float) -> dict:
     """KISS-SLAM's trajectory and closures on the row's scans (cached by sequence + its config)."""
-    from benchmarks.run import _trajectory, kiss_slam_closure_truth
+    from benchmarks.common import _trajectory, kiss_slam_closure_truth
 
     config = kiss_slam_config(row.sensor)
     key = _hash({"sequence": _sequence_identity(sequence), "max_scans": row.max_scans, "config": config})

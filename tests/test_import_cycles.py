@@ -15,11 +15,7 @@ PACKAGES = ("pgat_slam", "pipelines", "benchmarks")
 
 # Cycles that need a file this change may not edit, each with the file where the fix belongs. A cycle is
 # named by its sorted module list. Empty it as they are fixed.
-KNOWN_CYCLES: dict[tuple[str, ...], str] = {
-    # benchmarks/suite.py still imports `_trajectory` from benchmarks.run; it lives in benchmarks.common now
-    # (benchmarks/run.py re-exports it): switch suite.py's import to `from benchmarks.common import _trajectory`.
-    ("benchmarks.run", "benchmarks.suite"): "benchmarks/suite.py",
-}
+KNOWN_CYCLES: dict[tuple[str, ...], str] = {}  # cycles waiting for a fix, each with the file to change
 
 
 def module_name(path: Path) -> str:
