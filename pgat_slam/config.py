@@ -113,10 +113,11 @@ class MultisessionConfig(BaseModel):
     loose_rot_sigma: float = Field(0.01, gt=0, description="rad, sigma of the loose prior on each map keynode rotation")
     top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode")
     max_candidates: int = Field(2, ge=1, description="inter-session candidates verified per keynode")
-    min_agreeing: int = Field(3, ge=1, description="mutually consistent inter-session closures (PCM, distinct keynodes) "
-                              "that localise the session")
-    min_span_m: float = Field(20.0, ge=0, description="m of session travel the agreeing closures' keynodes must span")
-    hypothesis_keynodes: int = Field(30, ge=1, description="unconfirmed closures older than this many keynodes are dropped")
+    # Read by nothing since inter-session closures pass the session's one consistency check (consistency.min_support);
+    # kept so that configurations and maps written before still load.
+    min_agreeing: int = Field(3, ge=1, description="unused: the session localises on consistency.min_support")
+    min_span_m: float = Field(20.0, ge=0, description="unused: the session localises on consistency.min_support")
+    hypothesis_keynodes: int = Field(30, ge=1, description="unused: the session localises on consistency.min_support")
 
 
 class Config(BaseModel):
