@@ -131,6 +131,11 @@ def _normalised(line: str) -> str:
 
 
 MOVED_FROM = "bc032fe"  # the last commit with the long README; every line of it is in README.md or docs/
+# Lines of that README whose content was replaced since by a description of the new behaviour (line numbers there).
+SUPERSEDED = {
+    **{n: "the old inter-session localisation rule, replaced by the one consistency check (issue 31)"
+       for n in range(178, 194)},
+}
 
 
 def test_nothing_of_the_long_readme_was_lost():
@@ -147,5 +152,5 @@ def test_nothing_of_the_long_readme_was_lost():
     for page in [README, *sorted((REPO / "docs").rglob("*.md"))]:
         have.update(_normalised(line) for line in page.read_text().splitlines())
     missing = [f"{i}: {line}" for i, line in enumerate(old.stdout.splitlines(), 1)
-               if _normalised(line) and _normalised(line) not in have]
+               if _normalised(line) and _normalised(line) not in have and i not in SUPERSEDED]
     assert not missing, f"{len(missing)} lines of the old README are nowhere now:\n" + "\n".join(missing[:40])
