@@ -14,12 +14,15 @@ from pgat_slam.simulation.profiles import PROFILES
 def test_rows_cover_every_profile_with_three_seeds_and_a_config_per_class():
     rows = suite.suite_rows(quick=False)
     for profile in PROFILES:
-        assert sorted(r.seed for r in rows if r.profile == profile) == [0, 1, 2]
+        assert sorted(r.seed for r in rows if r.profile == profile and r.times) == [0, 1, 2]
+        assert sorted(r.seed for r in rows if r.profile == profile and not r.times) == [0, 1, 2]  # times removed
+    assert all(r.name.endswith(suite.NO_TIMES) for r in rows if not r.times)
     assert {r.sensor for r in rows} <= set(suite.SENSOR_CONFIGS)
     for sensor, path in suite.SENSOR_CONFIGS.items():
         load_config(path)  # every class's config exists and validates
     quick = suite.suite_rows(quick=True)
-    assert len([r for r in quick if r.kind == "sim"]) == len(PROFILES)
+    assert len([r for r in quick if r.kind == "sim" and r.times]) == len(PROFILES)
+    assert len(suite.suite_rows(quick=True, times_removed=False)) == len([r for r in quick if r.times])
     assert all(r.max_scans == suite.QUICK_REAL_MAX_SCANS for r in quick if r.kind == "real" and r.reference)
 
 
@@ -50,7 +53,20 @@ def test_flags():
               "rows": [_result(false=1) | {"flags": suite.flags(_result(false=1))}], "notes": [],
               "definitions": suite.DEFINITIONS}
     md = suite.to_markdown(report)
-    assert "| x | hdl64_car | 10 | 1.00 | 1.0 | 0.50 | 3/2/1 | 50% |" in md
+    assert "| x | hdl64_car | 10 | - | - | 1.00 | 1.0 | 0.50 | 3/2/1 | 50% |" in md
+
+
+def test_flags_name_a_missed_divergence_and_a_false_alarm():
+    diverged = _result(odom_rot=7.0)
+    assert "diverged, not flagged untrusted" in suite.flags(diverged)
+    diverged["pgat_slam"]["odometry_health"] = {"trusted": False}
+    assert "diverged, not flagged untrusted" not in suite.flags(diverged)
+    by_ate = _result(ate=(2.0, 0.5, 0.6), kiss=0.8)  # odometry over 2x KISS-SLAM's: diverged too
+    assert "diverged, not flagged untrusted" in suite.flags(by_ate)
+    alarm = _result(ate=(1.0, 0.5, 0.6), kiss=0.8)
+    alarm["pgat_slam"]["odometry_health"] = {"trusted": False}
+    assert any("false alarm" in f for f in suite.flags(alarm))
+    assert not any("false alarm" in f or "not flagged" in f for f in suite.flags(_result()))
 
 
 def test_rotation_drift_needs_no_alignment():
