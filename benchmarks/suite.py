@@ -95,7 +95,8 @@ LENGTHS: dict[str, float | None] = {"livox_handheld": 60.0, "ouster_keyframes": 
 QUICK_LENGTHS: dict[str, float] = {"livox_handheld": 20.0, "ouster_keyframes": 200.0, "hdl64_car": 60.0}
 QUICK_REAL_MAX_SCANS = 30
 DIVERGED_DEG = 5.0
-DIVERGED_ATE_RATIO = 2.0  # odometry ATE over this many times KISS-SLAM's: diverged too
+DIVERGED_ATE_RATIO = 2.0  # odometry ATE over this many times KISS-SLAM's: diverged too ...
+DIVERGED_ATE_FLOOR_M = 1.0  # ... and over this (KISS-SLAM closes loops: 0.3 m against its 0.15 m is no divergence)
 FALSE_ALARM_RATIO = 1.5  # flagged untrusted with an odometry ATE within this many times KISS-SLAM's: a false alarm
 DETECTORS = ("descriptor", "pgat")
 
@@ -313,7 +314,7 @@ def flags(result: dict) -> list[str]:
     untrusted = health.get("trusted") is False
     odom_ate = traj.get("odometry", {}).get("ate_m")
     diverged = (drift is not None and drift > DIVERGED_DEG) or (
-        ks is not None and odom_ate is not None and odom_ate > DIVERGED_ATE_RATIO * ks)
+        ks is not None and odom_ate is not None and odom_ate > max(DIVERGED_ATE_RATIO * ks, DIVERGED_ATE_FLOOR_M))
     if diverged and not untrusted and pg:
         out.append("diverged, not flagged untrusted")
     elif untrusted and not diverged and ks is not None and odom_ate is not None and odom_ate <= FALSE_ALARM_RATIO * ks:
@@ -447,8 +448,8 @@ DEFINITIONS = {
     "times": "where pgat-slam's scan times came from (file: times.txt; none: the row's scans fed as a plain folder "
              "of the scan files, `_notimes` rows); KISS-SLAM reads no scan times, so both variants share its run",
     "flagged": "pgat-slam's own verdict on its odometry (metrics.json odometry_health.trusted; untrusted = exit 3)",
-    "flags": f"diverged (rotation error over {DIVERGED_DEG:g} deg or odometry ATE over {DIVERGED_ATE_RATIO:g}x "
-             f"KISS-SLAM's) but not flagged untrusted; flagged untrusted although not diverged and the odometry ATE "
+    "flags": f"diverged (rotation error over {DIVERGED_DEG:g} deg, or odometry ATE over {DIVERGED_ATE_RATIO:g}x "
+             f"KISS-SLAM's and over {DIVERGED_ATE_FLOOR_M:g} m) but not flagged untrusted; flagged untrusted although not diverged and the odometry ATE "
              f"is within {FALSE_ALARM_RATIO:g}x KISS-SLAM's (a false alarm); false kept closures; loop-closed ATE "
              "above KISS-SLAM's",
     "KISS-SLAM": "kiss-slam 0.0.2 with its defaults; hand-held walks: max_range 40 m, splitting_distance 10 m, "

@@ -61,8 +61,10 @@ def test_flags_name_a_missed_divergence_and_a_false_alarm():
     assert "diverged, not flagged untrusted" in suite.flags(diverged)
     diverged["pgat_slam"]["odometry_health"] = {"trusted": False}
     assert "diverged, not flagged untrusted" not in suite.flags(diverged)
-    by_ate = _result(ate=(2.0, 0.5, 0.6), kiss=0.8)  # odometry over 2x KISS-SLAM's: diverged too
+    by_ate = _result(ate=(2.0, 0.5, 0.6), kiss=0.8)  # odometry over 2x KISS-SLAM's (and 1 m): diverged too
     assert "diverged, not flagged untrusted" in suite.flags(by_ate)
+    close = _result(ate=(0.3, 0.1, 0.1), kiss=0.1)  # 3x KISS-SLAM's, but 0.3 m: not a divergence
+    assert "diverged, not flagged untrusted" not in suite.flags(close)
     alarm = _result(ate=(1.0, 0.5, 0.6), kiss=0.8)
     alarm["pgat_slam"]["odometry_health"] = {"trusted": False}
     assert any("false alarm" in f for f in suite.flags(alarm))
