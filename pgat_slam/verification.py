@@ -28,7 +28,12 @@ odometry's relative pose. Steps:
    give several almost equal alignments); fine ICP stays within ``max_refinement_m`` /
    ``max_refinement_deg`` of the coarse estimate it started from (coarse and fine agree);
    |translation| <= max_translation; fitness >= min_fitness; inlier RMSE <= max_inlier_rmse;
-   overlap >= min_overlap. The first failed test is the rejection reason.
+   overlap >= min_overlap; and (``basin_shift_m``) the solution is the one minimum within reach along its
+   weakest translation direction: ICP from the solution shifted both ways along that direction
+   (:func:`weakest_direction`) must come back, or end where it fits clearly worse (:func:`basin_rival`).
+   A registration that slid along a corridor or a row of facades sits in one of several minima that fit
+   about equally; the closure itself then carries no evidence which one is right. The first failed test is
+   the rejection reason.
 
 :func:`refine_on_scans` re-registers an accepted submap closure on the two keynodes' own scans (a
 submap composed with bad short-range odometry is warped; the bare scans are not) under the same tests.
@@ -146,6 +151,14 @@ class VerificationConfig(BaseModel):
         True, description="with refine_on_scans, a candidate registered from a carried-over estimate is first "
         "registered on the two keynodes' scans from it (the test it must pass anyway, on a few thousand points "
         "instead of the submaps' tens of thousands): one the scans reject costs no submap registration")
+    basin_shift_m: float = Field(
+        1.0, ge=0, description="metres; an accepted registration is re-run from its solution shifted this far both ways "
+        "along its weakest translation direction (the largest axis of the translation covariance of its point-to-plane "
+        "information, information_from_icp); 0: no such test")
+    basin_distinct_m: float = Field(
+        0.4, gt=0, description="metres; a shifted start whose ICP ends farther than this from the solution, with a "
+        "fitness within min_margin of the solution's (or above it), is a rival: the registration is rejected as "
+        "ambiguous along its weakest direction (a corridor, a row of facades: ICP slides)")
     sigma_translation: float = Field(
         0.1,
         gt=0,
@@ -475,19 +488,7 @@ def _final_checks(prepared_query: PreparedCloud, prepared_match: PreparedCloud, 
     final = _icp(query, match, T, config.icp_distances[-1], 1)
     step_m, step_deg = pose_difference(T, final.transformation)
     T = np.asarray(final.transformation)
-    # Fitness and overlap are measured on structure (non-ground) points only: the road surface alone
-    # lines up for any two places and would pass any threshold.
-    aligned = prepared_query.xyz @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame
-    sq = aligned[prepared_query.structure]
-    sm = prepared_match.xyz[prepared_match.structure]
-    near, _ = prepared_match.structure_tree().query(sq, distance_upper_bound=config.icp_distances[-1])
-    inliers = np.isfinite(near)
-    metrics = {
-        "fitness": float(inliers.mean()),
-        "inlier_rmse": float(np.sqrt(np.mean(near[inliers] ** 2))) if inliers.any() else float("inf"),
-        "overlap": voxel_overlap(sq, sm, config.overlap_voxel_size),
-        "margin": margin,
-    }
+    metrics = {**_structure_metrics(prepared_query, prepared_match, T, config), "margin": margin}
     translation = float(np.linalg.norm(T[:3, 3]))
     refine_m, refine_deg = pose_difference(T_init, T)  # how far ICP moved the coarse estimate
     checks = [
@@ -506,7 +507,73 @@ def _final_checks(prepared_query: PreparedCloud, prepared_match: PreparedCloud, 
     for ok, reason in checks:
         if not ok:
             return rejected(reason, T, yaw_init, **metrics)
+    rival = basin_rival(prepared_query, prepared_match, T, metrics["fitness"], config)
+    if rival is not None:
+        shift, distance, fitness = rival
+        return rejected(f"ambiguous along its weakest direction: ICP from {shift:+.1f} m along it ends {distance:.2f} m "
+                        f"away with fitness {fitness:.3f} (solution {metrics['fitness']:.3f})", T, yaw_init, **metrics)
     return Verification(True, "accepted", T, yaw_init=yaw_init, **metrics)
+
+
+def _structure_metrics(prepared_query: PreparedCloud, prepared_match: PreparedCloud, T: np.ndarray,
+                       config: VerificationConfig) -> dict[str, float]:
+    """Fitness, inlier RMSE and voxel overlap of the query under ``T``, measured on structure (non-ground) points
+    only: the road surface alone lines up for any two places and would pass any threshold."""
+    aligned = prepared_query.xyz @ T[:3, :3].T + T[:3, 3]  # (n, 3) downsampled query in the match frame
+    sq = aligned[prepared_query.structure]
+    sm = prepared_match.xyz[prepared_match.structure]
+    near, _ = prepared_match.structure_tree().query(sq, distance_upper_bound=config.icp_distances[-1])
+    inliers = np.isfinite(near)
+    return {
+        "fitness": float(inliers.mean()) if len(inliers) else 0.0,
+        "inlier_rmse": float(np.sqrt(np.mean(near[inliers] ** 2))) if inliers.any() else float("inf"),
+        "overlap": voxel_overlap(sq, sm, config.overlap_voxel_size),
+    }
+
+
+def weakest_direction(query_points: np.ndarray | PreparedCloud, match_points: np.ndarray | PreparedCloud,
+                      T_match_query: np.ndarray, config: VerificationConfig | None = None) -> np.ndarray:
+    """(3,) unit vector in the query frame along which the registration ``T_match_query`` is least constrained:
+    the largest axis of the translation block of the inverse of its point-to-plane information
+    (:func:`information_from_icp`; rotation marginalised, so a translation that a rotation can absorb counts as weak)."""
+    info = information_from_icp(query_points, match_points, T_match_query, config)
+    w, V = np.linalg.eigh(np.linalg.inv(info)[3:, 3:])
+    return V[:, -1]
+
+
+def basin_rival(query_points: np.ndarray | PreparedCloud, match_points: np.ndarray | PreparedCloud,
+                T_match_query: np.ndarray, fitness: float, config: VerificationConfig | None = None
+                ) -> tuple[float, float, float] | None:
+    """A rival minimum of the registration along its weakest direction, or None.
+
+    ICP (the last two ``icp_distances`` stages, fine clouds) from ``T_match_query`` shifted by +-``basin_shift_m``
+    along :func:`weakest_direction` (in the query frame: ``T @ [I | s v]``). A start that ends more than
+    ``basin_distinct_m`` from the solution with a structure fitness at least ``(1 - min_margin) * fitness`` is a rival:
+    returns (shift, its distance from the solution, its fitness). A start that ends near the solution, or somewhere
+    that fits clearly worse, is none.
+    """
+    config = config or VerificationConfig()
+    if config.basin_shift_m <= 0:
+        return None
+    prepared_query = prepare(query_points, config, "query_points")
+    prepared_match = prepare(match_points, config, "match_points")
+    T = np.asarray(T_match_query, dtype=np.float64)
+    v = weakest_direction(prepared_query, prepared_match, T, config)
+    for shift in (-config.basin_shift_m, config.basin_shift_m):
+        T_i = T.copy()
+        T_i[:3, 3] += T[:3, :3] @ (shift * v)
+        for distance in config.icp_distances[-2:]:
+            T_i = np.asarray(_icp(prepared_query.fine, prepared_match.fine, T_i, distance,
+                                  config.icp_max_iterations).transformation)
+        if not np.isfinite(T_i).all():
+            continue
+        distance_m = pose_difference(T, T_i)[0]
+        if distance_m <= config.basin_distinct_m:
+            continue
+        rival_fitness = _structure_metrics(prepared_query, prepared_match, T_i, config)["fitness"]
+        if rival_fitness >= (1 - config.min_margin) * fitness:
+            return shift, distance_m, rival_fitness
+    return None
 
 
 def refine_on_scans(query_scan: np.ndarray | PreparedCloud, match_scan: np.ndarray | PreparedCloud, T_submaps: np.ndarray,
