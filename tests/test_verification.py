@@ -337,3 +337,32 @@ def test_an_estimate_carried_over_is_the_only_hypothesis(street, match_cloud):
     assert not verify(raycast(street_scene(7), 0.0, 0.0, 0.0), match_cloud, initial=np.eye(4)).accepted
     with pytest.raises(ValueError, match="initial"):
         verify(scan, match_cloud, initial=np.eye(3))
+
+
+def test_rejects_a_registration_that_can_slide_along_a_corridor():
+    """A corridor constrains nothing along its axis: ICP from the solution shifted 1 m along that (weakest) direction
+    stays there with the same fitness, a rival minimum, so the registration is rejected as ambiguous; every other
+    test lets it through (basin_shift_m 0), and with a cross wall at each end the shifted starts come back."""
+    from pgat_slam.verification import refine_on_scans, weakest_direction
+
+    config = CORRIDOR_CONFIG.model_copy(update={"min_overlap": 0.1})  # a 0.8 m grid fills few 1 m overlap voxels
+    match = corridor()
+    T = sensor_pose(0.3, 0.2, 0.05)  # T_match_query
+    query = (match - T[:3, 3]) @ T[:3, :3]
+    v = verify(query, match, config, initial=T)
+    assert not v.accepted
+    assert v.reason.startswith("ambiguous along its weakest direction"), v.reason
+    assert not refine_on_scans(query, match, T, config).accepted  # the same test on keynode scans
+    # the weakest direction is the corridor's axis (match x) seen from the query frame
+    axis = T[:3, :3].T @ np.array([1.0, 0.0, 0.0])
+    assert abs(weakest_direction(query, match, T, config) @ axis) > 0.99
+    assert verify(query, match, config.model_copy(update={"basin_shift_m": 0.0}), initial=T).accepted
+
+    g = 0.8
+    lateral, height = np.arange(-4.0, 4.0, g), np.arange(-1.0, 3.0, g)
+    ends = [np.stack(np.meshgrid([x], lateral, height), -1).reshape(-1, 3) for x in (-12.0, 12.0)]
+    closed = np.vstack([match[np.abs(match[:, 0]) < 12.0], *ends])
+    query = (closed - T[:3, 3]) @ T[:3, :3]
+    v = verify(query, closed, config, initial=T)
+    assert v.accepted, v.reason
+    assert pose_error(T, v.T_match_query)[0] < 0.1
