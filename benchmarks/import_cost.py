@@ -2,6 +2,7 @@
 interpreter, against a bare interpreter in the same invocation, and which heavy libraries it loaded.
 
     python -m benchmarks.import_cost
+    python -m benchmarks.import_cost --overlap [REPEATS]   # does a background thread hide an import?
 
 The target for ``from pgat_slam import Config, LoopCloser`` (what a plug-in user needs) is under 100 MB
 resident and none of torch, open3d, gtsam, rerun loaded.
@@ -57,5 +58,55 @@ def main() -> list[dict]:
     return rows
 
 
+# --overlap: torch imported in a background thread while the main thread imports what a run imports before its
+# first scan (open3d, scipy.spatial, gtsam, matplotlib.figure), against the same imports one after the other, each
+# in a fresh interpreter. A thread hides the import only where one of them releases the GIL: the wall time of
+# "thread" would approach the larger of the two parts instead of their sum, and its CPU seconds exceed its wall.
+OVERLAP_PROBE = """
+import json, resource, sys, threading, time
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+mode = {mode!r}
+t0, c0 = time.perf_counter(), cpu()
+def background():
+    import torch  # noqa: F401
+if mode == "thread":
+    worker = threading.Thread(target=background)
+    worker.start()
+if mode != "torch":
+    import open3d, scipy.spatial, gtsam, matplotlib.figure  # noqa: F401,E401
+if mode == "thread":
+    worker.join()
+elif mode != "others":
+    background()
+print(json.dumps({{"wall_s": time.perf_counter() - t0, "cpu_s": cpu() - c0}}))
+"""
+OVERLAP_MODES = ("torch", "others", "sequential", "thread")
+
+
+def overlap(repeats: int = 5) -> dict:
+    import statistics
+
+    runs = {m: [] for m in OVERLAP_MODES}
+    for r in range(repeats):
+        for mode in OVERLAP_MODES if r % 2 == 0 else OVERLAP_MODES[::-1]:
+            out = subprocess.run([sys.executable, "-c", OVERLAP_PROBE.format(mode=mode)], cwd=REPO, capture_output=True,
+                                 text=True, timeout=300, check=True)
+            runs[mode].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(f"repeat {r + 1}/{repeats} {mode}: {runs[mode][-1]['wall_s']:.2f} s", file=sys.stderr, flush=True)
+    med = {m: {k: statistics.median(x[k] for x in v) for k in ("wall_s", "cpu_s")} for m, v in runs.items()}
+    ratio = statistics.median(t["wall_s"] / s["wall_s"] for t, s in zip(runs["thread"], runs["sequential"]))
+    print(f"{'mode':<12} {'wall [s]':>9} {'CPU [s]':>8} {'CPU/wall':>9}   ({repeats} interleaved repeats, medians)")
+    for m in OVERLAP_MODES:
+        print(f"{m:<12} {med[m]['wall_s']:>9.2f} {med[m]['cpu_s']:>8.2f} {med[m]['cpu_s'] / med[m]['wall_s']:>9.2f}")
+    print(f"thread / sequential wall: {ratio:.2f} (median of per-repeat ratios; a hidden torch import would give about "
+          f"{max(med['torch']['wall_s'], med['others']['wall_s']) / (med['torch']['wall_s'] + med['others']['wall_s']):.2f})")
+    return {"medians": med, "thread_over_sequential": ratio, "runs": runs}
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--overlap"]:
+        overlap(int(sys.argv[2]) if len(sys.argv) > 2 else 5)
+    else:
+        main()
