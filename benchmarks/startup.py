@@ -20,8 +20,8 @@ time to the first registered scan (launch to the end of the first KISS-ICP local
 process registers; a ``sitecustomize`` probe on PYTHONPATH records it, for both tools alike) and, for pgat-slam,
 of its own ``timing_s.wall`` (metrics.json); the speed ratio kiss / tool (median of the per-repeat ratios; 1.0 =
 as fast as kiss_icp_pipeline, the target is >= 0.95) and the extra seconds tool - kiss (median of the per-repeat
-differences; the 5-scan target is <= 2 s). Progress lines go to stderr; results to
-``benchmarks/results/startup.{json,md}``.
+differences; the 5-scan target is <= 2 s). Progress lines go to stderr; results (rewritten after every repeat) to
+``benchmarks/results/NAME.{json,md}`` (``--name``, default startup).
 """
 
 from __future__ import annotations
@@ -188,7 +188,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--variants", default="", help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--kitti", type=Path, default=KITTI, help="the kitti_raw_hdl64_short folder")
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results", help="folder for startup.{json,md}")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results", help="folder for NAME.{json,md}")
+    ap.add_argument("--name", default="startup", help="file stem of the results (default startup)")
     args = ap.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
     variants = [v for v in args.variants.split(",") if v]
@@ -220,16 +221,22 @@ def main(argv: list[str] | None = None) -> dict:
                 result["cases"][case]["runs"][tool].append(row)
                 log(f"repeat {r + 1}/{args.repeats} {case} {tool}: whole {row['wall_s']:.2f} s, first scan "
                     f"{fmt(row['first_scan_s'])} s" + (f", work {row['work_s']:.2f} s" if "work_s" in row else ""))
+            write(result, args.out, args.name, r + 1)  # after every repeat: a run stopped early keeps what it has
     for case, c in result["cases"].items():
-        c["summary"] = summarise(c["runs"])
         for tool, s in c["summary"].items():
             if tool != "kiss":
                 log(f"{case} {tool}: speed vs kiss {fmt(s['speed_vs_kiss'])}x, extra {fmt(s['extra_s'], '+.2f')} s")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "startup.json").write_text(json.dumps(result, indent=1) + "\n")
-    (args.out / "startup.md").write_text(markdown(result))
-    log(f"wrote {args.out / 'startup.json'} and {args.out / 'startup.md'}")
+    log(f"wrote {args.out / (args.name + '.json')} and {args.out / (args.name + '.md')}")
     return result
+
+
+def write(result: dict, out: Path, name: str, repeats_done: int) -> None:
+    result["repeats"] = repeats_done
+    for c in result["cases"].values():
+        c["summary"] = summarise(c["runs"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / f"{name}.md").write_text(markdown(result))
 
 
 if __name__ == "__main__":
