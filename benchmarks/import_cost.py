@@ -3,6 +3,7 @@ interpreter, against a bare interpreter in the same invocation, and which heavy 
 
     python -m benchmarks.import_cost
     python -m benchmarks.import_cost --overlap [REPEATS]   # does a background thread hide an import?
+    python -m benchmarks.import_cost --libraries [REPEATS] # what each library a run imports costs on its own
 
 The target for ``from pgat_slam import Config, LoopCloser`` (what a plug-in user needs) is under 100 MB
 resident and none of torch, open3d, gtsam, rerun loaded.
@@ -105,8 +106,32 @@ def overlap(repeats: int = 5) -> dict:
     return {"medians": med, "thread_over_sequential": ratio, "runs": runs}
 
 
+# --libraries: each library ``pgat-slam run`` imports, alone in a fresh interpreter, against the bare interpreter
+# and against what kiss_icp_pipeline imports before its first scan (its CLI and the PCD reader's open3d).
+LIBRARIES = ("pass", "import kiss_icp.tools.cmd, open3d", "import pipelines.cli", "import pgat_slam.config",
+             "import open3d", "import scipy.spatial", "import gtsam", "import faiss", "import torch",
+             "import pgat_slam.pgat_detector", "import matplotlib.figure")
+
+
+def libraries(repeats: int = 5) -> dict:
+    import statistics
+
+    runs = {s: [] for s in LIBRARIES}
+    for r in range(repeats):
+        for statement in LIBRARIES if r % 2 == 0 else LIBRARIES[::-1]:
+            runs[statement].append(measure(statement))
+        print(f"repeat {r + 1}/{repeats} done", file=sys.stderr, flush=True)
+    med = {s: {k: statistics.median(x[k] for x in v) for k in ("import_s", "rss_mb")} for s, v in runs.items()}
+    print(f"{'statement':<40} {'import [s]':>10} {'RSS [MB]':>9}   ({repeats} interleaved repeats, medians)")
+    for s in LIBRARIES:
+        print(f"{s:<40} {med[s]['import_s']:>10.2f} {med[s]['rss_mb']:>9.1f}")
+    return {"medians": med, "runs": runs}
+
+
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["--overlap"]:
+    if sys.argv[1:2] == ["--libraries"]:
+        libraries(int(sys.argv[2]) if len(sys.argv) > 2 else 5)
+    elif sys.argv[1:2] == ["--overlap"]:
         overlap(int(sys.argv[2]) if len(sys.argv) > 2 else 5)
     else:
         main()
