@@ -3,45 +3,29 @@
 ``profile_config(name, seed, length=None, tiny=False)`` gives the typed configuration of one sequence and
 ``simulate_profile(out_dir, config)`` writes it in the layout ``pgat-slam simulate`` always writes (read back
 by ``open_sequence`` with its ground truth). Each profile names the sensor class whose pipeline config it
-is run with (``SENSOR_CLASS``). The statistics quoted below were measured on ../shared/data/real.
+is run with (``SENSOR_CLASS``). How each profile compares with the real recording it imitates (keyframe
+spacing, rotation between keyframes, structure around the sensor) is in docs/simulator.md.
 
 livox_handheld
-    Imitates a Livox Avia carried by a walking person, keyframes only (as hku1_livox_loop: 314 keyframes,
-    3.4-5.3k points each, 70 x 64 deg seen (1-99 % of azimuth / elevation), keyframes 0.04-0.41 m apart (median
-    0.19 m) and 0.2-0.6 s apart, 2.4-11 deg of rotation between keyframes (median 6.9), pitch swinging by +-20
-    deg, a 63 m loop that returns to its start). Here: a rosette of 5400 rays in a 70.4 x 66 deg field of view
-    at 1.5 m height, starting from standing still, walking 0.5-1.3 m/s with a keyframe every 0.3-0.5 s (0.2-0.55
-    m), looking left and right and pitching (2-11 deg between keyframes, 5-95 %, median about 6; the change of
-    that rotation from one keyframe to the next, which a constant-velocity guess misses, has a median of 4.5-6
-    deg, hku1 5.2), slowing in corners and looking where it turns, once around a campus loop with an indoor
-    passage, and up to 8 m past the start (the revisit). 60-150 m walks; default 100 m.
+    A Livox Avia carried by a walking person, keyframes only (like hku1_livox_loop): a rosette of 5400 rays in a
+    70.4 x 66 deg field of view at 1.5 m height, starting from standing still, walking 0.5-1.3 m/s with a keyframe
+    every 0.3-0.5 s, looking left and right and pitching, slowing in corners and looking where it turns, once
+    around a campus loop with an indoor passage, and up to 8 m past the start (the revisit). 60-150 m walks;
+    default 100 m.
 ouster_keyframes
-    Imitates an Ouster OS1-64 on a car, keyframes only (as mulran_riverside02_ouster: 281 keyframes, about 13k
-    points each after the recording's thinning, 360 deg x +-16 deg, median 6 m apart with 16 % of the gaps over
-    15 m and up to 63 m, median 0.5 s apart with stops of 16-21 s). Here: 64 beams over +-16.6 deg, 1024 columns
-    thinned at random to 30 % (about 10-16k points), 1.9 m mount, a keyframe every 6 m (log-normal) or sooner
-    after 15 deg of turning (so at most about 17 deg between keyframes), 20 % of them followed by a 15-60 m gap
-    (about 10 % of all gaps end up over 15 m), a 10-25 s stop every 500 m on average, driving at up to 17 m/s (15 m
-    corner arcs, entered along clothoids as in every car profile) in a town of 60-85 m blocks whose route revisits
-    streets in both directions. Default 1 km (about 115 keyframes, 20 MB).
+    An Ouster OS1-64 on a car, keyframes only (like mulran_riverside02_ouster): 64 beams over +-16.6 deg, 1024
+    columns thinned at random to 30 %, 1.9 m mount, a keyframe every 6 m (log-normal) or sooner after 15 deg of
+    turning, 20 % of them followed by a 15-60 m gap, a 10-25 s stop every 500 m on average, driving at up to
+    17 m/s (15 m corner arcs, entered along clothoids as in every car profile) in a town of 60-85 m blocks whose
+    route revisits streets in both directions; the town is the simulator's default one (an open field band, no
+    buildings along the outer side of the outer streets). Default 1 km.
 hdl64_car
-    The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz, 40-50k points, like
-    KITTI), steering like a car (corners along clothoids: the yaw rate, up to 3.1 deg per scan as KITTI's 3.4-4.2,
-    changes by at most 0.37 deg per scan, KITTI's by at most 0.76), in a town of 45-60 m blocks so that a 0.5 km
-    route revisits streets (a lap is about 420 m; then the first street again, same direction). The town is
+    The simulator's own HDL-64E car (the default LiDAR and drive: every scan at 10 Hz), steering like a car
+    (corners along clothoids, the yaw rate's change bounded by ``route.max_yaw_accel_dps2``), in a town of 45-60 m
+    blocks so that a 0.5 km route revisits streets (then the first street again, same direction). The town is
     furnished like KITTI's residential streets: one lane each way, cars parked along both kerbs, trees along every
-    street, buildings on both sides of every street (also the outer ones), no open field band. Measured by
-    ``python -m benchmarks.scene_realism`` (per scan, BEV columns with 2 m of something upright within 20 m, 5th /
-    25th / 50th percentile; read from BEV images as KITTI 05 / 06 allow): KITTI 05 148 / 256 / 306, 06 145 / 190 /
-    223, this town 91-108 / 124-163 / 167-190, the town before it was furnished 0-62 / 8-71 / 45-86, where
-    KISS-ICP's heading drifted 6.5-7.7 deg in 500 m (1.2-1.4 deg in 1 km here). Still sparser than KITTI; counted
-    from the points, KITTI's raw and loop-pair scans 199 / 244 / 273, this town 71-81 / 108-112 / 126-153.
-    Default 500 m (about 650 scans, 430 MB); the development suite drives 1 km.
-
-The ouster_keyframes profile keeps the unfurnished town. Its one real recording, riverside, lies between the two
-(counted from the points, tall columns 5 / 30 / 156 against 0-26 / 4-61 / 39-78 unfurnished and 114-135 /
-141-156 / 165-186 furnished); in the furnished town the keyframe odometry drifted 23-27 m on two of three seeds
-(benchmarks/results/suite_ouster_furnished_town), against 1.4-2.3 m in its own.
+    street, buildings on both sides of every street (also the outer ones), no open field band. Default 500 m;
+    the development suite drives 1 km.
 """
 
 from __future__ import annotations
