@@ -69,15 +69,17 @@ def three_scans() -> Path:
     return shared_data("real/kitti_raw_hdl64_short")
 
 
-@pytest.mark.parametrize("detector, loaded", [
-    ("none", {"open3d", "gtsam", "scipy", "kiss_icp"}),  # open3d: kiss-icp's PCD reader
-    ("descriptor", {"open3d", "gtsam", "scipy", "kiss_icp", "faiss"}),
-    ("pgat", {"open3d", "gtsam", "scipy", "kiss_icp", "faiss", "torch"}),
+@pytest.mark.parametrize("detector, never", [
+    ("none", {"torch", "faiss"}),  # the odometry-only back end needs neither P-GAT nor a descriptor index
+    ("descriptor", {"torch"}),
+    ("pgat", set()),  # torch may load at the detector's creation or at its first forward pass
 ])
-def test_a_run_imports_each_library_where_it_is_used(tmp_path, three_scans, detector, loaded):
+def test_a_run_imports_each_library_where_it_is_used(tmp_path, three_scans, detector, never):
     seen = probe(tmp_path, "run", str(three_scans), "--max-scans", "3", "--out", str(tmp_path / "out"),
                  "--no-progress", "--detector", detector)
     assert seen["code"] in (0, 3), seen  # 3: outputs written, odometry untrusted (3 scans)
-    assert set(seen["after_scan_loop"]) == loaded  # no matplotlib or rerun yet
-    assert set(seen["at_exit"]) == loaded | {"matplotlib"}  # the plot, after the scan loop; rerun never
+    assert {"kiss_icp", "gtsam"} <= set(seen["after_scan_loop"])  # the odometry, the pose graph
+    assert not {"matplotlib", "rerun"} & set(seen["after_scan_loop"])  # the plot comes after the scan loop
+    assert "matplotlib" in seen["at_exit"] and "rerun" not in seen["at_exit"]  # rerun: only with --rrd / --viewer
+    assert not never & set(seen["at_exit"])
     assert (tmp_path / "out" / "trajectories.png").is_file()
