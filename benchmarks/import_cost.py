@@ -5,6 +5,8 @@ interpreter, against a bare interpreter in the same invocation, and which heavy 
     python -m benchmarks.import_cost --overlap [REPEATS]   # does a background thread hide an import?
     python -m benchmarks.import_cost --libraries [REPEATS] # what each library a run imports costs on its own
 
+(the last two also write benchmarks/results/import_cost_{overlap,libraries}.json)
+
 The target for ``from pgat_slam import Config, LoopCloser`` (what a plug-in user needs) is under 100 MB
 resident and none of torch, open3d, gtsam, rerun loaded.
 """
@@ -103,7 +105,7 @@ def overlap(repeats: int = 5) -> dict:
         print(f"{m:<12} {med[m]['wall_s']:>9.2f} {med[m]['cpu_s']:>8.2f} {med[m]['cpu_s'] / med[m]['wall_s']:>9.2f}")
     print(f"thread / sequential wall: {ratio:.2f} (median of per-repeat ratios; a hidden torch import would give about "
           f"{max(med['torch']['wall_s'], med['others']['wall_s']) / (med['torch']['wall_s'] + med['others']['wall_s']):.2f})")
-    return {"medians": med, "thread_over_sequential": ratio, "runs": runs}
+    return save("import_cost_overlap", {"medians": med, "thread_over_sequential": ratio, "runs": runs})
 
 
 # --libraries: each library ``pgat-slam run`` imports, alone in a fresh interpreter, against the bare interpreter
@@ -125,7 +127,18 @@ def libraries(repeats: int = 5) -> dict:
     print(f"{'statement':<40} {'import [s]':>10} {'RSS [MB]':>9}   ({repeats} interleaved repeats, medians)")
     for s in LIBRARIES:
         print(f"{s:<40} {med[s]['import_s']:>10.2f} {med[s]['rss_mb']:>9.1f}")
-    return {"medians": med, "runs": runs}
+    return save("import_cost_libraries", {"medians": med, "runs": runs})
+
+
+def save(name: str, result: dict) -> dict:
+    """``result`` with the machine and the command, written to benchmarks/results/NAME.json."""
+    from benchmarks.common import machine_info
+
+    result = {"command": "python -m benchmarks.import_cost " + " ".join(sys.argv[1:]), "machine": machine_info(), **result}
+    path = REPO / "benchmarks" / "results" / f"{name}.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {path}", file=sys.stderr)
+    return result
 
 
 if __name__ == "__main__":
