@@ -12,7 +12,8 @@ Tools: ``kiss`` = ``kiss_icp_pipeline DATA -n N`` (its defaults, in a scratch wo
 writes its results/); ``pgat`` = ``pgat-slam run DATA --max-scans N --out SCRATCH --overwrite`` (its defaults).
 ``--variants`` adds configurations of pgat-slam that take one cost away, to attribute the gap (none is a
 default): ``child`` (``odometry.process: child``), ``descriptor`` (``--detector descriptor``: no torch),
-``noplot`` (``output.plot: false``: no matplotlib).
+``noplot`` (``output.plot: false``: no matplotlib). ``--tree DIR`` adds ``tree``: ``pgat-slam run`` with its
+defaults from another checkout (DIR first on PYTHONPATH: a candidate change against this one, in one invocation).
 
 Each repeat runs every tool once on every case, the order reversed on odd repeats (so a drift of the machine's
 load does not favour one tool). Reported: medians of the wall time of the whole process (launch to exit), of the
@@ -107,7 +108,7 @@ def commands(case: str, data: Path, scans: int | None, scratch: Path, tools: lis
     for tool in tools:
         if tool == "kiss":
             continue
-        args, yaml = ([], None) if tool == "pgat" else VARIANTS[tool]
+        args, yaml = ([], None) if tool in ("pgat", "tree") else VARIANTS[tool]
         cmd = [pgat, "run", str(data), "--out", str(scratch / f"{case}_{tool}"), "--overwrite", *args,
                *(["--max-scans", str(scans)] if scans else [])]
         if yaml is not None:
@@ -118,11 +119,11 @@ def commands(case: str, data: Path, scans: int | None, scratch: Path, tools: lis
     return out
 
 
-def run_once(cmd: list[str], scratch: Path, probe_dir: Path, metrics: Path | None) -> dict:
+def run_once(cmd: list[str], scratch: Path, probe_dir: Path, metrics: Path | None, tree: Path | None = None) -> dict:
     stamp = scratch / "first_scan.txt"
     stamp.unlink(missing_ok=True)
-    env = dict(os.environ, PGAT_STARTUP_PROBE=str(stamp),
-               PYTHONPATH=os.pathsep.join([str(probe_dir), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    path = [str(probe_dir), *([str(tree)] if tree else []), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = dict(os.environ, PGAT_STARTUP_PROBE=str(stamp), PYTHONPATH=os.pathsep.join(path))
     cwd = scratch / "cwd"
     cwd.mkdir(exist_ok=True)
     t0 = time.time()
@@ -179,6 +180,8 @@ def markdown(result: dict) -> str:
     lines += ["", "speed vs kiss: kiss_icp_pipeline's whole-process time over the tool's, per repeat, median. "
               "extra: the tool's whole-process time minus kiss_icp_pipeline's, per repeat, median. "
               "pgat = `pgat-slam run` with its defaults; other rows take one cost away (benchmarks/startup.py)."]
+    if result.get("tree"):
+        lines.append(f"tree = `pgat-slam run` with its defaults from {result['tree']['path']} at {result['tree']['commit']}.")
     return "\n".join(lines) + "\n"
 
 
@@ -189,6 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--variants", default="", help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--kitti", type=Path, default=KITTI, help="the kitti_raw_hdl64_short folder")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results", help="folder for NAME.{json,md}")
+    ap.add_argument("--tree", type=Path, default=None, help="another checkout, run as the tool 'tree'")
     ap.add_argument("--name", default="startup", help="file stem of the results (default startup)")
     args = ap.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
@@ -196,11 +200,13 @@ def main(argv: list[str] | None = None) -> dict:
     for name in cases + variants:
         if name not in CASES and name not in VARIANTS:
             raise SystemExit(f"unknown case or variant '{name}'")
-    tools = ["kiss", "pgat", *variants]
+    tools = ["kiss", "pgat", *variants, *(["tree"] if args.tree else [])]
     machine = machine_info()
     data = {"kitti": args.kitti, "sim": sim_sequence() if "sim150" in cases else None}
     result = {"command": "python -m benchmarks.startup " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "machine": machine, "repeats": args.repeats, "cases": {}}
+              "machine": machine, "repeats": args.repeats, "cases": {},
+              "tree": None if args.tree is None else {"path": str(args.tree), "commit": subprocess.run(
+                  ["git", "rev-parse", "--short", "HEAD"], cwd=args.tree, capture_output=True, text=True).stdout.strip()}}
     with tempfile.TemporaryDirectory(prefix="pgat-startup-") as tmp:
         scratch = Path(tmp)
         probe_dir = scratch / "probe"
@@ -217,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
             order = [(case, tool) for case in cases for tool in tools]
             for case, tool in order if r % 2 == 0 else order[::-1]:
                 metrics = None if tool == "kiss" else scratch / f"{case}_{tool}" / "metrics.json"
-                row = run_once(plan[case][tool], scratch, probe_dir, metrics)
+                row = run_once(plan[case][tool], scratch, probe_dir, metrics, args.tree if tool == "tree" else None)
                 result["cases"][case]["runs"][tool].append(row)
                 log(f"repeat {r + 1}/{args.repeats} {case} {tool}: whole {row['wall_s']:.2f} s, first scan "
                     f"{fmt(row['first_scan_s'])} s" + (f", work {row['work_s']:.2f} s" if "work_s" in row else ""))
