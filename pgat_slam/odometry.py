@@ -548,9 +548,14 @@ class Odometry:
         c = self.config.priors
         t = last_delta[:2, 3]
         norm = float(np.linalg.norm(t))
-        if dt is None or not self._last_dt or norm < 0.1:
+        if norm < 0.1:
             return []
-        reach = min(norm * dt / self._last_dt, self.config.data.max_range)
+        if dt is None and self._frame_mode():  # no time step: the gap may be as long as the sensor sees
+            reach = self.config.data.max_range
+        elif dt is None or not self._last_dt:
+            return []
+        else:
+            reach = min(norm * dt / self._last_dt, self.config.data.max_range)
         return [t / norm * d for d in np.arange(c.coarse_max_shift_m, reach + c.coarse_max_shift_m / 2,
                                                  c.coarse_max_shift_m)]
 
@@ -558,9 +563,15 @@ class Odometry:
         """Whether ``step`` (4, 4) runs backwards along the previous step's direction beyond ``max_reverse_mps``."""
         bound = self.config.priors.max_reverse_mps
         t = last_delta[:3, 3]
-        if bound is None or dt is None or np.linalg.norm(t) < 0.5:
+        if bound is None or np.linalg.norm(t) < 0.5:
             return False
-        return float(-step[:3, 3] @ t / np.linalg.norm(t)) > bound * dt + 1.0
+        if dt is None:  # no time step: never further back than one typical recent step
+            if not self._frame_mode() or len(self._trusted_sizes) < MIN_INLIER_HISTORY:
+                return False
+            back = float(np.median([m for m, _ in self._trusted_sizes])) + 1.0
+        else:
+            back = bound * dt + 1.0
+        return float(-step[:3, 3] @ t / np.linalg.norm(t)) > back
 
     def _align(self, source: np.ndarray, prior: np.ndarray, sigma: float) -> np.ndarray:
         """KISS-ICP's registration of ``source`` (N, 3) against the local map from ``prior`` (4, 4)."""
@@ -618,6 +629,10 @@ class Odometry:
             return h.frame_step_growth * m + h.step_slack_m, h.frame_step_growth * deg + h.step_slack_deg
         return h.max_speed_mps * dt + h.step_slack_m, h.max_turn_rate_dps * dt + h.step_slack_deg
 
+    def _frame_mode(self) -> bool:
+        """Whether steps without a time step are judged from the frames themselves (health.frame_step_growth)."""
+        return self.config.health.frame_step_growth is not None
+
     def _plausible(self, step: np.ndarray, bounds) -> tuple[bool, float]:
         """Whether a step fits the bounds, and its largest ratio to them."""
         if bounds is None:
@@ -662,6 +677,7 @@ class Odometry:
         h, health = self.config.health, self.health
         tol = 1.5 * self._voxel  # registration points are 1.5 voxels apart
         bounds = self._bounds(dt)
+        frame_bounds = dt is None and bounds is not None
         sample = self._sample(source)
         step = np.linalg.inv(last_pose) @ pose
         ok_motion, ratio = self._plausible(step, bounds)
@@ -713,7 +729,9 @@ class Odometry:
             ok_motion, ratio = self._plausible(step, bounds)
             share, s_share, ok_inliers = inliers(pose)
             fit = None if map_fit is None else map_fit(pose)
-            ok = ok_motion and ok_inliers and fits(fit)
+            # a bound read from the frames sends a long step to the search, but does not fail the one that fits
+            # best (a keyframe after a gap): only the evidence of the scan itself does
+            ok = (ok_motion or frame_bounds) and ok_inliers and fits(fit)
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
             elif not ok and dt is None and h.frame_step_growth is not None:
@@ -791,6 +809,9 @@ class Odometry:
             candidates = [c for c in candidates if c[2] >= floor]
         named = [(c[0], c[1]) for c in candidates]
         plausible = [c for c in candidates if c[3] <= 1.0]
+        if not plausible and dt is None:  # bounds read from the frames: the candidate that fits the map best
+            best = max(candidates, key=lambda c: c[2])
+            return best[1], best[0], False, named
         if not plausible:  # nothing fits the motion bounds: the least implausible step
             best = min(candidates, key=lambda c: c[3])
             return best[1], best[0], False, named
