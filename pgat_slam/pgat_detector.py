@@ -41,20 +41,24 @@ the baseline of ``benchmarks/pgat_latency.py --no-cache``.
 
 from __future__ import annotations
 
+import functools
+import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-import torch
 
 from pgat_slam.descriptors import yaw_search
 from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
-from pgat_slam.model import PGAT, load_checkpoint
+from pgat_slam.lazy import LazyModule
 from pgat_slam.types import LoopCandidate
+
+torch = LazyModule("torch")  # with the model, at the first forward pass (a short run never needs it)
 
 if TYPE_CHECKING:  # annotations only: pgat_slam.config checks detector names against pgat_slam.detectors
     from pgat_slam.config import Config
+    from pgat_slam.model import PGAT
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small_residual.pt"  # warm-started from pgat_sim_small.pt (its card)
@@ -79,6 +83,36 @@ def default_checkpoint() -> Path | None:
     return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
 
 
+def _torch_mode(mode: str):
+    """``torch.<mode>()`` around a method, entered when it is called (torch is imported on first use)."""
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapped(self, *args, **kwargs):
+            self.model  # noqa: B018  (loaded outside the mode: weights made in inference mode are inference tensors)
+            with getattr(torch, mode)():
+                return fn(self, *args, **kwargs)
+        return wrapped
+    return decorate
+
+
+def card_fits(config: Config) -> bool:
+    """True when the checkpoint's JSON card (beside it) says it was trained for this configuration (encoder,
+    descriptor dim, window); the model can then load at the first forward pass. False (no card, or a mismatch):
+    load it now, so that a mismatch is refused before the run, with load_detector_model's message."""
+    d = config.detector
+    path = d.pgat.checkpoint or default_checkpoint()
+    card = Path(path).with_suffix(".json") if path is not None else None
+    if card is None or not card.is_file():
+        return False
+    try:
+        meta = json.loads(card.read_text())
+        trained = float(meta["train_config"]["max_travel"])
+        return (meta["encoder"] == config.descriptor.encoder and int(meta["descriptor_dim"]) == config.descriptor.dim
+                and math.isclose(trained, d.pgat.window_m, rel_tol=1e-6))
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def load_detector_model(config: Config) -> PGAT:
     """The model of ``detector.pgat.checkpoint`` (or the shipped one), refused unless it was trained for this
     configuration: the same encoder and descriptor dim, and subgraphs of ``detector.pgat.window_m`` of travel."""
@@ -87,6 +121,8 @@ def load_detector_model(config: Config) -> PGAT:
     if path is None:
         raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "
                          "train one with `pgat-slam train` and pass detector.pgat.checkpoint")
+    from pgat_slam.model import load_checkpoint
+
     model, meta = load_checkpoint(path, map_location=d.pgat.device, descriptor_dim=config.descriptor.dim,
                                   encoder=config.descriptor.encoder)
     trained = (meta.get("train_config") or {}).get("max_travel")
@@ -123,32 +159,55 @@ def best_by_average(sums: dict[tuple[int, int], list[float]], done: set[tuple[in
 class PGATDetector(LoopDetector):
     name = "pgat"
 
-    def __init__(self, model: PGAT, *, window_m: float = 100.0, exclude_recent_m: float = 60.0, shortlist_k: int = 8,
+    def __init__(self, model: PGAT | None = None, *, loader: Callable[[], PGAT] | None = None, window_m: float = 100.0, exclude_recent_m: float = 60.0, shortlist_k: int = 8,
                  min_probability: float = 0.8, max_candidates: int = 3, device: str = "cpu", keep_attention: bool = True,
                  cache: bool = True, base: DescriptorDetector | None = None):
-        self.model = model.to(device).eval()
+        if (model is None) == (loader is None):
+            raise ValueError("give a model or a loader, not both")
+        self._device_name = device
+        self._model = None if model is None else model.to(device).eval()
+        self._loader = loader
         self.base = base  # the base descriptor detector whose candidates are kept (union), or None
         self.window_m = window_m
         self.exclude_recent_m = exclude_recent_m
         self.shortlist_k = shortlist_k
         self.min_probability = min_probability
         self.max_candidates = max_candidates
-        self.device = torch.device(device)
         self.keep_attention = keep_attention
         self.cache = cache
         self.reset()
+
+    @property
+    def model(self) -> PGAT:
+        """The P-GAT model, loaded on first use where the detector was made with a loader."""
+        if self._model is None:
+            self._model = self._loader().to(self._device_name).eval()
+        return self._model
+
+    @model.setter
+    def model(self, model: PGAT) -> None:
+        self._model = model
+
+    @property
+    def device(self):
+        return torch.device(self._device_name)
 
     @classmethod
     def from_config(cls, config: Config, model: PGAT | None = None, keep_attention: bool = True,
                     cache: bool = True) -> PGATDetector:
         """The detector ``config.detector`` describes, around ``model`` or the configured checkpoint's."""
         d = config.detector
+        loader = None
         if model is None:
-            if d.pgat.threads > 0:
-                torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
-            model = load_detector_model(config)
+            def loader() -> PGAT:
+                if d.pgat.threads > 0:
+                    torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
+                return load_detector_model(config)
+
+            if not card_fits(config):
+                model, loader = loader(), None
         base = DescriptorDetector.from_config(config) if d.pgat.candidates == "union" else None
-        return cls(model, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
+        return cls(model, loader=loader, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
                    min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
                    keep_attention=keep_attention, cache=cache, base=base)
 
@@ -307,7 +366,7 @@ class PGATDetector(LoopDetector):
             sims[r], idx[r] = s[:k], j[:k]
         return sims, idx
 
-    @torch.inference_mode()
+    @_torch_mode("inference_mode")
     def _score_cached(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
         """``_score`` through ``PGAT.prepare`` (query window once, database windows kept) and ``PGAT.match``."""
         def tensors(rows: list[np.ndarray], positions: list[np.ndarray]):
@@ -362,7 +421,7 @@ class PGATDetector(LoopDetector):
         attention = {k: v.cpu().numpy() for k, v in out.items() if k.startswith(("intra", "inter"))}
         return probs, attention
 
-    @torch.no_grad()
+    @_torch_mode("no_grad")
     def _score(self, db: KeynodeDatabase, window: np.ndarray, windows: list[tuple[int, int]]):
         """One batched forward pass: the query window against every database window -> list of (N, M_l)."""
         pa, da, ma = stack_subgraphs(db, [window] * len(windows), self.device)
