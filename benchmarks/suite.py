@@ -548,13 +548,21 @@ def run_suite(quick: bool = False, only: list[str] | None = None, kiss_slam_pyth
                               "odometry_health") or {}).get("trusted") is False],
                           "false_alarms": [r["name"] for r in results if any("false alarm" in f for f in r["flags"])],
                           "missed": [r["name"] for r in results if any("not flagged" in f for f in r["flags"])]}}
-    stem = "suite" + ("_quick" if quick else "") + (f"_only_{'+'.join(only)}" if only else "")
+    stem = "suite" + ("_quick" if quick else "") + (f"_only_{_only_name(only)}" if only else "")
     out = Path(out)
     write_json_atomic(out / f"{stem}.json", report)
     write_text_atomic(out / f"{stem}.md", to_markdown(report))
     plot_ate(results, out / f"{stem}.png", f"ATE per sequence{' (--quick)' if quick else ''}: pgat-slam vs KISS-SLAM")
     report["files"] = [str(out / f"{stem}.{ext}") for ext in ("json", "md", "png")]
     return report
+
+
+def _only_name(only: list[str]) -> str:
+    """The file-name part of ``--only``: the names joined, or for a long list the first, the count and a hash."""
+    joined = "+".join(only)
+    if len(joined) <= 80:
+        return joined
+    return f"{only[0]}+{len(only) - 1}more-{_hash(sorted(only))}"
 
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)

@@ -112,3 +112,9 @@ def test_one_tiny_row_end_to_end(tmp_path, monkeypatch):
     row_obj = next(r for r in suite.suite_rows(quick=False) if r.name == "sim_hdl64_car_s0")
     assert suite.simulated_sequence(row_obj, tmp_path / "cache" / "suite") == sims[0]
     assert (sims[0] / "pgat_sim.json").stat().st_mtime_ns == stamp
+
+
+def test_a_long_only_list_still_names_a_short_file():
+    names = [f"sim_ouster_keyframes_s{k}_notimes" for k in range(8)]
+    stem = suite._only_name(names)
+    assert len(stem) < 100 and stem.startswith(names[0]) and suite._only_name(names[:2]) == "+".join(names[:2])
