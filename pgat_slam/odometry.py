@@ -685,9 +685,7 @@ class Odometry:
         recent_structure = self._recent(self._structure_inliers)
         # after a time gap the scan overlaps the previous one less however right its pose is, so a low share there
         # is no sign of failure; the step bounds still apply
-        # without a time step, a step beyond the frame bound is a gap when a coarse alignment to the previous scan
-        # (its own evidence, no motion model) put it there
-        gap = self._is_gap(dt) or (dt is None and not ok_motion and self.last_prior.startswith("coarse"))
+        gap = self._is_gap(dt)
         # the share of all points is mostly ground, which fits under a wrong heading too (a corner whose turn the
         # constant velocity missed keeps most of it); the share of the structure above the ground collapses
         structure = self._sample(self._scan_structure(source))
