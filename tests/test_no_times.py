@@ -148,3 +148,26 @@ def test_a_walk_without_times_reads_the_odometry_it_reads_with_regular_times(tmp
     assert runs["regular"]["times"]["source"] == "file" and runs["none"]["times"]["source"] == "none"
     a, b = (runs[k]["trajectories"]["odometry"]["ate_m"] for k in ("regular", "none"))
     assert abs(a - b) <= max(0.05, 0.2 * a), (a, b)
+
+
+def test_without_times_the_gap_search_reaches_the_sensor_range_and_no_guess_runs_far_back():
+    """Keyframe data without times: the coarse search looks as far ahead as the sensor sees (a gap of any length),
+    and a guess may not land further behind than one typical recent step."""
+    from pgat_slam.odometry import Odometry, OdometryConfig
+
+    cfg = OdometryConfig(data={"max_range": 80.0}, priors={"mode": "always", "coarse_max_shift_m": 30.0})
+    odo = Odometry(cfg)
+    step = np.eye(4)
+    step[0, 3] = 6.0  # the previous keyframe step: 6 m forward
+    centers = odo._gap_centers(step, None)
+    assert [round(float(c[0])) for c in centers] == [30, 60, 90] and all(abs(c[1]) < 1e-9 for c in centers)
+    assert odo._reverses(np.eye(4), step, None) is False  # no history yet: no bound
+    odo._trusted_sizes = [(6.0, 1.0)] * 10
+    back = np.eye(4)
+    back[0, 3] = -8.0  # 8 m behind: more than one typical step (6 m) + 1 m
+    assert odo._reverses(back, step, None)
+    back[0, 3] = -5.0
+    assert not odo._reverses(back, step, None)
+    off = Odometry(OdometryConfig(data={"max_range": 80.0}, priors={"mode": "always"},
+                                  health={"frame_step_growth": None}))
+    assert off._gap_centers(step, None) == []  # the frame reasoning off: as before, no gap search without times
