@@ -734,7 +734,7 @@ class Odometry:
             ok = (ok_motion or frame_bounds) and ok_inliers and fits(fit)
             if not ok and first_motion_ok:  # no candidate passes: replace KISS-ICP's own result only to fix motion
                 (pose, share, s_share), chosen = first, "velocity"
-            elif not ok and dt is None and h.frame_step_growth is not None:
+            elif not ok and frame_bounds:
                 # bounds read from the frames are a guess, not physics: the candidate that fits the map best
                 score = self._map_score(source, last_pose)
                 chosen, pose = max(candidates, key=lambda c: score(c[1]))
@@ -786,7 +786,7 @@ class Odometry:
         priors = {"identity": last_pose}
         if dt is not None and self._last_dt:
             priors["velocity_x_dt"] = last_pose @ scale_motion(last_delta, min(dt / self._last_dt, 10.0))
-        elif dt is None and h.frame_step_growth is not None:  # no time step: the previous step shorter and longer
+        elif dt is None and self._frame_mode():  # no time step: the previous step shorter and longer
             for s in FRAME_VELOCITY_SCALES:
                 priors[f"velocity_x{s:g}"] = last_pose @ scale_motion(last_delta, s)
         for y in h.yaw_search_deg:

@@ -28,8 +28,7 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pgat_slam.output_folder import (MARKER, OutputExistsError, OutputFolderError, _relation, _resolved,
-                                     check_output, partial_path)
+from pgat_slam.output_folder import MARKER, OutputExistsError, OutputFolderError, _resolved, check_output
 
 PNG_SOFTWARE = "pgat-slam"  # the PNG tEXt 'Software' value of every figure pgat-slam writes
 YAML_HEADER = "# written by pgat-slam"  # first line of a configuration file pgat-slam writes
@@ -320,5 +319,5 @@ def claim_outputs(outputs: list[Output], inputs: list[Input], overwrite: bool) -
     return locks
 
 
-__all__ = ["Input", "MARKER", "Output", "OutputLocks", "PNG_SOFTWARE", "YAML_HEADER", "JSON_KEY", "check_paths",
-           "claim_outputs", "lock_path", "partial_file", "partial_path", "written_by_pgat_slam"]
+__all__ = ["Input", "Output", "OutputLocks", "PNG_SOFTWARE", "YAML_HEADER", "JSON_KEY", "check_paths",
+           "claim_outputs", "lock_path", "partial_file", "pgat_slam_kind", "written_by_pgat_slam"]

@@ -4,8 +4,8 @@ Every folder pgat-slam writes is built in a hidden staging folder beside it (``.
 renamed into place when done; it holds a marker file (``.pgat-slam-output``). The rules:
 
 - a folder is replaced (``--overwrite``, ``demo``) only when it holds the marker: pgat-slam wrote it;
-- the output folder is never the current folder, the input sequence, the reference's folder, nor a folder
-  holding one of them, nor a folder inside the input sequence;
+- the output folder is never the current folder nor a folder holding it (its relations to the inputs:
+  ``pgat_slam.output_files``);
 - staging folders are removed on any exit; those of processes that are gone are removed by the next run
   (when they hold the marker) or reported (when they do not);
 - a run that did not finish is published as ``OUT.partial/`` with an ``INCOMPLETE`` file, never as ``OUT``.
@@ -58,9 +58,10 @@ def is_ours(folder: Path) -> bool:
     return (Path(folder) / MARKER).is_file()
 
 
-def check_output(out_dir: Path | str, overwrite: bool, sequence: Path | str | None = None,
-                 reference: Path | str | None = None, option: str = "--out", marker: str = MARKER) -> Path:
+def check_output(out_dir: Path | str, overwrite: bool, option: str = "--out", marker: str = MARKER) -> Path:
     """Refuse an output folder that would replace or mix with what pgat-slam did not write; returns it resolved.
+    Its relations to the command's inputs (the sequence, the reference, ...) are checked by
+    ``pgat_slam.output_files.check_paths``, with every other output path.
 
     ``marker``: the file whose presence in a non-empty ``out_dir`` shows that pgat-slam wrote it."""
     given = out_dir
@@ -69,16 +70,6 @@ def check_output(out_dir: Path | str, overwrite: bool, sequence: Path | str | No
     if _relation(out, cwd) in ("is", "holds"):
         raise OutputFolderError(f"{option} {given} is the current folder or holds it; choose a new folder such as "
                                 f"results/run")
-    if sequence is not None:
-        seq = _resolved(sequence)
-        how = _relation(out, seq)
-        if how is not None:
-            raise OutputFolderError(f"{option} {given} {how} the input sequence {sequence}; choose a folder outside it")
-    if reference is not None:
-        ref_dir = _resolved(reference).parent
-        how = _relation(out, ref_dir)
-        if how in ("is", "holds"):
-            raise OutputFolderError(f"{option} {given} {how} the reference's folder {ref_dir}; choose another folder")
     if out.exists() and not out.is_dir():
         raise OutputFolderError(f"{option} {given} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
