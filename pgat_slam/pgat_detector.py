@@ -197,15 +197,17 @@ class PGATDetector(LoopDetector):
                     cache: bool = True) -> PGATDetector:
         """The detector ``config.detector`` describes, around ``model`` or the configured checkpoint's."""
         d = config.detector
-        loader = None
-        if model is None:
-            def loader() -> PGAT:
-                if d.pgat.threads > 0:
-                    torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
-                return load_detector_model(config)
 
-            if not card_fits(config):
-                model, loader = loader(), None
+        def load() -> PGAT:
+            if d.pgat.threads > 0:
+                torch.set_num_threads(d.pgat.threads)  # process-wide: small batches run fastest on one thread
+            return load_detector_model(config)
+
+        loader = None
+        if model is None and card_fits(config):
+            loader = load  # at the first forward pass
+        elif model is None:
+            model = load()  # now: a checkpoint that does not fit is refused before the run
         base = DescriptorDetector.from_config(config) if d.pgat.candidates == "union" else None
         return cls(model, loader=loader, window_m=d.pgat.window_m, exclude_recent_m=d.exclude_recent_m, shortlist_k=d.pgat.shortlist_k,
                    min_probability=d.pgat.min_probability, max_candidates=d.max_candidates, device=d.pgat.device,
