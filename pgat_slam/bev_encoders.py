@@ -5,9 +5,9 @@ sensor, 0.4 m pixels (about +-30 m). The cloud is voxelised at 0.4 m; a pixel co
 of its vertical column, capped at 10, counts <= 1 set to 0 (this removes flat ground), scaled so the
 image maximum is 255 (``np.rint``, which reproduces the stored values 26, 51, 76, ...). Row index grows
 with -x (sensor forward is up), column index grows with -y (sensor left is left): pixel (r, c) is at
-x = (75 - r) * 0.4, y = (75 - c) * 0.4. Checked against the KITTI ground-truth poses: warping frame j
-into frame i with this convention overlaps occupied pixels 51-63 % of the time on straights and turns,
-the three mirrored conventions 6-44 % (05: frames 100/110, 530/540, 527/543).
+x = (75 - r) * 0.4, y = (75 - c) * 0.4. The convention was checked against the KITTI ground-truth poses:
+frames warped into each other with it overlap in their occupied pixels far more than with any of the three
+mirrored conventions (docs/results/kitti_bev.md, "Notes carried from the code").
 
 Encoders (registered with ``register_encoder`` when this module is imported, which ``make_encoder`` does
 for a name starting with "bev"). ``encode(points)`` rasterises a LiDAR cloud into the format above,

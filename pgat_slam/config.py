@@ -49,7 +49,8 @@ class PGATDetectorConfig(BaseModel):
         "union", description="union: the base descriptor detector's candidates (as `descriptor` proposes them) and "
         "P-GAT's own, so P-GAT never sends fewer revisits to verification than its base; pgat: P-GAT's own only (the paper)")
     device: str = Field("cpu", description="torch device for P-GAT: cpu, cuda, cuda:N or mps")
-    threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); 1 is fastest for small batches")
+    threads: int = Field(1, ge=0, description="torch CPU threads (0 = torch's default); the detector's batches "
+                         "are small, so more threads add overhead rather than speed (docs/results/pgat_latency.md)")
 
     @field_validator("device")
     @classmethod
@@ -97,7 +98,8 @@ class OutputConfig(BaseModel):
     rerun_scan_every: int = Field(10, ge=1, description="log every n-th scan to the Rerun recording (keynodes always)")
     rerun_scan_points: int = Field(2000, ge=0, description="points per logged non-keynode scan (random subsample; 0 = all)")
     rerun_keynode_points: int = Field(12000, ge=0, description="points per logged keynode scan (random subsample; 0 = all)")
-    rerun_everything: bool = Field(False, description="log every scan at full resolution (the demo: about 0.5 MB per scan)")
+    rerun_everything: bool = Field(False, description="log every scan at full resolution (a large recording: "
+                                   "docs/results/rerun_size.md)")
     true_closure_radius: float = Field(5.0, gt=0, description="m; keynodes the reference puts this close are a revisit (place-recognition recall, near/far)")
 
 

@@ -81,7 +81,8 @@ class ConsistencyConfig(BaseModel):
 @lru_cache(maxsize=8)
 def _chi2_bound(probability: float, dof: int = 6) -> float:
     """The chi-square quantile, 2 P^-1(dof / 2, probability) with scipy.special's inverse regularised gamma
-    function (scipy.stats.chi2.ppf is the same number, but importing scipy.stats costs about a second)."""
+    function (scipy.stats.chi2.ppf is the same number, but importing scipy.stats would lengthen every run's start-up:
+    docs/results/startup.md, "Notes carried from the code")."""
     from scipy.special import gammaincinv
 
     return float(2.0 * gammaincinv(dof / 2.0, probability))

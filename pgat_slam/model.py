@@ -30,8 +30,8 @@ Differences from the reference code, on purpose:
   towards those of its aligned neighbours (i +- k with j +- k, or with j -+ k for a place driven the other
   way), by learned weights w_1..w_L that start at 0, so the untrained model is still exactly the base. The
   paper leaves it to attention to find that the neighbours of a matching pair match too; this gives the
-  model that comparison directly (on KITTI the mean cosine of +-3-5 aligned neighbours alone raises the
-  bev-polar base's AR@1 on 05 by 15-20 points, README).
+  model that comparison directly (on KITTI the mean cosine of a few aligned neighbours alone lifts the
+  bev-polar base's recall: docs/results/kitti_bev.md).
 - ``views`` V > 1 (residual head only): the descriptors concatenate V equal views of each place (the
   ``"bev-fourier-views"`` encoder: the scene seen from the sensor and from a few metres to either side, each
   view's vector scaled to norm 1 / sqrt(V)), so their cosine is the mean of the views' cosines. The base
@@ -300,7 +300,7 @@ class PGAT(nn.Module):
         at orthonormal rows. An untrained model's p_ij is 0.5 cos(d_i, d_j) + 0.5 exactly when the widths
         match (a projected version of it otherwise), so training refines the base ranking instead of
         first having to recover it from random weights. The reference code initialises at random, and so
-        does the default here: measured on held-out simulated worlds (README, P-GAT results), starting at
+        does the default here: measured on held-out simulated worlds (docs/results/place_recognition.md), starting at
         the base's ranking did not survive training with the paper's unbalanced BCE; the balanced loss
         (``TrainConfig.balanced_loss``) is what helped.
         """
@@ -546,8 +546,9 @@ def _block(block: AttentionalBlock, x: torch.Tensor, swap: bool, valid_x: torch.
     senders -> (B,N,D),
     weights (B,H,N,N). The same result up to float rounding, in fewer and cheaper calls: q, k, v in one
     matrix product and the output projection folded into the update MLP (``_fused_weights``); and on CPU,
-    for subgraphs of a few dozen nodes, torch's softmax kernel (and the fused attention built on it) costs
-    several times the exp-and-sum written here, and the masked normalisation reuses the masks.
+    for subgraphs of a few dozen nodes, torch's softmax kernel (and the fused attention built on it) is slower
+    than the exp-and-sum written here (docs/results/pgat_latency.md, "Notes carried from the code"), and the
+    masked normalisation reuses the masks.
     """
     w_qkv, b_qkv, w1, b1, w2, b2 = _fused_weights(block)
     B, N, D = x.shape

@@ -205,11 +205,12 @@ class OdometryConfig(BaseModel):
                                             "identity, as KISS-SLAM does at each of its local-map splits (100 m); the "
                                             "poses returned stay in one frame; None: never")
     deterministic: bool = Field(False, description="bit-identical reruns: one thread for KISS-ICP, Open3D, FAISS and "
-                                "torch (slower: about 1/cores of KISS-ICP's speed on large scans)")
+                                "torch (slower: KISS-ICP then registers on one core only)")
     process: Literal["auto", "child", "same"] = Field(
         "auto", description="where scans are registered: a child process, beside loop closing (the same poses; "
         "pgat_slam.odometry_process), or this process; auto: a child where more than one core is available, the "
-        "sequence has at least 200 scans (a child takes ~2 s to start) and the keynode clouds do not come from the "
+        "sequence has at least 200 scans (starting a child is a fixed delay that a short run does not win back: "
+        "docs/results/frame_rate.md) and the keynode clouds do not come from the "
         "odometry's local map")
 
     def to_kiss(self) -> KISSConfig:
@@ -289,7 +290,8 @@ def step_size(T: np.ndarray) -> tuple[float, float]:
 
 def _tree(points: np.ndarray) -> "spatial.cKDTree":
     """A KD-tree of ``points`` (N, 3) for the inlier counts, built for one query pass: sliding-midpoint splits
-    and uncompacted nodes build about twice as fast as scipy's defaults and find the same neighbours."""
+    and uncompacted nodes build faster than scipy's defaults and find the same neighbours
+    (docs/results/frame_rate.md)."""
     return spatial.cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
@@ -326,7 +328,8 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
     not use up the candidates that the caller would drop anyway).
 
     A grid and not Scan Context alone: between consecutive scans metres apart, near structure moves between
-    Scan Context sectors and its best shift was measured 9 deg off on a straight road."""
+    Scan Context sectors, which pulls its best shift off the true yaw even on a straight road
+    (docs/results/suite_notimes.md, "Notes carried from the code")."""
     from pgat_slam.verification import VerificationConfig, bev_translation, structure_mask, yaw_hypotheses
 
     cell, radius = config.coarse_cell_m, config.coarse_radius_m or 100.0
@@ -649,7 +652,7 @@ class Odometry:
     def _note_degenerate(self, source: np.ndarray, pose: np.ndarray, last_pose: np.ndarray) -> None:
         """Flag the scan when its surfaces leave its horizontal translation weakly constrained
         (``health.degenerate_ratio``): ICP then slides along the weak direction (a street between blank walls,
-        an open field) by tens of centimetres a scan, which neither the step bounds nor the inlier share see.
+        an open field) scan after scan, which neither the step bounds nor the inlier share see.
         Only reported (``degenerate_scans``, ``degenerate_stretches``): with no other sensor there is nothing to
         take the weak direction's motion from (the constant velocity lags as much as ICP does)."""
         h, health = self.config.health, self.health

@@ -80,7 +80,8 @@ class VerificationConfig(BaseModel):
     min_points: int = Field(100, ge=3, description="reject when either downsampled cloud has fewer points")
     max_correction_rate: float = Field(
         0.1, gt=0, description="reject a closure whose implied correction of the current graph estimate exceeds "
-        "this fraction of the travel between its keynodes (odometry drifts by a few %, aliasing by far more)")
+        "this fraction of the travel between its keynodes (odometry drift is a small fraction of the travel, "
+        "an aliased match is off by far more)")
     min_correction_m: float = Field(10.0, ge=0, description="metres; the correction always allowed, whatever the travel")
     ground_cell: float = Field(2.0, gt=0, description="metres; column size of the ground filter (see structure_mask)")
     ground_height: float = Field(0.3, ge=0, description="metres above a column's lowest point that count as structure")
@@ -114,7 +115,7 @@ class VerificationConfig(BaseModel):
     fpfh_max_iterations: int = Field(
         100_000, gt=0, description="most RANSAC iterations of the FPFH registration; it stops as soon as a hypothesis "
         "reaches 0.999 confidence, so a matching pair ends early and a pair that does not match runs them all "
-        "(20000 costs the demo 2 of its 11 / 13 kept closures)")
+        "(a lower cap also cuts off matching pairs that need more: docs/results/speed_second_pass.md)")
     fpfh_max_nn: int = Field(100, ge=5, description="neighbours (within 5 coarse voxels) of one FPFH feature")
     fpfh_mutual: bool = Field(True, description="FPFH correspondences must be mutual nearest neighbours")
     fpfh_seed: int = Field(0, ge=0, description="seed of open3d's random generator for the FPFH RANSAC")

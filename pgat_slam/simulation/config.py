@@ -127,7 +127,8 @@ class RouteConfig(BaseModel):
         gt=0.0,
         description="Largest yaw acceleration, deg/s^2, as a driver steers: corners are clothoid-arc-clothoid "
         "(the curvature ramps linearly over transition_length m) and the speed is capped so that the yaw rate "
-        "changes at most this fast (KITTI odometry 05/06: 99.9th percentile 36-38 deg/s^2). None: circular arcs "
+        "changes at most this fast (the car profiles' bound follows KITTI odometry's yaw accelerations: "
+        "docs/results/scene_realism.md). None: circular arcs "
         "straight off the road, so the yaw rate jumps at a corner's start and end.",
     )
 
@@ -164,7 +165,8 @@ class SimulationConfig(BaseModel):
     @classmethod
     def tiny(cls, seed: int = 0, session: int = 0) -> SimulationConfig:
         """A ~360 m drive of laps around one built-up block (revisits from ~140 m on) with a sparse LiDAR, for
-        tests (a few seconds). No long walls: KISS-ICP holds to a few metres on the sparse scans."""
+        tests (quick to simulate and run). No long walls, so that KISS-ICP keeps track on the sparse scans
+        (docs/results/demo.md, the tiny world)."""
         return cls(
             seed=seed,
             session=session,
