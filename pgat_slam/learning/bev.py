@@ -1,8 +1,8 @@
 """The learning side of the BEV encoders: the KITTI BEV data, its keynodes, simulated BEV images, and
 training the ``"bev-cnn"`` encoder (the encoders themselves: :mod:`pgat_slam.bev_encoders`).
 
-Keynodes of the KITTI images: :func:`kitti_keynodes` (every ``spacing_m`` of travel, default 5 m: about
-440 keynodes on 05, 245 on 06, about 20 per 100 m subgraph, the paper's subgraph size).
+Keynodes of the KITTI images: :func:`kitti_keynodes` (every ``spacing_m`` of travel, default 5 m: about 20
+per 100 m subgraph, the paper's subgraph size; the keynode counts of 05 and 06 are in docs/results/kitti_bev.md).
 ``train_bev_cnn`` trains :class:`~pgat_slam.bev_encoders.PolarBEVNet` with an InfoNCE loss on simulated
 scans (positives < 5 m, negatives > 20 m, random yaw).
 """

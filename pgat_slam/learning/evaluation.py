@@ -15,12 +15,9 @@ subgraph pairs and averages every node pair's scores over all pairs it appears i
   the database subgraphs that align them with the query keynode (``_aligned_votes``), and the
   ``shortlist_windows`` subgraphs with most votes are compared.
   P-GAT can then only retrieve keynodes of shortlisted subgraphs, and a node pair's mean is taken over
-  fewer subgraph pairs than with "all". Measured on toy data (``make_synthetic_runs``, 2 runs of 150
-  keynodes, 300 queries, 2-layer width-32 models briefly trained): 16 windows scored 4.8k subgraph pairs
-  instead of 45k (9.4x fewer) and gave AR@1 57.7% against 67.0% for "all" with a model trained on these
-  runs (base 34.7%), 29.7% against 46.0% with one trained on 8 other runs (base 46.0%). The shortlist
-  costs recall, more so the weaker the model: use "all" for final numbers on small sets, the shortlist
-  to scale.
+  fewer subgraph pairs than with "all". The shortlist scores far fewer subgraph pairs and costs recall,
+  more so the weaker the model (a toy-data comparison: docs/results/place_recognition.md, "Notes carried
+  from the code"): use "all" for final numbers on small sets, the shortlist to scale.
 In single-session, a database subgraph is compared only if all its keynodes lie ``revisit_gap_m``
 behind the query subgraph's first keynode, so no subgraph pair shares keynodes or near-in-time context.
 """

@@ -90,7 +90,8 @@ class TrainConfig(BaseModel):
     calibrate_head: bool = Field(
         False, description="residual head: before training, fit the base term's weight a and bias b to the training "
         "pairs' labels (logistic regression on their base cosines; the ranking stays the base's): encoders differ in "
-        "cosine spread (bev-fourier: 0.99-0.997), and the default start (a = 10, b = -5) suits a spread over [0, 1]"
+        "cosine spread (bev-fourier's cosines crowd just below 1: docs/results/kitti_aligned_context.md), and the "
+        "default start (a = 10, b = -5) suits a spread over [0, 1]"
     )
     init_from: Path | None = Field(
         None, description="start the attention layers from this checkpoint's weights (its frame must match; the head is new)"
@@ -103,7 +104,8 @@ class TrainConfig(BaseModel):
     device: str = Field("auto", description="'auto' (CUDA if available), 'cpu', 'cuda', 'cuda:1', ...")
     checkpoint: Path = Field(Path("runs/pgat/pgat.pt"), description="checkpoint written after every epoch")
     resume: Path | None = Field(None, description="checkpoint to continue from (same model config)")
-    threads: int | None = Field(1, ge=1, description="torch CPU threads (None: torch's default; 1 is fastest on a shared CPU)")
+    threads: int | None = Field(1, ge=1, description="torch CPU threads (None: torch's default; one thread "
+                                    "keeps a shared CPU free of oversubscription: docs/results/pgat_latency.md)")
 
 
 class EvalConfig(BaseModel):

@@ -10,10 +10,11 @@ ground truth. P-GAT only looks at positions inside one subgraph, relative to its
 sees of odometry drift is the slow, smooth distortion of the path over a window. We model it as a smooth
 random error field along travel, e(s) = white noise smoothed by a Gaussian of sigma ``length_m / 2``,
 scaled to RMS ``rms_m`` per horizontal axis (``rms_z_m`` vertically), added to the ground truth.
-Over 100 m of travel the defaults (1.0 m RMS, 200 m) distort the path by about 0.9 m (median; the order
-of KISS-ICP's drift), while the error stays bounded, so the labels that training and evaluation derive from
-the same positions (``pgat_slam.learning.training`` and ``pgat_slam.learning.evaluation`` take one position array) stay
-within a few metres of the truth (positives < 10 m, negatives >= 50 m, evaluation radius 25 m).
+The defaults (1.0 m RMS, 200 m) distort a 100 m stretch of the path by the order of KISS-ICP's drift
+(docs/results/place_recognition.md, "Notes carried from the code"), while the error stays bounded, so the
+labels that training and evaluation derive from the same positions (``pgat_slam.learning.training`` and
+``pgat_slam.learning.evaluation`` take one position array) stay within a few metres of the truth (positives
+< 10 m, negatives >= 50 m, evaluation radius 25 m).
 Unbounded integrated drift (hundreds of metres of heading error) would corrupt those labels.
 """
 
