@@ -39,8 +39,7 @@ def long_simulation(km: float, rate_hz: float | None = None):
     The route's corners are driven as the car profiles drive them (clothoids, yaw acceleration under
     CAR_MAX_YAW_ACCEL_DPS2, KITTI's): the demo's circular corners start turning at full rate from one scan to
     the next, 7.8 deg per scan at 4 Hz, which no car does and which constant-velocity odometry misses whole
-    (measured: the first corner estimated straight, 88 deg off, with nothing flagged), and timings of a
-    diverged run describe nothing a user would run."""
+    (docs/results/long_run.md), and timings of a diverged run describe nothing a user would run."""
     from pgat_slam.simulation.profiles import CAR_MAX_YAW_ACCEL_DPS2
     from pipelines.demo import demo_simulation
 

@@ -14,7 +14,7 @@ Parts:
   ``pgat-slam train`` recipe, and the recipe with one of its departures from the paper's training settings
   reverted (positive rate, learning rate, batch size, negative distance, loss balancing).
 - ``throughput``: training and inference pairs/s of the small model, peak RSS.
-Every training here is short (``--epochs`` x ``--pairs`` pairs, minutes on 2 CPU cores) and says so in
+Every training here is short (``--epochs`` x ``--pairs`` pairs, sized for a CPU) and says so in
 the results. Results: ``benchmarks/results/place_recognition.{json,md}``. KITTI parts are skipped with a
 message when ``../shared/data`` is absent.
 """

@@ -1,11 +1,11 @@
 """``python -m benchmarks.rerun_size``: bytes of the Rerun recording per scan, extrapolated to the demo.
 
-Simulating the demo's whole 2 km (1916 scans) takes minutes and 1.3 GB, so this simulates the first
-``--length`` metres of the same world with the same lidar (cached like the demo's sequence), and replays
-them through the pipeline's own logger (``PipelineRerunLogger.log_scan_step``: scans, sensor pose,
-keynodes, the odometry line every 5 keynodes) on the reference poses, keynodes every
-``keynodes.spacing_m`` of travel as in a run. Loop edges and P-GAT decisions are not replayed (a few kB
-per keynode). Three output settings in the same run, on the same scans:
+Simulating the demo's whole 2 km (1916 scans) is slow and memory-hungry (docs/results/rerun_size.md), so
+this simulates the first ``--length`` metres of the same world with the same lidar (cached like the demo's
+sequence), and replays them through the pipeline's own logger (``PipelineRerunLogger.log_scan_step``: scans,
+sensor pose, keynodes, the odometry line every 5 keynodes) on the reference poses, keynodes every
+``keynodes.spacing_m`` of travel as in a run. Loop edges and P-GAT decisions are not replayed (small next
+to the scans). Three output settings in the same run, on the same scans:
 - ``before``: the output defaults before decimation (every 5th scan and every keynode, 20000 points each);
 - ``default``: today's ``OutputConfig`` (keynode scans and every n-th other scan, each subsampled);
 - ``everything``: ``output.rerun_everything`` (every scan, every point).

@@ -253,8 +253,8 @@ def rotation_drift_deg(gt: np.ndarray, est: np.ndarray) -> float | None:
     """Largest rotation error of ``est`` (N, 4, 4) against ``gt`` with both taken relative to their first pose, deg.
 
     Unlike the rotation part of the SE(3)-aligned ATE this needs no alignment, whose rotation is undetermined
-    about the direction of travel on short, straight sequences (where it reports tens of degrees for an
-    odometry that is right to a tenth of a degree per scan).
+    about the direction of travel on short, straight sequences (where it can report a large rotation error for
+    an odometry that is right: docs/results/suite.md, "Notes carried from the code").
     """
     valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
     if valid.sum() < 2:
