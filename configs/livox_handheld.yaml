@@ -8,16 +8,16 @@ odometry:
   mapping:
     voxel_size: 0.4
   adaptive_threshold:
-    initial_threshold: 10.0  # handheld: 5-12 deg of rotation between keyframes (kiss-icp default 2.0 diverges)
+    initial_threshold: 10.0  # handheld keyframes turn far more than kiss-icp's default 2.0 allows for (docs/results/suite.md)
   health:                 # a walking person: failed registrations are retried from other motion priors
     max_speed_mps: 2.0
     max_turn_rate_dps: 120.0
     step_slack_m: 0.2
     step_slack_deg: 10.0
     yaw_search_deg: [15.0, 30.0, 45.0]
-    degenerate_ratio: null  # a 70 deg field of view sees few surface directions in any scene (hku1: 57 % of scans)
+    degenerate_ratio: null  # a 70 deg field of view sees few surface directions in any scene: the check would flag most scans (docs/results/suite.md)
   priors:
-    mode: "off"           # keyframe steps vary 0.2-0.6 s: not yet measured with the gap priors
+    mode: "off"           # keyframe time steps vary from keyframe to keyframe: not yet measured with the gap priors
 keynodes:
   spacing_m: 1.0          # short: handheld
   cloud: submap           # a single Livox scan is too sparse and narrow: the keynode's own neighbouring scans

@@ -1,5 +1,5 @@
 # Ouster OS1-64 keyframes of a car (e.g. ../shared/data/real/mulran_riverside02_ouster): ~13k points,
-# keyframes ~6 m apart with gaps up to 63 m, which break KISS-ICP's constant-velocity guess.
+# keyframes ~6 m apart with gaps of tens of metres, which break KISS-ICP's constant-velocity guess.
 odometry:
   rebase_every_m: null  # the default's 100 m re-basing of the local map: not yet measured on keyframe drives
   data:

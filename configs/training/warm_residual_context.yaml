@@ -1,7 +1,7 @@
 # An experiment, not the shipped checkpoint: the shipped model's body (pgat_sim_small_residual.pt) warm-started
 # with the aligned context (model.context 5) on the simulated recipe; validation holds out world 11 as for the
-# shipped model. README ("A translation-tolerant base and the aligned context"): the context weights come out
-# slightly negative on simulated drives and held-out worlds 7 / 8 score as the shipped model does.
+# shipped model. What it gave, and why the shipped model stays without the context:
+# docs/results/kitti_aligned_context.md.
 model: {score_head: residual, frame: relative, context: 5}
 train:
   init_from: pgat_slam/checkpoints/pgat_sim_small_residual.pt
