@@ -1,0 +1,47 @@
+"""benchmarks.reference_check: a reference that moves sideways to its own heading is caught, a car's is not."""
+
+import numpy as np
+
+from benchmarks.reference_check import check, consistent_prefix, side_slip_deg
+from pgat_slam.poses_io import write_kitti
+
+
+def _drive(n: int, slip_from: int | None = None, slip_deg: float = 90.0) -> np.ndarray:
+    """A car driving a gentle arc, its sensor facing backwards (as on the MulRan car); from ``slip_from`` on the
+    positions keep turning while the heading stays (a reference whose position slid away)."""
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    heading, p = 0.0, np.zeros(3)
+    for k in range(n):
+        c, s = np.cos(heading + np.pi), np.sin(heading + np.pi)  # sensor x axis points backwards
+        poses[k, :2, :2] = [[c, -s], [s, c]]
+        poses[k, :3, 3] = p
+        move = heading + (np.radians(slip_deg) if slip_from is not None and k >= slip_from else 0.0)
+        p = p + 5.0 * np.array([np.cos(move), np.sin(move), 0.0])
+        heading += np.radians(0.5)
+    return poses
+
+
+def test_a_car_has_little_side_slip_and_a_sliding_reference_much():
+    slip, length = side_slip_deg(_drive(60), min_step=1.0)
+    assert np.nanmax(slip) < 1.0 and np.allclose(length, 5.0)
+    slip, _ = side_slip_deg(_drive(60, slip_from=40, slip_deg=60.0), min_step=1.0)
+    assert np.nanmax(slip[:39]) < 1.0 and np.all(slip[40:] > 55.0)
+
+
+def test_the_prefix_ends_at_the_first_run_of_inconsistent_steps():
+    bad = np.zeros(20, dtype=bool)
+    bad[5] = True  # isolated: ignored
+    bad[12:16] = True
+    assert consistent_prefix(bad, run=3) == 13  # poses 0..12: step 12 (pose 12 -> 13) is the first bad one
+    assert consistent_prefix(np.zeros(20, dtype=bool), run=3) == 21
+
+
+def test_check_measures_trajectories_on_the_consistent_prefix(tmp_path):
+    ref = _drive(50, slip_from=30)
+    write_kitti(tmp_path / "ref.txt", ref)
+    odometry = _drive(50)  # follows the heading: right where the reference is right
+    write_kitti(tmp_path / "odom.txt", odometry)
+    r = check(tmp_path / "ref.txt", {"odometry": tmp_path / "odom.txt"}, vehicle=True)
+    assert r["consistent_prefix"] == 31
+    assert r["ate"]["odometry"]["prefix_m"] < 1e-6 < r["ate"]["odometry"]["whole_m"]
+    assert check(tmp_path / "ref.txt", {}, vehicle=False)["consistent_prefix"] == 50
