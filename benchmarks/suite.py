@@ -99,6 +99,7 @@ DIVERGED_ATE_RATIO = 2.0  # odometry ATE over this many times KISS-SLAM's: diver
 DIVERGED_ATE_FLOOR_M = 1.0  # ... and over this (KISS-SLAM closes loops: 0.3 m against its 0.15 m is no divergence)
 FALSE_ALARM_RATIO = 1.5  # flagged untrusted with an odometry ATE within this many times KISS-SLAM's: a false alarm
 DETECTORS = ("descriptor", "pgat")
+VEHICLE_CLASSES = ("hdl64_car", "ouster_keyframes")  # references checked for side-slip (benchmarks.reference_check)
 
 # How the suite starts pgat-slam: the CLI module, run in a fresh interpreter (retarget here if the CLI moves).
 PGAT_SLAM_CLI = "pipelines.cli"  # the CLI module the suite drives (python -m PGAT_SLAM_CLI run ...)
@@ -282,6 +283,31 @@ def _odometry_vs(run_dir: Path, other: np.ndarray) -> float | None:
     return trajectory_metrics(other, odom)["ate_m"] if odom is not None and len(odom) == len(other) >= 3 else None
 
 
+def reference_prefix(gt: np.ndarray, run_dir: Path, kiss_poses: np.ndarray | None) -> dict:
+    """The reference's consistent prefix (benchmarks.reference_check: no run of steps sliding sideways to its own
+    heading) and, when it is shorter than the sequence, the trajectories' ATE and the odometry's rotation error on
+    it: a reference that slid is no measure of the scans after it."""
+    from benchmarks.reference_check import consistent_prefix, side_slip_deg
+    from pgat_slam.metrics import trajectory_metrics
+    from pgat_slam.poses_io import read_poses
+
+    slip, _ = side_slip_deg(gt, min_step=1.0)
+    prefix = consistent_prefix(np.nan_to_num(slip, nan=0.0) > 20.0, run=3)
+    out: dict = {"poses": min(prefix, len(gt)), "of": len(gt), "max_slip_deg": float(np.nanmax(slip)) if np.isfinite(slip).any() else None}
+    if prefix >= len(gt) or prefix < 3:
+        return out
+    trajectories = {name: sorted(run_dir.glob(f"*_{name}_poses_kitti.txt")) for name in ("odometry", *DETECTORS)}
+    for name, files in trajectories.items():
+        if files:
+            poses = read_poses(files[0])[0]
+            out[f"{name}_ate_m"] = trajectory_metrics(gt[:prefix], poses[:prefix])["ate_m"]
+            if name == "odometry":
+                out["odometry_rotation_drift_deg"] = rotation_drift_deg(gt[:prefix], poses[:prefix])
+    if kiss_poses is not None and len(kiss_poses) >= prefix:
+        out["kiss_slam_ate_m"] = trajectory_metrics(gt[:prefix], kiss_poses[:prefix])["ate_m"]
+    return out
+
+
 def _pgat_summary(metrics: dict) -> dict:
     """The parts of pgat-slam's metrics.json the table uses (plus events and odometry health as given)."""
     keep = ("sequence", "scans", "keynodes", "complete", "trajectories", "loops", "fps", "timing_s")
@@ -364,6 +390,7 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
     except (RuntimeError, subprocess.TimeoutExpired, OSError, ValueError) as e:
         result["errors"].append(f"pgat-slam: {str(e).splitlines()[0]}")
         log(f"{row.name}: {result['errors'][-1]}")
+    kiss_poses = None
     if kiss_python is not None:
         log(f"{row.name}: KISS-SLAM (or cached)")
         try:
@@ -373,6 +400,8 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
         except (WorkerError, subprocess.TimeoutExpired, OSError, ValueError, KeyError) as e:
             result["errors"].append(f"kiss-slam: {str(e).splitlines()[-1]}")
             log(f"{row.name}: {result['errors'][-1]}")
+    if row.sensor in VEHICLE_CLASSES and gt_poses is not None and "pgat_slam" in result:
+        result["reference_prefix"] = reference_prefix(gt_poses[:n], cache / "runs" / row.name, kiss_poses)
     result["wall_s"] = time.perf_counter() - t0
     result["flags"] = flags(result)
     log(f"{row.name}: done in {result['wall_s']:.0f} s" + (f"; flags: {'; '.join(result['flags'])}" if result["flags"] else ""))
@@ -382,7 +411,7 @@ def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, lo
 # -- the table -------------------------------------------------------------------------------------------
 COLUMNS = ("sequence", "class", "scans", "times", "flagged", "odom ATE [m]", "odom rot [deg]", "desc ATE [m]", "desc k/t/f",
            "desc recall", "P-GAT ATE [m]", "P-GAT k/t/f", "P-GAT recall", "scans/s", "KISS-SLAM ATE [m]",
-           "KISS-SLAM k/t/f", "KISS-SLAM scans/s", "flags")
+           "KISS-SLAM k/t/f", "KISS-SLAM scans/s", "ref ok", "odom / KISS-SLAM ATE on it [m]", "flags")
 
 
 def _f(v, spec=".2f") -> str:
@@ -409,8 +438,12 @@ def table_rows(results: list[dict]) -> list[list[str]]:
         for det in DETECTORS:
             recall = loops.get(det, {}).get("recall")
             cells += [_f(traj.get(det, {}).get("ate_m")), _ktf(loops.get(det)), _f(recall, ".0%")]
+        ref = r.get("reference_prefix")
+        ok = "-" if not ref else ("all" if ref["poses"] >= ref["of"] else f"{ref['poses']}/{ref['of']}")
+        on_it = "-" if not ref or ref["poses"] >= ref["of"] else \
+            f"{_f(ref.get('odometry_ate_m'))} / {_f(ref.get('kiss_slam_ate_m'))}"
         cells += [_f(pg.get("fps"), ".2f"), _f((ks.get("trajectory") or {}).get("ate_m")), _ktf(ks.get("loops")),
-                  _f(ks.get("fps"), ".1f"), "; ".join(r.get("flags", [])) or "-"]
+                  _f(ks.get("fps"), ".1f"), ok, on_it, "; ".join(r.get("flags", [])) or "-"]
         rows.append(cells)
     return rows
 
@@ -447,6 +480,10 @@ DEFINITIONS = {
                "KISS-SLAM: its scan loop",
     "times": "where pgat-slam's scan times came from (file: times.txt; none: the row's scans fed as a plain folder "
              "of the scan files, `_notimes` rows); KISS-SLAM reads no scan times, so both variants share its run",
+    "ref ok": "vehicle rows: the poses before the reference first slides sideways to its own heading (over 20 deg "
+              "for 3 steps running; benchmarks.reference_check): all, or N/total",
+    "odom / KISS-SLAM ATE on it": "where the reference slid: the odometry's and KISS-SLAM's ATE on the poses before "
+                                  "it (the whole-sequence ATE columns stay as measured)",
     "flagged": "pgat-slam's own verdict on its odometry (metrics.json odometry_health.trusted; untrusted = exit 3)",
     "flags": f"diverged (rotation error over {DIVERGED_DEG:g} deg, or odometry ATE over {DIVERGED_ATE_RATIO:g}x "
              f"KISS-SLAM's and over {DIVERGED_ATE_FLOOR_M:g} m) but not flagged untrusted; flagged untrusted although not diverged and the odometry ATE "

@@ -45,3 +45,15 @@ def test_check_measures_trajectories_on_the_consistent_prefix(tmp_path):
     assert r["consistent_prefix"] == 31
     assert r["ate"]["odometry"]["prefix_m"] < 1e-6 < r["ate"]["odometry"]["whole_m"]
     assert check(tmp_path / "ref.txt", {}, vehicle=False)["consistent_prefix"] == 50
+
+
+def test_the_suite_reports_ate_on_the_prefix_only_where_the_reference_slid(tmp_path):
+    from benchmarks.suite import reference_prefix
+
+    odometry = _drive(50)
+    write_kitti(tmp_path / "x_odometry_poses_kitti.txt", odometry)
+    r = reference_prefix(_drive(50, slip_from=30), tmp_path, kiss_poses=odometry)
+    assert (r["poses"], r["of"]) == (31, 50)
+    assert r["odometry_ate_m"] < 1e-6 and r["kiss_slam_ate_m"] < 1e-6 and r["odometry_rotation_drift_deg"] < 1e-3
+    clean = reference_prefix(_drive(50), tmp_path, kiss_poses=None)
+    assert clean["poses"] == clean["of"] == 50 and "odometry_ate_m" not in clean
