@@ -7,7 +7,10 @@ the scan where it happens, not carried on), the accumulated rotation error (both
 their first pose, as the suite's ``rot`` column, and its tilt part: roll and pitch), the prior the health check
 kept and the inlier shares (all points / the structure above the ground).
 ``--worst K`` lists only the K scans with the largest step rotation error (and the first scan past 5 deg
-of accumulated error); ``--csv`` writes every row.
+of accumulated error); ``--scans A:B`` only scans A to B; ``--guesses`` adds, under each scan, every first guess
+the odometry registered from (keyframe data): its step, its error against the reference's step, its fit to the
+local map (the share the guesses are ranked by), its free-space conflict with the previous scan and whether the
+free-space check kept it; ``--csv`` writes every row.
 """
 
 from __future__ import annotations
@@ -83,7 +86,8 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
                      "failed": odo.health.failures > failures, "first_guess": odo.last_prior,
                      "prior": rec["prior"] if rec else "",
                      "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan"),
-                     "structure_inliers": odo._structure_inliers[-1] if odo._structure_inliers else float("nan")})
+                     "structure_inliers": odo._structure_inliers[-1] if odo._structure_inliers else float("nan"),
+                     "guesses": [dict(g) for g in odo.last_guesses]})
     est = np.asarray(poses)
     gt = None if sequence.gt_poses is None else np.asarray(sequence.gt_poses)[: len(est)]
     if gt is not None and np.all(np.isfinite(gt)):
@@ -92,9 +96,12 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
         rows[-1]["ate_m"] = float(trajectory_metrics(gt, est)["ate_m"])
         rot, tilt = rotation_errors(gt, est), tilt_errors(gt, est)
         steps = step_errors(gt, est)
-        for r, a, t, s in zip(rows, rot, tilt, steps):
+        for k, (r, a, t, s) in enumerate(zip(rows, rot, tilt, steps)):
             r.update(rot_err=float(a), tilt_err=float(t), gt_step_m=float(s[0]), gt_step_deg=float(s[1]),
                      step_err_m=float(s[2]), step_err_deg=float(s[3]))
+            truth = np.linalg.inv(gt[k - 1]) @ gt[k] if k else None
+            for g in r["guesses"]:
+                g["err_m"] = pose_difference(truth, g["step"])[0] if truth is not None else float("nan")
     return rows
 
 
@@ -103,14 +110,23 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
 def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config"),
          gt: Optional[Path] = typer.Option(None, "--gt"), max_scans: Optional[int] = typer.Option(None, "--max-scans"),
          worst: int = typer.Option(0, "--worst", help="print only the K worst steps (0: every scan)"),
+         scans: Optional[str] = typer.Option(None, "--scans", help="print only scans A:B (inclusive)"),
+         guesses: bool = typer.Option(False, "--guesses", help="print every first guess under its scan"),
          csv_out: Optional[Path] = typer.Option(None, "--csv")):
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
 
+    span = None
+    if scans is not None:
+        a, sep, b = scans.partition(":")
+        if not sep or not a.isdigit() or not b.isdigit():
+            raise typer.BadParameter(f"--scans needs A:B, got {scans!r}")
+        span = (int(a), int(b))
+        max_scans = min(max_scans or span[1] + 1, span[1] + 1)
     rows = trace(open_sequence(sequence, gt=gt), load_config(config), max_scans)
     if csv_out is not None:
         with open(csv_out, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[-1]), restval="")
+            w = csv.DictWriter(f, fieldnames=[k for k in rows[-1] if k != "guesses"], restval="", extrasaction="ignore")
             w.writeheader()
             w.writerows(rows)
     has_gt = "rot_err" in rows[-1]
@@ -121,6 +137,8 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
         if first is not None and first not in show:
             show.append(first)
         show = sorted(show, key=lambda r: r["scan"])
+    if span is not None:
+        show = [r for r in show if span[0] <= r["scan"] <= span[1]]
     for r in show:
         line = f"{r['scan']:5d} pts {r['points']:6d} dt {r['dt']:6.2f}"
         if has_gt:
@@ -128,6 +146,12 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
                      f"{r['step_err_deg']:6.2f} deg | rot {r['rot_err']:6.1f} (tilt {r['tilt_err']:5.1f})")
         line += f" | inl {r['inliers']:.2f} / {r['structure_inliers']:.2f} {r['first_guess']} {r['prior']} {r['why']}"
         print(line)
+        for g in r["guesses"] if guesses else []:
+            from pgat_slam.odometry import step_size
+
+            print(f"        {g['name']:14s} step {step_size(g['step'])[0]:6.2f} m {step_size(g['step'])[1]:5.1f} deg"
+                  f" | err {g.get('err_m', float('nan')):6.2f} m | map fit {g['map_fit']:.3f} | free-space conflict "
+                  f"{g['conflict']:.3f} {'kept' if g['kept'] else 'dropped'}")
     if has_gt:
         rot = np.array([r["rot_err"] for r in rows])
         first = next((r["scan"] for r in rows if r["rot_err"] > 5.0), None)

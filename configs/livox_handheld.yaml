@@ -15,6 +15,8 @@ odometry:
     step_slack_m: 0.2
     step_slack_deg: 10.0
     yaw_search_deg: [15.0, 30.0, 45.0]
+    free_space_margin: null # a few thousand points in a non-repetitive pattern fill a scan's range image too
+                            # sparsely to judge a pose by its free space (docs/results/keyframe_drives.md)
     degenerate_ratio: null  # a 70 deg field of view sees few surface directions in any scene: the check would flag most scans (docs/results/suite.md)
   priors:
     mode: "off"           # keyframe time steps vary from keyframe to keyframe: not yet measured with the gap priors

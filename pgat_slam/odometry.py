@@ -12,10 +12,16 @@ alignment to the previous scan) and the result whose structure fits the local ma
   a time step (no scan times), a multiple of the recent trusted steps' median (``health.frame_step_growth``);
 - *registration support*: the share of the scan's points that land near the previous scan (inliers), and the
   same share of its structure above the ground (which, unlike the ground, does not fit under a wrong heading),
-  must not collapse against their recent level (``health.inlier_collapse_ratio``);
+  must not collapse against their recent level (``health.inlier_collapse_ratio``), unless the two scans keep to
+  each other's free space (no point of one in space the other saw empty, beyond the recent level plus
+  ``health.free_space_margin``): then the low share is a gap's low overlap, with or without scan times;
 - *geometry* (reported, not retried): a scan whose surfaces leave its horizontal translation weakly constrained
   in one direction (``health.degenerate_ratio``) lets ICP slide along it; such scans are counted with the
   stretches they form.
+
+Candidate poses of one scan (the first guesses and the recovery's) that contradict the previous scan's free
+space by more than that are dropped before their fits to the local map are compared: that fit favours the poses
+that overlap what is mapped already (after a gap, the place behind the sensor), the free-space conflict does not.
 
 A scan that fails either check is registered again from other motion priors: no motion, the constant
 velocity scaled by the actual time step (without one: by a few fixed factors), and a coarse yaw search around the previous pose and around the
@@ -49,6 +55,9 @@ MIN_INLIER_HISTORY = 5  # scans needed before a collapse can be judged
 SWITCH_MARGIN = 0.02  # a recovery candidate must beat the first registration's inlier share by this much
 MAX_FAILURE_RECORDS = 50  # failures listed one by one in the health report (all are counted)
 FRAME_VELOCITY_SCALES = (0.5, 2.0, 3.0)  # recovery without a time step: the previous step stretched by these
+FREE_SPACE_CELL_DEG = 0.5  # angular cell of the previous scan's range image (free-space check)
+FREE_SPACE_MARGIN_M = 1.0  # a point counts as in seen-free space this far (plus 5 % of the range) before the return
+FREE_SPACE_MIN_JUDGED = 0.2  # share of the points that must fall where the other scan saw something to judge a pose
 _IDENTITY = np.eye(4)
 
 
@@ -123,6 +132,14 @@ class OdometryHealthConfig(BaseModel):
                                                  "under a worse fit is a wrong rotation, not a recovery (when the best "
                                                  "fits all overstate the step, the scene lets ICP slide and the "
                                                  "rotation they agree on is kept); None: any plausible candidate")
+    free_space_margin: Optional[float] = Field(0.05, gt=0, lt=1, description="candidate poses of one scan (first "
+                                               "guesses and recovery alike) that put a larger share of its points "
+                                               "into space the previous scan saw empty (in front of its returns) "
+                                               "than the cleanest candidate, by more than this, are dropped before "
+                                               "their fits are compared: the fit to the local map favours poses "
+                                               "that overlap what is already mapped (after a gap, the place behind "
+                                               "the sensor), a free-space conflict does not depend on the overlap; "
+                                               "None: off")
     frame_step_growth: Optional[float] = Field(3.0, gt=1, description="without a time step (no scan times, or "
                                                "times that do not increase): a step may reach this many times the "
                                                "median of the recent trusted steps, plus step_slack_m / "
@@ -390,6 +407,43 @@ def horizontal_constraint(points: np.ndarray, radius: float) -> tuple[float, np.
     return (float(w[0] / w[1]) if w[1] > 0 else 0.0), v[:, 0]
 
 
+def range_image(points: np.ndarray, cell_deg: float = FREE_SPACE_CELL_DEG) -> tuple[np.ndarray, int]:
+    """The nearest return per (elevation, azimuth) cell of a scan ``points`` (N, 3) in its own sensor frame, m
+    (inf where it saw nothing); and the elevation index of the image's first row."""
+    rows, cols = _cells(points, cell_deg)
+    first = int(rows.min()) if len(rows) else 0
+    image = np.full((int(rows.max()) - first + 1 if len(rows) else 1, int(round(360 / cell_deg))), np.inf)
+    np.minimum.at(image, (rows - first, cols), np.linalg.norm(points, axis=1))
+    return image, first
+
+
+def _cells(points: np.ndarray, cell_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    r = np.maximum(np.linalg.norm(points, axis=1), 1e-9)
+    elevation = np.degrees(np.arcsin(np.clip(points[:, 2] / r, -1.0, 1.0)))
+    azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0])) + 180.0
+    cols = (azimuth / cell_deg).astype(np.int64) % int(round(360 / cell_deg))
+    return np.floor(elevation / cell_deg).astype(np.int64), cols
+
+
+def free_space_share(image: tuple[np.ndarray, int], points: np.ndarray, cell_deg: float = FREE_SPACE_CELL_DEG) -> float:
+    """Share of ``points`` (N, 3), in the frame of the scan that made ``image`` (:func:`range_image`), that lie in
+    space that scan saw empty: nearer than its return in the same cell by ``FREE_SPACE_MARGIN_M`` plus 5 % of that
+    return's range. Points in cells it has no return in are not counted (what it did not see says nothing); NaN when
+    fewer than ``FREE_SPACE_MIN_JUDGED`` of the points can be judged (a pose that puts the scan where the other one
+    saw nothing is not thereby consistent with it)."""
+    img, first = image
+    rows, cols = _cells(points, cell_deg)
+    rows = rows - first
+    seen = np.full(len(points), np.inf)
+    inside = (rows >= 0) & (rows < img.shape[0])
+    seen[inside] = img[rows[inside], cols[inside]]
+    judged = np.isfinite(seen)
+    if judged.sum() < max(FREE_SPACE_MIN_JUDGED * len(points), 1):
+        return float("nan")
+    r = np.linalg.norm(points, axis=1)
+    return float(np.sum(judged & (r < 0.95 * seen - FREE_SPACE_MARGIN_M)) / judged.sum())
+
+
 @dataclass
 class OdometryHealth:
     """How far a run's odometry can be trusted; ``as_dict`` is what metrics.json holds."""
@@ -442,10 +496,14 @@ class Odometry:
         self._inliers: list[float] = []  # recent inlier shares
         self._structure_inliers: list[float] = []  # the same for the points above the ground
         self._map_fits: list[float] = []  # recent fits to the local map (health.map_fit_drop)
+        self._conflicts: list[float] = []  # recent free-space conflicts with the previous scan (trusted scans)
         self._trusted_step = np.eye(4)  # the last step that passed the checks (or was recovered)
         self._trusted_sizes: list[tuple[float, float]] = []  # (m, deg) of the recent trusted steps
-        self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment)
+        self._prev_points: np.ndarray | None = None  # (N, 3) the previous scan, sensor frame (coarse alignment,
+        # free-space check)
+        self._free_space: tuple[int, tuple[np.ndarray, int]] | None = None  # (scan count, the previous scan's range image)
         self.last_prior = "velocity"  # the first guess the last registration started from
+        self.last_guesses: list[dict] = []  # every first guess of the last scan: name, step, map fit, free-space conflict
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor) of one scan
         self._structure: tuple[int, np.ndarray] | None = None  # (scan count, that scan's structure points (M, 3))
         self._degenerate_run: dict | None = None  # the stretch of degenerate scans the previous scan belonged to
@@ -483,6 +541,7 @@ class Odometry:
                 self._note_degenerate(source, pose, last_pose)
             self._prev_tree = _tree(source @ pose[:3, :3].T + pose[:3, 3])
 
+        self._prev_points = frame
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(prior) @ pose)
         kiss.local_map.update(frame_downsample, pose)
         kiss.last_delta = np.linalg.inv(last_pose) @ pose
@@ -593,6 +652,49 @@ class Odometry:
         tree, scored = self._map_tree[1], self._scan_structure(source)
         return lambda pose: _inlier_share(tree, scored @ pose[:3, :3].T + pose[:3, 3], self._voxel)
 
+    def _free_space_conflict(self, source: np.ndarray, last_pose: np.ndarray):
+        """pose (4, 4) -> how much this scan and the previous one contradict each other's free space under it: the
+        larger of the share of ``source``'s points in space the previous scan saw empty and the share of the previous
+        scan's points in space this one saw empty (:func:`free_space_share`; both ways, so that a step too short and
+        one too long are both seen; NaN when neither can be judged). None when the check is off or there is no
+        previous scan. The range images are built once per scan and shared by the first guesses and the health
+        check."""
+        if self.config.health.free_space_margin is None or self._prev_points is None or not len(self._prev_points) \
+                or not len(source):
+            return None
+        if self._free_space is None or self._free_space[0] != self.health.scans:
+            prev = self._prev_points
+            self._free_space = (self.health.scans,
+                                (range_image(prev), range_image(source), self._sample(prev), self._sample(source)))
+        prev_image, image, prev_sample, sample = self._free_space[1]
+        inv = np.linalg.inv(last_pose)
+
+        def conflict(pose: np.ndarray) -> float:
+            T = inv @ pose  # this scan's pose in the previous scan's sensor frame
+            Ti = np.linalg.inv(T)
+            shares = (free_space_share(prev_image, sample @ T[:3, :3].T + T[:3, 3]),
+                      free_space_share(image, prev_sample @ Ti[:3, :3].T + Ti[:3, 3]))
+            return float("nan") if np.isnan(shares).all() else float(np.nanmax(shares))
+        return conflict
+
+    def _free_of_conflict(self, candidates: list, source: np.ndarray, last_pose: np.ndarray, pose_of) -> list:
+        """``candidates`` (in order) less those whose pose (``pose_of(candidate)``, (4, 4)) contradicts the previous
+        scan's free space by more than ``health.free_space_margin`` beyond the level of the recent trusted scans
+        (before there are enough of them: beyond the cleanest candidate). A candidate that cannot be judged (it puts
+        the scan where the previous one saw nothing) is kept, and never sets the level; at least one is kept."""
+        conflict = self._free_space_conflict(source, last_pose) if len(candidates) > 1 else None
+        if conflict is None:
+            return candidates
+        shares = np.array([conflict(pose_of(c)) for c in candidates])
+        self._conflict_shares = shares
+        judged = shares[np.isfinite(shares)]
+        if not len(judged):
+            return candidates
+        level = self._recent(self._conflicts)
+        floor = (level if level is not None else float(judged.min())) + self.config.health.free_space_margin
+        kept = [c for c, share in zip(candidates, shares) if not share > floor]  # NaN: kept
+        return kept or [candidates[int(np.nanargmin(shares))]]
+
     def _scan_structure(self, source: np.ndarray) -> np.ndarray:
         """The scan's points above the ground (:func:`_structure_points`), found once per scan: the first guesses,
         the health check and the recovery all score poses on them."""
@@ -603,17 +705,24 @@ class Odometry:
     def _register_from_priors(self, frame, source, last_pose, last_delta, sigma, dt) -> tuple[np.ndarray, np.ndarray]:
         """ICP against the local map from each first guess; returns (the guess, the pose) with the most inliers."""
         guesses = self._first_guesses(frame, last_pose, last_delta, dt)
-        self._prev_points = frame
         self.last_prior = "velocity"
+        self.last_guesses = []
         if len(guesses) == 1 or not len(source):
             return guesses[0][1], self._align(source, guesses[0][1], sigma)
         score = self._map_score(source, last_pose)
-        best = None
+        results = []
         for name, prior in guesses:
             pose = self._align(source, prior, sigma)
             if name != "velocity" and self._reverses(np.linalg.inv(last_pose) @ pose, last_delta, dt):
                 continue
-            share = score(pose)
+            results.append((name, prior, pose, score(pose)))
+        self._conflict_shares = np.full(len(results), np.nan)
+        kept = self._free_of_conflict(results, source, last_pose, lambda c: c[2])
+        self.last_guesses = [{"name": name, "step": np.linalg.inv(last_pose) @ pose, "map_fit": share,
+                              "conflict": float(c), "kept": any(k[0] == name for k in kept)}
+                             for (name, _, pose, share), c in zip(results, self._conflict_shares)]
+        best = None
+        for name, prior, pose, share in kept:
             margin = 0.0 if best is None or best[0] != "velocity" else self.config.priors.switch_margin
             if best is None or share > best[3] + margin:
                 best = (name, prior, pose, share)
@@ -686,9 +795,21 @@ class Odometry:
         ok_motion, ratio = self._plausible(step, bounds)
         recent = self._recent(self._inliers)
         recent_structure = self._recent(self._structure_inliers)
-        # after a time gap the scan overlaps the previous one less however right its pose is, so a low share there
-        # is no sign of failure; the step bounds still apply
+        # after a gap the scan overlaps the previous one less however right its pose is, so a low share there is no
+        # sign of failure as long as the two scans do not contradict each other's free space (with no free-space
+        # check: after a time gap); the step bounds still apply
         gap = self._is_gap(dt)
+        conflict = self._free_space_conflict(source, last_pose)
+        recent_conflict = self._recent(self._conflicts) if conflict is not None else None
+
+        def free(pose) -> bool | None:
+            """Whether the pose keeps to the previous scan's free space (None: not judged)."""
+            share = float("nan") if conflict is None or recent_conflict is None else conflict(pose)
+            return None if np.isnan(share) else bool(share <= recent_conflict + h.free_space_margin)
+
+        def low_overlap(pose) -> bool:
+            clean = free(pose)
+            return gap if clean is None else clean
         # the share of all points is mostly ground, which fits under a wrong heading too (a corner whose turn the
         # constant velocity missed keeps most of it); the share of the structure above the ground collapses
         structure = self._sample(self._scan_structure(source))
@@ -699,9 +820,9 @@ class Odometry:
             R, t = pose[:3, :3], pose[:3, 3]
             share = _inlier_share(self._prev_tree, sample @ R.T + t, tol)
             s_share = _inlier_share(self._prev_tree, structure @ R.T + t, tol)
-            ok = gap or ((recent is None or share >= h.inlier_collapse_ratio * recent)
-                         and (recent_structure is None or s_share >= h.inlier_collapse_ratio * recent_structure))
-            return share, s_share, ok
+            ok = ((recent is None or share >= h.inlier_collapse_ratio * recent)
+                  and (recent_structure is None or s_share >= h.inlier_collapse_ratio * recent_structure))
+            return share, s_share, ok or low_overlap(pose)
 
         share, s_share, ok_inliers = inliers(pose)
         # the map-fit check (health.map_fit_drop): a pose's fit to the local map against the recent median
@@ -719,11 +840,14 @@ class Odometry:
             span = f"for {dt:.3f} s" if dt is not None else "for one frame (no scan times)"
             why = [] if ok_motion else [f"step {m:.2f} m / {deg:.1f} deg beyond {bounds[0]:.2f} m / {bounds[1]:.1f} deg "
                                         f"{span}"]
-            if recent is not None and share < h.inlier_collapse_ratio * recent:
+            if not ok_inliers and recent is not None and share < h.inlier_collapse_ratio * recent:
                 why.append(f"inlier share {share:.2f} < {h.inlier_collapse_ratio:g} x recent {recent:.2f}")
-            if recent_structure is not None and s_share < h.inlier_collapse_ratio * recent_structure:
+            if not ok_inliers and recent_structure is not None and s_share < h.inlier_collapse_ratio * recent_structure:
                 why.append(f"structure inlier share {s_share:.2f} < {h.inlier_collapse_ratio:g} x recent "
                            f"{recent_structure:.2f}")
+            if not ok_inliers and free(pose) is False:
+                why.append(f"free-space conflict {conflict(pose):.2f} > recent {recent_conflict:.2f} + "
+                           f"{h.free_space_margin:g}")
             if not ok_fit:
                 why.append(f"map fit {fit:.2f} < recent {recent_fit:.2f} - {h.map_fit_drop:g}")
             first, first_motion_ok = (pose, share, s_share), ok_motion
@@ -767,6 +891,8 @@ class Odometry:
             self._trusted_sizes = (self._trusted_sizes + [step_size(self._trusted_step)])[-INLIER_WINDOW:]
         if fit is not None:
             self._map_fits = (self._map_fits + [fit])[-INLIER_WINDOW:]
+        if conflict is not None and trusted and np.isfinite(conflict(pose)):
+            self._conflicts = (self._conflicts + [conflict(pose)])[-INLIER_WINDOW:]
         if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
             self._structure_inliers = (self._structure_inliers + [s_share])[-INLIER_WINDOW:]
@@ -807,6 +933,7 @@ class Odometry:
         for name, prior in priors.items():
             pose = self._align(source, prior, sigma)
             candidates.append((name, pose, score(pose), ratio(pose)))
+        candidates = self._free_of_conflict(candidates, source, last_pose, lambda c: c[1])
         if h.recovery_fit_margin is not None:  # only candidates that fit about as well as the best one
             floor = max(c[2] for c in candidates) - h.recovery_fit_margin
             candidates = [c for c in candidates if c[2] >= floor]

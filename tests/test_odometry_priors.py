@@ -133,7 +133,7 @@ def test_a_bare_yaml_off_switches_the_guesses_off(tmp_path):
     assert load_config(path).odometry.priors.mode == "off"
 
 
-def _gap_health(judge_gaps: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, Odometry]:
+def _gap_health(judge_gaps: bool, monkeypatch, free_space: bool = True) -> tuple[np.ndarray, np.ndarray, Odometry]:
     """Scans every 3 m one second apart, then one 27 m on after 9 s (same speed, a keyframe gap), 30 m range, health
     on; returns (truth, estimate, the odometry)."""
     world = scene(2)
@@ -141,8 +141,10 @@ def _gap_health(judge_gaps: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, 
     cfg.data.max_range, cfg.data.deskew = 30.0, False
     cfg.mapping.voxel_size = 0.5
     cfg.priors.mode = "always"
+    if not free_space:
+        cfg.health.free_space_margin = None
     odo = Odometry(cfg)
-    if not judge_gaps:  # the health check as if it could not tell a gap from a constant-rate step
+    if not judge_gaps:  # the health check as if it could not tell a gap from a constant-rate step by its time
         monkeypatch.setattr(odo, "_is_gap", lambda dt: False)
     times = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 15.0]
     truth = np.stack([pose(3.0 * t) for t in times])
@@ -150,14 +152,22 @@ def _gap_health(judge_gaps: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, 
     return truth, est, odo
 
 
+def _last_step_error(truth: np.ndarray, est: np.ndarray) -> float:
+    return pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0]
+
+
 def test_a_right_registration_after_a_gap_is_not_reported_as_a_failure(monkeypatch):
     """The scan after a gap overlaps the previous scan less however right its pose is: the inlier-collapse check
-    must not call it a failure (the step bounds still apply)."""
+    must not call it a failure (the step bounds still apply). The time gap says so, and without it the free-space
+    check does (the two scans do not contradict each other's free space); with neither, it is a failure."""
     truth, est, odo = _gap_health(True, monkeypatch)
-    assert pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0] < 0.5
+    assert _last_step_error(truth, est) < 0.5
     assert odo.health.failures == 0, odo.health.records
-    _, est, odo = _gap_health(False, monkeypatch)  # the same right pose, judged like a constant-rate step
-    assert pose_difference(np.linalg.inv(truth[-2]) @ truth[-1], np.linalg.inv(est[-2]) @ est[-1])[0] < 0.5
+    _, est, odo = _gap_health(False, monkeypatch)  # the same right pose, no time gap to excuse it
+    assert _last_step_error(truth, est) < 0.5
+    assert odo.health.failures == 0, odo.health.records
+    _, est, odo = _gap_health(False, monkeypatch, free_space=False)
+    assert _last_step_error(truth, est) < 0.5
     assert odo.health.failures == 1 and "inlier share" in odo.health.records[0]["why"]
 
 
