@@ -320,25 +320,32 @@ def _pgat_summary(metrics: dict) -> dict:
 
 
 def flags(result: dict) -> list[str]:
-    """Odometry diverged (rotation error > 5 deg), false kept closures, loop-closed ATE above KISS-SLAM's."""
+    """Odometry diverged (rotation error > 5 deg), false kept closures, loop-closed ATE above KISS-SLAM's. Where the
+    reference slides sideways (``reference_prefix``), the errors are judged on the poses before that."""
     out = []
     pg = result.get("pgat_slam") or {}
     traj = pg.get("trajectories") or {}
+    ate = {name: traj.get(name, {}).get("ate_m") for name in ("odometry", *DETECTORS)}
     drift = pg.get("odometry_rotation_drift_deg")
+    ks = ((result.get("kiss_slam") or {}).get("trajectory") or {}).get("ate_m")
+    ref, on = result.get("reference_prefix") or {}, ""
+    if ref and ref.get("poses", 0) < ref.get("of", 0) and ref.get("odometry_ate_m") is not None:
+        ate = {name: ref.get(f"{name}_ate_m") for name in ate}
+        drift, ks = ref.get("odometry_rotation_drift_deg"), ref.get("kiss_slam_ate_m")
+        on = f" on the reference's first {ref['poses']} poses"
     if drift is not None and drift > DIVERGED_DEG:
-        out.append(f"odometry diverged ({drift:.1f} deg)")
+        out.append(f"odometry diverged ({drift:.1f} deg{on})")
     for det in DETECTORS:
         loops = (pg.get("loops") or {}).get(det, {})
         if loops.get("false"):
             out.append(f"{det}: {loops['false']} false closure(s)")
-    ks = ((result.get("kiss_slam") or {}).get("trajectory") or {}).get("ate_m")
     if ks is not None:
-        worse = [det for det in DETECTORS if traj.get(det, {}).get("ate_m") is not None and traj[det]["ate_m"] > ks]
+        worse = [det for det in DETECTORS if ate.get(det) is not None and ate[det] > ks]
         if worse:
-            out.append(f"ATE > KISS-SLAM ({', '.join(worse)})")
+            out.append(f"ATE > KISS-SLAM ({', '.join(worse)}){on}")
     health = pg.get("odometry_health") or {}
     untrusted = health.get("trusted") is False
-    odom_ate = traj.get("odometry", {}).get("ate_m")
+    odom_ate = ate.get("odometry")
     diverged = (drift is not None and drift > DIVERGED_DEG) or (
         ks is not None and odom_ate is not None and odom_ate > max(DIVERGED_ATE_RATIO * ks, DIVERGED_ATE_FLOOR_M))
     if diverged and not untrusted and pg:
@@ -483,7 +490,8 @@ DEFINITIONS = {
     "ref ok": "vehicle rows: the poses before the reference first slides sideways to its own heading (over 20 deg "
               "for 3 steps running; benchmarks.reference_check): all, or N/total",
     "odom / KISS-SLAM ATE on it": "where the reference slid: the odometry's and KISS-SLAM's ATE on the poses before "
-                                  "it (the whole-sequence ATE columns stay as measured)",
+                                  "it (the whole-sequence ATE columns stay as measured; the flags judge that row on "
+                                  "those poses)",
     "flagged": "pgat-slam's own verdict on its odometry (metrics.json odometry_health.trusted; untrusted = exit 3)",
     "flags": f"diverged (rotation error over {DIVERGED_DEG:g} deg, or odometry ATE over {DIVERGED_ATE_RATIO:g}x "
              f"KISS-SLAM's and over {DIVERGED_ATE_FLOOR_M:g} m) but not flagged untrusted; flagged untrusted although not diverged and the odometry ATE "

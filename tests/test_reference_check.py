@@ -57,3 +57,18 @@ def test_the_suite_reports_ate_on_the_prefix_only_where_the_reference_slid(tmp_p
     assert r["odometry_ate_m"] < 1e-6 and r["kiss_slam_ate_m"] < 1e-6 and r["odometry_rotation_drift_deg"] < 1e-3
     clean = reference_prefix(_drive(50), tmp_path, kiss_poses=None)
     assert clean["poses"] == clean["of"] == 50 and "odometry_ate_m" not in clean
+
+
+def test_the_flags_judge_a_row_on_the_poses_before_its_reference_slid():
+    from benchmarks.suite import flags
+
+    row = {"pgat_slam": {"trajectories": {"odometry": {"ate_m": 250.0}, "descriptor": {"ate_m": 250.0},
+                                          "pgat": {"ate_m": 250.0}},
+                         "odometry_rotation_drift_deg": 20.0, "odometry_health": {"trusted": False}},
+           "kiss_slam": {"trajectory": {"ate_m": 240.0}}}
+    assert "ATE > KISS-SLAM (descriptor, pgat)" in flags(row) and "odometry diverged (20.0 deg)" in flags(row)
+    row["reference_prefix"] = {"poses": 170, "of": 281, "odometry_ate_m": 6.0, "descriptor_ate_m": 6.0,
+                               "pgat_ate_m": 6.0, "kiss_slam_ate_m": 55.0, "odometry_rotation_drift_deg": 4.0}
+    judged = flags(row)
+    assert not any("ATE > KISS-SLAM" in f or "diverged (" in f for f in judged), judged
+    assert any("false alarm" in f for f in judged), judged  # untrusted although its odometry held there
