@@ -116,6 +116,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
     from pgat_slam.config import load_config
     from pgat_slam.datasets import open_sequence
 
+    seq = open_sequence(sequence, gt=gt)
     span = None
     if scans is not None:
         a, sep, b = scans.partition(":")
@@ -123,7 +124,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
             raise typer.BadParameter(f"--scans needs A:B, got {scans!r}")
         span = (int(a), int(b))
         max_scans = min(max_scans or span[1] + 1, span[1] + 1)
-    rows = trace(open_sequence(sequence, gt=gt), load_config(config), max_scans)
+    rows = trace(seq, load_config(config), max_scans)
     if csv_out is not None:
         with open(csv_out, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=[k for k in rows[-1] if k != "guesses"], restval="", extrasaction="ignore")
