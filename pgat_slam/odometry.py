@@ -592,6 +592,9 @@ class Odometry:
             s = float(np.clip(dt / self._last_dt, 1.0 / c.max_velocity_scale, c.max_velocity_scale))
             if abs(s - 1.0) > 0.05:
                 guesses.append(("velocity_x_dt", last_pose @ scale_motion(last_delta, s)))
+        elif dt is None and self._frame_mode() and self.health.scans > 1:  # no time step: the step may be longer
+            for k in FRAME_VELOCITY_SCALES:
+                guesses.append((f"velocity_x{k:g}", last_pose @ scale_motion(last_delta, k)))
         if c.coarse and self._prev_points is not None:
             yaw_v = float(transform.Rotation.from_matrix(last_delta[:3, :3]).as_euler("zyx")[0])
             centers = self._gap_centers(last_delta, dt)
