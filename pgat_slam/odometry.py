@@ -3,8 +3,9 @@
 Each scan is registered as KISS-ICP does (deskew, voxelise, ICP against the local map from the
 constant-velocity guess, adaptive threshold, map update); where ``priors.mode`` says so (keyframe data:
 every scan; otherwise the second scan and time gaps) it is also registered from guesses that need no
-constant velocity (that velocity stretched to the actual time step, and a coarse yaw-grid + bird's-eye-view
-alignment to the previous scan) and the result whose structure fits the local map best is kept
+constant velocity (that velocity stretched to the actual time step, or without scan times by a few fixed factors,
+and a coarse yaw-grid + bird's-eye-view alignment to the previous scan) and, of the results that keep to the
+previous scan's free space, the one whose structure fits the local map best is kept
 (:class:`OdometryPriorsConfig`). Then the result is checked:
 
 - *plausible motion*: the step from the previous pose must fit the sensor class's speed and turn-rate
@@ -170,7 +171,8 @@ class OdometryPriorsConfig(BaseModel):
     KISS-ICP predicts each scan at the previous pose times the previous step. On keyframe data the time step
     varies (gaps of tens of metres, stops) and the sensor turns between keyframes, so that guess can be
     metres and degrees off; point-to-point ICP along a street then stays where it starts. When ``mode``
-    says so, the scan is also registered from (a) the previous step scaled by the actual time step and
+    says so, the scan is also registered from (a) the previous step scaled by the actual time step (without
+    scan times: by the fixed factors the recovery uses too) and
     (b) a coarse alignment to the previous scan that needs no motion model (Scan Context yaw
     hypotheses, then the bird's-eye-view correlation shift for each, as loop verification does); the
     result with the most inliers against the local map is kept.

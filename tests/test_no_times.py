@@ -171,3 +171,25 @@ def test_without_times_the_gap_search_reaches_the_sensor_range_and_no_guess_runs
     off = Odometry(OdometryConfig(data={"max_range": 80.0}, priors={"mode": "always"},
                                   health={"frame_step_growth": None}))
     assert off._gap_centers(step, None) == []  # the frame reasoning off: as before, no gap search without times
+
+
+def test_keyframes_without_times_are_also_registered_from_the_previous_step_stretched():
+    """With scan times a keyframe step is also tried from the velocity stretched to the time step; without them
+    from the previous step stretched by the recovery's fixed factors, so that a long gap has a guess that reaches
+    it (the free-space check then picks among them)."""
+    from test_odometry_priors import pose, scan, scene
+
+    from pgat_slam.odometry import FRAME_VELOCITY_SCALES, Odometry, OdometryConfig
+
+    world = scene(2)
+    cfg = OdometryConfig()
+    cfg.data.max_range, cfg.data.deskew = 30.0, False
+    cfg.mapping.voxel_size = 0.5
+    cfg.priors.mode = "always"
+    odo = Odometry(cfg)
+    for x in (0.0, 3.0, 6.0):
+        odo.register(scan(world, pose(x), max_range=30.0))
+    names = [name for name, _ in odo._first_guesses(scan(world, pose(9.0), max_range=30.0), odo._kiss.last_pose,
+                                                     odo._kiss.last_delta, None)]
+    assert [f"velocity_x{k:g}" for k in FRAME_VELOCITY_SCALES] == [n for n in names if n.startswith("velocity_x")]
+    assert "velocity_x_dt" not in names
