@@ -30,6 +30,10 @@ import numpy as np
 
 from benchmarks.common import machine_info
 
+MIN_STEP_M = 1.0  # steps shorter than this have no direction worth judging
+MAX_SLIP_DEG = 20.0  # a car's step this far off its forward axis is inconsistent
+RUN = 3  # consecutive inconsistent steps that end the consistent prefix
+
 
 def side_slip_deg(poses: np.ndarray, min_step: float) -> tuple[np.ndarray, np.ndarray]:
     """Per step of ``poses`` (N, 4, 4): horizontal angle (deg) between the step's direction in the sensor frame and
@@ -84,8 +88,8 @@ def consistent_prefix(bad: np.ndarray, run: int) -> int:
 
 
 def check(reference: Path, trajectories: dict[str, Path], vehicle: bool, scans: Path | None = None,
-          voxel: float = 0.5, tolerance: float = 1.0, min_step: float = 1.0, max_slip_deg: float = 20.0,
-          run: int = 3) -> dict:
+          voxel: float = 0.5, tolerance: float = 1.0, min_step: float = MIN_STEP_M, max_slip_deg: float = MAX_SLIP_DEG,
+          run: int = RUN) -> dict:
     from pgat_slam.datasets import open_sequence
     from pgat_slam.metrics import trajectory_metrics
     from pgat_slam.poses_io import read_poses
@@ -185,9 +189,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--vehicle", action="store_true", help="a car: check the reference's side-slip")
     p.add_argument("--voxel", type=float, default=0.5)
     p.add_argument("--tolerance", type=float, default=1.0)
-    p.add_argument("--min-step", type=float, default=1.0)
-    p.add_argument("--max-slip-deg", type=float, default=20.0)
-    p.add_argument("--run", type=int, default=3)
+    p.add_argument("--min-step", type=float, default=MIN_STEP_M)
+    p.add_argument("--max-slip-deg", type=float, default=MAX_SLIP_DEG)
+    p.add_argument("--run", type=int, default=RUN)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/reference_check"))
     a = p.parse_args(argv)
     trajectories = {}

@@ -287,12 +287,12 @@ def reference_prefix(gt: np.ndarray, run_dir: Path, kiss_poses: np.ndarray | Non
     """The reference's consistent prefix (benchmarks.reference_check: no run of steps sliding sideways to its own
     heading) and, when it is shorter than the sequence, the trajectories' ATE and the odometry's rotation error on
     it: a reference that slid is no measure of the scans after it."""
-    from benchmarks.reference_check import consistent_prefix, side_slip_deg
+    from benchmarks.reference_check import MAX_SLIP_DEG, MIN_STEP_M, RUN, consistent_prefix, side_slip_deg
     from pgat_slam.metrics import trajectory_metrics
     from pgat_slam.poses_io import read_poses
 
-    slip, _ = side_slip_deg(gt, min_step=1.0)
-    prefix = consistent_prefix(np.nan_to_num(slip, nan=0.0) > 20.0, run=3)
+    slip, _ = side_slip_deg(gt, min_step=MIN_STEP_M)
+    prefix = consistent_prefix(np.nan_to_num(slip, nan=0.0) > MAX_SLIP_DEG, run=RUN)
     out: dict = {"poses": min(prefix, len(gt)), "of": len(gt), "max_slip_deg": float(np.nanmax(slip)) if np.isfinite(slip).any() else None}
     if prefix >= len(gt) or prefix < 3:
         return out

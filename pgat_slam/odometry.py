@@ -136,8 +136,10 @@ class OdometryHealthConfig(BaseModel):
     free_space_margin: Optional[float] = Field(0.05, gt=0, lt=1, description="candidate poses of one scan (first "
                                                "guesses and recovery alike) that put a larger share of its points "
                                                "into space the previous scan saw empty (in front of its returns) "
-                                               "than the cleanest candidate, by more than this, are dropped before "
-                                               "their fits are compared: the fit to the local map favours poses "
+                                               "than the recent trusted scans did (before there are enough of them: "
+                                               "than the cleanest candidate), by more than this, are dropped before "
+                                               "their fits are compared; a low inlier share under a pose within it "
+                                               "is a gap's low overlap, not a failure: the fit to the local map favours poses "
                                                "that overlap what is already mapped (after a gap, the place behind "
                                                "the sensor), a free-space conflict does not depend on the overlap; "
                                                "None: off")
@@ -682,23 +684,24 @@ class Odometry:
             return float("nan") if np.isnan(shares).all() else float(np.nanmax(shares))
         return conflict
 
-    def _free_of_conflict(self, candidates: list, source: np.ndarray, last_pose: np.ndarray, pose_of) -> list:
+    def _free_of_conflict(self, candidates: list, source: np.ndarray, last_pose: np.ndarray,
+                          pose_of) -> tuple[list, np.ndarray]:
         """``candidates`` (in order) less those whose pose (``pose_of(candidate)``, (4, 4)) contradicts the previous
         scan's free space by more than ``health.free_space_margin`` beyond the level of the recent trusted scans
         (before there are enough of them: beyond the cleanest candidate). A candidate that cannot be judged (it puts
-        the scan where the previous one saw nothing) is kept, and never sets the level; at least one is kept."""
+        the scan where the previous one saw nothing) is kept, and never sets the level; at least one is kept.
+        Returns (the kept candidates, every candidate's conflict share (NaN: not judged or check off))."""
         conflict = self._free_space_conflict(source, last_pose) if len(candidates) > 1 else None
         if conflict is None:
-            return candidates
+            return candidates, np.full(len(candidates), np.nan)
         shares = np.array([conflict(pose_of(c)) for c in candidates])
-        self._conflict_shares = shares
         judged = shares[np.isfinite(shares)]
         if not len(judged):
-            return candidates
+            return candidates, shares
         level = self._recent(self._conflicts)
         floor = (level if level is not None else float(judged.min())) + self.config.health.free_space_margin
         kept = [c for c, share in zip(candidates, shares) if not share > floor]  # NaN: kept
-        return kept or [candidates[int(np.nanargmin(shares))]]
+        return kept or [candidates[int(np.nanargmin(shares))]], shares
 
     def _scan_structure(self, source: np.ndarray) -> np.ndarray:
         """The scan's points above the ground (:func:`_structure_points`), found once per scan: the first guesses,
@@ -721,11 +724,10 @@ class Odometry:
             if name != "velocity" and self._reverses(np.linalg.inv(last_pose) @ pose, last_delta, dt):
                 continue
             results.append((name, prior, pose, score(pose)))
-        self._conflict_shares = np.full(len(results), np.nan)
-        kept = self._free_of_conflict(results, source, last_pose, lambda c: c[2])
+        kept, conflicts = self._free_of_conflict(results, source, last_pose, lambda c: c[2])
         self.last_guesses = [{"name": name, "step": np.linalg.inv(last_pose) @ pose, "map_fit": share,
                               "conflict": float(c), "kept": any(k[0] == name for k in kept)}
-                             for (name, _, pose, share), c in zip(results, self._conflict_shares)]
+                             for (name, _, pose, share), c in zip(results, conflicts)]
         best = None
         for name, prior, pose, share in kept:
             margin = 0.0 if best is None or best[0] != "velocity" else self.config.priors.switch_margin
@@ -896,8 +898,9 @@ class Odometry:
             self._trusted_sizes = (self._trusted_sizes + [step_size(self._trusted_step)])[-INLIER_WINDOW:]
         if fit is not None:
             self._map_fits = (self._map_fits + [fit])[-INLIER_WINDOW:]
-        if conflict is not None and trusted and np.isfinite(conflict(pose)):
-            self._conflicts = (self._conflicts + [conflict(pose)])[-INLIER_WINDOW:]
+        final_conflict = conflict(pose) if conflict is not None and trusted else float("nan")
+        if np.isfinite(final_conflict):
+            self._conflicts = (self._conflicts + [final_conflict])[-INLIER_WINDOW:]
         if share is not None and not gap:
             self._inliers = (self._inliers + [share])[-INLIER_WINDOW:]
             self._structure_inliers = (self._structure_inliers + [s_share])[-INLIER_WINDOW:]
@@ -938,7 +941,7 @@ class Odometry:
         for name, prior in priors.items():
             pose = self._align(source, prior, sigma)
             candidates.append((name, pose, score(pose), ratio(pose)))
-        candidates = self._free_of_conflict(candidates, source, last_pose, lambda c: c[1])
+        candidates = self._free_of_conflict(candidates, source, last_pose, lambda c: c[1])[0]
         if h.recovery_fit_margin is not None:  # only candidates that fit about as well as the best one
             floor = max(c[2] for c in candidates) - h.recovery_fit_margin
             candidates = [c for c in candidates if c[2] >= floor]

@@ -78,10 +78,11 @@ def test_the_odometry_drops_a_candidate_that_contradicts_the_previous_scan():
         return pose
 
     candidates = [("stuck", at(1.0)), ("right", at(10.0)), ("overshoot", at(16.0)), ("nowhere", at(300.0))]
-    kept = odo._free_of_conflict(candidates, current, np.eye(4), lambda c: c[1])
+    kept, shares = odo._free_of_conflict(candidates, current, np.eye(4), lambda c: c[1])
     assert [c[0] for c in kept] == ["right", "nowhere"]  # a pose that cannot be judged is left to the map fit
+    assert shares[1] < 0.02 < 0.1 < min(shares[0], shares[2]) and np.isnan(shares[3])
     odo.config.health.free_space_margin = None  # off: every candidate stays
-    assert odo._free_of_conflict(candidates, current, np.eye(4), lambda c: c[1]) == candidates
+    assert odo._free_of_conflict(candidates, current, np.eye(4), lambda c: c[1])[0] == candidates
 
 
 def test_a_low_overlap_is_excused_only_without_a_free_space_conflict(monkeypatch):
