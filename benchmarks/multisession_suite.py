@@ -9,7 +9,9 @@ on the same odometry in the same pass, each detector without the map):
   half played backwards: a handheld recording's keyframes are dense enough to be walked back), ``halves-no-times``
   (the halves without their times.txt); split folders of symlinks with the reference (and times) of their scans;
 - simulated sessions that take other routes through one world (``--sim``): world seed s, session 0 on route
-  variant 0 mapped, session 1 (parked cars moved, other sensor noise) on route variant v, for seeds 0-2.
+  variant 0 mapped, session 1 (parked cars moved, other sensor noise, another day's speeds) on a detour of it
+  (``RouteConfig.detour``: part of the map's streets, some of them driven the other way, the rest new), or on
+  another route variant, for seeds 0-2.
 
 Columns: relocalised after (m of the session's odometry travel), the overlapping travel (m of the session's
 reference path within ``OVERLAP_M`` of the map's) and how much of it came before the relocalisation,
@@ -36,6 +38,9 @@ REAL = {"hku1": ("hku1_livox_loop", "livox_handheld", ("halves", "mid", "reverse
         "riverside": ("mulran_riverside02_ouster", "ouster_keyframes", ("halves", "mid"))}
 OVERLAP_M = 5.0  # a session scan within this distance of a map scan (reference positions) is overlapping travel
 DETECTORS = ("descriptor", "pgat")
+# Simulated routes of 1.5 km: the map's lap closes its own loops, and a detour shares 25-75 % of its streets
+# (at 1 km a lap is not yet complete and a detour can only share streets driven one way).
+SIM_LENGTH_M = 1500.0
 
 app = typer.Typer(add_completion=False)
 
@@ -150,9 +155,10 @@ def real_case(work: Path, key: str, how: str, threads: int) -> list[dict]:
     return rows
 
 
-def sim_case(work: Path, seed: int, variant: int, profile: str, length: float | None, threads: int) -> list[dict]:
-    """Session 0 of world ``seed`` on route variant 0 mapped; session 1 on route variant ``variant`` against it.
-    ``profile``: only ``hdl64_car`` (the simulator's default car, the default config) for now."""
+def sim_case(work: Path, seed: int, variant: int, detour: int, profile: str, length: float | None,
+             threads: int) -> list[dict]:
+    """Session 0 of world ``seed`` on route variant 0 mapped; session 1 on route variant ``variant``, detour
+    ``detour``, against it. ``profile``: only ``hdl64_car`` (the simulator's default car, the default config)."""
     if profile != "hdl64_car":
         raise typer.BadParameter(f"simulated rows: only the hdl64_car profile, not {profile}")
     from benchmarks.multisession import _setup, run
@@ -163,14 +169,16 @@ def sim_case(work: Path, seed: int, variant: int, profile: str, length: float | 
     _setup(threads, False)
     cfg = load_config(CONFIGS.get(profile))
     seqs = []
-    for session, v in ((0, 0), (1, variant)):
-        path = work / "sim" / f"{profile}_w{seed}s{session}v{v}_{length or 0:g}"
+    for session, v, d in ((0, 0, 0), (1, variant, detour)):
+        path = work / "sim" / f"{profile}_w{seed}s{session}v{v}{f'd{d}' if d else ''}_{length or 0:g}"
         if not (path / ".done").is_file():
-            sim = load_simulation_config(None, tiny=False, seed=seed, session=session, variant=v, length=length)
+            sim = load_simulation_config(None, tiny=False, seed=seed, session=session, variant=v, length=length,
+                                         detour=d)
             simulate(path, sim, overwrite=True, progress=False)
             (path / ".done").write_text("")
         seqs.append(path)
-    runs = work / "runs" / "sim" / f"{profile}_w{seed}v{variant}"
+    route = f"detour {detour}" if detour else f"route {variant}"
+    runs = work / "runs" / "sim" / f"{profile}_w{seed}v{variant}{f'd{detour}' if detour else ''}_{length or 0:g}"
     map_path = runs / "map.npz"
     map_metrics = run(seqs[0], runs / "map", cfg, ["none", "descriptor"], save_map=map_path)
     prior = load_map(map_path, cfg, list(DETECTORS))
@@ -179,7 +187,7 @@ def sim_case(work: Path, seed: int, variant: int, profile: str, length: float | 
     from pgat_slam.datasets import open_sequence
 
     map_ref, ses_ref = (np.asarray(open_sequence(s).gt_poses) for s in seqs)
-    rows = rows_of(f"sim {profile} world {seed} route {variant}", m, map_metrics, map_ref, ses_ref)
+    rows = rows_of(f"sim {profile} world {seed} {route}", m, map_metrics, map_ref, ses_ref)
     print(json.dumps(rows, default=str), flush=True)
     return rows
 
@@ -230,9 +238,10 @@ def markdown(result: dict) -> str:
 def main(
     real: str = typer.Option("hku1:halves,hku1:mid,hku1:reversed,hku1:halves-no-times,riverside:halves,riverside:mid",
                              help="recording:split rows (recordings: " + ", ".join(REAL) + ")"),
-    sim: str = typer.Option("", help="simulated rows profile:seed:variant, comma-separated, e.g. "
-                            "hdl64_car:0:1 (session 1 on route variant v against session 0 on variant 0)"),
-    sim_length: float = typer.Option(0.0, help="m of each simulated route (0: the profile's default)"),
+    sim: str = typer.Option(",".join(f"hdl64_car:{s}:0:1" for s in range(3)),
+                            help="simulated rows profile:seed:variant[:detour], comma-separated (session 1 on route "
+                            "variant v, detour d, against session 0 on variant 0); empty: none"),
+    sim_length: float = typer.Option(SIM_LENGTH_M, help="m of each simulated route (0: the profile's default)"),
     work: Path = typer.Option(Path("/tmp/pgat-multisession-suite"), help="split folders, simulations, run outputs"),
     out: Path = typer.Option(REPO / "benchmarks" / "results", help="where multisession_suite.json / .md go"),
     threads: int = typer.Option(1, help="OMP / torch threads per process"),
@@ -243,9 +252,10 @@ def main(
 
     t0 = time.perf_counter()
     machine = machine_info()
-    tasks = [(real_case, (work, k, h, threads)) for k, h in (x.split(":") for x in real.split(",") if x)]
-    tasks += [(sim_case, (work, int(s), int(v), p, sim_length or None, threads))
-              for p, s, v in (x.split(":") for x in sim.split(",") if x)]
+    # the simulated rows first: they are the longest, and the pool takes the tasks in order
+    tasks = [(sim_case, (work, int(s), int(v), int(d[0]) if d else 0, p, sim_length or None, threads))
+             for p, s, v, *d in (x.split(":") for x in sim.split(",") if x)]
+    tasks += [(real_case, (work, k, h, threads)) for k, h in (x.split(":") for x in real.split(",") if x)]
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         rows = [r for f in [pool.submit(fn, *a) for fn, a in tasks] for r in f.result()]
     result = {"command": "python -m benchmarks.multisession_suite " + " ".join(sys.argv[1:]), "machine": machine,

@@ -198,6 +198,7 @@ def load_simulation_config(
     variant: int | None = None,
     length: float | None = None,
     traffic: int | None = None,
+    detour: int | None = None,
 ) -> SimulationConfig:
     """The simulator's configuration: defaults (or the tiny preset), a YAML file, then CLI overrides."""
     from pgat_slam.simulation.config import SimulationConfig
@@ -222,6 +223,8 @@ def load_simulation_config(
         data["route"]["length"] = length
     if traffic is not None:
         data["route"]["traffic"] = traffic
+    if detour is not None:
+        data["route"]["detour"] = detour
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as e:

@@ -262,6 +262,8 @@ def simulate(
     length: Optional[float] = typer.Option(None, help="route length in metres (default: the config's)"),
     traffic: Optional[int] = typer.Option(None, help="draw of the slow-downs along the route (another day's traffic; "
                                           "0 = the route's own; default: the config's)"),
+    detour: Optional[int] = typer.Option(None, help="another route through the variant's part of town, sharing "
+                                         "part of its streets (0 = the variant's own route; default: the config's)"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML simulation configuration"),
     tiny: bool = typer.Option(False, "--tiny", help="a small, fast world and route (for tests)"),
     overwrite: bool = typer.Option(False, "--overwrite"),
@@ -275,16 +277,16 @@ def simulate(
     if profile is not None:
         from pgat_slam.simulation.profiles import profile_config, simulate_profile
 
-        if config is not None or variant is not None or session != 0 or traffic is not None:
+        if config is not None or variant is not None or session != 0 or traffic is not None or detour is not None:
             fail("--profile takes only --seed, --length, --tiny and --overwrite (not --config, --variant, --session, "
-                 "--traffic)")
+                 "--traffic, --detour)")
         cfg = _guard(profile_config, profile, seed=seed, length=length, tiny=tiny)
         path = _guard(simulate_profile, out_dir, cfg, overwrite=overwrite)
         console.print(f"wrote {path}", highlight=False)
         return
 
     cfg = _guard(load_simulation_config, config, tiny=tiny, seed=seed, session=session, variant=variant, length=length,
-                 traffic=traffic)
+                 traffic=traffic, detour=detour)
     path = _guard(run_simulation, out_dir, cfg, overwrite=overwrite)
     console.print(f"wrote {path}", highlight=False, soft_wrap=True)
 

@@ -265,6 +265,43 @@ def test_the_routes_own_traffic_is_not_written_so_cache_keys_stay_as_they_were()
     assert SimulationConfig.model_validate(json.loads(other.model_dump_json())).route.traffic == 2
 
 
+def _on_path(points: np.ndarray, path: np.ndarray, within: float) -> np.ndarray:
+    """Whether each point (N, 2) lies within ``within`` m of the path (M, 2)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(path).query(points)[0] <= within
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_detour_shares_part_of_the_streets_some_of_them_driven_the_other_way(seed):
+    """Detour 1 of route variant 0 drives part of the variant's path in the same lane and direction, part of it
+    on the other side of the street (within the road, not the lane), and new streets for the rest."""
+    def route(detour: int) -> np.ndarray:
+        return route_poses(SimulationConfig(seed=seed, route=RouteConfig(length=1500.0, detour=detour)))
+
+    base, other = route(0), route(1)
+    xy, base_xy = other[:, :2, 3], base[:, :2, 3]
+    step = np.r_[0.0, np.linalg.norm(np.diff(xy, axis=0), axis=1)]
+    same_lane = _on_path(xy, base_xy, 2.0)
+    same_road = _on_path(xy, base_xy, 15.0)
+    assert 0.1 < step[same_lane].sum() / step.sum() < 0.6  # part of the map's streets, the same way
+    assert step[same_road & ~same_lane].sum() > 100.0  # a stretch of them the other way
+    assert step[~same_road].sum() > 300.0  # and streets the map never drove
+    heading = other[:, :2, 0]  # forward axis; driven the other way where it opposes the nearest base heading
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(base_xy).query(xy)[1]
+    opposed = np.sum(heading * base[nearest, :2, 0], axis=1) < -0.9
+    assert step[same_road & opposed].sum() > 100.0
+    assert np.array_equal(route_poses(SimulationConfig(seed=seed, route=RouteConfig(length=1500.0))), base)
+
+
+def test_a_detour_needs_room_for_another_route():
+    with pytest.raises(ValueError, match="no other placement"):
+        route_poses(SimulationConfig.tiny().model_copy(update={"route": RouteConfig(length=300.0, detour=1)}))
+    assert "detour" not in SimulationConfig().model_dump()["route"]  # the cache keys of detour 0 stay as they were
+
+
 def _beyond_outer_street(world: World) -> int:
     """Returns of a horizontal ring of rays cast from the middle of the outer street at the lowest y that land
     beyond that street's outer frontage line (in the margin), within 25 m."""

@@ -111,6 +111,11 @@ class RouteConfig(BaseModel):
         0, ge=0, description="Draw of the slow-downs along the road (another day's traffic): 0 = the route's own; "
         "the streets, lanes and corners driven stay the same."
     )
+    detour: int = Field(
+        0, ge=0, description="Another route through the same part of town: 0 = the variant's own route; k >= 1 = "
+        "a route drawn by k that drives some of the variant's streets (some of them the other way) and leaves them "
+        "for others (the figure moved onto neighbouring blocks), as a second session on another day's errand."
+    )
     length: float = Field(2000.0, gt=10.0, description="Total driven length, m.")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="Scan rate, Hz.")
     cruise_speed: float = Field(15.0, gt=0.0, le=40.0, description="Speed on straights, m/s.")
@@ -133,12 +138,13 @@ class RouteConfig(BaseModel):
     )
 
     @model_serializer(mode="wrap")
-    def _own_traffic_unwritten(self, handler):
-        """The route's own traffic (0) is left out of the dump, so a sequence's metadata and every cache key made
-        from a config (demo, development suite, keynode caches) read as before the field existed."""
+    def _defaults_unwritten(self, handler):
+        """The route's own traffic and route (0) are left out of the dump, so a sequence's metadata and every cache
+        key made from a config (demo, development suite, keynode caches) read as before the fields existed."""
         data = handler(self)
-        if isinstance(data, dict) and data.get("traffic") == 0:
-            data.pop("traffic")
+        for key in ("traffic", "detour"):
+            if isinstance(data, dict) and data.get(key) == 0:
+                data.pop(key)
         return data
 
     @property

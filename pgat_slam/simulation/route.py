@@ -20,6 +20,7 @@ _BLOCK_NODES = [(0, 0), (1, 0), (1, 1), (0, 1), (0, 0)]
 _BLOCK_LANES = [0] * 4
 _FIGURES = {"town": (_NODES, _LANES), "block": (_BLOCK_NODES, _BLOCK_LANES)}
 _ROUTE_STREAM = 77
+_DETOUR_STREAM = 5
 
 
 def _urban_sides(grid: StreetGrid, a: np.ndarray, b: np.ndarray) -> int:
@@ -30,24 +31,75 @@ def _urban_sides(grid: StreetGrid, a: np.ndarray, b: np.ndarray) -> int:
     return sum(0 <= i < nx and 0 <= j < ny and grid.kind[i, j] == URBAN for i, j in beside)
 
 
-def _placed_nodes(grid: StreetGrid, variant: int, seed: int, figure: list[tuple[int, int]] = _NODES) -> np.ndarray:
-    """The cycle's nodes as world xy (K, 2): one of 8 symmetries of the figure at some place on the grid, drawn
-    by the route seed among those whose first street is most built-up (odometry starts from rest there)."""
-    rng = np.random.default_rng([seed, _ROUTE_STREAM, variant])
+def _placements(grid: StreetGrid, figure: list[tuple[int, int]]) -> list[np.ndarray]:
+    """Every placement of the figure on the grid: the node indices (K, 2) of each of its 8 symmetries (4 turns,
+    mirrored or not) at each shift that fits."""
     size = int(np.max(figure))  # the figure spans size x size blocks
-    shifts = [(ox, oy) for ox in range(len(grid.xs) - size) for oy in range(len(grid.ys) - size)]
-    places = [(turns, mirror, *shift) for turns in range(4) for mirror in (False, True) for shift in shifts]
+    out = []
+    for turns in range(4):
+        for mirror in (False, True):
+            c = np.array(figure, float) - 0.5 * size  # (K, 2) centred on the figure's middle
+            if mirror:
+                c[:, 1] *= -1
+            for _ in range(turns):
+                c = np.stack([-c[:, 1], c[:, 0]], 1)
+            for ox in range(len(grid.xs) - size):
+                for oy in range(len(grid.ys) - size):
+                    out.append(np.rint(c + 0.5 * size).astype(int) + [ox, oy])
+    return out
+
+
+def _streets(grid: StreetGrid, ij: np.ndarray, length: float) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """The directed streets (node a, node b) of a placement that a route of ``length`` m drives: from the middle of
+    the first edge on, the cycle repeated as often as needed."""
+    xy = np.stack([grid.xs[ij[:, 0]], grid.ys[ij[:, 1]]], 1)
+    edge = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    out, driven, k = [], -0.5 * edge[0], 0
+    while driven < length:
+        out.append((tuple(ij[k].tolist()), tuple(ij[k + 1].tolist())))
+        driven += edge[k]
+        k = (k + 1) % len(edge)
+    return out
+
+
+def _detour_kind(base: list, other: list) -> tuple[float, int]:
+    """Share of ``other``'s streets (undirected) that ``base`` drives too, and how they are driven: 2 = some the
+    same way and some the other way, 1 = all the other way, 0 = all the same way."""
+    undirected = {frozenset(e) for e in base}
+    shared = {frozenset(e): e in base for e in other if frozenset(e) in undirected}
+    same, opposite = any(shared.values()), not all(shared.values())
+    return len(shared) / len({frozenset(e) for e in other}), 2 if same and opposite else int(opposite)
+
+
+def _placed_nodes(
+    grid: StreetGrid, variant: int, seed: int, figure: list[tuple[int, int]] = _NODES, detour: int = 0,
+    length: float = np.inf,
+) -> np.ndarray:
+    """The cycle's nodes as world xy (K, 2): one of 8 symmetries of the figure at some place on the grid, drawn
+    by the route seed among those whose first street is most built-up (odometry starts from rest there).
+
+    A detour k >= 1 is drawn by k among the placements whose first ``length`` m share 25-75 % of the streets
+    of the variant's first ``length`` m: first those that drive some shared streets the same way and some the
+    other way, then those that drive them all the other way, then the rest; the most built-up first street first."""
+    places = _placements(grid, figure)
+    rng = np.random.default_rng([seed, _ROUTE_STREAM, variant])
     best, best_score = None, -1
     for k in rng.permutation(len(places)):
-        turns, mirror, ox, oy = places[k]
-        c = np.array(figure, float) - 0.5 * size  # (K, 2) centred on the figure's middle
-        if mirror:
-            c[:, 1] *= -1
-        for _ in range(turns):
-            c = np.stack([-c[:, 1], c[:, 0]], 1)
-        ij = np.rint(c + 0.5 * size).astype(int) + [ox, oy]
-        if (score := _urban_sides(grid, ij[0], ij[1])) > best_score:
-            best, best_score = ij, score
+        if (score := _urban_sides(grid, places[k][0], places[k][1])) > best_score:
+            best, best_score = places[k], score
+    if detour:
+        base = _streets(grid, best, length)
+        kinds = [_detour_kind(base, _streets(grid, ij, length)) for ij in places]
+        others = [(ij, kind) for ij, (share, kind) in zip(places, kinds) if 0.25 <= share <= 0.75]
+        if not others:
+            raise ValueError(f"route variant {variant} of world {seed}: no other placement of the figure shares "
+                             f"25-75 % of the streets of its first {length:g} m")
+        rng = np.random.default_rng([seed, _ROUTE_STREAM, variant, _DETOUR_STREAM, detour])
+        best, best_score = None, (-1, -1)
+        for k in rng.permutation(len(others)):
+            ij, kind = others[k]
+            if (score := (kind, _urban_sides(grid, ij[0], ij[1]))) > best_score:
+                best, best_score = ij, score
     return np.stack([grid.xs[best[:, 0]], grid.ys[best[:, 1]]], 1)
 
 
@@ -165,6 +217,7 @@ def _speed_profile(s: np.ndarray, curvature: np.ndarray, config: SimulationConfi
     """Speed (P,) along the dense path: from 1 m/s up to cruise with smooth random slow-downs, slower in turns."""
     rc = config.route
     stream = [config.seed, _ROUTE_STREAM, rc.variant, 1] + ([rc.traffic] if rc.traffic else [])
+    stream += [_DETOUR_STREAM, rc.detour] if rc.detour else []
     rng = np.random.default_rng(stream)
     lam, phase = rng.uniform([150.0, 50.0], [300.0, 110.0]), rng.uniform(0, 2 * np.pi, 2)
     slow = np.clip(
@@ -201,7 +254,7 @@ def route_poses(config: SimulationConfig) -> np.ndarray:
     wc, rc = config.world, config.route
     grid = street_grid(config.seed, wc)
     figure, lanes = _FIGURES[rc.figure]
-    cycle = _placed_nodes(grid, rc.variant, config.seed, figure)
+    cycle = _placed_nodes(grid, rc.variant, config.seed, figure, rc.detour, rc.length)
     cycle_length = np.sum(np.linalg.norm(np.diff(cycle, axis=0), axis=1))
     repeats = int(np.ceil(rc.length / cycle_length)) + 1
     nodes = np.concatenate([cycle[:-1]] * repeats + [cycle[-1:]])
