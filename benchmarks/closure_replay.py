@@ -106,25 +106,43 @@ def _known_keys(model, data: dict) -> dict:
 
 def replay_backend(rec: dict, cfg, name: str):
     """Feed the recorded stream to a fresh back end ``name``; returns it (finished) and the scan poses."""
-    from pipelines.slam import BackEnd, FrontEnd
+    [(b, poses)] = replay_backends(rec, cfg, [name])
+    return b, poses
 
+
+def replay_backends(rec: dict, cfg, names: list[str], shared_features: bool = True) -> list:
+    """Feed the recorded stream to fresh back ends ``names``, each keynode to all of them in turn as the pipeline
+    does, with one cache of verification features (the pipeline's) or, ``shared_features`` False, each its own;
+    returns (back end, scan poses) per name."""
     import inspect
 
-    b = BackEnd.create(name, cfg)
-    takes_scan = "scan" in inspect.signature(b.add_keynode).parameters  # older back ends (a baseline checkout) do not
+    from pipelines.slam import BackEnd, FrontEnd
+
+    kwargs = {}
+    if shared_features and "features" in inspect.signature(BackEnd.create).parameters:  # older checkouts: none
+        from pgat_slam.feature_cache import FeatureCache
+
+        kwargs["features"] = FeatureCache()
+    backends = [BackEnd.create(name, cfg, **kwargs) for name in names]
+    takes_scan = "scan" in inspect.signature(backends[0].add_keynode).parameters  # older back ends do not
     for j, kind in enumerate(rec["kinds"]):
         if kind == "k":
             k = int(rec["ids"][j])
             scan = rec[f"scan_{k}"].astype(np.float64) if f"scan_{k}" in rec else None
             extra = {"scan": scan} if takes_scan else {}
-            b.add_keynode(k, rec["poses"][j], rec[f"cloud_{j}"].astype(np.float64), float(rec["stamps"][j]), **extra)
+            for b in backends:
+                b.add_keynode(k, rec["poses"][j], rec[f"cloud_{j}"].astype(np.float64), float(rec["stamps"][j]),
+                              **extra)
         else:
-            b.closer.set_cloud(int(rec["ids"][j]), rec[f"cloud_{j}"])
-    b.finish()
-    front = FrontEnd(odom_poses=list(rec["odom_poses"]), scan_keynode=list(rec["scan_keynode"]),
-                     keynode_scans=list(rec["keynode_scans"]))
-    poses = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
-    return b, poses
+            for b in backends:
+                b.closer.set_cloud(int(rec["ids"][j]), rec[f"cloud_{j}"])
+    out = []
+    for b in backends:
+        b.finish()
+        front = FrontEnd(odom_poses=list(rec["odom_poses"]), scan_keynode=list(rec["scan_keynode"]),
+                         keynode_scans=list(rec["keynode_scans"]))
+        out.append((b, front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])))
+    return out
 
 
 def closure_report(b, rec: dict) -> list[dict]:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import OrderedDict, defaultdict
+from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -38,22 +38,23 @@ from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.metrics import pose_difference
 from pgat_slam.poses_io import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
-from pgat_slam.verification import PreparedCloud, information_from_icp, prepare, refine_on_scans, rejected, verify
+from pgat_slam.feature_cache import FeatureCache, digest
+from pgat_slam.verification import PreparedCloud, information_from_icp, refine_on_scans, rejected, verify
 
 if TYPE_CHECKING:
     import gtsam
 
 MAP_FORMAT = "pgat-slam-map/1"
-# Keynode clouds kept prepared for verification (downsampled, normals, FPFH when used; a few MB each for dense
-# scans), least recently used dropped first: a revisit keeps hitting the same few old keynodes.
-PREPARED_CLOUDS = 64
 TRACK_LOOKBACK = 32  # the newest committed closures searched for one to carry an estimate over from
 
 
 class LoopCloser:
     """Finds, verifies and hands over loop closures for a stream of keynodes."""
 
-    def __init__(self, config: Config | None = None, encoder: Encoder | None = None, detector: LoopDetector | None = None):
+    def __init__(self, config: Config | None = None, encoder: Encoder | None = None, detector: LoopDetector | None = None,
+                 features: FeatureCache | None = None):
+        """``features``: the prepared clouds and registrations this closer shares with others fed the same keynode
+        clouds (the back ends of one run, a session and its prior map); its own cache when None."""
         self.config = config or Config()
         self.encoder = encoder or make_encoder(self.config.descriptor)
         self.detector = detector or make_detector(self.config)
@@ -63,7 +64,8 @@ class LoopCloser:
         self.decisions: list[LoopDecision] = []  # every verified candidate: scores, verification figures, decision
         self.timings: dict[str, float] = defaultdict(float)  # seconds per stage
         self._scans: dict[int, np.ndarray] = {}  # db index -> the keynode's own scan (N, 3), where its cloud is a submap
-        self._prepared: OrderedDict[tuple[str, int], PreparedCloud] = OrderedDict()  # ("cloud" | "scan", db index)
+        self.features = features if features is not None else FeatureCache()
+        self._digests: dict[tuple[str, int], bytes] = {}  # ("cloud" | "scan", db index) -> digest of its points
 
     # -- the stream -------------------------------------------------------------------------------------
     def add_keynode(
@@ -117,19 +119,22 @@ class LoopCloser:
         points = points[np.all(np.isfinite(points), axis=1)]
         index = self.db.index_of(keynode_id)
         self.db.clouds[index] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
-        self._prepared.pop(("cloud", index), None)
+        self._digests.pop(("cloud", index), None)
+
+    def _points(self, kind: str, index: int) -> np.ndarray:
+        return self.db.clouds[index] if kind == "cloud" else self._scans[index]
+
+    def _digest(self, kind: str, index: int) -> bytes:
+        """The digest of keynode ``index``'s cloud or scan, the key of its features in the shared cache."""
+        key = (kind, index)
+        if key not in self._digests:
+            self._digests[key] = digest(self._points(kind, index))
+        return self._digests[key]
 
     def _ready(self, kind: str, index: int) -> PreparedCloud:
-        """Keynode ``index``'s cloud or scan prepared for verification, computed once (LRU of PREPARED_CLOUDS)."""
-        key = (kind, index)
-        if key in self._prepared:
-            self._prepared.move_to_end(key)
-            return self._prepared[key]
-        points = self.db.clouds[index] if kind == "cloud" else self._scans[index]
-        ready = self._prepared[key] = prepare(points.astype(np.float64), self.config.verification)
-        if len(self._prepared) > PREPARED_CLOUDS:
-            self._prepared.popitem(last=False)
-        return ready
+        """Keynode ``index``'s cloud or scan prepared for verification, computed once for every closer that shares
+        this one's feature cache (least recently used dropped first)."""
+        return self.features.prepared(self._points(kind, index), self.config.verification, self._digest(kind, index))
 
     def _verify(self, candidates: list[LoopCandidate]) -> list[LoopClosure]:
         closures: list[LoopClosure] = []
@@ -192,6 +197,16 @@ class LoopCloser:
         """
         cfg, other = self.config.verification, other or self
         on_scans = cfg.refine_on_scans and q in self._scans and match in other._scans
+        # the same two clouds, the same start and the same settings register the same way: once per feature cache
+        key = (self._digest("cloud", q), other._digest("cloud", match),
+               (self._digest("scan", q), other._digest("scan", match)) if on_scans else None,
+               None if yaw_guess is None else float(yaw_guess),
+               None if estimate is None else np.asarray(estimate, dtype=np.float64).tobytes(), cfg.model_dump_json())
+        return self.features.registration(key, lambda: self._register(q, match, yaw_guess, estimate, other, on_scans))
+
+    def _register(self, q: int, match: int, yaw_guess: float | None, estimate: np.ndarray | None,
+                  other: "LoopCloser", on_scans: bool) -> Verification:
+        cfg = self.config.verification
         if estimate is not None:
             if on_scans and cfg.scans_first:
                 v = refine_on_scans(self._ready("scan", q), other._ready("scan", match), estimate, cfg)

@@ -608,7 +608,7 @@ class SessionLocaliser:
         if MAP_CHAIN not in closer.consistency.chains:
             closer.consistency.add_chain(MAP_CHAIN, self.prior.poses)
         if self._map is None:
-            self._map = LoopCloser(self.config, encoder=closer.encoder, detector=closer.detector)
+            self._map = LoopCloser(self.config, encoder=closer.encoder, detector=closer.detector, features=closer.features)
             self._map.db = self.prior.db
             self._map._scans = {k: x for k, x in enumerate(self.prior.scans) if x is not None}
 

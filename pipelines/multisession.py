@@ -61,7 +61,7 @@ def attach_prior_map(pipeline, prior: PriorMap, single_session_too: bool = False
     if single_session_too:
         for b in pipeline.backends:
             if b.closes_loops:
-                twin = BackEnd.create(b.name, pipeline.config, shared=b.shared)
+                twin = BackEnd.create(b.name, pipeline.config, shared=b.shared, features=b.closer.features)
                 twin.name = b.name + ALONE
                 twins.append(twin)
     pipeline.backends = [MultiSessionBackEnd.around(b, prior) if b.closes_loops else b for b in pipeline.backends] + twins

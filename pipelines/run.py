@@ -154,6 +154,8 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
         for stage, t in b.timings.items():
             timings[f"{b.name}.{stage}"] = t
     metrics["timing_s"] = {"wall": wall_s, **timings}
+    # prepared keynode clouds and registrations made once and reused by the other back ends (or a repeat)
+    metrics["verification_cache"] = dict(pipeline.features.stats)
     metrics["fps"] = len(odom) / wall_s if wall_s > 0 else None
     metrics["peak_rss_mb"] = peak_rss_mb()
     write_json_atomic(staging / "metrics.json", metrics)

@@ -22,6 +22,7 @@ from pgat_slam.config import Config
 from pgat_slam.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
+from pgat_slam.feature_cache import FeatureCache
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.odometry import OdometryHealth, pin_threads, scan_period
 from pgat_slam.odometry_process import open_odometry
@@ -81,10 +82,13 @@ class BackEnd:
     shared: SharedDescriptors | None = None  # descriptors shared with the run's other back ends
 
     @classmethod
-    def create(cls, name: str, config: Config, shared: SharedDescriptors | None = None) -> "BackEnd":
+    def create(cls, name: str, config: Config, shared: SharedDescriptors | None = None,
+               features: FeatureCache | None = None) -> "BackEnd":
+        """``shared`` / ``features``: the descriptors and the verification features (prepared keynode clouds,
+        registrations) this back end shares with the run's others; its own when None."""
         cfg = config.model_copy(deep=True)
         cfg.detector.name = name
-        return cls(name, LoopCloser(cfg), PoseGraph(cfg.graph), shared=shared)
+        return cls(name, LoopCloser(cfg, features=features), PoseGraph(cfg.graph), shared=shared)
 
     @property
     def closes_loops(self) -> bool:
@@ -179,8 +183,9 @@ class SlamPipeline:
         # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)
         self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map",
                                        scans=len(sequence))
-        shared = SharedDescriptors()
-        self.backends = [BackEnd.create(name, config, shared) for name in detectors]
+        # one descriptor per keynode and one cache of verification features for every back end
+        shared, self.features = SharedDescriptors(), FeatureCache()
+        self.backends = [BackEnd.create(name, config, shared, self.features) for name in detectors]
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()

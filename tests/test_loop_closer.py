@@ -194,7 +194,7 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
 def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
     """Verification prepares (downsamples, normals, features) a keynode's cloud once, however many candidates it
     is part of, as long as it stays in the cache."""
-    from pgat_slam import loop_closer, verification
+    from pgat_slam import feature_cache, verification
 
     made = []
     original = verification.PreparedCloud.__init__
@@ -204,7 +204,7 @@ def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
         original(self, points, config, name)
 
     monkeypatch.setattr(verification.PreparedCloud, "__init__", counting)
-    monkeypatch.setattr(loop_closer, "PREPARED_CLOUDS", 10_000)
+    monkeypatch.setattr(feature_cache, "PREPARED_CLOUDS", 10_000)
     seq = open_sequence(tiny_sequence)
     closer = LoopCloser(_config())
     for k in range(len(range(0, len(seq), STEP))):
@@ -212,6 +212,56 @@ def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
     involved = {d.query_id for d in closer.decisions} | {d.match_id for d in closer.decisions}
     assert len(closer.decisions) > len(involved) / 2  # keynodes take part in several candidates
     assert len(made) == len(involved)
+
+
+def test_closers_sharing_a_feature_cache_register_each_pair_once_and_decide_as_alone(tiny_sequence, monkeypatch):
+    """Two closers fed the same keynode clouds (the back ends of one --compare run) with one FeatureCache: the
+    second reuses every registration and every prepared cloud of the first, and both decide exactly as a closer
+    with a cache of its own. A cloud that changes (set_cloud) is prepared and registered anew."""
+    from pgat_slam import loop_closer as lc
+    from pgat_slam.feature_cache import FeatureCache
+
+    calls = []
+    original = lc.verify
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(lc, "verify", counting)
+    seq = open_sequence(tiny_sequence)
+    n = len(range(0, len(seq), STEP))
+
+    def decisions(closer):
+        return [(d.query_id, d.match_id, d.accepted, d.reason, d.T_match_query.tobytes()) for d in closer.decisions]
+
+    alone = LoopCloser(_config())
+    _feed(alone, seq, range(n))
+    made_alone = len(calls)
+    assert made_alone > 0
+    shared = FeatureCache()
+    first, second = LoopCloser(_config(), features=shared), LoopCloser(_config(), features=shared)
+    calls.clear()
+    for k in range(n):  # interleaved, as the pipeline feeds its back ends
+        for closer in (first, second):
+            closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k))
+    assert decisions(first) == decisions(second) == decisions(alone)
+    assert len(calls) == made_alone  # the second closer registered nothing itself
+    assert shared.stats["registrations_reused"] == shared.stats["registrations_made"] == len(alone.decisions)
+    involved = {d.query_id for d in alone.decisions} | {d.match_id for d in alone.decisions}
+    assert shared.stats["clouds_prepared"] == len(involved)  # each keynode's cloud once for both closers
+    # a new cloud for a keynode: its features and registrations are its own
+    made = shared.stats["clouds_prepared"]
+    q, m = first.db.index_of(first.decisions[0].query_id), first.db.index_of(first.decisions[0].match_id)
+    moved = seq[first.decisions[0].query_id * STEP][0][::2]
+    first.set_cloud(first.decisions[0].query_id, moved)
+    calls.clear()
+    first.register(q, m)
+    assert len(calls) == 1 and shared.stats["clouds_prepared"] == made + 1
+    first.register(q, m)  # the same clouds from the same start again: reused
+    assert len(calls) == 1
+    second.register(q, m)  # the second closer holds the old cloud: another registration
+    assert len(calls) == 2
 
 
 def test_closures_per_keynode_count_per_query_keynode(monkeypatch):
@@ -328,7 +378,7 @@ def test_no_gate_but_the_consistency_check_decides(monkeypatch):
     moved = np.eye(4)
     moved[1, 3] = 12.0
     for k, T in enumerate(odometry):
-        closer.add_keynode(k, T, points, float(k))
+        closer.add_keynode(k, T, points + 0.01 * k, float(k))  # clouds of their own: registrations are by content
         if k == n // 2 + 1:  # the graph moves the keynodes the closures will match, not the newer ones
             closer.update_poses({i: moved @ odometry[i] for i in range(n // 2 - 4)})
     alone = ConsistencyChecker(cfg.consistency)

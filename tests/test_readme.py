@@ -135,6 +135,10 @@ MOVED_FROM = "bc032fe"  # the last commit with the long README; every line of it
 SUPERSEDED = {
     **{n: "the old inter-session localisation rule, replaced by the one consistency check (issue 31)"
        for n in range(178, 194)},
+    413: "the simulate synopsis, which gained --detour",
+    421: "the simulator's traffic sentence, continued by the detour",
+    691: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
+    692: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
 }
 
 
