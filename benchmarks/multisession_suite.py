@@ -38,9 +38,9 @@ REAL = {"hku1": ("hku1_livox_loop", "livox_handheld", ("halves", "mid", "reverse
         "riverside": ("mulran_riverside02_ouster", "ouster_keyframes", ("halves", "mid"))}
 OVERLAP_M = 5.0  # a session scan within this distance of a map scan (reference positions) is overlapping travel
 DETECTORS = ("descriptor", "pgat")
-# Simulated routes of 1.5 km: the map's lap closes its own loops, and a detour shares 25-75 % of its streets
-# (at 1 km a lap is not yet complete and a detour can only share streets driven one way).
-SIM_LENGTH_M = 1500.0
+# Simulated routes as long as the single-session suite's car rows: the map's laps close its own loops, and a
+# detour shares part of its streets, some of them driven the same way and some the other way.
+SIM_LENGTH_M = 1000.0
 
 app = typer.Typer(add_completion=False)
 
@@ -157,24 +157,28 @@ def real_case(work: Path, key: str, how: str, threads: int) -> list[dict]:
 
 def sim_case(work: Path, seed: int, variant: int, detour: int, profile: str, length: float | None,
              threads: int) -> list[dict]:
-    """Session 0 of world ``seed`` on route variant 0 mapped; session 1 on route variant ``variant``, detour
-    ``detour``, against it. ``profile``: only ``hdl64_car`` (the simulator's default car, the default config)."""
-    if profile != "hdl64_car":
-        raise typer.BadParameter(f"simulated rows: only the hdl64_car profile, not {profile}")
+    """Session 0 of world ``seed`` on route variant 0 mapped; session 1 (parked cars moved, other noise) on route
+    variant ``variant``, detour ``detour``, against it. ``profile``: a car profile of the simulator
+    (``hdl64_car``: the single-session suite's furnished town and car, the default config)."""
     from benchmarks.multisession import _setup, run
-    from pgat_slam.config import load_config, load_simulation_config
+    from benchmarks.suite import SENSOR_CONFIGS
+    from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
-    from pgat_slam.simulation import simulate
+    from pgat_slam.simulation.profiles import SENSOR_CLASS, CarProfileConfig, profile_config, simulate_profile
 
+    base = profile_config(profile, seed=seed, length=length)
+    if not isinstance(base, CarProfileConfig) or base.keyframes is not None:
+        raise typer.BadParameter(f"simulated rows: a car profile that scans every frame (hdl64_car), not {profile}")
     _setup(threads, False)
-    cfg = load_config(CONFIGS.get(profile))
+    cfg = load_config(SENSOR_CONFIGS[SENSOR_CLASS[profile]])
     seqs = []
     for session, v, d in ((0, 0, 0), (1, variant, detour)):
         path = work / "sim" / f"{profile}_w{seed}s{session}v{v}{f'd{d}' if d else ''}_{length or 0:g}"
         if not (path / ".done").is_file():
-            sim = load_simulation_config(None, tiny=False, seed=seed, session=session, variant=v, length=length,
-                                         detour=d)
-            simulate(path, sim, overwrite=True, progress=False)
+            sim = base.sim.model_dump()
+            sim["session"], sim["route"] = session, {**sim["route"], "variant": v, "detour": d}
+            simulate_profile(path, base.model_copy(update={"sim": type(base.sim).model_validate(sim)}),
+                             overwrite=True, progress=False)
             (path / ".done").write_text("")
         seqs.append(path)
     route = f"detour {detour}" if detour else f"route {variant}"
