@@ -66,7 +66,7 @@ def keynode_reference(pipeline) -> np.ndarray | None:
 def assessed_decisions(pipeline) -> dict[str, list[LoopDecision]]:
     """Every loop-closing back end's decisions, annotated with the reference's view when there is one."""
     keynode_gt = keynode_reference(pipeline)
-    return {b.name: annotate_decisions(b.closer.decisions, keynode_gt) for b in pipeline.backends if b.name != "none"}
+    return {b.name: annotate_decisions(b.closer.decisions, keynode_gt) for b in pipeline.backends if b.closes_loops}
 
 
 def judge_loops(kept: list[tuple[int, int]], verified: list[tuple[int, int]], decisions: list[LoopDecision],
@@ -117,7 +117,7 @@ def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str,
     decisions = assessed_decisions(pipeline) if decisions is None else decisions
     odom_xyz = np.asarray(front.odom_poses).reshape(-1, 4, 4)[:, :3, 3]
     for b in pipeline.backends:
-        if b.name == "none":
+        if not b.closes_loops:
             continue
         kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
         moved = (np.linalg.norm(trajectories[b.name][:, :3, 3] - odom_xyz, axis=1)

@@ -47,7 +47,7 @@ class PipelineRerunLogger:
                 self.rr.log_keynodes(odom[:, :3, 3])
                 self.rr.log_trajectory("odometry", odom, COLORS["odometry"])
                 for b in pipeline.backends:
-                    if b.name != "none":
+                    if b.closes_loops:
                         self.rr.log_trajectory(b.name, np.asarray(list(b.graph.poses().values())), color(b.name))
 
     def log_closures(self, backend, closures, force: bool = False) -> None:
@@ -57,7 +57,7 @@ class PipelineRerunLogger:
         every 5th keynode with new rejections, or when ``force``d: otherwise they grow the recording with the
         square of the run's length.
         """
-        if backend.name == "none":
+        if not backend.closes_loops:
             return
         db = backend.closer.db
         decisions = backend.closer.decisions
@@ -98,7 +98,7 @@ class PipelineRerunLogger:
         if front.keynode_scans:
             self.rr.log_keynodes(np.asarray([front.odom_poses[s][:3, 3] for s in front.keynode_scans]))
         for b in pipeline.backends:
-            if b.name != "none":
+            if b.closes_loops:
                 poses = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
                 self.rr.log_trajectory(b.name, poses, color(b.name))
                 self.log_closures(b, [], force=True)

@@ -117,7 +117,7 @@ def loop_edges(pipeline: SlamPipeline, trajectories: dict[str, np.ndarray]) -> l
     """Every back end's loop edges for the plot: (position (3,), position (3,), kept, back end name)."""
     front, edges = pipeline.front, []
     for b in pipeline.backends:
-        if b.name == "none":
+        if not b.closes_loops:
             continue
         kp = trajectories[b.name][front.keynode_scans][:, :3, 3]
         edges += [(kp[c.query_id], kp[c.match_id], True, b.name) for c in b.graph.loop_closures]
@@ -132,7 +132,7 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     odom = np.asarray(front.odom_poses)
     trajectories = {"odometry": odom}
     for b in pipeline.backends:
-        if b.name != "none":
+        if b.closes_loops:
             trajectories[b.name] = front.scan_poses([b.graph.pose(k) for k in range(len(front.keynode_scans))])
     times = None if seq.times is None else np.asarray(seq.times)[: len(odom)]
     for name, poses in trajectories.items():
@@ -148,7 +148,7 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     metrics["times"] = dict(getattr(seq, "times_source", None) or {"source": "none" if seq.times is None else "given"})
     write_json_atomic(staging / "loop_candidates.json", {
         b.name: decision_records(decisions[b.name], front.keynode_scans, b.rejected_by_gnc, times)
-        for b in pipeline.backends if b.name != "none"})
+        for b in pipeline.backends if b.closes_loops})
     timings = dict(front.timings)
     for b in pipeline.backends:
         for stage, t in b.timings.items():

@@ -240,7 +240,7 @@ class SlamPipeline:
                         front.events.append({"scan": i, "kind": "interrupted", "event": f"interrupted by {front.stop_signal}"})
                         break
                     info = f"{len(front.keynode_scans)} keynodes" + "".join(
-                        f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.name != "none")
+                        f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.closes_loops)
                     bar.update(task, advance=1, info=info)
                     if plain is not None:
                         plain.update(i + 1, info)

@@ -58,7 +58,7 @@ def test_evaluate_counts_false_closures_by_the_reference_pose():
     good = decision(1, 0, np.linalg.inv(gt_scans[0]) @ gt_scans[3])
     closure = LoopClosure(1, 0, good.T_match_query, np.eye(6), 0.9, "descriptor", Verification(True, "accepted", np.eye(4)))
     closer = SimpleNamespace(decisions=[good])
-    backend = SimpleNamespace(name="descriptor", closer=closer, closures=[closure], rejected_by_gnc=[],
+    backend = SimpleNamespace(name="descriptor", closes_loops=True, closer=closer, closures=[closure], rejected_by_gnc=[],
                               graph=SimpleNamespace(loop_closures=[closure]))
     config = SimpleNamespace(output=SimpleNamespace(true_closure_radius=5.0), detector=SimpleNamespace(exclude_recent_m=0.0))
     pipeline = SimpleNamespace(sequence=SimpleNamespace(name="s", gt_poses=gt_scans), config=config, backends=[backend],
