@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 # hitting the same few old keynodes, and every back end asks for the same ones.
 PREPARED_CLOUDS = 128
 REGISTRATIONS = 4096  # registration outcomes kept (a 4x4 pose and a few figures each)
+DERIVED = 16  # products of the newest keynodes' points (downsampled cloud, Scan Context): every back end's turn
 
 
 def digest(points: np.ndarray) -> bytes:
@@ -46,7 +47,25 @@ class FeatureCache:
         self.capacity = (clouds or PREPARED_CLOUDS, registrations or REGISTRATIONS)
         self._clouds: OrderedDict[tuple, PreparedCloud] = OrderedDict()
         self._registrations: OrderedDict[tuple, Verification] = OrderedDict()
-        self.stats = {"clouds_prepared": 0, "clouds_reused": 0, "registrations_made": 0, "registrations_reused": 0}
+        self._derived: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.stats = {"clouds_prepared": 0, "clouds_reused": 0, "registrations_made": 0, "registrations_reused": 0,
+                      "derived_made": 0, "derived_reused": 0}
+
+    def derived(self, what: str, key: bytes, settings: str, make: Callable[[], np.ndarray]) -> np.ndarray:
+        """``make()``, what a closer derives from a keynode's points (``key``: their :func:`digest`) under
+        ``settings``: its downsampled cloud, its Scan Context. Made once while the back ends take their turns on
+        the keynode; read only (the back ends hold the same array)."""
+        entry = (what, key, settings)
+        if entry in self._derived:
+            self._derived.move_to_end(entry)
+            self.stats["derived_reused"] += 1
+            return self._derived[entry]
+        out = self._derived[entry] = make()
+        out.flags.writeable = False
+        self.stats["derived_made"] += 1
+        if len(self._derived) > DERIVED:
+            self._derived.popitem(last=False)
+        return out
 
     def prepared(self, points: np.ndarray, config: VerificationConfig, key: bytes | None = None) -> PreparedCloud:
         """``points`` (N, 3) made ready for verification under ``config``, prepared once; ``key``: the points'

@@ -94,14 +94,15 @@ class LoopCloser:
             descriptor = self.encoder.encode(points)
         elif len(descriptor) != self.encoder.dim:
             raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
-        context = self._contexts.scan_context(points)
+        key = digest(points)  # what every back end derives from these points is made once (the feature cache)
+        context = self.features.derived("scan context", key, self.config.descriptor.model_dump_json(),
+                                        lambda: self._contexts.scan_context(points))
         self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))
-        cloud = voxel_downsample(points, self.config.verification.voxel_size)
-        query = self.db.add(keynode_id, pose, timestamp, descriptor, context, cloud)
+        query = self.db.add(keynode_id, pose, timestamp, descriptor, context, self._downsampled("cloud", points, key))
         if scan is not None:
             scan = np.asarray(scan, dtype=np.float64).reshape(-1, 3)
             scan = scan[np.all(np.isfinite(scan), axis=1)]
-            self._scans[query] = voxel_downsample(scan, self.config.verification.voxel_size).astype(np.float32)
+            self._scans[query] = self._downsampled("scan", scan)
         self.timings["descriptor"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -118,8 +119,14 @@ class LoopCloser:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         points = points[np.all(np.isfinite(points), axis=1)]
         index = self.db.index_of(keynode_id)
-        self.db.clouds[index] = voxel_downsample(points, self.config.verification.voxel_size).astype(np.float32)
+        self.db.clouds[index] = self._downsampled("cloud", points)
         self._digests.pop(("cloud", index), None)
+
+    def _downsampled(self, what: str, points: np.ndarray, key: bytes | None = None) -> np.ndarray:
+        """``points`` (N, 3) at the verification voxel size, float32, made once for every closer of the cache."""
+        voxel = self.config.verification.voxel_size
+        return self.features.derived(what, key or digest(points), repr(voxel),
+                                     lambda: voxel_downsample(points, voxel).astype(np.float32))
 
     def _points(self, kind: str, index: int) -> np.ndarray:
         return self.db.clouds[index] if kind == "cloud" else self._scans[index]
