@@ -62,6 +62,13 @@ class DescriptorConfig(BaseModel):
     )
     checkpoint: str | None = Field(None, description="weights file for a learned encoder (unused by scancontext)")
     device: str = Field("cpu", description="torch device for a learned encoder (unused by scancontext)")
+    query_shifts_m: list[float] = Field(
+        [-3.5, 3.5],
+        description="metres along the sensor's y axis (its left) at which a query keynode's Scan Context is also "
+        "taken, as if the sensor stood that far to the side; re-ranking keeps the smallest distance of the views. "
+        "Scan Context's polar bins change with a sideways offset, so a revisit in the other lane or on the other "
+        "side of a path would otherwise rank below look-alike places. Empty: the query's own view only.",
+    )
 
     @model_validator(mode="after")
     def _dim_fits_spectrum(self) -> DescriptorConfig:
@@ -199,6 +206,29 @@ def yaw_search(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, float
     return float(d[best]), shift_to_yaw(best, sc_query.shape[1])
 
 
+def yaw_search_views(views: np.ndarray, sc_match: np.ndarray) -> tuple[float, float]:
+    """:func:`yaw_search` of the best of several views of the query ((V, R, S), see
+    :meth:`ScanContextEncoder.query_views`) against one match: the smallest distance and its yaw."""
+    [(dist, yaw)] = yaw_search_many_views(views, [sc_match])
+    return dist, yaw
+
+
+def yaw_search_many_views(views: np.ndarray, sc_matches) -> list[tuple[float, float]]:
+    """:func:`yaw_search_many` with several views of the query ((V, R, S)): per match the smallest distance over
+    the views and shifts, and the yaw of that shift (a sideways offset of the view does not turn it)."""
+    views = np.asarray(views)
+    if views.ndim == 2:
+        views = views[None]
+    if len(sc_matches) == 0:
+        return []
+    m = np.asarray(sc_matches)
+    d = np.stack([shift_distances_many(v, m) for v in views])  # (V, K, S)
+    flat = d.transpose(1, 0, 2).reshape(len(m), -1)  # (K, V * S)
+    best = np.argmin(flat, axis=1)
+    sectors = views.shape[2]
+    return [(float(flat[k, b]), shift_to_yaw(int(b % sectors), sectors)) for k, b in enumerate(best)]
+
+
 def yaw_search_many(sc_query: np.ndarray, sc_matches) -> list[tuple[float, float]]:
     """:func:`yaw_search` of one query against K matches ((K, R, S) or a list of (R, S)): K (distance, yaw)."""
     if len(sc_matches) == 0:
@@ -221,6 +251,14 @@ class ScanContextEncoder(Encoder):
         """(N, 3) -> (num_rings, num_sectors) float32 Scan Context with this encoder's parameters."""
         c = self.cfg
         return scan_context(points, c.num_rings, c.num_sectors, c.max_range, c.sensor_height)
+
+    def query_views(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) -> (1 + len(query_shifts_m), num_rings, num_sectors): the Scan Context of the cloud, then of
+        the cloud seen from ``query_shifts_m`` metres to the sensor's left (the points moved the other way)."""
+        views = [self.scan_context(points)]
+        for dy in self.cfg.query_shifts_m:
+            views.append(self.scan_context(points - np.array([0.0, dy, 0.0])))
+        return np.stack(views)
 
     def encode(self, points: np.ndarray) -> np.ndarray:
         sc = self.scan_context(points).astype(np.float64)  # (R, S)

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search_many
+from pgat_slam.descriptors import yaw_search_many_views
 from pgat_slam.types import LoopCandidate
 
 if TYPE_CHECKING:
@@ -45,6 +45,9 @@ class KeynodeDatabase:
     timestamps: list[float] = field(default_factory=list)
     descriptors: list[np.ndarray] = field(default_factory=list)  # (E,) float32, L2-normalised
     contexts: list[np.ndarray] = field(default_factory=list)  # (rings, sectors) Scan Context matrices
+    # index -> (V, rings, sectors) views of a keynode as a query (its context first, then sideways offsets:
+    # ScanContextEncoder.query_views); a keynode without them is queried by its context alone
+    views: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     clouds: list[np.ndarray] = field(default_factory=list)  # (N, 3) float32, keynode frame
     _index: dict[int, int] = field(default_factory=dict, repr=False)  # keynode id -> position
     _stamp_max: list[float] = field(default_factory=list, repr=False, compare=False)  # running max of timestamps (non-decreasing: eligible binary-searches it)
@@ -54,6 +57,11 @@ class KeynodeDatabase:
 
     def index_of(self, keynode_id: int) -> int:
         return self._index[keynode_id]
+
+    def query_views(self, index: int) -> np.ndarray:
+        """(V, rings, sectors) Scan Contexts of keynode ``index`` as a query (see ``views``)."""
+        views = self.views.get(index)
+        return views if views is not None else self.contexts[index][None]
 
     def add(self, keynode_id, pose, timestamp, descriptor, context, cloud) -> int:
         if keynode_id in self._index:
@@ -202,7 +210,7 @@ class DescriptorDetector(LoopDetector):
             return []
         sims, idx = self._index.search(db.descriptors[query][None, :], min(self.top_k, n))
         found = [(float(sim), int(j)) for sim, j in zip(sims[0], idx[0]) if j >= 0]
-        searched = yaw_search_many(db.contexts[query], [db.contexts[j] for _, j in found])  # one call for all
+        searched = yaw_search_many_views(db.query_views(query), [db.contexts[j] for _, j in found])  # one call
         ranked = [(dist, j, sim, yaw) for (sim, j), (dist, yaw) in zip(found, searched) if dist <= self.max_distance]
         ranked.sort()
         return [

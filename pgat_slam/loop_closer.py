@@ -95,10 +95,12 @@ class LoopCloser:
         elif len(descriptor) != self.encoder.dim:
             raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
         key = digest(points)  # what every back end derives from these points is made once (the feature cache)
-        context = self.features.derived("scan context", key, self.config.descriptor.model_dump_json(),
-                                        lambda: self._contexts.scan_context(points))
+        views = self.features.derived("scan context views", key, self.config.descriptor.model_dump_json(),
+                                      lambda: self._contexts.query_views(points))  # (V, R, S), own view first
         self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))
-        query = self.db.add(keynode_id, pose, timestamp, descriptor, context, self._downsampled("cloud", points, key))
+        query = self.db.add(keynode_id, pose, timestamp, descriptor, views[0], self._downsampled("cloud", points, key))
+        if len(views) > 1:
+            self.db.views[query] = views
         if scan is not None:
             scan = np.asarray(scan, dtype=np.float64).reshape(-1, 3)
             scan = scan[np.all(np.isfinite(scan), axis=1)]

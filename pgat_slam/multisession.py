@@ -39,7 +39,7 @@ from pydantic import ValidationError
 
 from pgat_slam.config import Config, MultisessionConfig, describe_error
 from pgat_slam.consistency import Closure
-from pgat_slam.descriptors import yaw_search
+from pgat_slam.descriptors import yaw_search_views
 from pgat_slam.detectors import KeynodeDatabase
 from pgat_slam.graph import GraphConfig, X, loop_noise, odometry_noise
 from pgat_slam.lazy import LazyModule
@@ -351,7 +351,7 @@ class MapDetector:
         for sim, j in zip(sims[0], idx[0]):
             if j < 0:
                 continue
-            dist, yaw = yaw_search(session.contexts[query], self.prior.db.contexts[j])
+            dist, yaw = yaw_search_views(session.query_views(query), self.prior.db.contexts[j])
             if dist <= self.config.detector.max_descriptor_distance:
                 ranked.append((float(dist), int(j), float(sim), float(yaw)))
         ranked.sort()
@@ -384,7 +384,7 @@ class MapDetector:
         for mean, i, j in best_by_average(self._sums, self._proposed, self.config.detector.pgat.min_probability,
                                           self.ms.max_candidates):
             self._proposed.add((i, j))
-            dist, yaw = yaw_search(session.contexts[i], self.prior.db.contexts[j])
+            dist, yaw = yaw_search_views(session.query_views(i), self.prior.db.contexts[j])
             out.append(LoopCandidate(session.ids[i], self.prior.db.ids[j], mean, self.name, yaw,
                                      {"pgat_probability": mean, "pgat_count": float(self._sums[(i, j)][1]),
                                       "scan_context_distance": dist, "inter_session": 1.0}))

@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search
+from pgat_slam.descriptors import yaw_search_views
 from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
 from pgat_slam.lazy import LazyModule
 from pgat_slam.types import LoopCandidate
@@ -440,7 +440,7 @@ class PGATDetector(LoopDetector):
         for mean, i, j in best_by_average(self._sums, self._verified, self.min_probability, self.max_candidates,
                                           skip_query=lambda i: db.ids[i] in closed):
             self._verified.add((i, j))
-            dist, yaw = yaw_search(db.contexts[i], db.contexts[j])
+            dist, yaw = yaw_search_views(db.query_views(i), db.contexts[j])
             out.append(LoopCandidate(query_id=db.ids[i], match_id=db.ids[j], score=mean, detector=self.name,
                                      yaw_guess=yaw, extras={"pgat_probability": mean, "scan_context_distance": dist,
                                                             "pgat_count": float(self._sums[(i, j)][1])}))

@@ -244,10 +244,11 @@ def test_closers_sharing_a_feature_cache_register_each_pair_once_and_decide_as_a
     calls.clear()
     for k in range(n):  # interleaved, as the pipeline feeds its back ends
         for closer in (first, second):
-            closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k))
+            closer.add_keynode(k, seq.gt_poses[k * STEP], seq[k * STEP][0], float(k * STEP))  # as _feed
     assert decisions(first) == decisions(second) == decisions(alone)
     assert len(calls) == made_alone  # the second closer registered nothing itself
-    assert shared.stats["registrations_reused"] == shared.stats["registrations_made"] == len(alone.decisions)
+    registered = [d for d in alone.decisions if not d.reason.startswith("inconsistent with odometry before")]
+    assert shared.stats["registrations_reused"] == shared.stats["registrations_made"] == len(registered)
     involved = {d.query_id for d in alone.decisions} | {d.match_id for d in alone.decisions}
     assert shared.stats["clouds_prepared"] == len(involved)  # each keynode's cloud once for both closers
     # each keynode's downsampled cloud and Scan Context made once, the second closer holding the same arrays
