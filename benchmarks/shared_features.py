@@ -37,10 +37,10 @@ def _decisions(b) -> list[tuple]:
 def one_pass(rec: dict, cfg, names: list[str], shared: bool) -> dict:
     from benchmarks.closure_replay import replay_backends
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     backends = [b for b, _ in replay_backends(rec, cfg, names, shared_features=shared)]
     caches = {id(b.closer.features): b.closer.features for b in backends}
-    return {"wall_s": time.perf_counter() - t0,
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
             "verification_s": sum(b.timings.get("verification", 0.0) for b in backends),
             "per_backend_verification_s": {b.name: b.timings.get("verification", 0.0) for b in backends},
             "registrations_made": sum(c.stats["registrations_made"] for c in caches.values()),
@@ -69,14 +69,16 @@ def main(recording: Path, config: Optional[Path] = typer.Option(None, "--config"
         for variant in (("shared", "per_backend") if r % 2 == 0 else ("per_backend", "shared")):
             p = one_pass(rec, cfg, detector, variant == "shared")
             passes[variant].append(p)
-            print(f"round {r + 1}/{rounds} {variant}: verification {p['verification_s']:.1f} s, "
+            print(f"round {r + 1}/{rounds} {variant}: verification {p['verification_s']:.1f} s, CPU {p['cpu_s']:.1f} s, "
                   f"{p['registrations_made']} registrations, wall {p['wall_s']:.1f} s", file=sys.stderr, flush=True)
     same = all(p["decisions"] == passes["per_backend"][0]["decisions"] for p in passes["shared"] + passes["per_backend"])
     med = {v: float(np.median([p["verification_s"] for p in ps])) for v, ps in passes.items()}
     wall = {v: float(np.median([p["wall_s"] for p in ps])) for v, ps in passes.items()}
+    cpu = {v: float(np.median([p["cpu_s"] for p in ps])) for v, ps in passes.items()}
     result = {"command": "python -m benchmarks.shared_features " + " ".join(sys.argv[1:]), "machine": machine,
               "recording": str(recording), "detectors": detector, "rounds": rounds,
-              "median_verification_s": med, "median_replay_wall_s": wall,
+              "median_verification_s": med, "median_replay_wall_s": wall, "median_replay_cpu_s": cpu,
+              "replay_cpu_ratio_shared_over_per_backend": cpu["shared"] / cpu["per_backend"],
               "verification_ratio_shared_over_per_backend": med["shared"] / med["per_backend"],
               "replay_wall_ratio_shared_over_per_backend": wall["shared"] / wall["per_backend"],
               "registrations_made": {v: ps[0]["registrations_made"] for v, ps in passes.items()},
@@ -89,13 +91,14 @@ def main(recording: Path, config: Optional[Path] = typer.Option(None, "--config"
     md = ["# One cache of verification features for every back end", "",
           f"`{result['command']}`: {m['date']}; {m['cpu']}, {m['logical_cores']} logical cores; load average "
           f"{m['load_average_1_5_15']} at the start; commit {m['git_commit']}.", "",
-          "| variant | verification s (median, all back ends) | replay wall s (median) | registrations made "
-          "| clouds prepared |", "| --- | --- | --- | --- | --- |"]
+          "| variant | verification s (median, all back ends) | replay wall s (median) | replay CPU s (median) "
+          "| registrations made | clouds prepared |", "| --- | --- | --- | --- | --- | --- |"]
     for v in ("per_backend", "shared"):
-        md.append(f"| {v} | {med[v]:.1f} | {wall[v]:.1f} | {result['registrations_made'][v]} "
+        md.append(f"| {v} | {med[v]:.1f} | {wall[v]:.1f} | {cpu[v]:.1f} | {result['registrations_made'][v]} "
                   f"| {result['clouds_prepared'][v]} |")
     md += ["", f"Verification shared / per back end: {result['verification_ratio_shared_over_per_backend']:.2f}; "
-               f"replay wall: {result['replay_wall_ratio_shared_over_per_backend']:.2f}; kept closures "
+               f"replay wall: {result['replay_wall_ratio_shared_over_per_backend']:.2f}; replay CPU (this process, "
+               f"every thread): {result['replay_cpu_ratio_shared_over_per_backend']:.2f}; kept closures "
                f"{result['kept']}; the same decisions in every pass: {same}."]
     (out / "shared_features.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
