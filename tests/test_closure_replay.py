@@ -28,3 +28,24 @@ def test_record_then_replay_matches_the_live_back_end(tiny_sequence, tmp_path):
     result = CliRunner().invoke(app, ["replay", str(rec_path), "--summary"])
     assert result.exit_code == 0, result.output
     assert "descriptor:" in result.output and "ATE" in result.output
+
+
+def test_shared_features_benchmark_registers_common_pairs_once(tiny_sequence, tmp_path):
+    """benchmarks.shared_features on a short recording: with one feature cache the two back ends make fewer
+    registrations than with a cache each, and decide the same in both variants."""
+    import json
+
+    from benchmarks.shared_features import app as shared_app
+
+    rec_path = tmp_path / "rec.npz"
+    result = CliRunner().invoke(app, ["record", str(tiny_sequence), "--out", str(rec_path)])
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "out"
+    result = CliRunner().invoke(shared_app, [str(rec_path), "--rounds", "1", "--out", str(out),
+                                             "--detector", "descriptor", "--detector", "descriptor"])
+    assert result.exit_code == 0, result.output
+    r = json.loads((out / "shared_features.json").read_text())
+    assert r["same_decisions"]
+    made = r["registrations_made"]
+    assert 0 < made["shared"] and 2 * made["shared"] == made["per_backend"]  # the same detector twice: all shared
+    assert (out / "shared_features.md").is_file()
