@@ -304,7 +304,8 @@ class MapDetector:
     Descriptor path: the base-descriptor shortlist of the query over the whole map (FAISS), re-ranked by
     Scan Context's yaw search (neighbours beyond ``detector.max_descriptor_distance`` dropped).
 
-    P-GAT path (with a model): the live detector's scheme, with the prior map as the database. The query
+    P-GAT path (with a model): the live detector's scheme, with the prior map as the database (with
+    ``detector.pgat.candidates: union``, the default, the descriptor path's candidates first, as live). The query
     subgraph is the session's keynodes within ``detector.pgat.window_m`` of travel before the query; the
     shortlist is every query-window node's ``top_k`` nearest map keynodes (base descriptor), best ``top_k``
     overall; the map subgraphs are the travel windows centred on them; one batched pass scores the query
@@ -332,7 +333,23 @@ class MapDetector:
         return "pgat" if self.model is not None else "descriptor"
 
     def detect(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
-        return self._detect_pgat(session, query) if self.model is not None else self._detect_descriptor(session, query)
+        if self.model is None:
+            return self._detect_descriptor(session, query)
+        if self.config.detector.pgat.candidates != "union":
+            return self._detect_pgat(session, query)
+        # as the live detector (detector.pgat.candidates: union): the base descriptor's candidates first, each
+        # with P-GAT's probability where it has one, then P-GAT's own; a pair is proposed once
+        base = self._detect_descriptor(session, query)
+        keys = [(query, self.prior.db.index_of(c.match_id)) for c in base]
+        self._proposed.update(keys)  # P-GAT does not propose these pairs again
+        own = self._detect_pgat(session, query)
+        kept = []
+        for c, key in zip(base, keys):
+            extras = dict(c.extras, base_candidate=1.0)
+            if (acc := self._sums.get(key)) is not None:
+                extras["pgat_probability"] = acc[0] / acc[1]
+            kept.append(LoopCandidate(c.query_id, c.match_id, c.score, self.name, c.yaw_guess, extras))
+        return kept + own
 
     def _nearest(self, session: KeynodeDatabase, pos: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``top_k`` nearest map keynodes of session keynode ``pos``: similarities (k,), map positions (k,);

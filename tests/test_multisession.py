@@ -389,6 +389,7 @@ def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
     cfg.detector.pgat.min_probability = 0.01
     cfg.detector.pgat.window_m = 30.0
     cfg.multisession.top_k, cfg.multisession.max_candidates = 3, 2
+    cfg.detector.pgat.candidates = "pgat"  # P-GAT's own candidates (the union: the next test)
     rng = np.random.default_rng(0)
 
     def db_of(n, offset):
@@ -413,6 +414,19 @@ def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
             assert (c.query_id, c.match_id) not in seen
             seen.add((c.query_id, c.match_id))
     assert seen  # with a threshold this low, something is proposed
+    # detector.pgat.candidates: union (the default), as the live detector: the descriptor path's candidates first,
+    # then P-GAT's own; no pair twice
+    cfg.detector.pgat.candidates = "union"
+    union, alone = MapDetector(prior, cfg, model), MapDetector(prior, cfg)
+    seen = set()
+    for q in range(10):
+        cands, base = union.detect(session, q), alone.detect(session, q)
+        assert [(c.query_id, c.match_id) for c in cands[: len(base)]] == [(c.query_id, c.match_id) for c in base]
+        assert all(c.detector == "pgat" for c in cands) and all(c.extras.get("base_candidate") for c in cands[: len(base)])
+        for c in cands:
+            assert (c.query_id, c.match_id) not in seen
+            seen.add((c.query_id, c.match_id))
+    assert len(seen) > 10  # P-GAT added candidates of its own
 
 
 def test_replay_reproduces_the_live_localisation(tiny_sequence, tiny_session1, tmp_path):
