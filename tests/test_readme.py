@@ -137,6 +137,8 @@ SUPERSEDED = {
        for n in range(178, 194)},
     413: "the simulate synopsis, which gained --detour",
     421: "the simulator's traffic sentence, continued by the detour",
+    170: "the map detector's re-ranking, which gained the query's sideways views",
+    176: "the map detector's P-GAT path, which gained the union with the descriptor's candidates (issue 31)",
     691: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
     692: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
 }
