@@ -62,12 +62,13 @@ class DescriptorConfig(BaseModel):
     )
     checkpoint: str | None = Field(None, description="weights file for a learned encoder (unused by scancontext)")
     device: str = Field("cpu", description="torch device for a learned encoder (unused by scancontext)")
-    query_shifts_m: list[float] = Field(
-        [-3.5, 3.5],
-        description="metres along the sensor's y axis (its left) at which a query keynode's Scan Context is also "
-        "taken, as if the sensor stood that far to the side; re-ranking keeps the smallest distance of the views. "
-        "Scan Context's polar bins change with a sideways offset, so a revisit in the other lane or on the other "
-        "side of a path would otherwise rank below look-alike places. Empty: the query's own view only.",
+    query_offsets_m: list[tuple[float, float]] = Field(
+        [(0.0, -3.5), (0.0, 3.5), (-4.0, 0.0), (4.0, 0.0)],
+        description="(forward, left) metres in the sensor frame from which a query keynode's Scan Context is also "
+        "taken, as if the sensor stood there; re-ranking keeps the smallest distance of the views. Scan Context's "
+        "polar bins change when the sensor stands a few metres away, so a revisit in the other lane, the other way "
+        "or between two keynodes of the earlier pass would otherwise rank below look-alike places. Empty: the "
+        "query's own view only.",
     )
 
     @model_validator(mode="after")
@@ -253,11 +254,11 @@ class ScanContextEncoder(Encoder):
         return scan_context(points, c.num_rings, c.num_sectors, c.max_range, c.sensor_height)
 
     def query_views(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) -> (1 + len(query_shifts_m), num_rings, num_sectors): the Scan Context of the cloud, then of
-        the cloud seen from ``query_shifts_m`` metres to the sensor's left (the points moved the other way)."""
+        """(N, 3) -> (1 + len(query_offsets_m), num_rings, num_sectors): the Scan Context of the cloud, then of
+        the cloud seen from each ``query_offsets_m`` (forward, left) offset (the points moved the other way)."""
         views = [self.scan_context(points)]
-        for dy in self.cfg.query_shifts_m:
-            views.append(self.scan_context(points - np.array([0.0, dy, 0.0])))
+        for dx, dy in self.cfg.query_offsets_m:
+            views.append(self.scan_context(points - np.array([dx, dy, 0.0])))
         return np.stack(views)
 
     def encode(self, points: np.ndarray) -> np.ndarray:
