@@ -30,10 +30,9 @@ import numpy as np
 import typer
 
 from benchmarks.common import REPO, machine_info
+from benchmarks.suite import SENSOR_CONFIGS
 
 DATA = REPO.parent / "shared" / "data" / "real"
-CONFIGS = {"livox_handheld": REPO / "configs" / "livox_handheld.yaml",
-           "ouster_keyframes": REPO / "configs" / "ouster_keyframes.yaml"}
 REAL = {"hku1": ("hku1_livox_loop", "livox_handheld", ("halves", "mid", "reversed", "halves-no-times")),
         "riverside": ("mulran_riverside02_ouster", "ouster_keyframes", ("halves", "mid"))}
 OVERLAP_M = 5.0  # a session scan within this distance of a map scan (reference positions) is overlapping travel
@@ -142,7 +141,7 @@ def real_case(work: Path, key: str, how: str, threads: int) -> list[dict]:
     tag = "-no-times" if not times else ""
     map_dir = session_folder(work, recording, f"map-{how.replace('-no-times', '')}{tag}", map_scans, times)
     ses_dir = session_folder(work, recording, f"session-{how}", session_scans, times)
-    cfg = load_config(CONFIGS[sensor])
+    cfg = load_config(SENSOR_CONFIGS[sensor])
     runs = work / "runs" / recording / how
     map_path = runs / "map.npz"
     map_metrics = run(map_dir / "Scans", runs / "map", cfg, ["none", "descriptor"], gt=map_dir / "gt.txt",
@@ -161,7 +160,6 @@ def sim_case(work: Path, seed: int, variant: int, detour: int, profile: str, len
     variant ``variant``, detour ``detour``, against it. ``profile``: a car profile of the simulator
     (``hdl64_car``: the single-session suite's furnished town and car, the default config)."""
     from benchmarks.multisession import _setup, run
-    from benchmarks.suite import SENSOR_CONFIGS
     from pgat_slam.config import load_config
     from pgat_slam.multisession import load_map
     from pgat_slam.simulation.profiles import SENSOR_CLASS, CarProfileConfig, profile_config, simulate_profile

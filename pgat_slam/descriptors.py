@@ -210,16 +210,16 @@ def yaw_search(sc_query: np.ndarray, sc_match: np.ndarray) -> tuple[float, float
 def yaw_search_views(views: np.ndarray, sc_match: np.ndarray) -> tuple[float, float]:
     """:func:`yaw_search` of the best of several views of the query ((V, R, S), see
     :meth:`ScanContextEncoder.query_views`) against one match: the smallest distance and its yaw."""
-    [(dist, yaw)] = yaw_search_many_views(views, [sc_match])
+    [(dist, yaw)] = yaw_search_many(views, [sc_match])
     return dist, yaw
 
 
-def yaw_search_many_views(views: np.ndarray, sc_matches) -> list[tuple[float, float]]:
-    """:func:`yaw_search_many` with several views of the query ((V, R, S)): per match the smallest distance over
-    the views and shifts, and the yaw of that shift (a sideways offset of the view does not turn it)."""
-    views = np.asarray(views)
-    if views.ndim == 2:
-        views = views[None]
+def yaw_search_many(sc_query: np.ndarray, sc_matches) -> list[tuple[float, float]]:
+    """:func:`yaw_search` of one query ((R, S), or several views of it (V, R, S)) against K matches ((K, R, S) or a
+    list of (R, S)): per match the smallest distance over the views and shifts, and the yaw of that shift (an
+    offset view is not turned, so its shift is the query's yaw too)."""
+    views = np.asarray(sc_query)
+    views = views[None] if views.ndim == 2 else views
     if len(sc_matches) == 0:
         return []
     m = np.asarray(sc_matches)
@@ -228,15 +228,6 @@ def yaw_search_many_views(views: np.ndarray, sc_matches) -> list[tuple[float, fl
     best = np.argmin(flat, axis=1)
     sectors = views.shape[2]
     return [(float(flat[k, b]), shift_to_yaw(int(b % sectors), sectors)) for k, b in enumerate(best)]
-
-
-def yaw_search_many(sc_query: np.ndarray, sc_matches) -> list[tuple[float, float]]:
-    """:func:`yaw_search` of one query against K matches ((K, R, S) or a list of (R, S)): K (distance, yaw)."""
-    if len(sc_matches) == 0:
-        return []
-    d = shift_distances_many(sc_query, np.asarray(sc_matches))  # (K, S)
-    best = np.argmin(d, axis=1)
-    return [(float(d[k, b]), shift_to_yaw(int(b), sc_query.shape[1])) for k, b in enumerate(best)]
 
 
 class ScanContextEncoder(Encoder):

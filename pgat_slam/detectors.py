@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search_many_views
+from pgat_slam.descriptors import yaw_search_many
 from pgat_slam.types import LoopCandidate
 
 if TYPE_CHECKING:
@@ -210,7 +210,7 @@ class DescriptorDetector(LoopDetector):
             return []
         sims, idx = self._index.search(db.descriptors[query][None, :], min(self.top_k, n))
         found = [(float(sim), int(j)) for sim, j in zip(sims[0], idx[0]) if j >= 0]
-        searched = yaw_search_many_views(db.query_views(query), [db.contexts[j] for _, j in found])  # one call
+        searched = yaw_search_many(db.query_views(query), [db.contexts[j] for _, j in found])  # one call
         ranked = [(dist, j, sim, yaw) for (sim, j), (dist, yaw) in zip(found, searched) if dist <= self.max_distance]
         ranked.sort()
         return [

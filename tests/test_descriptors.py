@@ -25,6 +25,7 @@ from pgat_slam.descriptors import (
     shift_distances_many,
     yaw_search,
     yaw_search_many,
+    yaw_search_views,
 )
 
 
@@ -259,3 +260,22 @@ def test_batched_shift_distances_equal_the_definition():
     assert yaw_search_many(query, []) == []
     with pytest.raises(ValueError, match="same"):
         shift_distances_many(query, matches[:, :, :30])
+
+
+def test_offset_views_find_a_place_seen_from_the_other_lane(street):
+    """A scan taken 3.5 m to the side and turned 180 deg (the other lane, the other way): its own Scan Context is
+    farther from the place's than the view from 3.5 m across (ScanContextEncoder.query_views), and the view's yaw
+    is the true one. yaw_search_many over views is the smallest of yaw_search_many over each view."""
+    enc = ScanContextEncoder(DescriptorConfig())
+    place = enc.scan_context(raycast(street, 0, 0, 0))
+    query = raycast(street, 0, 3.5, np.pi)  # 3.5 m to the place's left, facing back: the place is on its left too
+    views = enc.query_views(query)
+    assert views.shape == (1 + len(DescriptorConfig().query_offsets_m), 20, 60)
+    own, _ = yaw_search(views[0], place)
+    best, yaw = yaw_search_views(views, place)
+    assert best < own - 0.05
+    assert abs(np.angle(np.exp(1j * (yaw - np.pi)))) <= np.radians(6.0)
+    others = [enc.scan_context(raycast(street, x, 0, 0)) for x in (30.0, -30.0)]
+    assert yaw_search_many(views, [place, *others]) == pytest.approx(
+        [min((yaw_search_many(v, [m])[0] for v in views), key=lambda r: r[0]) for m in [place, *others]], abs=1e-12)
+    assert ScanContextEncoder(DescriptorConfig(query_offsets_m=[])).query_views(query).shape == (1, 20, 60)
