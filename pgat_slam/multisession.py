@@ -343,13 +343,9 @@ class MapDetector:
         keys = [(query, self.prior.db.index_of(c.match_id)) for c in base]
         self._proposed.update(keys)  # P-GAT does not propose these pairs again
         own = self._detect_pgat(session, query)
-        kept = []
-        for c, key in zip(base, keys):
-            extras = dict(c.extras, base_candidate=1.0)
-            if (acc := self._sums.get(key)) is not None:
-                extras["pgat_probability"] = acc[0] / acc[1]
-            kept.append(LoopCandidate(c.query_id, c.match_id, c.score, self.name, c.yaw_guess, extras))
-        return kept + own
+        from pgat_slam.pgat_detector import union_candidates
+
+        return union_candidates(base, keys, self._sums, self.name) + own
 
     def _nearest(self, session: KeynodeDatabase, pos: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``top_k`` nearest map keynodes of session keynode ``pos``: similarities (k,), map positions (k,);

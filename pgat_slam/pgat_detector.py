@@ -132,6 +132,21 @@ def load_detector_model(config: Config) -> PGAT:
     return model
 
 
+def union_candidates(base: list[LoopCandidate], keys: list[tuple[int, int]], sums: dict[tuple[int, int], list[float]],
+                     name: str) -> list[LoopCandidate]:
+    """The base detector's candidates as P-GAT's (``detector.pgat.candidates: union``): renamed ``name``, marked
+    ``base_candidate``, each with P-GAT's average probability where ``sums`` holds its pair (``keys``: the pairs'
+    (query position, match position))."""
+    out = []
+    for c, key in zip(base, keys):
+        extras = dict(c.extras, base_candidate=1.0)
+        if (acc := sums.get(key)) is not None:
+            extras["pgat_probability"] = acc[0] / acc[1]
+        out.append(LoopCandidate(query_id=c.query_id, match_id=c.match_id, score=c.score, detector=name,
+                                 yaw_guess=c.yaw_guess, extras=extras))
+    return out
+
+
 def best_by_average(sums: dict[tuple[int, int], list[float]], done: set[tuple[int, int]], min_probability: float,
                     max_candidates: int, skip_query=None) -> list[tuple[float, int, int]]:
     """The candidates of the average scheme: for each query position i, its database position j of highest mean
@@ -264,15 +279,7 @@ class PGATDetector(LoopDetector):
         keys = [(query, db.index_of(c.match_id)) for c in base]
         self._verified.update(keys)  # P-GAT does not propose these pairs again
         own = self._detect_pgat(db, query)
-        kept = []
-        for c, key in zip(base, keys):
-            acc = self._sums.get(key)
-            extras = dict(c.extras, base_candidate=1.0)
-            if acc is not None:
-                extras["pgat_probability"] = acc[0] / acc[1]
-            kept.append(LoopCandidate(query_id=c.query_id, match_id=c.match_id, score=c.score, detector=self.name,
-                                      yaw_guess=c.yaw_guess, extras=extras))
-        return kept + own
+        return union_candidates(base, keys, self._sums, self.name) + own
 
     def closed(self, query_id: int, match_id: int) -> None:
         self._closed.add(int(query_id))
