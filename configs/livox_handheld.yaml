@@ -29,7 +29,7 @@ keynodes:
 descriptor:
   max_range: 30.0
   sensor_height: null     # heights above the lowest point (the sensor height is not fixed)
-  query_offsets_m: []     # no offset views: the narrow field of view moves whole under a shift (measured)
+  query_offsets_m: []     # no offset views: the narrow field of view moves whole under a shift (docs/results/query_views.md)
 detector:
   exclude_recent_m: 15.0
   exclude_recent_s: 30.0      # walking pace: travel alone is overstated by jittery odometry
