@@ -90,11 +90,12 @@ class LoopCloser:
         points = points[np.all(np.isfinite(points), axis=1)]
 
         t0 = time.perf_counter()
+        key = digest(points)  # what every back end derives from these points is made once (the feature cache)
         if descriptor is None:
-            descriptor = self.encoder.encode(points)
+            descriptor = self.features.derived("descriptor", key, f"{self.encoder.name} {self.config.descriptor.model_dump_json()}",
+                                               lambda: np.asarray(self.encoder.encode(points), dtype=np.float32))
         elif len(descriptor) != self.encoder.dim:
             raise ValueError(f"keynode {keynode_id}: descriptor has {len(descriptor)} dims, the encoder gives {self.encoder.dim}")
-        key = digest(points)  # what every back end derives from these points is made once (the feature cache)
         views = self.features.derived("scan context views", key, self.config.descriptor.model_dump_json(),
                                       lambda: self._contexts.query_views(points))  # (V, R, S), own view first
         self.consistency.add_keynode(np.linalg.inv(self.db.poses[-1]) @ pose if self.db.poses else np.eye(4))

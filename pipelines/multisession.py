@@ -33,7 +33,7 @@ class MultiSessionBackEnd(BackEnd):
         graph = JointGraph(cfg.graph, cfg.multisession, prior)
         model = getattr(backend.closer.detector, "model", None)  # P-GAT's multi-session comparison when selected
         localiser = SessionLocaliser(prior, cfg, graph, MapDetector(prior, cfg, model))
-        return cls(backend.name, backend.closer, graph, shared=backend.shared, localiser=localiser)
+        return cls(backend.name, backend.closer, graph, localiser=localiser)
 
     def add_keynode(self, keynode_id: int, pose: np.ndarray, cloud: np.ndarray, timestamp: float,
                     scan: np.ndarray | None = None):
@@ -61,7 +61,7 @@ def attach_prior_map(pipeline, prior: PriorMap, single_session_too: bool = False
     if single_session_too:
         for b in pipeline.backends:
             if b.closes_loops:
-                twin = BackEnd.create(b.name, pipeline.config, shared=b.shared, features=b.closer.features)
+                twin = BackEnd.create(b.name, pipeline.config, features=b.closer.features)
                 twin.name = b.name + ALONE
                 twins.append(twin)
     pipeline.backends = [MultiSessionBackEnd.around(b, prior) if b.closes_loops else b for b in pipeline.backends] + twins

@@ -54,21 +54,6 @@ class ScanUnitsError(ValueError):
     """The scans cannot be registered as they are (wrong units, every point outside the range limits)."""
 
 
-class SharedDescriptors:
-    """The newest keynode's descriptor, computed by the first back end that needs it and reused by the
-    others of a ``--compare`` run that use the same descriptor configuration."""
-
-    def __init__(self) -> None:
-        self._key: tuple[str, int] | None = None
-        self._descriptor: np.ndarray | None = None
-
-    def get(self, cfg, keynode_id: int) -> np.ndarray | None:
-        return self._descriptor if self._key == (cfg.model_dump_json(), keynode_id) else None
-
-    def put(self, cfg, keynode_id: int, descriptor: np.ndarray) -> None:
-        self._key, self._descriptor = (cfg.model_dump_json(), keynode_id), descriptor
-
-
 @dataclass
 class BackEnd:
     """One loop-closure configuration: a LoopCloser feeding its closures to its own pose graph."""
@@ -79,16 +64,14 @@ class BackEnd:
     closures: list[LoopClosure] = field(default_factory=list)
     rejected_by_gnc: list[LoopClosure] = field(default_factory=list)
     graph_time: float = 0.0
-    shared: SharedDescriptors | None = None  # descriptors shared with the run's other back ends
 
     @classmethod
-    def create(cls, name: str, config: Config, shared: SharedDescriptors | None = None,
-               features: FeatureCache | None = None) -> "BackEnd":
-        """``shared`` / ``features``: the descriptors and the verification features (prepared keynode clouds,
-        registrations) this back end shares with the run's others; its own when None."""
+    def create(cls, name: str, config: Config, features: FeatureCache | None = None) -> "BackEnd":
+        """``features``: what this back end shares with the run's others (each keynode's descriptor, Scan Context
+        views and downsampled cloud, prepared clouds, registrations); its own when None."""
         cfg = config.model_copy(deep=True)
         cfg.detector.name = name
-        return cls(name, LoopCloser(cfg, features=features), PoseGraph(cfg.graph), shared=shared)
+        return cls(name, LoopCloser(cfg, features=features), PoseGraph(cfg.graph))
 
     @property
     def closes_loops(self) -> bool:
@@ -103,11 +86,7 @@ class BackEnd:
         self.graph_time += time.perf_counter() - t0
         if not self.closes_loops:
             return []
-        descriptor = None if self.shared is None else self.shared.get(self.closer.config.descriptor, keynode_id)
-        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp, descriptor,
-                                           scan=scan)
-        if self.shared is not None and descriptor is None:
-            self.shared.put(self.closer.config.descriptor, keynode_id, self.closer.db.descriptors[-1])
+        closures = self.closer.add_keynode(keynode_id, self.graph.pose(keynode_id), cloud, timestamp, scan=scan)
         if closures:
             t0 = time.perf_counter()
             self.graph.add_loop_closures(closures)
@@ -183,9 +162,9 @@ class SlamPipeline:
         # first, so that a child process starts while the back ends load (P-GAT's weights, FAISS)
         self._odometry = open_odometry(config.odometry, self._period, local_map=config.keynodes.cloud == "local_map",
                                        scans=len(sequence))
-        # one descriptor per keynode and one cache of verification features for every back end
-        shared, self.features = SharedDescriptors(), FeatureCache()
-        self.backends = [BackEnd.create(name, config, shared, self.features) for name in detectors]
+        # one cache of per-keynode features (descriptor, Scan Context, clouds, registrations) for every back end
+        self.features = FeatureCache()
+        self.backends = [BackEnd.create(name, config, self.features) for name in detectors]
         self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()

@@ -251,8 +251,8 @@ def test_closers_sharing_a_feature_cache_register_each_pair_once_and_decide_as_a
     assert shared.stats["registrations_reused"] == shared.stats["registrations_made"] == len(registered)
     involved = {d.query_id for d in alone.decisions} | {d.match_id for d in alone.decisions}
     assert shared.stats["clouds_prepared"] == len(involved)  # each keynode's cloud once for both closers
-    # each keynode's downsampled cloud and Scan Context made once, the second closer holding the same arrays
-    assert shared.stats["derived_made"] == shared.stats["derived_reused"] == 2 * n
+    # each keynode's descriptor, Scan Context views and downsampled cloud made once, the second closer holding them
+    assert shared.stats["derived_made"] == shared.stats["derived_reused"] == 3 * n
     assert all(a is b for a, b in zip(first.db.clouds, second.db.clouds))
     assert all(np.array_equal(a, b) for a, b in zip(first.db.clouds, alone.db.clouds))
     # a new cloud for a keynode: its features and registrations are its own
