@@ -56,7 +56,7 @@ def grid_drive(n: int, seed: int = 0) -> np.ndarray:
 def measure(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     """CPU seconds per keynode of each part (PARTS), (n,) each, and the closures added."""
     from pgat_slam.config import Config
-    from pgat_slam.consistency import Closure
+    from pgat_slam.verification.consistency import Closure
     from pgat_slam.graph import PoseGraph
     from pgat_slam.loop_closer import LoopCloser
     from pgat_slam.types import LoopClosure, Verification
@@ -97,7 +97,7 @@ def measure(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def run(out: Path, at: list[int], window: int, seed: int = 0) -> dict:
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
     machine = machine_info()
     n = max(at) + window // 2

@@ -64,7 +64,7 @@ def record(sequence: Path, out: Path = typer.Option(..., "--out"), gt: Optional[
            config: Optional[Path] = typer.Option(None, "--config"), max_scans: Optional[int] = None) -> None:
     """Run odometry and keynode selection once; save the keynode stream to OUT (.npz)."""
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pipelines.slam import SlamPipeline
 
     cfg = load_config(config)

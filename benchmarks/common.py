@@ -6,7 +6,7 @@ peak RSS of one variant never mixes with another's. A worker is named in the spe
 
 The KISS-SLAM worker runs under whatever interpreter has ``kiss_slam`` installed (its pins, numpy<2.3 and
 typer<0.26, clash with this project's environment, so it usually lives in its own virtual environment);
-it only imports kiss_slam, kiss_icp and pgat_slam.datasets, never torch or gtsam.
+it only imports kiss_slam, kiss_icp and pgat_slam.io.datasets, never torch or gtsam.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def rss_mb() -> float:
 
 def sensor_rate_hz(times: np.ndarray | None, default: float = 10.0) -> float:
     """Scan rate from per-scan times (median interval); ``default`` without usable times."""
-    from pgat_slam.odometry import scan_period
+    from pgat_slam.odometry.odometry import scan_period
 
     period = scan_period(times)
     return 1.0 / period if period else default
@@ -238,7 +238,7 @@ class Perturbed:
 
 def open_spec_sequence(spec: dict):
     """The spec's sequence (with its reference) and the number of scans to run."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     seq = open_sequence(spec["sequence"], gt=spec.get("gt"))
     if spec.get("noise_m"):  # a copy moved by sub-millimetre noise (benchmarks.odometry_sensitivity)

@@ -34,7 +34,7 @@ def _learning():
 
 def tiny_setup(epochs: int, pairs_per_epoch: int, batch_size: int, checkpoint: Path):
     """The dataset and configs every process builds identically: (runs, model config, train config)."""
-    from pgat_slam.model import PGATConfig
+    from pgat_slam.place.model import PGATConfig
 
     keynode_data, training = _learning()
     make_synthetic_runs, TrainConfig = keynode_data.make_synthetic_runs, training.TrainConfig
@@ -114,7 +114,7 @@ def main(
 ) -> None:
     """Samples/s of P-GAT training with 1 and 2 CPU processes, and the loss of each."""
     from benchmarks.common import machine_info
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
     rows = []
     for world in (1, 2):

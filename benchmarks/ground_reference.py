@@ -22,7 +22,7 @@ import numpy as np
 import typer
 
 from benchmarks import suite
-from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
 app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
 
@@ -95,7 +95,7 @@ class _Scans:
     """Scans of a sequence, range-cropped and voxelised as the row's odometry config would (by index)."""
 
     def __init__(self, seq, config):
-        from pgat_slam.odometry import Odometry
+        from pgat_slam.odometry.odometry import Odometry
 
         self.seq, self.kiss = seq, Odometry(config.odometry)._kiss
 
@@ -113,7 +113,7 @@ def main(
     cache: Path = typer.Option(None, help="suite cache (default ~/.cache/pgat-slam)"),
 ) -> None:
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     start = time.time()
     rows = suite.suite_rows(quick=False)

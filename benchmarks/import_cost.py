@@ -25,7 +25,7 @@ STATEMENTS = (
     "import pgat_slam",
     "from pgat_slam import Config, LoopCloser",
     "from pgat_slam import Config, LoopCloser; LoopCloser(Config())",
-    "import pgat_slam.pgat_detector",
+    "import pgat_slam.place.pgat_detector",
 )
 TARGET_MB = 100.0
 
@@ -112,7 +112,7 @@ def overlap(repeats: int = 5) -> dict:
 # and against what kiss_icp_pipeline imports before its first scan (its CLI and the PCD reader's open3d).
 LIBRARIES = ("pass", "import kiss_icp.tools.cmd, open3d", "import pipelines.cli", "import pgat_slam.config",
              "import open3d", "import scipy.spatial", "import gtsam", "import faiss", "import torch",
-             "import pgat_slam.pgat_detector", "import matplotlib.figure")
+             "import pgat_slam.place.pgat_detector", "import matplotlib.figure")
 
 
 def libraries(repeats: int = 5) -> dict:

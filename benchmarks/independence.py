@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from pgat_slam.config import load_config
-from pgat_slam.datasets import open_sequence
+from pgat_slam.io.datasets import open_sequence
 from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.loop_closer import LoopCloser
 from pgat_slam.metrics import pose_difference

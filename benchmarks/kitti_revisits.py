@@ -106,7 +106,7 @@ def revisit_table(positions: np.ndarray, yaw: np.ndarray, descriptors: np.ndarra
 
 @one_line_errors
 def main(argv: list[str] | None = None) -> None:
-    from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
+    from pgat_slam.place.descriptors import encoder_config, encoder_views, make_encoder
     from pgat_slam.learning.bev import load_kitti_bev
     from pgat_slam.learning.sim_keynodes import keynode_indices
     from pgat_slam.metrics import path_distances

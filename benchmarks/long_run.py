@@ -54,8 +54,8 @@ def long_simulation(km: float, rate_hz: float | None = None):
 def pipeline_worker(spec: dict) -> dict:
     """In a fresh interpreter: run the cached sequence at spec['path']; per-scan seconds and RSS."""
     from pgat_slam.config import SimulationConfig
-    from pgat_slam.datasets import open_sequence
-    from pgat_slam.progress import PlainProgress
+    from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.io.progress import PlainProgress
     from pipelines.demo import demo_config
     from pipelines.slam import SlamPipeline
 
@@ -144,7 +144,7 @@ def same_place_ratio(cpu: list[float], positions: np.ndarray, radius_m: float = 
 
 def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans: int | None,
              rate_hz: float | None = None, deterministic: bool = False) -> dict:
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
     from pipelines.demo import simulated_sequence
 
     sim = long_simulation(km, rate_hz)
@@ -157,7 +157,7 @@ def run_long(out: Path, km: float, detector: str, cache: Path | None, max_scans:
                     "detector": detector, "max_scans": max_scans,
                     "deterministic": deterministic}, progress=True)
     first, last, ratio = tenth_ratio(r["seconds"])
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     from benchmarks.suite import DIVERGED_DEG, rotation_drift_deg
     from pgat_slam.metrics import trajectory_metrics

@@ -87,7 +87,7 @@ def run(seq_path: Path, out: Path, config, detectors: list[str], *, gt: Path | N
         single_session_too: bool = False) -> dict:
     """One ``pgat-slam run`` in this process; returns its metrics. With ``REUSE`` set (``--reuse``), a complete
     earlier run in ``out`` (and its saved map) is read back instead (marked ``reused`` with its date)."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pipelines.run import run_sequence
 
     done = out / "metrics.json"
@@ -128,8 +128,9 @@ def session_rows(case: str, metrics: dict, map_metrics: dict | None) -> list[dic
 def replay_rows(case: str, run_dir: Path, seq_name: str, map_path: Path, config) -> list[dict]:
     """How every ``consistency.min_support`` of the sweep decides the first localisation on this run's verified
     inter-session closures."""
-    from pgat_slam.multisession import load_map, replay_localisation
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.multisession.localiser import replay_localisation
+    from pgat_slam.multisession.map_file import load_map
+    from pgat_slam.io.poses import read_poses
 
     prior = load_map(map_path, config)
     records = json.loads((run_dir / "inter_session_candidates.json").read_text())
@@ -242,8 +243,8 @@ def plot_case(png: Path, run_dir: Path, seq_name: str, map_path: Path, backend: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pgat_slam.multisession import load_map
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.multisession.map_file import load_map
+    from pgat_slam.io.poses import read_poses
     from pipelines.multisession import INTER_COLOR, PRIOR_COLOR
 
     prior = load_map(map_path, config)
@@ -281,7 +282,7 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
     (``length`` m) run against the map: (rows, cases). With ``traffic`` session s drives the route at other speeds
     (``route.traffic`` s: another day's slow-downs)."""
     from pgat_slam.config import load_config
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     _setup(threads, reuse)
     cfg, both = with_prior(load_config(None), prior_mode), ["none", "descriptor", "pgat"]
@@ -307,7 +308,7 @@ def world_case(work: Path, world: int, sessions: list[int], length: float, threa
 def hku1_case(work: Path, threads: int, reuse: bool = False, prior_mode: str = "fixed") -> tuple[list[dict], list]:
     """hku1's first half mapped, its second half run against the map: (rows, cases); empty without the data."""
     from pgat_slam.config import load_config
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     _setup(threads, reuse)
     halves = hku1_halves(work)

@@ -94,7 +94,7 @@ def overlap(map_ref: np.ndarray, session_ref: np.ndarray, at_scan: int | None) -
 
 
 def read_ref(path: Path) -> np.ndarray:
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.io.poses import read_poses
 
     return read_poses(path)[0]
 
@@ -128,7 +128,7 @@ def _intra_false(metrics: dict, name: str | None = None) -> int | None:
 def real_case(work: Path, key: str, how: str, threads: int) -> list[dict]:
     from benchmarks.multisession import _setup, run
     from pgat_slam.config import load_config
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     _setup(threads, False)
     recording, sensor, _ = REAL[key]
@@ -161,7 +161,7 @@ def sim_case(work: Path, seed: int, variant: int, detour: int, profile: str, len
     (``hdl64_car``: the single-session suite's furnished town and car, the default config)."""
     from benchmarks.multisession import _setup, run
     from pgat_slam.config import load_config
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
     from pgat_slam.simulation.profiles import SENSOR_CLASS, CarProfileConfig, profile_config, simulate_profile
 
     base = profile_config(profile, seed=seed, length=length)
@@ -186,7 +186,7 @@ def sim_case(work: Path, seed: int, variant: int, detour: int, profile: str, len
     prior = load_map(map_path, cfg, list(DETECTORS))
     m = run(seqs[1], runs / "session", cfg, ["none", *DETECTORS], prior=prior, map_path=map_path,
             single_session_too=True)
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     map_ref, ses_ref = (np.asarray(open_sequence(s).gt_poses) for s in seqs)
     rows = rows_of(f"sim {profile} world {seed} {route}", m, map_metrics, map_ref, ses_ref)

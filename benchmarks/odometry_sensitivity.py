@@ -135,7 +135,7 @@ def main(sequence: Path = typer.Argument(..., help="a sequence folder pgat-slam 
     import sys
 
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     seq, cfg = open_sequence(sequence, gt=gt), load_config(config)
     if seq.gt_poses is None:

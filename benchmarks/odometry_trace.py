@@ -1,6 +1,6 @@
 """``python -m benchmarks.odometry_trace SEQUENCE [--config C] [--gt G]``: where and why the odometry breaks.
 
-Runs only the odometry (pgat_slam.odometry.Odometry, the pipeline's front end, with the config's
+Runs only the odometry (pgat_slam.odometry.odometry.Odometry, the pipeline's front end, with the config's
 ``odometry`` section) on a sequence and prints, per scan: the time step, the reference's step (m, deg),
 the odometry's step error against it (m, deg: the relative pose of consecutive scans, so an error shows at
 the scan where it happens, not carried on), the accumulated rotation error (both trajectories relative to
@@ -59,10 +59,10 @@ def step_errors(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
 
 
 def registrations(sequence, config, max_scans: int | None = None):
-    """Register the sequence's scans with the odometry alone (pgat_slam.odometry.Odometry, the config's
+    """Register the sequence's scans with the odometry alone (pgat_slam.odometry.odometry.Odometry, the config's
     ``odometry`` section, the scan period taken from the timestamps as the pipeline does); yields, per scan,
     (index, points (N, 3), pose (4, 4), the Odometry, its failure count before the scan)."""
-    from pgat_slam.odometry import Odometry, scan_period
+    from pgat_slam.odometry.odometry import Odometry, scan_period
 
     odo = Odometry(config.odometry)
     times = sequence.times
@@ -114,7 +114,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
          guesses: bool = typer.Option(False, "--guesses", help="print every first guess under its scan"),
          csv_out: Optional[Path] = typer.Option(None, "--csv")):
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     seq = open_sequence(sequence, gt=gt)
     span = None
@@ -148,7 +148,7 @@ def main(sequence: Path, config: Optional[Path] = typer.Option(None, "--config")
         line += f" | inl {r['inliers']:.2f} / {r['structure_inliers']:.2f} {r['first_guess']} {r['prior']} {r['why']}"
         print(line)
         for g in r["guesses"] if guesses else []:
-            from pgat_slam.odometry import step_size
+            from pgat_slam.odometry.odometry import step_size
 
             print(f"        {g['name']:14s} step {step_size(g['step'])[0]:6.2f} m {step_size(g['step'])[1]:5.1f} deg"
                   f" | err {g.get('err_m', float('nan')):6.2f} m | map fit {g['map_fit']:.3f} | free-space conflict "

@@ -46,7 +46,7 @@ PATHS = ("cached", "plain")  # PGATDetector(cache=True) and the baseline PGATDet
 
 def synthetic_database(size: int, seed: int = 0, dim: int = DIM, rings: int = 20, sectors: int = 60):
     """A KeynodeDatabase of ``size`` keynodes 10 m apart along a random drive on a 100 m street grid."""
-    from pgat_slam.detectors import KeynodeDatabase
+    from pgat_slam.place.detectors import KeynodeDatabase
 
     rng = np.random.default_rng(seed)
     headings = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.float64)
@@ -72,7 +72,7 @@ def make_model(preset: str, device: str = "cpu", seed: int = 0):
     """A randomly initialised model of ``preset`` with the shipped checkpoint's score head (SCORE_HEAD)."""
     import torch
 
-    from pgat_slam.model import PGAT, PGATConfig
+    from pgat_slam.place.model import PGAT, PGATConfig
 
     torch.manual_seed(seed)
     cfg = {"small": PGATConfig.small, "paper": PGATConfig.paper}[preset](score_head=SCORE_HEAD)
@@ -90,7 +90,7 @@ def forward_throughput(preset: str, device: str, iters: int, warmup: int = 2) ->
     """Pairs/s of one batched forward (BATCH pairs of NODES-node subgraphs, no attention returned)."""
     import torch
 
-    from pgat_slam.model import count_parameters
+    from pgat_slam.place.model import count_parameters
 
     model = make_model(preset, device)
     g = torch.Generator().manual_seed(0)
@@ -136,7 +136,7 @@ def query_latency(db, model, device: str, queries: int, warmup: int, cache: bool
     from collections import defaultdict
 
     from pgat_slam.config import Config
-    from pgat_slam.pgat_detector import PGATDetector
+    from pgat_slam.place.pgat_detector import PGATDetector
 
     cfg = Config()
     cfg.detector.pgat.min_probability, cfg.detector.pgat.device = MIN_PROBABILITY, device
@@ -195,7 +195,7 @@ def memory_worker(spec: dict) -> dict:
     before = rss_mb()
     import torch
 
-    import pgat_slam.pgat_detector  # noqa: F401  (what the pipeline imports for P-GAT)
+    import pgat_slam.place.pgat_detector  # noqa: F401  (what the pipeline imports for P-GAT)
 
     after_import = rss_mb()
     torch.set_num_threads(1)
@@ -216,7 +216,7 @@ def run_latency(out: Path, quick: bool = False, sizes: tuple[int, ...] = DB_SIZE
     """Measure everything, write pgat_latency.json/.md/.png into OUT, return the report."""
     import torch
 
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
     machine = machine_info()
     default_threads = torch.get_num_threads()

@@ -30,16 +30,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pgat_slam.bev_encoders import BEV_CNN_CHECKPOINT
-from pgat_slam.descriptors import DescriptorConfig, make_encoder
+from pgat_slam.place.bev_encoders import BEV_CNN_CHECKPOINT
+from pgat_slam.place.descriptors import DescriptorConfig, make_encoder
 from pgat_slam.learning.bev import kitti_keynodes, simulated_bev_dataset
 from pgat_slam.learning.evaluation import EvalConfig, evaluate_sequences, report_dict
 from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.settings import DEFAULT_TRAIN_WORLDS, LearningConfig, set_options
 from pgat_slam.learning.sim_keynodes import simulated_sessions
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate
-from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
-from pgat_slam.pgat_detector import DEFAULT_CHECKPOINT
+from pgat_slam.place.model import PGAT, PGATConfig, load_checkpoint
+from pgat_slam.place.pgat_detector import DEFAULT_CHECKPOINT
 from pipelines.train import default_cache_dir, model_preset, train_command
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -90,9 +90,9 @@ def consistent_prefix(bad: np.ndarray, run: int) -> int:
 def check(reference: Path, trajectories: dict[str, Path], vehicle: bool, scans: Path | None = None,
           voxel: float = 0.5, tolerance: float = 1.0, min_step: float = MIN_STEP_M, max_slip_deg: float = MAX_SLIP_DEG,
           run: int = RUN) -> dict:
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pgat_slam.metrics import trajectory_metrics
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.io.poses import read_poses
 
     ref = read_poses(reference)[0]
     sequence = open_sequence(scans, gt=reference) if scans is not None else None

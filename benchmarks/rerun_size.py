@@ -62,8 +62,8 @@ def replay(seq, n: int, config, rrd: Path) -> dict:
 
 
 def run_size(out: Path, length: float, cache: Path | None) -> dict:
-    from pgat_slam.datasets import open_sequence
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
     from pipelines.demo import demo_config, demo_simulation, simulated_sequence
 
     sim = demo_simulation()

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from pgat_slam.config import Config, SimulationConfig
 from pgat_slam.graph import GraphConfig, PoseGraph
 from pgat_slam.metrics import trajectory_metrics
-from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 from pgat_slam.types import LoopClosure, Verification
 from pipelines.slam import FrontEnd
 
@@ -60,7 +60,7 @@ class Recording:
 
 def record(sequence: Path, config: Config, max_scans: int | None = None, progress: bool = True) -> Recording:
     """Run odometry and the descriptor detector over a sequence (no outputs written)."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pipelines.slam import SlamPipeline
 
     seq = open_sequence(sequence)
@@ -150,7 +150,7 @@ def markdown(rows: list[dict], title: str) -> str:
 
 def _sequence_config(path: Path) -> Config:
     """The pipeline settings for a sequence: the simulated sensor's range for simulator output."""
-    from pgat_slam.datasets import SIM_MARKER
+    from pgat_slam.io.datasets import SIM_MARKER
     from pipelines.demo import demo_config
 
     marker = path / SIM_MARKER

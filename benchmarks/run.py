@@ -39,7 +39,7 @@ from benchmarks.common import (
     run_worker,
     sensor_rate_hz,
 )
-from pgat_slam.detectors import available_detectors, why_unavailable
+from pgat_slam.place.detectors import available_detectors, why_unavailable
 
 console = Console(stderr=True)
 DETECTOR_VARIANTS = tuple(d for d in available_detectors() if d != "none")  # pgat-slam, one per loop detector
@@ -56,8 +56,8 @@ def _random_pgat_backend(cfg, min_probability: float):
 
     from pgat_slam.graph import PoseGraph
     from pgat_slam.loop_closer import LoopCloser
-    from pgat_slam.model import PGAT, PGATConfig
-    from pgat_slam.pgat_detector import PGATDetector
+    from pgat_slam.place.model import PGAT, PGATConfig
+    from pgat_slam.place.pgat_detector import PGATDetector
     from pipelines.slam import BackEnd
 
     d = cfg.detector
@@ -177,8 +177,8 @@ def run_benchmark(
     when no sequence is given. ``kiss_slam_class``: run KISS-SLAM as the development suite does for that sensor
     class (``benchmarks.suite.kiss_slam_config``) instead of with our odometry settings.
     """
-    from pgat_slam.datasets import open_sequence
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
     from pipelines.slam import MIN_SCAN_POINTS
 
     if repeats < 1:

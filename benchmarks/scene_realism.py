@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from pgat_slam.bev_encoders import BEVConfig, column_counts, counts_image
-from pgat_slam.poses_io import write_json_atomic, write_text_atomic
-from pgat_slam.progress import PlainProgress
+from pgat_slam.place.bev_encoders import BEVConfig, column_counts, counts_image
+from pgat_slam.io.poses import write_json_atomic, write_text_atomic
+from pgat_slam.io.progress import PlainProgress
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])

@@ -32,7 +32,7 @@ def odometry_errors(sequence: Path) -> tuple[np.ndarray, np.ndarray]:
     reference's travel at each scan, m."""
     from benchmarks.odometry_trace import registrations
     from pgat_slam.config import Config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pgat_slam.metrics import path_distances
     from pipelines.multisession import rigid_fit
 
@@ -69,7 +69,7 @@ def main(worlds: str = typer.Option("0,9", help="comma-separated simulated world
          out: Path = typer.Option(Path("benchmarks/results"), "--out", "-o", help="output folder")) -> None:
     """Odometry drift of sessions 0-2 of each world, and how alike the sessions' drifts are."""
     from benchmarks.multisession import simulated
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
     machine, t0 = machine_info(), time.perf_counter()
     rows = []

@@ -151,7 +151,7 @@ def suite_rows(quick: bool, times_removed: bool = True) -> list[Row]:
 
 
 def _has_times(scans: Path) -> bool:
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     return open_sequence(scans).times is not None
 
@@ -184,7 +184,7 @@ def _hash(obj) -> str:
 
 def simulated_sequence(row: Row, cache: Path) -> Path:
     """The row's simulated sequence, from the cache or simulated now (keyed by profile, seed, config hash)."""
-    from pgat_slam.datasets import SIM_MARKER
+    from pgat_slam.io.datasets import SIM_MARKER
     from pgat_slam.simulation.profiles import VERSION, profile_config, simulate_profile
 
     cfg = profile_config(row.profile, seed=row.seed, length=row.length)
@@ -197,7 +197,7 @@ def simulated_sequence(row: Row, cache: Path) -> Path:
 def timeless_view(sequence: Path, cache: Path, name: str) -> Path:
     """The sequence's scan files as a plain folder of symbolic links with nothing else beside them: no
     times.txt, no simulator marker (its reference is then given with --gt), the way many users export scans."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     seq = open_sequence(sequence)
     files = [Path(f) for f in seq.dataset.scan_files]
@@ -269,7 +269,7 @@ def rotation_drift_deg(gt: np.ndarray, est: np.ndarray) -> float | None:
 
 
 def _odometry_poses(run_dir: Path) -> np.ndarray | None:
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.io.poses import read_poses
 
     files = sorted(run_dir.glob("*_odometry_poses_kitti.txt"))
     return read_poses(files[0])[0] if files else None
@@ -289,7 +289,7 @@ def reference_prefix(gt: np.ndarray, run_dir: Path, kiss_poses: np.ndarray | Non
     it: a reference that slid is no measure of the scans after it."""
     from benchmarks.reference_check import MAX_SLIP_DEG, MIN_STEP_M, RUN, consistent_prefix, side_slip_deg
     from pgat_slam.metrics import trajectory_metrics
-    from pgat_slam.poses_io import read_poses
+    from pgat_slam.io.poses import read_poses
 
     slip, _ = side_slip_deg(gt, min_step=MIN_STEP_M)
     prefix = consistent_prefix(np.nan_to_num(slip, nan=0.0) > MAX_SLIP_DEG, run=RUN)
@@ -361,7 +361,7 @@ def flags(result: dict) -> list[str]:
 
 def run_row(row: Row, cache: Path, kiss_python: str | None, timeout_s: float, log) -> dict:
     """Simulate (or find) the row's scans, run pgat-slam and KISS-SLAM on them; errors are kept, not raised."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     result: dict = {"name": row.name, "sensor": row.sensor, "kind": row.kind, "profile": row.profile,
                     "seed": row.seed, "length_m": row.length, "max_scans": row.max_scans, "errors": []}
@@ -548,7 +548,7 @@ def print_table(report: dict) -> None:
 def run_suite(quick: bool = False, only: list[str] | None = None, kiss_slam_python: str | None = None,
               out: Path = RESULTS, cache: Path | None = None, jobs: int = 1, timeout_s: float = 3600.0,
               command: str = "python -m benchmarks.suite", times_removed: bool = True) -> dict:
-    from pgat_slam.poses_io import write_json_atomic, write_text_atomic
+    from pgat_slam.io.poses import write_json_atomic, write_text_atomic
 
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")

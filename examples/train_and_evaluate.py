@@ -10,7 +10,7 @@ or save them with `pgat_slam.learning.keynode_data.save_npz` and pass the file t
 import sys
 from pathlib import Path
 
-from pgat_slam.descriptors import make_encoder
+from pgat_slam.place.descriptors import make_encoder
 from pgat_slam.learning.settings import LearningConfig, TrainConfig
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.simulation import SimulationConfig

@@ -24,13 +24,13 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "Config": "pgat_slam.config",
     "load_config": "pgat_slam.config",
-    "open_sequence": "pgat_slam.datasets",
-    "Encoder": "pgat_slam.descriptors",
-    "TorchEncoder": "pgat_slam.descriptors",
-    "make_encoder": "pgat_slam.descriptors",
-    "register_encoder": "pgat_slam.descriptors",
-    "LoopDetector": "pgat_slam.detectors",
-    "register_detector": "pgat_slam.detectors",
+    "open_sequence": "pgat_slam.io.datasets",
+    "Encoder": "pgat_slam.place.descriptors",
+    "TorchEncoder": "pgat_slam.place.descriptors",
+    "make_encoder": "pgat_slam.place.descriptors",
+    "register_encoder": "pgat_slam.place.descriptors",
+    "LoopDetector": "pgat_slam.place.detectors",
+    "register_detector": "pgat_slam.place.detectors",
     "PoseGraph": "pgat_slam.graph",
     "LoopCloser": "pgat_slam.loop_closer",
     "LoopCandidate": "pgat_slam.types",
@@ -42,9 +42,9 @@ __all__ = list(_EXPORTS)
 
 if TYPE_CHECKING:
     from pgat_slam.config import Config, load_config
-    from pgat_slam.datasets import open_sequence
-    from pgat_slam.descriptors import Encoder, TorchEncoder, make_encoder, register_encoder
-    from pgat_slam.detectors import LoopDetector, register_detector
+    from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.place.descriptors import Encoder, TorchEncoder, make_encoder, register_encoder
+    from pgat_slam.place.detectors import LoopDetector, register_detector
     from pgat_slam.graph import PoseGraph
     from pgat_slam.loop_closer import LoopCloser
     from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification

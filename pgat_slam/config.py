@@ -13,12 +13,12 @@ from typing import TYPE_CHECKING, Literal, Optional
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from pgat_slam.consistency import ConsistencyConfig
-from pgat_slam.descriptors import DescriptorConfig
+from pgat_slam.verification.consistency import ConsistencyConfig
+from pgat_slam.place.descriptors import DescriptorConfig
 from pgat_slam.graph import GraphConfig
 from pgat_slam.keynodes import KeynodeConfig
-from pgat_slam.odometry import OdometryConfig
-from pgat_slam.verification import VerificationConfig
+from pgat_slam.odometry.odometry import OdometryConfig
+from pgat_slam.verification.verify import VerificationConfig
 
 if TYPE_CHECKING:
     from pgat_slam.simulation.config import SimulationConfig
@@ -65,7 +65,7 @@ class PGATDetectorConfig(BaseModel):
 class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field("pgat", description="loop detector: a registered name (pgat_slam.detectors.available_detectors())")
+    name: str = Field("pgat", description="loop detector: a registered name (pgat_slam.place.detectors.available_detectors())")
     exclude_recent_m: float = Field(60.0, ge=0, description="m of most recent travel that is never a loop candidate")
     exclude_recent_s: float = Field(20.0, ge=0, description="s; keynodes this recent are never loop candidates (travel "
                                     "alone is overstated by jittery odometry)")
@@ -79,7 +79,7 @@ class DetectorConfig(BaseModel):
     @field_validator("name")
     @classmethod
     def _registered(cls, name: str) -> str:
-        from pgat_slam.detectors import available_detectors
+        from pgat_slam.place.detectors import available_detectors
 
         if name not in available_detectors():
             raise ValueError(f"unknown detector {name!r}; registered: {', '.join(available_detectors())}")

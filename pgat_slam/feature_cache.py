@@ -22,7 +22,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from pgat_slam.types import Verification
-    from pgat_slam.verification import PreparedCloud, VerificationConfig
+    from pgat_slam.verification.verify import PreparedCloud, VerificationConfig
 
 # Clouds kept prepared (a few MB each for dense scans), least recently used dropped first: a revisit keeps
 # hitting the same few old keynodes, and every back end asks for the same ones.
@@ -70,7 +70,7 @@ class FeatureCache:
     def prepared(self, points: np.ndarray, config: VerificationConfig, key: bytes | None = None) -> PreparedCloud:
         """``points`` (N, 3) made ready for verification under ``config``, prepared once; ``key``: the points'
         :func:`digest`, where the caller keeps it."""
-        from pgat_slam.verification import prepare
+        from pgat_slam.verification.verify import prepare
 
         entry = (key or digest(points), config.model_dump_json())
         if entry in self._clouds:

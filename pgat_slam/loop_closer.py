@@ -13,7 +13,7 @@ positions relative to other keynodes in a local window (P-GAT normalises every s
 absolute frame. A closure's ``T_match_query`` is the query keynode's pose in the match keynode's frame,
 measured by registration of the two keynode clouds; the factor is BetweenFactorPose3(match, query).
 A verified closure enters the returned list only once it is consistent with the odometry and the other
-closures (pgat_slam.consistency); a first, lone one waits for support, so ``add_keynode`` may return
+closures (pgat_slam.verification.consistency); a first, lone one waits for support, so ``add_keynode`` may return
 closures whose query is an earlier keynode. Each decision records its ``consistency`` status and the
 registration's difference from the odometry's relative pose (``odometry_difference_m`` / ``_deg``).
 """
@@ -30,16 +30,16 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from pgat_slam.config import Config
-from pgat_slam.consistency import Closure, ConsistencyChecker
-from pgat_slam.descriptors import Encoder, ScanContextEncoder, make_encoder
-from pgat_slam.detectors import KeynodeDatabase, LoopDetector, make_detector
+from pgat_slam.verification.consistency import Closure, ConsistencyChecker
+from pgat_slam.place.descriptors import Encoder, ScanContextEncoder, make_encoder
+from pgat_slam.place.detectors import KeynodeDatabase, LoopDetector, make_detector
 from pgat_slam.graph import X, loop_factor
 from pgat_slam.keynodes import voxel_downsample
 from pgat_slam.metrics import pose_difference
-from pgat_slam.poses_io import save_npz_atomic
+from pgat_slam.io.poses import save_npz_atomic
 from pgat_slam.types import LoopCandidate, LoopClosure, LoopDecision, Verification
 from pgat_slam.feature_cache import FeatureCache, digest
-from pgat_slam.verification import PreparedCloud, information_from_icp, refine_on_scans, rejected, verify
+from pgat_slam.verification.verify import PreparedCloud, information_from_icp, refine_on_scans, rejected, verify
 
 if TYPE_CHECKING:
     import gtsam
@@ -244,7 +244,7 @@ class LoopCloser:
         return self.db.eligible(q, d.exclude_recent_m, d.exclude_recent_s, d.exclude_recent_keynodes)
 
     def _check_pcm(self, q: int, match: int, closure: LoopClosure) -> list[LoopClosure]:
-        """Offer a verified closure to the consistency check (pgat_slam.consistency); returns the closures
+        """Offer a verified closure to the consistency check (pgat_slam.verification.consistency); returns the closures
         that enter the graph now (this one and pending ones it supports, or none). Updates the decisions."""
         T_odom = self.consistency.relative(match, q)  # the odometry's relative pose, for the record
         diff_m, diff_deg = pose_difference(T_odom, closure.T_match_query)

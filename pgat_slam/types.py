@@ -82,7 +82,7 @@ class LoopDecision:
     query_time: float = 0.0  # the keynodes' timestamps, seconds
     match_time: float = 0.0
     margin: float = 1.0  # verification's margin over the best distinct rival alignment (1: no rival)
-    # the consistency check (pgat_slam.consistency), for registrations that passed verification:
+    # the consistency check (pgat_slam.verification.consistency), for registrations that passed verification:
     odometry_difference_m: float | None = None  # how far the registration is from the odometry's relative pose
     odometry_difference_deg: float | None = None
     consistency: str | None = None  # "committed", "pending" or why the check rejected it

@@ -207,9 +207,9 @@ def run(
     and metrics.json odometry_health); 130 / 143 interrupted (partial results in OUT.partial).
     """
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
-    from pgat_slam.detectors import available_detectors
-    from pgat_slam.output_files import Input
+    from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.place.detectors import available_detectors
+    from pgat_slam.io.output_files import Input
     from pipelines.run import compared_detectors, run_sequence
 
     cfg = _guard(load_config, config)
@@ -233,7 +233,7 @@ def run(
     if (prior_map is not None or save_map is not None) and cfg.detector.name == "none":
         fail("--map and --save-map need a loop detector (--detector descriptor or pgat), not 'none'")
     if prior_map is not None:
-        from pgat_slam.multisession import load_map
+        from pgat_slam.multisession.map_file import load_map
 
         prior = _guard(load_map, prior_map, cfg, detectors)
     data = _guard(open_sequence, sequence, dataloader=dataloader, sequence=seq, topic=topic, gt=gt, gt_align=gt_align)
@@ -367,8 +367,8 @@ def train(
 
     While training runs, the files are OUT with .partial before the suffix (model.partial.pt); they take
     their names when training completes. Interrupted, model.partial.pt holds the last complete epoch."""
-    from pgat_slam.descriptors import available_encoders
-    from pgat_slam.output_files import Input
+    from pgat_slam.place.descriptors import available_encoders
+    from pgat_slam.io.output_files import Input
     from pgat_slam.learning.settings import load_learning_config, set_options
     from pipelines.train import train_command
 
@@ -418,9 +418,9 @@ def evaluate(
                                    "--json) when pgat-slam wrote them"),
 ) -> None:
     """Place recognition: base descriptor vs P-GAT, AR@1, AR@1%, recall@N curve."""
-    from pgat_slam.output_files import Input
+    from pgat_slam.io.output_files import Input
     from pgat_slam.learning.settings import load_learning_config, set_options
-    from pgat_slam.pgat_detector import default_checkpoint
+    from pgat_slam.place.pgat_detector import default_checkpoint
     from pipelines.evaluate import eval_command
 
     if protocol not in ("multi-session", "single-session"):
@@ -463,8 +463,8 @@ def dump_config_cmd(
 ) -> None:
     """Print (or write) the full configuration with every default."""
     from pgat_slam.config import dump_config, load_config
-    from pgat_slam.output_files import YAML_HEADER, Input, Output, claim_outputs
-    from pgat_slam.poses_io import write_text_atomic
+    from pgat_slam.io.output_files import YAML_HEADER, Input, Output, claim_outputs
+    from pgat_slam.io.poses import write_text_atomic
 
     text = dump_config(_guard(load_config, config))
     if out is None:

@@ -7,8 +7,8 @@ import os
 from pathlib import Path
 
 from pgat_slam.config import Config, SimulationConfig
-from pgat_slam.datasets import SIM_MARKER, open_sequence
-from pgat_slam.output_folder import check_output
+from pgat_slam.io.datasets import SIM_MARKER, open_sequence
+from pgat_slam.io.output_folder import check_output
 from pgat_slam.simulation import simulate
 from pipelines.run import compared_detectors, run_sequence
 

@@ -19,14 +19,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
-from pgat_slam.descriptors import DescriptorConfig, make_encoder
+from pgat_slam.place.descriptors import DescriptorConfig, make_encoder
 from pgat_slam.learning.evaluation import detector_calibration, evaluate_sequences, plot_recall, report_dict
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.settings import LearningConfig
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
-from pgat_slam.model import load_checkpoint
-from pgat_slam.output_files import JSON_KEY, Input, Output, claim_outputs
-from pgat_slam.poses_io import write_text_atomic
+from pgat_slam.place.model import load_checkpoint
+from pgat_slam.io.output_files import JSON_KEY, Input, Output, claim_outputs
+from pgat_slam.io.poses import write_text_atomic
 from pgat_slam.simulation import SimulationConfig
 from pipelines.train import default_cache_dir
 
@@ -62,7 +62,7 @@ def eval_command(
     training window). Data: ``sequences``, else keynode files ``data``, else simulated
     ``data.eval_worlds`` x ``data.sessions`` x ``data.variants`` made with the checkpoint's encoder.
     ``calibrate`` adds the live detector's threshold table (single sessions). ``json_out``: the report also
-    there. Every output is checked before any work (``pgat_slam.output_files``): an existing one is
+    there. Every output is checked before any work (``pgat_slam.io.output_files``): an existing one is
     replaced only with ``overwrite`` and when pgat-slam wrote it; ``inputs``: further files the command reads.
     """
     out = Path(out)

@@ -12,8 +12,8 @@ import numpy as np
 
 from pgat_slam.assessment import keynode_reference
 from pgat_slam.metrics import pose_difference
-from pgat_slam.multisession import (JointGraph, MapDetector, PriorMap, SessionLocaliser, merge, merged_scans,
-                                    save_closer_map, save_map)
+from pgat_slam.multisession.localiser import JointGraph, MapDetector, SessionLocaliser
+from pgat_slam.multisession.map_file import PriorMap, merge, merged_scans, save_closer_map, save_map
 from pgat_slam.assessment import POSE_CONSISTENT_DEG, POSE_CONSISTENT_M
 from pipelines.slam import BackEnd
 
@@ -213,7 +213,7 @@ def write_multisession_outputs(pipeline, staging: Path, metrics: dict, prior: Pr
                                save_to: Path | None, final_map: Path | None = None) -> None:
     """Add the multi-session results to the staged outputs: ``metrics.json``'s ``multisession``,
     ``inter_session_candidates.json``, and the map file (``save_to``; atomic)."""
-    from pgat_slam.poses_io import write_json_atomic
+    from pgat_slam.io.poses import write_json_atomic
 
     front = pipeline.front
     if prior is not None:

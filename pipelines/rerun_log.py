@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from pgat_slam.config import Config
-from pgat_slam.detectors import detector_spec
-from pgat_slam.visualization import RerunConfig, RerunLogger, dense_to_edges
+from pgat_slam.place.detectors import detector_spec
+from pgat_slam.io.visualization import RerunConfig, RerunLogger, dense_to_edges
 
 COLORS = {"reference": (160, 160, 160), "odometry": detector_spec("none").color}
 

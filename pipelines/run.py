@@ -1,7 +1,7 @@
 """``pgat-slam run``: one sequence through the pipeline, outputs written atomically to one folder.
 
 Outputs in OUT_DIR (built in a hidden sibling folder and renamed into place when complete; a run stopped
-early lands in OUT_DIR.partial with an INCOMPLETE file; see pgat_slam.output_folder):
+early lands in OUT_DIR.partial with an INCOMPLETE file; see pgat_slam.io.output_folder):
     .pgat-slam-output                    marker: pgat-slam wrote this folder (and may replace it)
     config.yaml                          the full configuration used
     <seq>_<backend>_poses_kitti.txt      one pose per scan, KITTI 3x4 (T_world_sensor); backend = odometry,
@@ -25,9 +25,9 @@ import numpy as np
 
 from pgat_slam.assessment import assessed_decisions, evaluate
 from pgat_slam.config import Config, dump_config
-from pgat_slam.output_files import Input, Output, claim_outputs, partial_file
-from pgat_slam.output_folder import clean_stale, is_ours, make_staging, partial_path, publish, remove_staging
-from pgat_slam.poses_io import write_json_atomic, write_kitti, write_text_atomic, write_tum
+from pgat_slam.io.output_files import Input, Output, claim_outputs, partial_file
+from pgat_slam.io.output_folder import clean_stale, is_ours, make_staging, partial_path, publish, remove_staging
+from pgat_slam.io.poses import write_json_atomic, write_kitti, write_text_atomic, write_tum
 from pipelines.slam import SlamPipeline
 
 
@@ -47,7 +47,7 @@ def run_inputs(sequence, map_path: Path | None = None, extra: list[Input] = ()) 
 def compared_detectors(config: Config) -> tuple[list[str], dict[str, str]]:
     """``--compare``: odometry only and every registered detector that can run with ``config``;
     returns (names, {skipped name: why})."""
-    from pgat_slam.detectors import available_detectors, why_unavailable
+    from pgat_slam.place.detectors import available_detectors, why_unavailable
 
     names, skipped = ["none"], {}
     for name in available_detectors():
@@ -161,7 +161,7 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
     write_json_atomic(staging / "metrics.json", metrics)
 
     if cfg.output.plot:
-        from pgat_slam.plots import plot_trajectories
+        from pgat_slam.io.plots import plot_trajectories
 
         gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[: len(odom)]
         if gt is not None and np.all(np.isfinite(gt[0])):
@@ -190,13 +190,13 @@ def run_sequence(sequence, out_dir: Path, config: Config, detectors: list[str], 
                  save_map: Path | None = None, single_session_too: bool = False, inputs: list[Input] = ()) -> dict:
     """Run and write everything; returns the metrics dict (also in OUT_DIR/metrics.json).
 
-    ``prior_map`` (a ``pgat_slam.multisession.PriorMap`` read from ``map_path``): the session is run against
+    ``prior_map`` (a ``pgat_slam.multisession.map_file.PriorMap`` read from ``map_path``): the session is run against
     it (``pipelines.multisession``); ``save_map``: the run's map (merged with the prior one) is written there;
     ``single_session_too``: with a prior map, every loop-closing back end also runs without it (``<name>_alone``).
     ``inputs``: further files the command read (``--config``), never to be written over.
 
-    Every output path is checked and locked before the run (``pgat_slam.output_files``). A run stopped by
-    Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.output_folder) and its files outside
+    Every output path is checked and locked before the run (``pgat_slam.io.output_files``). A run stopped by
+    Ctrl-C or SIGTERM is published as OUT_DIR.partial (see pgat_slam.io.output_folder) and its files outside
     OUT_DIR under their partial names (``map.partial.npz``); ``metrics["out_dir"]`` says where the files went.
     """
     out_dir = Path(out_dir)

@@ -19,15 +19,15 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from pgat_slam.config import Config
-from pgat_slam.datasets import ScanReadError
+from pgat_slam.io.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
 from pgat_slam.keynodes import KeynodeSelector, SubmapBuilder, keynode_cloud
 from pgat_slam.feature_cache import FeatureCache
 from pgat_slam.loop_closer import LoopCloser
-from pgat_slam.odometry import OdometryHealth, pin_threads, scan_period
-from pgat_slam.odometry_process import open_odometry
-from pgat_slam.output_folder import OutputExistsError  # noqa: F401  (re-exported)
-from pgat_slam.progress import PlainProgress
+from pgat_slam.odometry.odometry import OdometryHealth, pin_threads, scan_period
+from pgat_slam.odometry.process import open_odometry
+from pgat_slam.io.output_folder import OutputExistsError  # noqa: F401  (re-exported)
+from pgat_slam.io.progress import PlainProgress
 from pgat_slam.types import LoopClosure
 
 MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
@@ -116,7 +116,7 @@ class FrontEnd:
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     interrupted: bool = False
     stop_signal: str | None = None  # what stopped an interrupted run: "SIGINT" (Ctrl-C) or "SIGTERM"
-    odometry_health: dict = field(default_factory=dict)  # pgat_slam.odometry.OdometryHealth.as_dict()
+    odometry_health: dict = field(default_factory=dict)  # pgat_slam.odometry.odometry.OdometryHealth.as_dict()
     odometry_process: str = ""  # where the scans were registered: "child" (a child process) or "same"
 
     def scan_poses(self, keynode_poses: list[np.ndarray]) -> np.ndarray:
@@ -165,7 +165,7 @@ class SlamPipeline:
         # one cache of per-keynode features (descriptor, Scan Context, clouds, registrations) for every back end
         self.features = FeatureCache()
         self.backends = [BackEnd.create(name, config, self.features) for name in detectors]
-        self.logger = logger  # a pgat_slam.visualization.RerunLogger or None
+        self.logger = logger  # a pgat_slam.io.visualization.RerunLogger or None
         self.progress = progress
         self.front = FrontEnd()
         self._submaps: SubmapBuilder | None = None  # keynode submaps (keynodes.cloud: submap), made by run()

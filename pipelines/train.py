@@ -3,7 +3,7 @@
 Outputs next to ``out`` (the checkpoint, e.g. ``model.pt``): ``model.png`` (loss curves, written by
 ``training.train`` after every epoch) and ``model.json`` (the command, the data it was trained on, the
 configurations, the final losses and the wall time). All three are checked before any work (an existing
-one is replaced only with ``overwrite`` and when pgat-slam wrote it, see ``pgat_slam.output_files``) and
+one is replaced only with ``overwrite`` and when pgat-slam wrote it, see ``pgat_slam.io.output_files``) and
 written under their partial names (``model.partial.pt``, ``.png``, ``.json``) while training runs; they take
 the real names only when training is complete, so an interrupted run leaves the last complete epoch in
 ``model.partial.pt`` (continue with ``--resume``) and the old ``model.pt`` as it was.
@@ -25,14 +25,14 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from pgat_slam.descriptors import encoder_config, encoder_views, make_encoder
+from pgat_slam.place.descriptors import encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.learning.settings import KITTI_VAL_COPIES, LearningConfig
 from pgat_slam.learning.training import train
-from pgat_slam.model import PGATConfig
-from pgat_slam.output_files import JSON_KEY, Input, Output, claim_outputs, partial_file
-from pgat_slam.poses_io import write_text_atomic
+from pgat_slam.place.model import PGATConfig
+from pgat_slam.io.output_files import JSON_KEY, Input, Output, claim_outputs, partial_file
+from pgat_slam.io.poses import write_text_atomic
 from pgat_slam.simulation import SimulationConfig
 
 def default_cache_dir() -> Path:
@@ -84,7 +84,7 @@ class TrainingInterrupted(KeyboardInterrupt):
 
 @contextmanager
 def publishing_checkpoint(out: Path, overwrite: bool, inputs: Sequence[Input] = ()) -> Iterator[Path]:
-    """Claim ``out`` and its companions (checked and locked, ``pgat_slam.output_files``), yield the partial
+    """Claim ``out`` and its companions (checked and locked, ``pgat_slam.io.output_files``), yield the partial
     checkpoint path to train into; when the block completes, the partial files take the real names."""
     out = Path(out)
     if out.suffix != ".pt":
@@ -179,7 +179,7 @@ def _train(out: Path, partial: Path, settings: LearningConfig, data, model, sequ
     t1 = time.perf_counter()
     history = train(sequences, model_cfg, train_cfg, progress=progress, encoder=encoder)
     train_seconds = time.perf_counter() - t1
-    from pgat_slam.model import PGAT, count_parameters
+    from pgat_slam.place.model import PGAT, count_parameters
 
     info = {
         JSON_KEY: "pgat-slam",

@@ -79,7 +79,7 @@ def write_subsequence(src: Path, dst: Path, n: int) -> Path:
     """The first ``n`` scans of the simulated sequence ``src`` written to ``dst``, in the simulator's layout."""
     import shutil
 
-    from pgat_slam.datasets import SIM_MARKER
+    from pgat_slam.io.datasets import SIM_MARKER
 
     (dst / "velodyne").mkdir(parents=True)
     shutil.copy(src / SIM_MARKER, dst / SIM_MARKER)
@@ -114,9 +114,9 @@ def write_config(cfg, folder: Path) -> Path:
 
 def interrupt_at(monkeypatch, scan: int) -> None:
     """Make every sequence ``open_sequence`` returns raise KeyboardInterrupt (Ctrl-C) when scan ``scan`` is read."""
-    import pgat_slam.datasets
+    import pgat_slam.io.datasets
 
-    opened = pgat_slam.datasets.open_sequence
+    opened = pgat_slam.io.datasets.open_sequence
 
     def interrupting(*args, **kwargs):
         sequence = opened(*args, **kwargs)
@@ -134,7 +134,7 @@ def interrupt_at(monkeypatch, scan: int) -> None:
         sequence.dataset = Dataset()
         return sequence
 
-    monkeypatch.setattr(pgat_slam.datasets, "open_sequence", interrupting)
+    monkeypatch.setattr(pgat_slam.io.datasets, "open_sequence", interrupting)
 
 
 @pytest.fixture(scope="session")
@@ -155,7 +155,7 @@ def pytest_configure(config):
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
-    import pgat_slam.odometry as odometry
+    import pgat_slam.odometry.odometry as odometry
 
     cfg = load_config(None)
     cfg.registration.max_num_threads = 1

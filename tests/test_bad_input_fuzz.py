@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from conftest import SHARED_DATA
 from pipelines.cli import EXIT_CODES, app
-from pgat_slam.output_folder import MARKER
+from pgat_slam.io.output_folder import MARKER
 
 KITTI_RAW = SHARED_DATA / "real" / "kitti_raw_hdl64_short"
 N_SCANS = 6

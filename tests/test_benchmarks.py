@@ -82,7 +82,7 @@ def test_rerun_size_replay_and_long_run_worker(tiny_sequence, tmp_path):
     """The recording-size replay grows with the output settings; the long-run worker records every scan."""
     from benchmarks.long_run import pipeline_worker, tenth_medians, tenth_ratio
     from benchmarks.rerun_size import replay, settings
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pgat_slam.simulation import SimulationConfig
     from pipelines.demo import demo_config
 
@@ -178,7 +178,7 @@ def test_odometry_sensitivity_perturbs_every_read_alike_and_reports_each_run(tin
     from benchmarks.common import Perturbed, machine_info
     from benchmarks.odometry_sensitivity import baseline_specs, sensitivity, to_markdown
     from pgat_slam.config import load_config
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     seq = open_sequence(tiny_sequence)
     moved = Perturbed(seq, 1e-4, seed=1)

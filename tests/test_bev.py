@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.bev_encoders import (LATERAL_VIEWS_M, BEVCNNEncoder, BEVConfig, PolarBEVNet, column_counts, lateral_view,
+from pgat_slam.place.bev_encoders import (LATERAL_VIEWS_M, BEVCNNEncoder, BEVConfig, PolarBEVNet, column_counts, lateral_view,
                                     rasterise)
-from pgat_slam.descriptors import DescriptorConfig, available_encoders, encoder_config, encoder_views, make_encoder
+from pgat_slam.place.descriptors import DescriptorConfig, available_encoders, encoder_config, encoder_views, make_encoder
 from pgat_slam.learning.bev import BEVTrainConfig, kitti_keynodes, load_kitti_bev, save_bev_cnn, train_bev_cnn
 
 KITTI = Path(__file__).resolve().parents[1] / "../shared/data/real/kitti_bev"

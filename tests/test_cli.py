@@ -62,7 +62,7 @@ def _checkpoint(path: Path, dim: int) -> Path:
     import torch
 
     from pgat_slam.learning.training import TrainConfig, save_checkpoint
-    from pgat_slam.model import PGAT, PGATConfig
+    from pgat_slam.place.model import PGAT, PGATConfig
 
     model = PGAT(PGATConfig(descriptor_dim=dim, num_layers=1, num_heads=1, pos_mlp_hidden=[8]))
     save_checkpoint(path, model, TrainConfig(), torch.optim.Adam(model.parameters()), 0, {}, "scancontext")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from pgat_slam.config import Config
-from pgat_slam.datasets import open_sequence
-from pgat_slam.descriptors import ScanContextEncoder
+from pgat_slam.io.datasets import open_sequence
+from pgat_slam.place.descriptors import ScanContextEncoder
 from pipelines.slam import SlamPipeline
 
 

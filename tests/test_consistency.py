@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pgat_slam.consistency import Closure, ConsistencyChecker, ConsistencyConfig
+from pgat_slam.verification.consistency import Closure, ConsistencyChecker, ConsistencyConfig
 
 N = 120  # keynodes, 1 m apart on a circle of 100 m circumference: 100..119 revisit 0..19
 
@@ -148,7 +148,7 @@ def test_support_must_come_from_distinct_keynodes():
 def test_the_chi_square_bound_is_scipys():
     from scipy.stats import chi2
 
-    from pgat_slam.consistency import _chi2_bound
+    from pgat_slam.verification.consistency import _chi2_bound
 
     for p in (0.5, 0.9, 0.99, 0.999):
         for dof in (2, 3, 6):

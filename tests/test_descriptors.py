@@ -12,7 +12,7 @@ import open3d as o3d
 import pytest
 import torch
 
-from pgat_slam.descriptors import (
+from pgat_slam.place.descriptors import (
     DescriptorConfig,
     Encoder,
     ScanContextEncoder,

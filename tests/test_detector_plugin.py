@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pgat_slam.detectors import KeynodeDatabase, LoopDetector, available_detectors, register_detector
+from pgat_slam.place.detectors import KeynodeDatabase, LoopDetector, available_detectors, register_detector
 from pgat_slam.types import LoopCandidate
 from pipelines.cli import app
 
@@ -39,7 +39,7 @@ def toy_registered():
     register_detector("toy", lambda config: ToyDetector(config.detector.exclude_recent_m), color=(200, 0, 200),
                       overwrite=True)
     yield
-    from pgat_slam import detectors
+    from pgat_slam.place import detectors
 
     detectors._DETECTORS.pop("toy", None)
 

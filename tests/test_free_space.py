@@ -3,7 +3,7 @@ so is a step too long as well as one too short; what a scan did not see is never
 
 import numpy as np
 
-from pgat_slam.odometry import free_space_share, range_image
+from pgat_slam.odometry.odometry import free_space_share, range_image
 
 
 def _street(x0: float, x1: float, spacing: float = 0.1) -> np.ndarray:
@@ -65,7 +65,7 @@ def test_what_the_scan_did_not_see_is_not_judged():
 
 
 def test_the_odometry_drops_a_candidate_that_contradicts_the_previous_scan():
-    from pgat_slam.odometry import Odometry
+    from pgat_slam.odometry.odometry import Odometry
 
     world = _street(-40.0, 80.0)
     odo = Odometry()

@@ -19,7 +19,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pgat_slam.config import Config, ConfigError, load_config
-from pgat_slam.datasets import ScanReadError, SequenceError, open_sequence
+from pgat_slam.io.datasets import ScanReadError, SequenceError, open_sequence
 from pipelines.cli import app
 
 N_SCANS = 4
@@ -156,7 +156,7 @@ def test_times_txt_that_fits_is_read_and_an_absent_one_is_no_times(tmp_path):
 
 
 def test_simulator_layout_times_txt_is_checked_too(tmp_path):
-    from pgat_slam.datasets import SIM_MARKER
+    from pgat_slam.io.datasets import SIM_MARKER
 
     seq = tmp_path / "sim"
     _write_scans(seq / "velodyne")
@@ -235,7 +235,7 @@ def _map_config() -> Config:
 def map_file(tmp_path) -> Path:
     """A map of 5 keynodes (random clouds along x)."""
     from pgat_slam.loop_closer import LoopCloser
-    from pgat_slam.multisession import save_closer_map
+    from pgat_slam.multisession.map_file import save_closer_map
 
     closer = LoopCloser(_map_config())
     for k in range(5):
@@ -254,7 +254,7 @@ def _rewrite(path: Path, **changes) -> None:
 
 
 def test_map_that_is_a_folder_says_give_the_npz(tmp_path):
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     (tmp_path / "maps").mkdir()
     with pytest.raises(ValueError) as e:
@@ -263,7 +263,7 @@ def test_map_that_is_a_folder_says_give_the_npz(tmp_path):
 
 
 def test_map_whose_arrays_disagree_is_damaged(map_file):
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     load_map(map_file, _map_config())  # the file as written loads
     with np.load(map_file) as f:
@@ -281,7 +281,7 @@ def test_map_whose_arrays_disagree_is_damaged(map_file):
 
 @pytest.mark.parametrize("change", ["cloud_sizes", "closure_ids", "missing", "config"])
 def test_map_with_other_damage_is_one_line(map_file, change):
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     with np.load(map_file) as f:
         arrays = {k: f[k] for k in f.files}
@@ -301,7 +301,7 @@ def test_map_with_other_damage_is_one_line(map_file, change):
 
 
 def test_truncated_or_foreign_npz_is_one_line(map_file, tmp_path):
-    from pgat_slam.multisession import load_map
+    from pgat_slam.multisession.map_file import load_map
 
     data = map_file.read_bytes()
     (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
@@ -324,7 +324,7 @@ def test_truncated_or_foreign_npz_is_one_line(map_file, tmp_path):
 
 # -- encoder names -----------------------------------------------------------------------------------------
 def test_unknown_encoder_lists_every_builtin_encoder():
-    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.place.descriptors import DescriptorConfig, make_encoder
 
     with pytest.raises(ValueError) as e:
         make_encoder(DescriptorConfig(encoder="nope"))
@@ -333,7 +333,7 @@ def test_unknown_encoder_lists_every_builtin_encoder():
 
 
 def test_encoder_list_is_complete_without_importing_torch():
-    code = ("import sys; from pgat_slam.descriptors import available_encoders as a; print(','.join(a())); "
+    code = ("import sys; from pgat_slam.place.descriptors import available_encoders as a; print(','.join(a())); "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out[0].split(",") == ["bev-cnn", "bev-fourier", "bev-fourier-views", "bev-polar", "scancontext"]
@@ -341,7 +341,7 @@ def test_encoder_list_is_complete_without_importing_torch():
 
 
 def test_builtin_bev_encoder_names_are_those_the_module_registers():
-    import pgat_slam.bev_encoders  # noqa: F401  (registers them)
-    from pgat_slam.descriptors import _REGISTRY, BEV_ENCODERS
+    import pgat_slam.place.bev_encoders  # noqa: F401  (registers them)
+    from pgat_slam.place.descriptors import _REGISTRY, BEV_ENCODERS
 
     assert {name for name in _REGISTRY if name.startswith("bev")} == set(BEV_ENCODERS)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pgat_slam.config import ConfigError, load_config
-from pgat_slam.detectors import KeynodeDatabase
+from pgat_slam.place.detectors import KeynodeDatabase
 from pgat_slam.keynodes import KeynodeConfig, SubmapBuilder
 
 REPO = Path(__file__).resolve().parents[1]

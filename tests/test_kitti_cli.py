@@ -38,7 +38,7 @@ def fake_kitti(folder, frames: int = 160, radius: float = 40.0):
 
 
 def test_augmented_runs_differ_in_spacing_drops_and_drift(tmp_path):
-    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.place.descriptors import DescriptorConfig, make_encoder
 
     seq = fake_kitti(tmp_path / "00")
     enc = make_encoder(DescriptorConfig(encoder="bev-polar"))
@@ -54,7 +54,7 @@ def test_augmented_runs_differ_in_spacing_drops_and_drift(tmp_path):
 def test_validation_copies_are_drawn_like_the_evaluation(tmp_path):
     """The held-out copies come last and take keynodes as ``eval --kitti-bev`` does: every 5 m of
     travel, none dropped, ground-truth positions."""
-    from pgat_slam.descriptors import DescriptorConfig, make_encoder
+    from pgat_slam.place.descriptors import DescriptorConfig, make_encoder
     from pgat_slam.learning.bev import load_kitti_bev
     from pgat_slam.learning.sim_keynodes import keynode_indices
 
@@ -106,7 +106,7 @@ def test_kitti_training_with_simulated_drives_validates_on_the_last_simulated_ru
     """``--kitti-sim``: the simulated drives follow the KITTI copies, so whole-run validation holds out
     simulated runs (never a keynode draw of the training drive)."""
     import pipelines.train as train_mod
-    from pgat_slam.descriptors import encoder_config, make_encoder
+    from pgat_slam.place.descriptors import encoder_config, make_encoder
 
     asked = {}
     sim_folder = fake_kitti(tmp_path / "sim")  # stands in for simulated drives (they too hold revisits)

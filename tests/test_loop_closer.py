@@ -194,7 +194,8 @@ def test_submap_closures_are_checked_on_the_keynode_scans(tiny_sequence, monkeyp
 def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
     """Verification prepares (downsamples, normals, features) a keynode's cloud once, however many candidates it
     is part of, as long as it stays in the cache."""
-    from pgat_slam import feature_cache, verification
+    from pgat_slam import feature_cache
+    from pgat_slam.verification.verify import verify as verification
 
     made = []
     original = verification.PreparedCloud.__init__
@@ -273,7 +274,7 @@ def test_closures_per_keynode_count_per_query_keynode(monkeypatch):
     """max_closures_per_keynode limits each query keynode of a detector's list, not the whole list: a detector
     that proposes for several keynodes (P-GAT's query window) gets each of them verified."""
     from pgat_slam import loop_closer as lc
-    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.place.detectors import LoopDetector
     from pgat_slam.types import LoopCandidate, Verification
 
     class Proposer(LoopDetector):
@@ -300,8 +301,8 @@ def test_pairs_out_of_the_odometrys_reach_are_rejected_before_registration(monke
     max_translation) would fail the consistency check's unary test is rejected without registering; one within
     reach is registered. The bound is the unary test's (PCM's covariance), the only gate against the odometry."""
     from pgat_slam import loop_closer as lc
-    from pgat_slam.consistency import Closure
-    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.verification.consistency import Closure
+    from pgat_slam.place.detectors import LoopDetector
     from pgat_slam.types import LoopCandidate, Verification
 
     class Proposer(LoopDetector):
@@ -347,8 +348,8 @@ def test_no_gate_but_the_consistency_check_decides(monkeypatch):
     travel)) rejected true closures for; the check judges against the odometry and keeps them, and rejects the
     false registrations."""
     from pgat_slam import loop_closer as lc
-    from pgat_slam.consistency import Closure, ConsistencyChecker
-    from pgat_slam.detectors import LoopDetector
+    from pgat_slam.verification.consistency import Closure, ConsistencyChecker
+    from pgat_slam.place.detectors import LoopDetector
     from pgat_slam.types import LoopCandidate, Verification
 
     n = 30

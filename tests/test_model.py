@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pgat_slam.model import (PGAT, MaskedNorm, PGATConfig, aligned_context, base_similarity, count_parameters,
+from pgat_slam.place.model import (PGAT, MaskedNorm, PGATConfig, aligned_context, base_similarity, count_parameters,
                              normalise_positions, view_similarities)
 
 

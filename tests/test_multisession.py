@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pgat_slam import Config, LoopCloser, open_sequence
-from pgat_slam.multisession import MapMismatchError, load_map, save_closer_map
+from pgat_slam.multisession.map_file import MapMismatchError, load_map, save_closer_map
 from pgat_slam.metrics import pose_difference
 from pipelines.cli import app
 from pipelines.multisession import MultiSessionBackEnd
@@ -139,7 +139,7 @@ def test_session_in_another_world_never_relocalises_and_outputs_are_complete(tin
 
 
 def _line_db(n: int, offset=np.eye(4)) -> "KeynodeDatabase":
-    from pgat_slam.detectors import KeynodeDatabase
+    from pgat_slam.place.detectors import KeynodeDatabase
 
     db = KeynodeDatabase()
     for k in range(n):
@@ -153,7 +153,8 @@ def _line_db(n: int, offset=np.eye(4)) -> "KeynodeDatabase":
 def test_joint_graph_moves_the_session_into_the_map_frame(prior_mode):
     """Exact inter-session closures: the session lands on the map; fixed map poses do not move, loose ones
     stay close; before localisation the session keeps its own frame."""
-    from pgat_slam.multisession import JointGraph, PriorMap
+    from pgat_slam.multisession.localiser import JointGraph
+    from pgat_slam.multisession.map_file import PriorMap
     from pgat_slam.types import LoopClosure, Verification
 
     cfg = _config()
@@ -185,8 +186,9 @@ def test_graph_prior_lets_a_better_session_straighten_the_map():
     """prior 'graph': a map whose odometry drifted (yaw 0.02 rad per 10 m step, its far end about 10 m off
     the line) and a session that drove the true straight line, with closures to every map keynode: the
     joint solution pulls the map's far end towards the line; with 'fixed' the map stays where it was."""
-    from pgat_slam.detectors import KeynodeDatabase
-    from pgat_slam.multisession import JointGraph, PriorMap
+    from pgat_slam.place.detectors import KeynodeDatabase
+    from pgat_slam.multisession.localiser import JointGraph
+    from pgat_slam.multisession.map_file import PriorMap
     from pgat_slam.types import LoopClosure, Verification
 
     n = 10
@@ -228,8 +230,8 @@ def test_rigid_fit_recovers_a_rotation_and_translation():
 
 
 def test_maps_of_another_encoder_checkpoint_or_version_are_refused(tmp_path):
-    from pgat_slam.descriptors import make_encoder
-    from pgat_slam.multisession import save_map
+    from pgat_slam.place.descriptors import make_encoder
+    from pgat_slam.multisession.map_file import save_map
 
     cfg = _config()
     encoder = make_encoder(cfg.descriptor).name
@@ -253,8 +255,8 @@ def _pcm_case(min_support: int = 3):
     """A prior map on a line (10 m apart) and a session on the same line, 3 m to the side, in its own frame
     (starting at the identity), the map a chain of the session's consistency check; returns (checker, exact closure
     of session keynode k to map keynode k + 2, with ``error_m`` added across the line)."""
-    from pgat_slam.consistency import Closure, ConsistencyChecker
-    from pgat_slam.multisession import MAP_CHAIN
+    from pgat_slam.verification.consistency import Closure, ConsistencyChecker
+    from pgat_slam.multisession.localiser import MAP_CHAIN
 
     cfg = _config()
     cfg.consistency.min_support = min_support
@@ -300,7 +302,7 @@ def test_inter_session_closure_inconsistent_with_the_committed_frame_is_rejected
     assert pcm.add(closure(8, error_m=3.0))[0] == "committed"  # 40 m of travel from the nearest committed one
     # within a session the same check holds closures against the odometry (the unary test), and the map's chain
     # never enters it: a closure of the session's own group is judged as before
-    from pgat_slam.consistency import Closure
+    from pgat_slam.verification.consistency import Closure
 
     T = pcm.relative(0, 6)
     assert pcm.add(Closure("intra", 6, 0, T))[0] == "pending"
@@ -331,7 +333,8 @@ def test_the_localiser_moves_the_session_when_its_frame_is_re_decided(monkeypatc
     closures that follow re-decide it: the false ones leave the graph, the event is logged, and the session ends in
     the true frame."""
     from pgat_slam import loop_closer as lc
-    from pgat_slam.multisession import JointGraph, PriorMap, SessionLocaliser
+    from pgat_slam.multisession.localiser import JointGraph, SessionLocaliser
+    from pgat_slam.multisession.map_file import PriorMap
     from pgat_slam.types import LoopCandidate, Verification
 
     cfg = _config()
@@ -380,8 +383,9 @@ def test_the_localiser_moves_the_session_when_its_frame_is_re_decided(monkeypatc
 def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
     import torch
 
-    from pgat_slam.model import PGAT, PGATConfig
-    from pgat_slam.multisession import MapDetector, PriorMap
+    from pgat_slam.place.model import PGAT, PGATConfig
+    from pgat_slam.multisession.localiser import MapDetector
+    from pgat_slam.multisession.map_file import PriorMap
 
     torch.manual_seed(0)
     model = PGAT(PGATConfig(descriptor_dim=4, hidden_dim=8, num_layers=1, num_heads=2, pos_mlp_hidden=[8])).eval()
@@ -430,7 +434,7 @@ def test_pgat_map_detector_proposes_map_keynodes_once_within_the_bounds():
 
 
 def test_replay_reproduces_the_live_localisation(tiny_sequence, tiny_session1, tmp_path):
-    from pgat_slam.multisession import replay_localisation
+    from pgat_slam.multisession.localiser import replay_localisation
 
     _map(tiny_sequence, tmp_path / "map.npz")
     prior = load_map(tmp_path / "map.npz", _config())
@@ -490,7 +494,7 @@ def test_benchmark_checks_judge_each_done_when_line():
 def test_merged_map_round_trips_with_both_sessions(tmp_path):
     """merge() then save_map / load_map: the session's keynodes after the map's, their sessions, the closures,
     and a travel gap so that no subgraph window spans the two sessions."""
-    from pgat_slam.multisession import SESSION_TRAVEL_GAP_M, PriorMap, merge, save_map
+    from pgat_slam.multisession.map_file import SESSION_TRAVEL_GAP_M, PriorMap, merge, save_map
 
     cfg = _config()
     mdb, sdb = _line_db(4), _line_db(3)
@@ -499,7 +503,7 @@ def test_merged_map_round_trips_with_both_sessions(tmp_path):
     assert ids == {0: 4, 1: 5, 2: 6} and db.ids == list(range(7))
     assert db.travel[4] - db.travel[3] >= SESSION_TRAVEL_GAP_M
     closures = [(ids[0], 2, np.eye(4))]
-    from pgat_slam.descriptors import make_encoder
+    from pgat_slam.place.descriptors import make_encoder
 
     save_map(tmp_path / "merged.npz", db, cfg, make_encoder(cfg.descriptor).name, closures=closures,
              sessions=np.array([0, 0, 0, 0, 1, 1, 1]), checkpoint_sha256="")

@@ -194,7 +194,7 @@ def test_texts_are_collected():
     kinds = {k: sum(1 for t in texts if t[2] == k) for k in ("docstring", "description", "yaml comment")}
     assert kinds["docstring"] > 500 and kinds["description"] > 200 and kinds["yaml comment"] > 20, kinds
     files = {t[0] for t in texts}
-    for expected in ("pgat_slam/odometry.py", "pipelines/cli.py", "benchmarks/suite.py", "configs/livox_handheld.yaml",
+    for expected in ("pgat_slam/odometry/odometry.py", "pipelines/cli.py", "benchmarks/suite.py", "configs/livox_handheld.yaml",
                      "configs/training/paper.yaml"):
         assert expected in files, expected
 
@@ -266,9 +266,9 @@ def test_every_allowance_is_still_needed():
 
 # The files that quoted measurements before the clean-up.
 CLEANED_UP = (
-    "pgat_slam/bev_encoders.py", "pgat_slam/config.py", "pgat_slam/consistency.py", "pgat_slam/learning/bev.py",
+    "pgat_slam/place/bev_encoders.py", "pgat_slam/config.py", "pgat_slam/verification/consistency.py", "pgat_slam/learning/bev.py",
     "pgat_slam/learning/evaluation.py", "pgat_slam/learning/settings.py", "pgat_slam/learning/sim_keynodes.py",
-    "pgat_slam/model.py", "pgat_slam/odometry.py", "pgat_slam/simulation/config.py", "pgat_slam/verification.py",
+    "pgat_slam/place/model.py", "pgat_slam/odometry/odometry.py", "pgat_slam/simulation/config.py", "pgat_slam/verification/verify.py",
     "benchmarks/long_run.py", "benchmarks/rerun_size.py", "configs/livox_handheld.yaml",
 )
 

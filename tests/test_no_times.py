@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import REPO, write_subsequence
-from pgat_slam.datasets import open_sequence, times_from_names
+from pgat_slam.io.datasets import open_sequence, times_from_names
 from pipelines.cli import app
 
 
@@ -108,7 +108,7 @@ def test_without_times_the_detector_time_window_does_not_count_frames(tmp_path, 
 
 def test_frame_bounds_catch_a_step_far_beyond_the_recent_ones():
     """Without a time step the bound comes from the recent trusted steps; a time step gives its own."""
-    from pgat_slam.odometry import Odometry, OdometryConfig
+    from pgat_slam.odometry.odometry import Odometry, OdometryConfig
 
     odo = Odometry(OdometryConfig())
     assert odo._bounds(None) is None  # no history yet: no bound
@@ -153,7 +153,7 @@ def test_a_walk_without_times_reads_the_odometry_it_reads_with_regular_times(tmp
 def test_without_times_the_gap_search_reaches_the_sensor_range_and_no_guess_runs_far_back():
     """Keyframe data without times: the coarse search looks as far ahead as the sensor sees (a gap of any length),
     and a guess may not land further behind than one typical recent step."""
-    from pgat_slam.odometry import Odometry, OdometryConfig
+    from pgat_slam.odometry.odometry import Odometry, OdometryConfig
 
     cfg = OdometryConfig(data={"max_range": 80.0}, priors={"mode": "always", "coarse_max_shift_m": 30.0})
     odo = Odometry(cfg)
@@ -179,7 +179,7 @@ def test_keyframes_without_times_are_also_registered_from_the_previous_step_stre
     it (the free-space check then picks among them)."""
     from test_odometry_priors import pose, scan, scene
 
-    from pgat_slam.odometry import FRAME_VELOCITY_SCALES, Odometry, OdometryConfig
+    from pgat_slam.odometry.odometry import FRAME_VELOCITY_SCALES, Odometry, OdometryConfig
 
     world = scene(2)
     cfg = OdometryConfig()

@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 
 from pipelines.cli import ODOMETRY_UNTRUSTED_EXIT, app
 from pgat_slam.config import Config, ConfigError, dump_config, load_config
-from pgat_slam.datasets import open_sequence
+from pgat_slam.io.datasets import open_sequence
 from pgat_slam.metrics import pose_difference
-from pgat_slam.odometry import Odometry, OdometryConfig, scale_motion
+from pgat_slam.odometry.odometry import Odometry, OdometryConfig, scale_motion
 
 from conftest import write_subsequence
 
@@ -209,7 +209,7 @@ def test_health_check_tree_finds_the_default_trees_neighbours():
     """The one-pass KD-tree of the inlier counts (sliding midpoint, uncompacted) answers as scipy's default one."""
     from scipy.spatial import cKDTree
 
-    from pgat_slam.odometry import _inlier_share, _tree
+    from pgat_slam.odometry.odometry import _inlier_share, _tree
 
     rng = np.random.default_rng(0)
     cloud = rng.uniform(-30, 30, (3000, 3))
@@ -258,7 +258,7 @@ def _corridor_drive(pillars: bool) -> Odometry:
 
 
 def test_horizontal_constraint_sees_a_blank_street_and_a_structured_one():
-    from pgat_slam.odometry import horizontal_constraint
+    from pgat_slam.odometry.odometry import horizontal_constraint
 
     blank, weak = horizontal_constraint(_corridor(False)[::3], 1.2)
     structured, _ = horizontal_constraint(_corridor(True)[::3], 1.2)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pgat_slam.metrics import pose_difference
-from pgat_slam.odometry import (
+from pgat_slam.odometry.odometry import (
     Odometry,
     OdometryConfig,
     OdometryPriorsConfig,
@@ -188,8 +188,8 @@ def test_coarse_alignment_spends_its_candidates_on_admissible_steps():
 def _first_corner(tmp_path, structure: bool, monkeypatch) -> tuple[float, Odometry]:
     """The demo world's first corner scanned at 4 Hz: its circular arc starts turning 7.8 deg a scan from one scan to
     the next, which the constant velocity misses. Returns (largest rotation error, deg, the odometry)."""
-    import pgat_slam.odometry as odometry
-    from pgat_slam.datasets import open_sequence
+    import pgat_slam.odometry.odometry as odometry
+    from pgat_slam.io.datasets import open_sequence
     from pgat_slam.simulation import simulate
     from pipelines.demo import demo_simulation
 

@@ -8,9 +8,9 @@ import signal
 import numpy as np
 import pytest
 
-from pgat_slam.datasets import open_sequence
-from pgat_slam.odometry import OdometryConfig
-from pgat_slam.odometry_process import InlineOdometry, OdometryProcess, open_odometry
+from pgat_slam.io.datasets import open_sequence
+from pgat_slam.odometry.odometry import OdometryConfig
+from pgat_slam.odometry.process import InlineOdometry, OdometryProcess, open_odometry
 
 from conftest import sim_config, write_subsequence
 
@@ -66,7 +66,7 @@ def test_the_childs_death_is_raised_here(short_seq):
 
 
 def test_auto_runs_here_when_the_local_map_is_needed_or_the_run_is_short():
-    from pgat_slam.odometry_process import AUTO_CHILD_MIN_SCANS
+    from pgat_slam.odometry.process import AUTO_CHILD_MIN_SCANS
 
     cfg = _config()
     assert isinstance(open_odometry(cfg, None, local_map=True), InlineOdometry)

@@ -154,7 +154,7 @@ def test_case4_a_second_run_into_a_folder_being_written_refuses(tmp_path, seq, f
     holder = textwrap.dedent(f"""
         import sys, time
         from pathlib import Path
-        from pgat_slam.output_files import Output, OutputLocks
+        from pgat_slam.io.output_files import Output, OutputLocks
         locks = OutputLocks()
         locks.acquire(Output(Path({str(tmp_path / 'o')!r}), "--out", folder=True))
         print("locked", flush=True)
@@ -195,7 +195,7 @@ def toy_data(tmp_path_factory) -> Path:
 def tiny_training(monkeypatch):
     """A one-layer model, whatever the preset: training takes a second."""
     import pipelines.train as train_module
-    from pgat_slam.model import PGATConfig
+    from pgat_slam.place.model import PGATConfig
 
     tiny = PGATConfig.small(descriptor_dim=32, hidden_dim=32, num_layers=1, num_heads=2, pos_mlp_hidden=[16])
     monkeypatch.setattr(train_module, "model_preset", lambda *a, **k: tiny)
@@ -323,8 +323,8 @@ def test_eval_json_and_dump_config_follow_the_same_rule(tmp_path, fast_config):
 
 def test_formats_recognised_are_the_ones_written():
     from pgat_slam.loop_closer import MAP_FORMAT
-    from pgat_slam.model import CHECKPOINT_FORMAT
-    from pgat_slam.output_files import CHECKPOINT_FORMAT_NAME, MAP_FORMAT_NAME
+    from pgat_slam.place.model import CHECKPOINT_FORMAT
+    from pgat_slam.io.output_files import CHECKPOINT_FORMAT_NAME, MAP_FORMAT_NAME
 
     assert MAP_FORMAT.startswith(MAP_FORMAT_NAME) and CHECKPOINT_FORMAT.startswith(CHECKPOINT_FORMAT_NAME)
 

@@ -6,10 +6,10 @@ import torch
 
 from conftest import chunks
 from pgat_slam.config import Config
-from pgat_slam.detectors import KeynodeDatabase
+from pgat_slam.place.detectors import KeynodeDatabase
 from pgat_slam.learning.training import TrainConfig, save_checkpoint
-from pgat_slam.model import PGAT, PGATConfig, base_similarity
-from pgat_slam.pgat_detector import PGATDetector
+from pgat_slam.place.model import PGAT, PGATConfig, base_similarity
+from pgat_slam.place.pgat_detector import PGATDetector
 
 TINY = PGATConfig(descriptor_dim=256, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16])
 
@@ -179,7 +179,7 @@ def test_match_equals_forward_without_padding():
 def test_recording_holds_attention_and_loop_edges(tiny_sequence, tmp_path, rerun_cli):
     """Keynodes of the tiny world (at their reference poses) through the pgat back end, logged as the
     pipeline logs them; the .rrd is then read back with the rerun CLI."""
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
     from pipelines.rerun_log import PipelineRerunLogger
     from pipelines.slam import BackEnd
 
@@ -229,7 +229,7 @@ def test_detector_refuses_a_checkpoint_trained_for_another_config(tmp_path, chan
 def test_union_keeps_every_base_candidate_first_and_in_order():
     """detector.pgat.candidates: union: the base descriptor detector's candidates, exactly as it proposes
     them, lead every keynode's list; P-GAT adds only pairs the base did not propose."""
-    from pgat_slam.detectors import DescriptorDetector
+    from pgat_slam.place.detectors import DescriptorDetector
 
     def base():
         return DescriptorDetector(80.0, top_k=5, max_candidates=3, max_distance=1.0)
@@ -266,7 +266,7 @@ def test_from_config_builds_the_union_by_default_and_the_paper_detector_on_reque
 
 def test_union_adds_no_candidate_for_a_keynode_with_a_closure_in_the_graph():
     """Once the loop closer reports a committed closure of keynode i, P-GAT's own candidates skip i."""
-    from pgat_slam.detectors import DescriptorDetector
+    from pgat_slam.place.detectors import DescriptorDetector
 
     db = _database(150)
     union = _detector(min_probability=0.0)

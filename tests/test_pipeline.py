@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from pgat_slam.config import dump_config
-from pgat_slam.datasets import open_sequence
-from pgat_slam.output_folder import MARKER
+from pgat_slam.io.datasets import open_sequence
+from pgat_slam.io.output_folder import MARKER
 from pipelines.run import run_sequence
 from pipelines.slam import READ_AHEAD, BackEnd
 
@@ -207,7 +207,7 @@ def test_exception_mid_way_leaves_old_output_untouched(short_seq, tmp_path, monk
     (out / "old.txt").write_text("previous run")
     (out / MARKER).touch()  # an earlier run's folder
     scans = FaultySequence(open_sequence(short_seq), 40)
-    from pgat_slam.odometry import Odometry
+    from pgat_slam.odometry.odometry import Odometry
 
     register = Odometry.register
     calls = []

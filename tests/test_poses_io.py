@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pgat_slam.poses_io import (
+from pgat_slam.io.poses import (
     align_reference,
     atomic_write,
     read_poses,

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pgat_slam.datasets import open_sequence
+from pgat_slam.io.datasets import open_sequence
 from pgat_slam.simulation import read_metadata
 from pgat_slam.simulation.config import KeyframeConfig
 from pgat_slam.simulation.profiles import PROFILES, profile_config, simulate_profile

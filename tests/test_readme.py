@@ -141,7 +141,28 @@ SUPERSEDED = {
     176: "the map detector's P-GAT path, which gained the union with the descriptor's candidates (issue 31)",
     691: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
     692: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
+    **{n: "the flat module table, replaced by the drawing of the rooms in docs/pipeline.md (issue 35)"
+       for n in range(386, 406)},
 }
+
+
+# The rooms move (issue 35): module paths and names in the old README's lines are read at their new places.
+MODULE_MOVES = {
+    "odometry_process": "odometry.process", "odometry": "odometry.odometry", "descriptors": "place.descriptors",
+    "bev_encoders": "place.bev_encoders", "detectors": "place.detectors", "pgat_detector": "place.pgat_detector",
+    "model": "place.model", "verification": "verification.verify", "consistency": "verification.consistency",
+    "datasets": "io.datasets", "poses_io": "io.poses", "output_files": "io.output_files",
+    "output_folder": "io.output_folder", "plots": "io.plots", "visualization": "io.visualization",
+    "progress": "io.progress",
+}
+_MOVED = "|".join(sorted(MODULE_MOVES, key=len, reverse=True))
+
+
+def _at_new_places(line: str) -> str:
+    line = re.sub(rf"\bpgat_slam\.({_MOVED})\b", lambda m: "pgat_slam." + MODULE_MOVES[m.group(1)], line)
+    line = re.sub(rf"\bpgat_slam/({_MOVED})\.py\b",
+                  lambda m: "pgat_slam/" + MODULE_MOVES[m.group(1)].replace(".", "/") + ".py", line)
+    return line.replace("pgat_slam/multisession.py", "pgat_slam/multisession/")
 
 
 def test_nothing_of_the_long_readme_was_lost():
@@ -158,5 +179,5 @@ def test_nothing_of_the_long_readme_was_lost():
     for page in [README, *sorted((REPO / "docs").rglob("*.md"))]:
         have.update(_normalised(line) for line in page.read_text().splitlines())
     missing = [f"{i}: {line}" for i, line in enumerate(old.stdout.splitlines(), 1)
-               if _normalised(line) and _normalised(line) not in have and i not in SUPERSEDED]
+               if _normalised(line) and _normalised(_at_new_places(line)) not in have and i not in SUPERSEDED]
     assert not missing, f"{len(missing)} lines of the old README are nowhere now:\n" + "\n".join(missing[:40])

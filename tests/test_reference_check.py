@@ -3,7 +3,7 @@
 import numpy as np
 
 from benchmarks.reference_check import check, consistent_prefix, side_slip_deg
-from pgat_slam.poses_io import write_kitti
+from pgat_slam.io.poses import write_kitti
 
 
 def _drive(n: int, slip_from: int | None = None, slip_deg: float = 90.0) -> np.ndarray:

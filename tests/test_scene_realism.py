@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.scene_realism import structure
-from pgat_slam.bev_encoders import column_counts
+from pgat_slam.place.bev_encoders import column_counts
 
 
 def _wall(x: float, height: float, width: float = 4.0) -> np.ndarray:

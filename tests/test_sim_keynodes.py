@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pgat_slam.descriptors import make_encoder
+from pgat_slam.place.descriptors import make_encoder
 from pgat_slam.learning.sim_keynodes import (
     WORLD_OFFSET_M,
     DriftConfig,

@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-from pgat_slam.model import PGAT, PGATConfig, base_similarity
+from pgat_slam.place.model import PGAT, PGATConfig, base_similarity
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

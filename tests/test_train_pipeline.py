@@ -9,7 +9,7 @@ from pgat_slam.learning.evaluation import pool
 from pgat_slam.learning.keynode_data import KeynodeSequence, make_synthetic_runs, save_npz
 from pgat_slam.config import ConfigError
 from pgat_slam.learning.settings import LearningConfig, TrainConfig, load_learning_config, set_options
-from pgat_slam.model import PGATConfig, load_checkpoint
+from pgat_slam.place.model import PGATConfig, load_checkpoint
 from pipelines.evaluate import eval_command
 from pipelines.train import train_command
 

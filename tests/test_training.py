@@ -11,7 +11,7 @@ from pgat_slam.learning.evaluation import EvalConfig, evaluate_multi_session, ev
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, load_reference_pickle, make_synthetic_runs, save_npz
 from pgat_slam.learning.subgraphs import SubgraphIndex
 from pgat_slam.learning.training import TrainConfig, split_windows, train, warm_start, weighted_bce
-from pgat_slam.model import PGAT, PGATConfig, load_checkpoint
+from pgat_slam.place.model import PGAT, PGATConfig, load_checkpoint
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -334,7 +334,7 @@ def test_warm_start_across_position_frames_only_when_asked(tmp_path, runs):
 def test_calibrate_head_fits_compressed_cosines_and_keeps_the_base_ranking(runs):
     from pgat_slam.learning.subgraphs import PairSampler, collate, pair_labels
     from pgat_slam.learning.training import calibrate_head
-    from pgat_slam.model import base_similarity
+    from pgat_slam.place.model import base_similarity
 
     common = np.ones(DIM) / np.sqrt(DIM)  # descriptors near one direction: cosines in a narrow band near 1
     squeezed = [KeynodeSequence(r.name, r.positions, common * 20 + r.descriptors) for r in runs]

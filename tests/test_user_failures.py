@@ -161,7 +161,7 @@ def test_case5_sigterm_stops_like_ctrl_c(tmp_path, small_seq, fast_config):
     out = tmp_path / "out"
     prelude = """
         import os, signal
-        import pgat_slam.datasets as d
+        import pgat_slam.io.datasets as d
         get = d.ScanSequence.__getitem__
         def getitem(self, i):
             if i == 8:
@@ -214,7 +214,7 @@ def _write_pcd(path: Path, points: np.ndarray) -> None:
 
 
 def test_case3_mixed_pcd_and_bin_reads_every_file(tmp_path):
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     rng = np.random.default_rng(0)
     folder = tmp_path / "mixed"
@@ -410,7 +410,7 @@ def test_case7_time_gaps_in_one_line(tmp_path, small_seq, fast_config):
 
 
 def test_case7_rejection_reasons_show_the_difference():
-    from pgat_slam.verification import threshold_reason
+    from pgat_slam.verification.verify import threshold_reason
 
     assert threshold_reason("fitness", 0.498, "<", 0.5) == "fitness 0.498 < 0.500"
     assert threshold_reason("fitness", 0.21, "<", 0.5) == "fitness 0.21 < 0.50"
@@ -460,7 +460,7 @@ def test_case8_closure_records_carry_scan_indices_and_times():
 
 
 def test_case8_plot_draws_every_detectors_edges(tmp_path):
-    from pgat_slam.plots import plot_trajectories
+    from pgat_slam.io.plots import plot_trajectories
 
     line = np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)]
     a, b = line[0], line[9]
@@ -488,7 +488,7 @@ def test_case8_summary_flags_closures_that_changed_nothing(capsys):
 
 
 def test_case11_kitti_layout_folder(tmp_path, small_seq, fast_config):
-    from pgat_slam.datasets import open_sequence
+    from pgat_slam.io.datasets import open_sequence
 
     folder = tmp_path / "my_drive"
     shutil.copytree(small_seq / "velodyne", folder / "velodyne")

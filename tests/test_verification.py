@@ -10,7 +10,7 @@ import pytest
 from test_descriptors import raycast, sensor_pose, street_scene
 
 from pgat_slam.types import Verification
-from pgat_slam.verification import (
+from pgat_slam.verification.verify import (
     VerificationConfig,
     bev_translation,
     information_from_icp,
@@ -281,7 +281,7 @@ def _perturbed(T: np.ndarray, roll_deg: float, pitch_deg: float, shift: float) -
 
 def test_refine_on_scans_corrects_a_submap_pose_off_by_degrees(street, match_cloud):
     """A submap registration a few degrees off (warped submaps) is corrected by the keynodes' own scans."""
-    from pgat_slam.verification import refine_on_scans
+    from pgat_slam.verification.verify import refine_on_scans
 
     query = (5.0, 0.5, np.radians(20))
     T_true = relative_pose(query)
@@ -295,7 +295,7 @@ def test_refine_on_scans_corrects_a_submap_pose_off_by_degrees(street, match_clo
 
 def test_refine_on_scans_rejects_scans_of_another_place(street, match_cloud):
     """Submaps that matched do not make two scans of different places match."""
-    from pgat_slam.verification import refine_on_scans
+    from pgat_slam.verification.verify import refine_on_scans
 
     v = refine_on_scans(raycast(street_scene(7), 0.0, 0.0, 0.0), match_cloud, np.eye(4))
     assert not v.accepted
@@ -303,7 +303,7 @@ def test_refine_on_scans_rejects_scans_of_another_place(street, match_cloud):
 
 def test_prepared_cloud_is_reused_and_checked(street, match_cloud):
     """A PreparedCloud keeps its FPFH features across verifications; one made for other voxel sizes is refused."""
-    from pgat_slam.verification import prepare
+    from pgat_slam.verification.verify import prepare
 
     cfg = VerificationConfig(initial_alignment="fpfh_ransac")
     query = prepare(raycast(street, 6.0, -1.0, np.radians(30)), cfg)
@@ -343,7 +343,7 @@ def test_rejects_a_registration_that_can_slide_along_a_corridor():
     """A corridor constrains nothing along its axis: ICP from the solution shifted 1 m along that (weakest) direction
     stays there with the same fitness, a rival minimum, so the registration is rejected as ambiguous; every other
     test lets it through (basin_shift_m 0), and with a cross wall at each end the shifted starts come back."""
-    from pgat_slam.verification import refine_on_scans, weakest_direction
+    from pgat_slam.verification.verify import refine_on_scans, weakest_direction
 
     config = CORRIDOR_CONFIG.model_copy(update={"min_overlap": 0.1})  # a 0.8 m grid fills few 1 m overlap voxels
     match = corridor()

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from pgat_slam.plots import plot_loss, plot_recall_curves, plot_trajectories
+from pgat_slam.io.plots import plot_loss, plot_recall_curves, plot_trajectories
 from conftest import chunks
-from pgat_slam.visualization import GREEN, RED, RerunConfig, RerunLogger, dense_to_edges
+from pgat_slam.io.visualization import GREEN, RED, RerunConfig, RerunLogger, dense_to_edges
 
 def packed(rgb) -> str:
     """Rerun stores colours as one u32 RGBA."""
@@ -172,7 +172,7 @@ def test_pipeline_logger_decimates_scans(tmp_path, monkeypatch):
     (world/scan), and ``rerun_everything`` logging every scan with every point."""
     from types import SimpleNamespace
 
-    import pgat_slam.visualization as vis
+    import pgat_slam.io.visualization as vis
     from pgat_slam.config import Config
     from pipelines.rerun_log import PipelineRerunLogger
 

@@ -1,9 +1,9 @@
 """The learning side of the BEV encoders: the KITTI BEV data, its keynodes, simulated BEV images, and
-training the ``"bev-cnn"`` encoder (the encoders themselves: :mod:`pgat_slam.bev_encoders`).
+training the ``"bev-cnn"`` encoder (the encoders themselves: :mod:`pgat_slam.place.bev_encoders`).
 
 Keynodes of the KITTI images: :func:`kitti_keynodes` (every ``spacing_m`` of travel, default 5 m: about 20
 per 100 m subgraph, the paper's subgraph size; the keynode counts of 05 and 06 are in docs/results/kitti_bev.md).
-``train_bev_cnn`` trains :class:`~pgat_slam.bev_encoders.PolarBEVNet` with an InfoNCE loss on simulated
+``train_bev_cnn`` trains :class:`~pgat_slam.place.bev_encoders.PolarBEVNet` with an InfoNCE loss on simulated
 scans (positives < 5 m, negatives > 20 m, random yaw).
 """
 
@@ -17,10 +17,10 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
-from pgat_slam.bev_encoders import BEV_CNN_FORMAT, BEVConfig, BEVEncoder, PolarBEVNet, rasterise
+from pgat_slam.place.bev_encoders import BEV_CNN_FORMAT, BEVConfig, BEVEncoder, PolarBEVNet, rasterise
 from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.sim_keynodes import DriftConfig, drift_error, keynode_indices
-from pgat_slam.poses_io import read_poses
+from pgat_slam.io.poses import read_poses
 
 def load_kitti_bev(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """A KITTI BEV folder (imgs/NNNNNN.png, pose.txt) -> images (N,151,151) uint8, poses (N,4,4) T_world_lidar."""

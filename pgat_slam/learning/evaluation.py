@@ -37,7 +37,7 @@ from pgat_slam.learning.keynode_data import KeynodeSequence
 from pgat_slam.learning.settings import EvalConfig
 from pgat_slam.learning.recall import RecallResult, one_percent_n, recall_from_ranking, true_matches
 from pgat_slam.learning.subgraphs import ScoreAccumulator, SubgraphIndex, collate
-from pgat_slam.model import PGAT
+from pgat_slam.place.model import PGAT
 
 
 @dataclass
@@ -231,7 +231,7 @@ def plot_recall(report: EvalReport, path: str | Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    from pgat_slam.plots import save_figure
+    from pgat_slam.io.plots import save_figure
 
     save_figure(fig, path, dpi=100)
     plt.close(fig)
@@ -320,8 +320,8 @@ def detector_calibration(
     Positions fed to the detector are the sequences' own (drifted, for simulated data); the true
     distance uses the same positions (their error is small against ``radius``, see sim_keynodes).
     """
-    from pgat_slam.detectors import KeynodeDatabase
-    from pgat_slam.pgat_detector import PGATDetector
+    from pgat_slam.place.detectors import KeynodeDatabase
+    from pgat_slam.place.pgat_detector import PGATDetector
 
     probs, dists = [], []
     for seq in sequences:

@@ -140,7 +140,7 @@ class DataConfig(BaseModel):
 
 
 class ModelChoice(BaseModel):
-    """Which P-GAT to train (``pgat_slam.model.PGATConfig`` presets)."""
+    """Which P-GAT to train (``pgat_slam.place.model.PGATConfig`` presets)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
@@ -152,7 +152,7 @@ class ModelChoice(BaseModel):
                                 "(a rotation of the odometry frame changes them; frame is then unused)")
     correction_init: float = Field(0.0, description="residual head: initial weight of P-GAT's correction (0 = the base)")
     context: int = Field(0, ge=0, le=16, description="residual head: aligned neighbours +-1..L the base term compares "
-                         "along the subgraphs (pgat_slam.model.aligned_context; learned weights start at 0 = the base)")
+                         "along the subgraphs (pgat_slam.place.model.aligned_context; learned weights start at 0 = the base)")
 
 
 class LearningConfig(BaseModel):

@@ -3,7 +3,7 @@
 For one ``SimulationConfig`` (world seed, session, route variant): the ground-truth route, a keynode every
 ``spacing_m`` of travel (the first one at a per-session random offset in [0, spacing_m), so that two
 sessions of one route do not sample the very same spots, as in real multi-session data), a raycast scan
-at each keynode only, and one global descriptor per scan from an :class:`~pgat_slam.descriptors.Encoder`.
+at each keynode only, and one global descriptor per scan from an :class:`~pgat_slam.place.descriptors.Encoder`.
 
 Odometry-like position error (``DriftConfig``): in SLAM, P-GAT sees odometry (or optimised) positions, not
 ground truth. P-GAT only looks at positions inside one subgraph, relative to its centroid, so what it
@@ -31,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import gaussian_filter1d
 
-from pgat_slam.descriptors import Encoder
+from pgat_slam.place.descriptors import Encoder
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_npz, save_npz
 from pgat_slam.metrics import path_distances
 from pgat_slam.simulation import SimulationConfig, World, route_poses, scan_rng

@@ -44,8 +44,8 @@ from pgat_slam.learning.device import resolve_device
 from pgat_slam.learning.keynode_data import KeynodeSequence, check_descriptor_dims
 from pgat_slam.learning.settings import TrainConfig
 from pgat_slam.learning.subgraphs import PairSampler, SubgraphIndex, collate, pair_labels
-from pgat_slam.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, base_similarity, load_checkpoint
-from pgat_slam.progress import PlainProgress
+from pgat_slam.place.model import CHECKPOINT_FORMAT, PGAT, PGATConfig, base_similarity, load_checkpoint
+from pgat_slam.io.progress import PlainProgress
 
 HEAD_PARAMETERS = ("log_base_scale", "correction", "logit_bias", "context_weights", "view_weight")  # the residual score head
 # With these at 0 the residual head ranks exactly as the base descriptor: no correction, context or views' max.
@@ -211,7 +211,7 @@ def save_checkpoint(
     extra: dict | None = None,
     state_dict: dict | None = None,
 ) -> None:
-    """Write model + training state and the metadata ``pgat_slam.model.load_checkpoint`` checks."""
+    """Write model + training state and the metadata ``pgat_slam.place.model.load_checkpoint`` checks."""
     path.parent.mkdir(parents=True, exist_ok=True)
     ckpt = {
         "format": CHECKPOINT_FORMAT,
@@ -246,7 +246,7 @@ def plot_history(history: dict, path: Path) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    from pgat_slam.plots import save_figure
+    from pgat_slam.io.plots import save_figure
 
     save_figure(fig, path, dpi=100)
     plt.close(fig)

@@ -19,8 +19,8 @@ from typing import Callable
 import numpy as np
 from rich.progress import Progress
 
-from pgat_slam.output_files import Output, OutputLocks
-from pgat_slam.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
+from pgat_slam.io.output_files import Output, OutputLocks
+from pgat_slam.io.output_folder import check_output, clean_stale, make_staging, publish, remove_staging
 from pgat_slam.simulation.config import SimulationConfig
 from pgat_slam.simulation.route import route_poses
 from pgat_slam.simulation.world import World
@@ -68,7 +68,7 @@ def write_sequence(
     (``meta`` after the format keys, plus scan count and mean points per scan) to ``out_dir``, atomically.
 
     Raises FileExistsError as :func:`check_out_dir`. The scans are written into a marked staging folder beside
-    ``out_dir`` (see pgat_slam.output_folder), removed on any error or interrupt.
+    ``out_dir`` (see pgat_slam.io.output_folder), removed on any error or interrupt.
     """
     out_dir = check_out_dir(out_dir, overwrite)
     with OutputLocks() as locks:  # a second simulate into the same folder refuses while this one writes

@@ -29,7 +29,7 @@ import numpy as np
 from kiss_icp.datasets import available_dataloaders, dataset_factory, supported_file_extensions
 from kiss_icp.datasets.generic import GenericDataset
 
-from pgat_slam.poses_io import align_reference, read_poses
+from pgat_slam.io.poses import align_reference, read_poses
 
 SIM_MARKER = "pgat_sim.json"
 

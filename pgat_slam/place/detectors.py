@@ -6,7 +6,7 @@ keynodes from the robot's own recent path (``exclude_recent_m`` of travel).
 
 Built in: ``DescriptorDetector`` (nearest neighbours of the global descriptor through FAISS, re-ranked
 by Scan Context's shift-searched distance, which also gives the yaw for verification). The P-GAT
-detector lives in ``pgat_slam.pgat_detector`` and implements the same interface.
+detector lives in ``pgat_slam.place.pgat_detector`` and implements the same interface.
 
 Detectors are plug-ins, made by name: :func:`register_detector` adds one (a factory ``Config ->
 LoopDetector``, its colour in the Rerun views, and what keeps it from running with a configuration);
@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search_many
+from pgat_slam.place.descriptors import yaw_search_many
 from pgat_slam.types import LoopCandidate
 
 if TYPE_CHECKING:
@@ -280,8 +280,8 @@ def _descriptor_detector(config: Config) -> DescriptorDetector:
 
 
 # The P-GAT detector is built on this module's classes and imports torch: it is looked up by its module's name when
-# first used, so pgat_slam.pgat_detector imports this module and never the reverse.
-PGAT_DETECTOR_MODULE = "pgat_slam.pgat_detector"
+# first used, so pgat_slam.place.pgat_detector imports this module and never the reverse.
+PGAT_DETECTOR_MODULE = "pgat_slam.place.pgat_detector"
 
 
 def _pgat_detector(config: Config) -> LoopDetector:

@@ -10,7 +10,7 @@ Entity layout (timeline "frame"):
   image; ``scores/best_prob``: the best pair probability per decision.
 
 A recording is written under a hidden name beside ``rrd_path`` and renamed by ``close()``: to ``rrd_path``
-when complete, else to ``<stem>.partial.rrd`` (``pgat_slam.output_files.partial_file``), so an interrupted
+when complete, else to ``<stem>.partial.rrd`` (``pgat_slam.io.output_files.partial_file``), so an interrupted
 run never leaves, nor replaces, an .rrd that looks complete.
 """
 
@@ -154,7 +154,7 @@ class RerunLogger:
     @property
     def partial_path(self) -> Path:
         """Where an incomplete recording is left."""
-        from pgat_slam.output_files import partial_file
+        from pgat_slam.io.output_files import partial_file
 
         assert self.rrd_path is not None
         return partial_file(self.rrd_path)

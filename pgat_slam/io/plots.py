@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from pgat_slam.poses_io import atomic_write
+from pgat_slam.io.poses import atomic_write
 
 ACCEPTED_COLOR = "tab:green"
 REJECTED_COLOR = "tab:red"
@@ -33,8 +33,8 @@ def _xyz(name: str, x: np.ndarray) -> np.ndarray:
 
 def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 150, **kwargs) -> None:
     """Write ``fig`` atomically; a PNG carries pgat-slam's Software text, by which a later ``--overwrite``
-    recognises it as a file pgat-slam wrote (``pgat_slam.output_files``)."""
-    from pgat_slam.output_files import PNG_SOFTWARE
+    recognises it as a file pgat-slam wrote (``pgat_slam.io.output_files``)."""
+    from pgat_slam.io.output_files import PNG_SOFTWARE
 
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"

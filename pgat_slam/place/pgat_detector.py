@@ -49,18 +49,18 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from pgat_slam.descriptors import yaw_search_views
-from pgat_slam.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
+from pgat_slam.place.descriptors import yaw_search_views
+from pgat_slam.place.detectors import DescriptorDetector, DescriptorIndex, KeynodeDatabase, LoopDetector
 from pgat_slam.lazy import LazyModule
 from pgat_slam.types import LoopCandidate
 
 torch = LazyModule("torch")  # with the model, at the first forward pass (a short run never needs it)
 
-if TYPE_CHECKING:  # annotations only: pgat_slam.config checks detector names against pgat_slam.detectors
+if TYPE_CHECKING:  # annotations only: pgat_slam.config checks detector names against pgat_slam.place.detectors
     from pgat_slam.config import Config
-    from pgat_slam.model import PGAT
+    from pgat_slam.place.model import PGAT
 
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "pgat_sim_small_residual.pt"  # warm-started from pgat_sim_small.pt (its card)
 
 
@@ -121,7 +121,7 @@ def load_detector_model(config: Config) -> PGAT:
     if path is None:
         raise ValueError("the pgat detector needs a checkpoint: none ships with this install; "
                          "train one with `pgat-slam train` and pass detector.pgat.checkpoint")
-    from pgat_slam.model import load_checkpoint
+    from pgat_slam.place.model import load_checkpoint
 
     model, meta = load_checkpoint(path, map_location=d.pgat.device, descriptor_dim=config.descriptor.dim,
                                   encoder=config.descriptor.encoder)

@@ -335,11 +335,11 @@ def encoder_views(name: str) -> int:
     return int(getattr(factory, "views", 1))
 
 
-# The encoders of pgat_slam.bev_encoders, registered when that module is first imported (it imports torch, so
+# The encoders of pgat_slam.place.bev_encoders, registered when that module is first imported (it imports torch, so
 # only when one of them is asked for); named here so that the list of encoders is complete before that. The
 # module is looked up by its name: it imports this one (the Encoder interface), never the reverse.
 BEV_ENCODERS = ("bev-polar", "bev-fourier", "bev-cnn", "bev-fourier-views")
-BEV_ENCODERS_MODULE = "pgat_slam.bev_encoders"
+BEV_ENCODERS_MODULE = "pgat_slam.place.bev_encoders"
 
 
 def available_encoders() -> list[str]:

@@ -14,9 +14,9 @@ a report) and its inputs (the sequence, ``--gt``, ``--config``, ``--map``, a che
 - locks every output, so a second command writing the same path at the same time refuses at once.
 
 Files are written under a temporary name beside the target and renamed when complete
-(:func:`pgat_slam.poses_io.atomic_path`); a run that did not finish publishes its files under
+(:func:`pgat_slam.io.poses.atomic_path`); a run that did not finish publishes its files under
 :func:`partial_file`'s name (``map.partial.npz``), never the real one. Folders follow
-:mod:`pgat_slam.output_folder`.
+:mod:`pgat_slam.io.output_folder`.
 """
 
 from __future__ import annotations
@@ -28,19 +28,19 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pgat_slam.output_folder import MARKER, OutputExistsError, OutputFolderError, _resolved, check_output
+from pgat_slam.io.output_folder import MARKER, OutputExistsError, OutputFolderError, _resolved, check_output
 
 PNG_SOFTWARE = "pgat-slam"  # the PNG tEXt 'Software' value of every figure pgat-slam writes
 YAML_HEADER = "# written by pgat-slam"  # first line of a configuration file pgat-slam writes
 MAP_FORMAT_NAME = "pgat-slam-map/"  # pgat_slam.loop_closer.MAP_FORMAT without its version
-CHECKPOINT_FORMAT_NAME = "pgat-slam-checkpoint/"  # pgat_slam.model.CHECKPOINT_FORMAT without its version
+CHECKPOINT_FORMAT_NAME = "pgat-slam-checkpoint/"  # pgat_slam.place.model.CHECKPOINT_FORMAT without its version
 JSON_KEY = "written_by"  # {"written_by": "pgat-slam", ...} in every JSON report written outside an output folder
 
 
 @dataclass(frozen=True)
 class Output:
     """One path a command writes: ``option`` names it in messages (``--save-map``), ``folder`` marks an
-    output folder (checked by :func:`pgat_slam.output_folder.check_output`), ``kind`` what a file holds."""
+    output folder (checked by :func:`pgat_slam.io.output_folder.check_output`), ``kind`` what a file holds."""
 
     path: Path
     option: str

@@ -5,7 +5,7 @@ renamed into place when done; it holds a marker file (``.pgat-slam-output``). Th
 
 - a folder is replaced (``--overwrite``, ``demo``) only when it holds the marker: pgat-slam wrote it;
 - the output folder is never the current folder nor a folder holding it (its relations to the inputs:
-  ``pgat_slam.output_files``);
+  ``pgat_slam.io.output_files``);
 - staging folders are removed on any exit; those of processes that are gone are removed by the next run
   (when they hold the marker) or reported (when they do not);
 - a run that did not finish is published as ``OUT.partial/`` with an ``INCOMPLETE`` file, never as ``OUT``.
@@ -61,7 +61,7 @@ def is_ours(folder: Path) -> bool:
 def check_output(out_dir: Path | str, overwrite: bool, option: str = "--out", marker: str = MARKER) -> Path:
     """Refuse an output folder that would replace or mix with what pgat-slam did not write; returns it resolved.
     Its relations to the command's inputs (the sequence, the reference, ...) are checked by
-    ``pgat_slam.output_files.check_paths``, with every other output path.
+    ``pgat_slam.io.output_files.check_paths``, with every other output path.
 
     ``marker``: the file whose presence in a non-empty ``out_dir`` shows that pgat-slam wrote it."""
     given = out_dir

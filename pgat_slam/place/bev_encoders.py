@@ -51,9 +51,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import map_coordinates
 from torch import nn
 
-from pgat_slam.descriptors import DescriptorConfig, Encoder, check_points, register_encoder
+from pgat_slam.place.descriptors import DescriptorConfig, Encoder, check_points, register_encoder
 
-BEV_CNN_CHECKPOINT = Path(__file__).parent / "checkpoints" / "bev_cnn.pt"
+BEV_CNN_CHECKPOINT = Path(__file__).parents[1] / "checkpoints" / "bev_cnn.pt"
 BEV_CNN_FORMAT = "pgat-slam-bev-cnn/1"
 
 

@@ -229,7 +229,7 @@ class OdometryConfig(BaseModel):
                                 "torch (slower: KISS-ICP then registers on one core only)")
     process: Literal["auto", "child", "same"] = Field(
         "auto", description="where scans are registered: a child process, beside loop closing (the same poses; "
-        "pgat_slam.odometry_process), or this process; auto: a child where more than one core is available, the "
+        "pgat_slam.odometry.process), or this process; auto: a child where more than one core is available, the "
         "sequence has at least 200 scans (starting a child is a fixed delay that a short run does not win back: "
         "docs/results/frame_rate.md) and the keynode clouds do not come from the "
         "odometry's local map")
@@ -342,7 +342,7 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
     """Candidate T_match_query (4, 4) of two scans (N, 3) and (M, 3), each in its own sensor frame, from no motion
     model, best first: a grid of yaws (``coarse_yaw_range_deg`` in ``coarse_yaw_step_deg`` steps, plus ``yaws``,
     rad, and the Scan Context hypotheses), each with the shift of the bird's-eye-view correlation of structure
-    above the ground (pgat_slam.verification's bev_translation) within ``coarse_max_shift_m`` of no shift and of
+    above the ground (pgat_slam.verification.verify's bev_translation) within ``coarse_max_shift_m`` of no shift and of
     each of ``centers`` ((2,) predicted xy shifts, m: a long gap); ranked by the share of the query's structure
     voxels that land within a cell of the match's, ``coarse_candidates`` distinct ones returned among those
     ``admissible`` accepts (the caller's motion bounds: a place behind the sensor that both scans see well must
@@ -351,7 +351,7 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
     A grid and not Scan Context alone: between consecutive scans metres apart, near structure moves between
     Scan Context sectors, which pulls its best shift off the true yaw even on a straight road
     (docs/results/suite_notimes.md, "Notes carried from the code")."""
-    from pgat_slam.verification import VerificationConfig, bev_translation, structure_mask, yaw_hypotheses
+    from pgat_slam.verification.verify import VerificationConfig, bev_translation, structure_mask, yaw_hypotheses
 
     cell, radius = config.coarse_cell_m, config.coarse_radius_m or 100.0
     q, m = voxel_centroids(query, cell, radius), voxel_centroids(match, cell, radius)
@@ -389,7 +389,7 @@ def coarse_alignments(query: np.ndarray, match: np.ndarray, config: OdometryPrio
 def _structure_points(points: np.ndarray) -> np.ndarray:
     """The points (N, 3) above the ground (all of them when fewer than 20 are): what candidate poses are scored
     on, since the ground alone fits anywhere on a road, and best where the map is densest (no motion)."""
-    from pgat_slam.verification import structure_mask
+    from pgat_slam.verification.verify import structure_mask
 
     keep = structure_mask(points, 2.0, 0.3)
     return points[keep] if keep.sum() >= 20 else points

@@ -8,7 +8,7 @@ odometry's relative pose. Steps:
    rejections first: too few points, too little structure above the ground.
 2. Initial alignment hypotheses, never from odometry. Yaw: the candidate's ``yaw_guess`` and (with
    ``initial_alignment: auto``, or without a guess) the ``num_yaw_hypotheses`` best local minima of
-   the Scan Context distance over column shifts (:func:`pgat_slam.descriptors.shift_distances`),
+   the Scan Context distance over column shifts (:func:`pgat_slam.place.descriptors.shift_distances`),
    optionally the first turned by 180 deg. For each yaw the xy translation is the peak of the
    cross-correlation of bird's-eye-view structure images (:func:`bev_translation`). Global
    registration (FPFH features + RANSAC, open3d) is added when configured, or under ``auto`` only
@@ -52,7 +52,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from pgat_slam.descriptors import (
+from pgat_slam.place.descriptors import (
     check_points,
     scan_context,
     shift_distances,

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pgat_slam.odometry import Odometry, OdometryConfig, OdometryHealth
+from pgat_slam.odometry.odometry import Odometry, OdometryConfig, OdometryHealth
 
 # A child costs about 2 s of a core to start (an interpreter, numpy, KISS-ICP) and makes its first scan wait for
 # that; a run this long earns it back (measured: 22 KITTI scans ran at 0.6-0.7x of KISS-ICP with a child, 0.93-0.97x
@@ -61,7 +61,7 @@ class InlineOdometry:
 
 
 def _serve() -> None:
-    """The child (``python -m pgat_slam.odometry_process``, or ``_serve()`` in a fresh interpreter): a config,
+    """The child (``python -m pgat_slam.odometry.process``, or ``_serve()`` in a fresh interpreter): a config,
     then scans on stdin; poses on stdout.
 
     Messages are pickles. Its stdout is kept for them alone (anything printed goes to stderr). It stops at the end
@@ -79,7 +79,7 @@ def _serve() -> None:
 
     try:
         if config.deterministic:
-            from pgat_slam.odometry import pin_threads
+            from pgat_slam.odometry.odometry import pin_threads
 
             pin_threads()
         odometry = Odometry(config)
@@ -136,8 +136,8 @@ class OdometryProcess:
 
     def __init__(self, config: OdometryConfig, period: float | None = None):
         # this very package, whatever the working directory holds (``-m`` would look there first)
-        root = str(Path(__file__).resolve().parents[1])
-        code = f"import sys; sys.path.insert(0, {root!r}); from pgat_slam.odometry_process import _serve; _serve()"
+        root = str(Path(__file__).resolve().parents[2])
+        code = f"import sys; sys.path.insert(0, {root!r}); from pgat_slam.odometry.process import _serve; _serve()"
         self._process = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          start_new_session=True)
         self._outbox: queue.Queue = queue.Queue()
