@@ -113,7 +113,7 @@ def pgat_slam_worker(spec: dict) -> dict:
     front = pipeline.front
     poses = front.scan_poses([backend.graph.pose(k) for k in range(len(front.keynode_scans))])
     np.save(spec["poses_out"], poses)
-    loops = evaluate(pipeline, {})["loops"].get(name, {})
+    loops = evaluate(pipeline.result(), {})["loops"].get(name, {})
     stages = {s: float(front.timings.get(s, 0.0)) for s in ("reading", "odometry", "keynode", "logging")}
     stages |= {s: float(t) for s, t in backend.timings.items()}
     if front.odometry_process == "child":  # registration overlaps the stages here; the wait for it does not

@@ -4,12 +4,47 @@ reference poses, loop statistics per back end (the content of ``metrics.json``).
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from pgat_slam.metrics import detection_stats, pose_difference, trajectory_metrics
-from pgat_slam.types import LoopDecision, ReferenceCheck
+from pgat_slam.types import LoopClosure, LoopDecision, ReferenceCheck, ScanEvent
+
+
+@dataclass
+class BackEndRun:
+    """One loop-closing back end's part of a finished run."""
+
+    name: str
+    decisions: list[LoopDecision]  # every verified candidate, as the loop closer decided it
+    accepted: list[LoopClosure]  # accepted by verification and consistency, handed to the graph
+    kept: list[LoopClosure]  # in the graph after its GNC pass
+    rejected_by_gnc: list[LoopClosure]  # accepted, then dropped by GNC
+
+
+@dataclass
+class RunResult:
+    """A finished run as the assessment reads it: what the odometry pass left behind, the reference, and each
+    loop-closing back end's decisions and closures (``pipelines.slam.SlamPipeline.result`` makes one)."""
+
+    sequence: str
+    odom_poses: np.ndarray  # (N, 4, 4) odometry pose per scan
+    keynode_scans: list[int]  # per keynode: the scan it was taken at
+    gt_poses: np.ndarray | None = None  # (N, 4, 4) reference pose per scan, NaN rows where it has none
+    reference: dict | None = None  # where the reference came from and how it was aligned (``Sequence.reference``)
+    events: list[ScanEvent] = field(default_factory=list)
+    odometry_health: dict = field(default_factory=dict)  # ``OdometryHealth.as_dict()``
+    odometry_process: str = ""  # "child" or "same"
+    interrupted: bool = False
+    stop_signal: str | None = None
+    true_closure_radius: float = 5.0  # m; keynodes this close count as the same place (output.true_closure_radius)
+    min_gap_m: float = 0.0  # m; travel between keynodes below which a revisit is not counted (detector.exclude_recent_m)
+    backends: list[BackEndRun] = field(default_factory=list)
+
+    @property
+    def scans(self) -> int:
+        return len(self.odom_poses)
 
 
 def trajectory_rows(gt, trajectories: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -53,20 +88,19 @@ def _valid_rows(poses: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)
 
 
-def keynode_reference(pipeline) -> np.ndarray | None:
+def keynode_reference(run: RunResult) -> np.ndarray | None:
     """(K, 4, 4) reference poses of a run's keynodes (NaN rows where the reference has none), or None
     when fewer than two keynodes have one."""
-    seq, front = pipeline.sequence, pipeline.front
-    if seq.gt_poses is None:
+    if run.gt_poses is None:
         return None
-    gt = np.asarray(seq.gt_poses)[: len(front.odom_poses)][front.keynode_scans]
+    gt = np.asarray(run.gt_poses)[run.keynode_scans]
     return gt if len(gt) and _valid_rows(gt).sum() >= 2 else None
 
 
-def assessed_decisions(pipeline) -> dict[str, list[LoopDecision]]:
+def assessed_decisions(run: RunResult) -> dict[str, list[LoopDecision]]:
     """Every loop-closing back end's decisions, annotated with the reference's view when there is one."""
-    keynode_gt = keynode_reference(pipeline)
-    return {b.name: annotate_decisions(b.closer.decisions, keynode_gt) for b in pipeline.backends if b.closes_loops}
+    keynode_gt = keynode_reference(run)
+    return {b.name: annotate_decisions(b.decisions, keynode_gt) for b in run.backends}
 
 
 def judge_loops(kept: list[tuple[int, int]], verified: list[tuple[int, int]], decisions: list[LoopDecision],
@@ -93,43 +127,38 @@ def judge_loops(kept: list[tuple[int, int]], verified: list[tuple[int, int]], de
             "false_before_gnc": sum(not consistent[k] for k in verified if k in consistent)}
 
 
-def evaluate(pipeline, trajectories: dict[str, np.ndarray], decisions: dict[str, list[LoopDecision]] | None = None) -> dict:
+def evaluate(run: RunResult, trajectories: dict[str, np.ndarray],
+             decisions: dict[str, list[LoopDecision]] | None = None) -> dict:
     """metrics.json's content: drift per trajectory and loop statistics per back end.
 
-    ``pipeline``: a finished run (``pipelines.slam.SlamPipeline`` or anything with its ``sequence``,
-    ``front``, ``config`` and ``backends``); ``trajectories``: name -> (N, 4, 4) scan poses;
-    ``decisions``: ``assessed_decisions(pipeline)``, computed here when not given.
+    ``trajectories``: name -> (N, 4, 4) scan poses; ``decisions``: ``assessed_decisions(run)``, computed here when
+    not given.
     """
-    seq, front, cfg = pipeline.sequence, pipeline.front, pipeline.config
-    n = len(front.odom_poses)
-    gt = None if seq.gt_poses is None else np.asarray(seq.gt_poses)[:n]
-    result = {"sequence": seq.name, "scans": n, "keynodes": len(front.keynode_scans),
-              "complete": not front.interrupted, "events": front.events,
-              "odometry_health": getattr(front, "odometry_health", {}),
-              "odometry_process": getattr(front, "odometry_process", ""),
+    n = run.scans
+    gt = run.gt_poses
+    result = {"sequence": run.sequence, "scans": n, "keynodes": len(run.keynode_scans),
+              "complete": not run.interrupted, "events": [e.as_dict() for e in run.events],
+              "odometry_health": run.odometry_health, "odometry_process": run.odometry_process,
               "trajectories": trajectory_rows(gt, trajectories), "loops": {}}
-    if front.interrupted:
-        result["interrupted_by"] = getattr(front, "stop_signal", None)
-    reference = getattr(seq, "reference", None)
-    if reference is not None and gt is not None:
-        result["reference"] = {**reference, "scans_with_reference": int(_valid_rows(gt).sum()), "scans": n}
-    keynode_gt = keynode_reference(pipeline)
-    decisions = assessed_decisions(pipeline) if decisions is None else decisions
-    odom_xyz = np.asarray(front.odom_poses).reshape(-1, 4, 4)[:, :3, 3]
-    for b in pipeline.backends:
-        if not b.closes_loops:
-            continue
-        kept = [(c.query_id, c.match_id) for c in b.graph.loop_closures]
+    if run.interrupted:
+        result["interrupted_by"] = run.stop_signal
+    if run.reference is not None and gt is not None:
+        result["reference"] = {**run.reference, "scans_with_reference": int(_valid_rows(gt).sum()), "scans": n}
+    keynode_gt = keynode_reference(run)
+    decisions = assessed_decisions(run) if decisions is None else decisions
+    odom_xyz = np.asarray(run.odom_poses).reshape(-1, 4, 4)[:, :3, 3]
+    for b in run.backends:
+        kept = [(c.query_id, c.match_id) for c in b.kept]
         moved = (np.linalg.norm(trajectories[b.name][:, :3, 3] - odom_xyz, axis=1)
                  if b.name in trajectories and len(odom_xyz) else np.zeros(1))
-        row = {"candidates_verified": len(b.closer.decisions),
-               "accepted_by_verification": len(b.closures),
+        row = {"candidates_verified": len(b.decisions),
+               "accepted_by_verification": len(b.accepted),
                "rejected_by_gnc": len(b.rejected_by_gnc),
                "kept": len(kept),
                # how far the closures moved any scan from its odometry pose (< 1 cm: they changed nothing)
                "max_correction_m": float(np.max(moved))}
         if keynode_gt is not None:
-            row.update(judge_loops(kept, [(c.query_id, c.match_id) for c in b.closures], decisions[b.name],
-                                   keynode_gt, cfg.output.true_closure_radius, cfg.detector.exclude_recent_m))
+            row.update(judge_loops(kept, [(c.query_id, c.match_id) for c in b.accepted], decisions[b.name],
+                                   keynode_gt, run.true_closure_radius, run.min_gap_m))
         result["loops"][b.name] = row
     return result

@@ -123,3 +123,19 @@ class LoopDecision:
                    float(d.get("query_time", 0.0)), float(d.get("match_time", 0.0)), float(d.get("margin", 1.0)),
                    d.get("odometry_difference_m"), d.get("odometry_difference_deg"), d.get("consistency"),
                    d.get("committed_with"), d.get("tracked_from"), reference)
+
+
+@dataclass(frozen=True)
+class ScanEvent:
+    """Something a run noticed about one scan's input: skipped (unreadable, too few points, a range spike), a time
+    gap or a non-increasing timestamp, a format note of the reader, an interruption. Logged, never fatal."""
+
+    scan: int  # index of the scan it concerns
+    kind: str  # what it is: "unreadable", "time_gap", "timestamp", "scan_format", "interrupted", ...
+    event: str  # one line for the console and metrics.json
+    gap_s: float | None = None  # s; the time step of a "time_gap"
+
+    def as_dict(self) -> dict:
+        """The event as metrics.json holds it (``gap_s`` only on time gaps)."""
+        out = {"scan": self.scan, "kind": self.kind, "event": self.event}
+        return out if self.gap_s is None else {**out, "gap_s": self.gap_s}

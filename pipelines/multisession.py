@@ -80,7 +80,7 @@ def multisession_metrics(pipeline, prior: PriorMap, trajectories: dict[str, np.n
     """metrics.json's ``multisession``: per back end, localisation, time to relocalise, inter-session
     closures kept / true / false against both references, ATE of the session in the map frame."""
     front = pipeline.front
-    session_gt = keynode_reference(pipeline)
+    session_gt = keynode_reference(pipeline.result())
     gt_map = _map_frame_reference(pipeline, prior)
     out = {"map": str(map_path), "map_keynodes": len(prior.db), "map_sessions": int(len(set(prior.sessions.tolist()))),
            "prior": pipeline.config.multisession.prior, "backends": {}}
@@ -157,7 +157,7 @@ def map_backend(pipeline) -> BackEnd:
 def write_map(path: Path, pipeline, prior: PriorMap | None = None) -> dict:
     """Write the run's map (merged with ``prior`` when the session was localised in it); returns a summary."""
     b = map_backend(pipeline)
-    session_gt = keynode_reference(pipeline)
+    session_gt = keynode_reference(pipeline.result())
     b.closer.update_poses(b.graph.poses())
     intra = [(c.query_id, c.match_id, c.T_match_query) for c in b.graph.loop_closures]
     if prior is None:

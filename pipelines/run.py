@@ -140,10 +140,11 @@ def write_outputs(pipeline: SlamPipeline, staging: Path, wall_s: float) -> dict:
             write_kitti(staging / f"{seq.name}_{name}_poses_kitti.txt", poses)
         if cfg.output.tum:
             write_tum(staging / f"{seq.name}_{name}_poses_tum.txt", poses, times)
-    decisions = assessed_decisions(pipeline)
+    run = pipeline.result()
+    decisions = assessed_decisions(run)
     metrics = {"schema_version": SCHEMA_VERSION, "pgat_slam_version": _package_version(), "command": list(sys.argv),
                "config_sha256": hashlib.sha256(config_text.encode()).hexdigest()}
-    metrics.update(evaluate(pipeline, trajectories, decisions))
+    metrics.update(evaluate(run, trajectories, decisions))
     metrics["notes"] = list(pipeline.notes)
     metrics["times"] = dict(getattr(seq, "times_source", None) or {"source": "none" if seq.times is None else "given"})
     write_json_atomic(staging / "loop_candidates.json", {

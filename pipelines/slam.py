@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from pgat_slam.assessment import BackEndRun, RunResult
 from pgat_slam.config import Config
 from pgat_slam.io.datasets import ScanReadError
 from pgat_slam.graph import PoseGraph
@@ -28,7 +29,7 @@ from pgat_slam.odometry.odometry import OdometryHealth, pin_threads, scan_period
 from pgat_slam.odometry.process import open_odometry
 from pgat_slam.io.output_folder import OutputExistsError  # noqa: F401  (re-exported)
 from pgat_slam.io.progress import PlainProgress
-from pgat_slam.types import LoopClosure
+from pgat_slam.types import LoopClosure, ScanEvent
 
 MIN_SCAN_POINTS = 100  # scans with fewer valid points are skipped (the pose is held)
 TIME_GAP_FACTOR = 3.0  # a time step above this many median scan periods is reported as a gap
@@ -112,7 +113,7 @@ class FrontEnd:
     odom_poses: list[np.ndarray] = field(default_factory=list)  # per scan (held pose for skipped scans)
     scan_keynode: list[int] = field(default_factory=list)  # per scan: index of its governing keynode
     keynode_scans: list[int] = field(default_factory=list)  # per keynode: the scan it was taken at
-    events: list[dict] = field(default_factory=list)  # skipped scans and data faults, logged
+    events: list[ScanEvent] = field(default_factory=list)  # skipped scans and data faults, logged
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     interrupted: bool = False
     stop_signal: str | None = None  # what stopped an interrupted run: "SIGINT" (Ctrl-C) or "SIGTERM"
@@ -215,8 +216,8 @@ class SlamPipeline:
                             raise
                         front.interrupted = True
                         front.stop_signal = front.stop_signal or "SIGINT"
-                        front.events = [e for e in front.events if e["scan"] < i]  # not of scans read ahead
-                        front.events.append({"scan": i, "kind": "interrupted", "event": f"interrupted by {front.stop_signal}"})
+                        front.events = [e for e in front.events if e.scan < i]  # not of scans read ahead
+                        front.events.append(ScanEvent(i, "interrupted", f"interrupted by {front.stop_signal}"))
                         break
                     info = f"{len(front.keynode_scans)} keynodes" + "".join(
                         f", {b.name}: {len(b.closures)} loops" for b in self.backends if b.closes_loops)
@@ -226,9 +227,9 @@ class SlamPipeline:
         finally:
             odometry.close()
         # what the loader noticed while reading (float64 scans, dangling symlinks), among the scan events
-        loaded = [dict(e) for e in getattr(self.sequence, "load_events", [])
-                  if not front.interrupted or e["scan"] < len(front.odom_poses)]
-        front.events = sorted(loaded + front.events, key=lambda e: e["scan"])
+        loaded = [e for e in getattr(self.sequence, "load_events", [])
+                  if not front.interrupted or e.scan < len(front.odom_poses)]
+        front.events = sorted(loaded + front.events, key=lambda e: e.scan)
         if not front.keynode_scans:
             why = "the run was interrupted before" if front.interrupted else "no scan could be registered, so there is"
             raise ValueError(f"{self.sequence.name}: {why} no keynode; nothing to write")
@@ -242,6 +243,21 @@ class SlamPipeline:
         for b in self.backends:
             b.finish()
         return front
+
+    def result(self) -> RunResult:
+        """The finished run as the assessment reads it (typed, no reference to this pipeline)."""
+        seq, front, cfg = self.sequence, self.front, self.config
+        n = len(front.odom_poses)
+        return RunResult(
+            sequence=seq.name, odom_poses=np.asarray(front.odom_poses).reshape(n, 4, 4),
+            keynode_scans=list(front.keynode_scans),
+            gt_poses=None if seq.gt_poses is None else np.asarray(seq.gt_poses)[:n],
+            reference=getattr(seq, "reference", None), events=list(front.events),
+            odometry_health=front.odometry_health, odometry_process=front.odometry_process,
+            interrupted=front.interrupted, stop_signal=front.stop_signal,
+            true_closure_radius=cfg.output.true_closure_radius, min_gap_m=cfg.detector.exclude_recent_m,
+            backends=[BackEndRun(b.name, list(b.closer.decisions), list(b.closures), list(b.graph.loop_closures),
+                                 list(b.rejected_by_gnc)) for b in self.backends if b.closes_loops])
 
     def __del__(self) -> None:  # a pipeline made and never run: stop its odometry process
         odometry = getattr(self, "_odometry", None)
@@ -282,8 +298,8 @@ class SlamPipeline:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
 
-    def _event(self, i: int, kind: str, text: str) -> None:
-        self.front.events.append({"scan": i, "kind": kind, "event": text})
+    def _event(self, i: int, kind: str, text: str, gap_s: float | None = None) -> None:
+        self.front.events.append(ScanEvent(i, kind, text, gap_s))
 
     def _check_scan(self, i: int, points: np.ndarray, times) -> tuple[str, str] | None:
         """Log timing faults; returns (kind, why) when the scan must be skipped, else None."""
@@ -293,8 +309,7 @@ class SlamPipeline:
                 self._event(i, "timestamp", f"timestamp does not increase ({times[i]:.6f} after {times[i - 1]:.6f})")
             elif self._period and dt > TIME_GAP_FACTOR * self._period:
                 self._event(i, "time_gap", f"time gap of {dt:.3f} s ({dt / self._period:.0f}x the median scan "
-                            f"period {self._period:.3f} s): scans missing?")
-                self.front.events[-1]["gap_s"] = dt
+                            f"period {self._period:.3f} s): scans missing?", gap_s=dt)
         if len(points) < MIN_SCAN_POINTS:
             return "too_few_points", f"{len(points)} valid points (< {MIN_SCAN_POINTS})"
         ranges = np.sqrt(np.einsum("ij,ij->i", points, points))  # (N,) m; a third of np.linalg.norm's time

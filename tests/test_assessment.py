@@ -4,11 +4,10 @@ returns annotated copies; the loop_candidates.json records carry both keynodes' 
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 
-from pgat_slam.assessment import annotate_decisions, evaluate
+from pgat_slam.assessment import BackEndRun, RunResult, annotate_decisions, evaluate
 from pgat_slam.types import LoopClosure, LoopDecision, Verification
 from pipelines.run import decision_records
 
@@ -57,13 +56,8 @@ def test_evaluate_counts_false_closures_by_the_reference_pose():
     gt_scans = np.stack([pose(x) for x in (0.0, 1.0, 2.0, 3.0)])  # scans 0..3, keynodes at scans 0 and 3
     good = decision(1, 0, np.linalg.inv(gt_scans[0]) @ gt_scans[3])
     closure = LoopClosure(1, 0, good.T_match_query, np.eye(6), 0.9, "descriptor", Verification(True, "accepted", np.eye(4)))
-    closer = SimpleNamespace(decisions=[good])
-    backend = SimpleNamespace(name="descriptor", closes_loops=True, closer=closer, closures=[closure], rejected_by_gnc=[],
-                              graph=SimpleNamespace(loop_closures=[closure]))
-    config = SimpleNamespace(output=SimpleNamespace(true_closure_radius=5.0), detector=SimpleNamespace(exclude_recent_m=0.0))
-    pipeline = SimpleNamespace(sequence=SimpleNamespace(name="s", gt_poses=gt_scans), config=config, backends=[backend],
-                               front=SimpleNamespace(odom_poses=list(gt_scans), keynode_scans=[0, 3], interrupted=False,
-                                                     events=[]))
-    row = evaluate(pipeline, {"odometry": gt_scans})["loops"]["descriptor"]
+    backend = BackEndRun("descriptor", decisions=[good], accepted=[closure], kept=[closure], rejected_by_gnc=[])
+    run = RunResult("s", odom_poses=gt_scans, keynode_scans=[0, 3], gt_poses=gt_scans, backends=[backend])
+    row = evaluate(run, {"odometry": gt_scans})["loops"]["descriptor"]
     assert (row["kept"], row["true"], row["false"]) == (1, 1, 0)
-    assert closer.decisions[0].reference is None  # metrics never write into the decisions
+    assert backend.decisions[0].reference is None  # metrics never write into the decisions

@@ -69,9 +69,9 @@ def test_float64_bin_scans_are_read_as_float64_with_one_note(tmp_path):
     # the travel the scans show is the true one (read as float32 they held garbage near the origin)
     shift = np.mean(seq[0][0][:, 0]) - np.mean(seq[N_SCANS - 1][0][:, 0])
     assert shift == pytest.approx(STEP_M * (N_SCANS - 1), abs=1e-9)
-    notes = [e for e in seq.load_events if e["kind"] == "scan_format"]
-    assert len(notes) == 1 and notes[0]["scan"] == 0 and "float64" in notes[0]["event"], seq.load_events
-    assert set(notes[0]) >= {"scan", "kind", "event"} and "\n" not in notes[0]["event"]
+    notes = [e for e in seq.load_events if e.kind == "scan_format"]
+    assert len(notes) == 1 and notes[0].scan == 0 and "float64" in notes[0].event, seq.load_events
+    assert "\n" not in notes[0].event
 
 
 def test_one_float64_scan_among_float32_ones_is_read_and_noted_where_it_is(tmp_path):
@@ -81,7 +81,7 @@ def test_one_float64_scan_among_float32_ones_is_read_and_noted_where_it_is(tmp_p
     assert seq.load_events == []
     np.testing.assert_array_equal(seq[2][0], _cloud(2)[:, :3])
     seq[2]  # read again (the pipeline may): still one note
-    assert [(e["scan"], e["kind"]) for e in seq.load_events] == [(2, "scan_format")]
+    assert [(e.scan, e.kind) for e in seq.load_events] == [(2, "scan_format")]
 
 
 def test_bin_scans_that_are_neither_float32_nor_float64_are_refused_naming_the_file(tmp_path):
@@ -179,10 +179,10 @@ def test_dangling_symlinks_among_the_scans_are_skipped_with_a_note(tmp_path):
         target.unlink()  # the link now points nowhere
     seq = open_sequence(scans)
     assert len(seq) == 4
-    events = [e for e in seq.load_events if e["kind"] == "dangling_symlinks"]
+    events = [e for e in seq.load_events if e.kind == "dangling_symlinks"]
     assert len(events) == 1, seq.load_events
-    assert events[0]["event"] == "2 scan files are dangling symlinks and were skipped (first: 000003.bin)"
-    assert events[0]["scan"] == 3  # where the first one would have been
+    assert events[0].event == "2 scan files are dangling symlinks and were skipped (first: 000003.bin)"
+    assert events[0].scan == 3  # where the first one would have been
     (tmp_path / "times.txt").write_text("".join(f"{i}.0\n" for i in range(6)))  # a row for every entry
     np.testing.assert_array_equal(open_sequence(scans).times, [0.0, 1.0, 2.0, 4.0])  # the dangling ones' rows dropped
 

@@ -8,8 +8,8 @@ written by ``pgat-slam simulate`` (a ``pgat_sim.json`` marker, ``velodyne/*.bin`
 (``velodyne/`` with ``poses.txt`` / ``times.txt`` beside or above it). A folder of scans in several formats
 is read with one kiss-icp reader per format (or refused when one scan exists in two formats).
 
-Input that is still usable although something was off is noted in the sequence's ``load_events`` (dicts
-``{"scan": i, "kind": ..., "event": one line}``, like the pipeline's events): .bin scans that are float64 (read
+Input that is still usable although something was off is noted in the sequence's ``load_events``
+(``pgat_slam.types.ScanEvent``, like the pipeline's events): .bin scans that are float64 (read
 as such), dangling symlinks among the scan files (skipped). Input that would give wrong results is refused with
 a one-line SequenceError naming the file: .bin scans that are neither float32 nor float64 x y z intensity, a
 ``times.txt`` that does not give one time per scan.
@@ -30,6 +30,7 @@ from kiss_icp.datasets import available_dataloaders, dataset_factory, supported_
 from kiss_icp.datasets.generic import GenericDataset
 
 from pgat_slam.io.poses import align_reference, read_poses
+from pgat_slam.types import ScanEvent
 
 SIM_MARKER = "pgat_sim.json"
 
@@ -64,9 +65,9 @@ class ScanSequence:
         self.reference: dict | None = None  # {"file": where the reference poses came from, "align": method}
         # where ``times`` came from: {"source": "file" (with "file"), "file names", "point field", or "none"}
         self.times_source: dict = {"source": "none" if times is None else "given"}
-        # Notes about input that was off but usable, {"scan": i, "kind": ..., "event": one line}; the reader's own
-        # list, so it may grow while scans are read (a float64 scan found in the middle of a sequence).
-        self.load_events: list[dict] = getattr(dataset, "load_events", None)
+        # Notes about input that was off but usable (ScanEvent); the reader's own list, so it may grow while scans
+        # are read (a float64 scan found in the middle of a sequence).
+        self.load_events: list[ScanEvent] = getattr(dataset, "load_events", None)
         if self.load_events is None:
             self.load_events = []
 
@@ -353,7 +354,7 @@ class FolderScans:
         import natsort
 
         self.sequence_id = path.name
-        self.load_events: list[dict] = []
+        self.load_events: list[ScanEvent] = []
         self._float64_noted = False
         self.readers = {ext: _generic_reader(path, ext, natsort.natsorted(str(path / n) for n in names))
                         for ext, names in by_ext.items() if ext != "bin"}
@@ -363,9 +364,9 @@ class FolderScans:
         self.skipped = [position[name] for name in dangling]
         if dangling:
             n, first = len(dangling), dangling[0]
-            self.load_events.append({"scan": self.skipped[0], "kind": "dangling_symlinks", "event": (
+            self.load_events.append(ScanEvent(self.skipped[0], "dangling_symlinks", (
                 f"{n} scan files are dangling symlinks and were skipped (first: {first})" if n > 1
-                else f"1 scan file is a dangling symlink and was skipped ({first})")})
+                else f"1 scan file is a dangling symlink and was skipped ({first})")))
         if "bin" in by_ext:
             self._check_bin(path)
 
@@ -393,8 +394,8 @@ class FolderScans:
         points, is_float64 = read_bin(file)
         if is_float64 and not self._float64_noted:
             self._float64_noted = True
-            self.load_events.append({"scan": i, "kind": "scan_format", "event": (
-                f"scans are float64 x y z intensity, not KITTI's float32: read as such (first: {Path(file).name})")})
+            self.load_events.append(ScanEvent(i, "scan_format", (
+                f"scans are float64 x y z intensity, not KITTI's float32: read as such (first: {Path(file).name})")))
         return points.astype(np.float64), np.array([])
 
 
