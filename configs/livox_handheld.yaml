@@ -25,9 +25,8 @@ keynodes:
   cloud: submap           # a single Livox scan is too sparse and narrow: the keynode's own neighbouring scans
   submap_scans: 10        # each side of the keynode scan (~2 m of walking, a wider field of view when turning)
   submap_m: 3.0
-  cloud_range: 30.0
+  cloud_range: 30.0       # the range of a place: the keynode cloud, Scan Context and the BEV correlation
 descriptor:
-  max_range: 30.0
   sensor_height: null     # heights above the lowest point (the sensor height is not fixed)
   query_offsets_m: []     # no offset views: the narrow field of view moves whole under a shift (docs/results/query_views.md)
 detector:
@@ -38,7 +37,5 @@ verification:
   voxel_size: 0.25
   coarse_voxel_size: 0.5
   min_fitness: 0.4
-  yaw_max_range: 30.0
-  bev_radius: 30.0
 graph:
   odom_trans_sigma_floor: 0.01

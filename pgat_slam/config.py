@@ -136,6 +136,21 @@ class Config(BaseModel):
     multisession: MultisessionConfig = Field(default_factory=MultisessionConfig)
 
     @model_validator(mode="after")
+    def _one_place_range(self) -> "Config":
+        """``keynodes.cloud_range`` is the one range of a place: where it is set, Scan Context's ranges and the BEV
+        correlation's radius follow it unless they are set themselves (the BEV radius stays at most its default)."""
+        if "cloud_range" not in self.keynodes.model_fields_set:
+            return self
+        r = self.keynodes.cloud_range
+        if "max_range" not in self.descriptor.model_fields_set:
+            self.descriptor.max_range = r
+        if "yaw_max_range" not in self.verification.model_fields_set:
+            self.verification.yaw_max_range = r
+        if "bev_radius" not in self.verification.model_fields_set:
+            self.verification.bev_radius = min(r, type(self.verification).model_fields["bev_radius"].default)
+        return self
+
+    @model_validator(mode="after")
     def _submaps_do_not_overlap(self) -> "Config":
         """Two keynodes' submaps must not share scans, or registration repeats the odometry."""
         k = self.keynodes

@@ -32,7 +32,10 @@ class KeynodeConfig(BaseModel):
     )
     submap_scans: int = Field(10, ge=0, description="submap: scans before and after the keynode scan (each side)")
     submap_m: float = Field(3.0, gt=0, description="m; submap: travel from the keynode covered on each side")
-    cloud_range: float = Field(80.0, gt=0, description="m, crop of the keynode cloud around the keynode")
+    cloud_range: float = Field(80.0, gt=0, description="m; the range of a place: the keynode cloud's crop around the "
+                               "keynode and, where they are not set themselves, Scan Context's range "
+                               "(descriptor.max_range, verification.yaw_max_range) and the radius of the BEV "
+                               "correlation (verification.bev_radius, at most its default)")
 
 
 def cell_keys(points: np.ndarray, cell: float) -> np.ndarray:

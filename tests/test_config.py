@@ -48,3 +48,20 @@ def test_simulation_config_overrides(tmp_path):
     path.write_text("lidar:\n  beamz: 32\n")
     with pytest.raises(ConfigError, match="lidar.beamz"):
         load_simulation_config(path)
+
+
+def test_one_range_setting_sets_every_range_of_a_place(tmp_path):
+    """keynodes.cloud_range alone sets Scan Context's ranges and the BEV radius (at most its default); a range set
+    itself is kept; without cloud_range every default stays."""
+    from pgat_slam.config import Config, load_config
+
+    default = Config()
+    assert (default.descriptor.max_range, default.verification.yaw_max_range) == (80.0, 80.0)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("keynodes:\n  cloud_range: 30.0\n")
+    c = load_config(cfg)
+    assert (c.descriptor.max_range, c.verification.yaw_max_range, c.verification.bev_radius) == (30.0, 30.0, 30.0)
+    cfg.write_text("keynodes:\n  cloud_range: 120.0\nverification:\n  yaw_max_range: 60.0\n")
+    c = load_config(cfg)
+    assert c.descriptor.max_range == 120.0 and c.verification.yaw_max_range == 60.0
+    assert c.verification.bev_radius == default.verification.bev_radius  # never beyond its default
