@@ -297,11 +297,13 @@ def demo(
     cache: Optional[Path] = typer.Option(None, help="where the simulated demo sequence is cached"),
     tiny: bool = typer.Option(False, "--tiny", help="the tiny world (seconds instead of minutes)"),
     viewer: bool = typer.Option(False, "--viewer", help="also stream to a spawned Rerun viewer"),
+    deterministic: bool = typer.Option(False, "--deterministic", help="bit-identical reruns (odometry.deterministic: "
+                                       "one thread for KISS-ICP, Open3D, FAISS and torch)"),
 ) -> None:
     """Simulate the default world (cached), run it with and without loop closure, print the comparison."""
     from pipelines.demo import run_demo
 
-    metrics = _guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer)
+    metrics = _guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer, deterministic=deterministic)
     print_summary(metrics)
     rrd = Path(metrics["out_dir"]) / "recording.rrd"
     console.print(f"recording: {rrd}  (open it with: rerun {rrd})", highlight=False, soft_wrap=True)

@@ -44,10 +44,12 @@ def demo_simulation(tiny: bool = False) -> SimulationConfig:
     return SimulationConfig.tiny() if tiny else SimulationConfig()
 
 
-def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: bool = False, progress: bool = True) -> dict:
+def run_demo(out: Path, cache: Path | None = None, tiny: bool = False, viewer: bool = False, progress: bool = True,
+             deterministic: bool = False) -> dict:
     check_output(out, overwrite=True)  # before minutes of simulation: a folder pgat-slam did not write is refused
     sim = demo_simulation(tiny)
     path = simulated_sequence(sim, cache, progress=progress)
     cfg = demo_config(sim)
+    cfg.odometry.deterministic = deterministic
     return run_sequence(open_sequence(path), Path(out), cfg, demo_detectors(cfg), overwrite=True,
                         rrd=Path(out) / "recording.rrd", spawn_viewer=viewer, progress=progress)
