@@ -74,7 +74,7 @@ def _worker(rank: int, world: int, port: int, spec: dict) -> None:
     training.PGAT = Recorded
     t0 = time.perf_counter()
     history = training.train(runs, model_cfg, train_cfg, progress=False)
-    torch.save({"state": {k: v.detach().clone() for k, v in made[0].state_dict().items()}, "history": history,
+    torch.save({"state": {k: v.detach().clone() for k, v in made[0].state_dict().items()}, "history": history.as_dict(),
                 "seconds": time.perf_counter() - t0}, out / f"rank{rank}.pt")
 
 

@@ -77,7 +77,7 @@ def short_train(work: Path, name: str, seqs: list[KeynodeSequence], args, encode
     history = train_command(out, settings, sequences=seqs, model=model, progress=False, overwrite=True)
     model, _ = load_checkpoint(out)
     info = {"train_s": round(time.perf_counter() - t0, 1), "train_pairs": args.epochs * args.pairs,
-            "final_val_loss": history["val_loss"][-1]}  # fmt: skip
+            "final_val_loss": history.val_loss[-1]}  # fmt: skip
     return model, info
 
 

@@ -397,7 +397,7 @@ def train(
         history = _guard(train_command, out, settings, data=data or None, overwrite=overwrite,
                          inputs=[Input(config, "--config")])
     console.print(f"wrote {out} (loss curve {out.with_suffix('.png')}); final train loss "
-                  f"{history['train_loss'][-1]:.4f}", highlight=False, soft_wrap=True)
+                  f"{history.train_loss[-1]:.4f}", highlight=False, soft_wrap=True)
 
 
 @app.command("eval")

@@ -29,7 +29,7 @@ from pgat_slam.place.descriptors import encoder_config, encoder_views, make_enco
 from pgat_slam.learning.keynode_data import KeynodeSequence, load_keynode_files
 from pgat_slam.learning.sim_keynodes import SimKeynodeConfig, simulated_sessions
 from pgat_slam.learning.settings import KITTI_VAL_COPIES, LearningConfig
-from pgat_slam.learning.training import train
+from pgat_slam.learning.training import TrainingHistory, train
 from pgat_slam.place.model import PGATConfig
 from pgat_slam.io.output_files import JSON_KEY, Input, Output, claim_outputs, partial_file
 from pgat_slam.io.poses import write_text_atomic
@@ -121,7 +121,7 @@ def train_command(
     source: dict | None = None,
     overwrite: bool = False,
     inputs: Sequence[Input] = (),
-) -> dict:
+) -> TrainingHistory:
     """Train P-GAT and write ``out`` (checkpoint), ``out.png`` (loss curve), ``out.json`` (provenance).
 
     ``settings``: the data, model and training settings (default: ``LearningConfig()``, the shipped
@@ -146,7 +146,7 @@ def _reads(settings: LearningConfig, data: Sequence[Path] | None, inputs: Sequen
 
 
 def _train(out: Path, partial: Path, settings: LearningConfig, data, model, sequences, keynodes, sim_base, cache_dir,
-           progress, command, source) -> dict:
+           progress, command, source) -> TrainingHistory:
     train_cfg = settings.train.model_copy(update={"checkpoint": partial})
     encoder, d = settings.data.encoder, settings.data
     if train_cfg.threads is not None:
@@ -193,9 +193,9 @@ def _train(out: Path, partial: Path, settings: LearningConfig, data, model, sequ
         "sequences": [{"name": s.name, "keynodes": len(s), "travel_m": round(float(s.travel()[-1]), 1)} for s in sequences],
         "model_config": model_cfg.model_dump(mode="json"),
         "train_config": train_cfg.model_copy(update={"checkpoint": out}).model_dump(mode="json"),
-        "final_train_loss": history["train_loss"][-1],
-        "final_val_loss": history["val_loss"][-1],
-        "selection": history.get("selection"),
+        "final_train_loss": history.train_loss[-1],
+        "final_val_loss": history.val_loss[-1],
+        "selection": history.selection.as_dict() if history.selection is not None else None,
         "data_seconds": round(data_seconds, 1),
         "train_seconds": round(train_seconds, 1),
         "recommended_window_m": train_cfg.max_travel,
@@ -206,7 +206,7 @@ def _train(out: Path, partial: Path, settings: LearningConfig, data, model, sequ
 
 def kitti_train_command(out: Path, settings: LearningConfig, dirs: list[Path], encoder: str, copies: int,
                         progress: bool = True, simulation: bool = False, cache_dir: Path | None = None,
-                        overwrite: bool = False, inputs: Sequence[Input] = ()) -> dict:
+                        overwrite: bool = False, inputs: Sequence[Input] = ()) -> TrainingHistory:
     """Train on KITTI BEV folders, each drawn into ``copies`` augmented runs (``kitti_training_runs``).
 
     ``simulation``: also train on the simulated drives of ``settings.data`` (worlds x sessions x variants,

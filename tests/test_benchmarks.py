@@ -252,12 +252,13 @@ def test_deviations_part_trains_the_recipe_and_each_paper_setting_alone(monkeypa
     import argparse
 
     import benchmarks.place_recognition as pr
+    from pgat_slam.learning.training import TrainingHistory
 
     seen = []
 
     def fake_train(out, settings, sequences=None, model=None, progress=True, **kwargs):
         seen.append(settings.train.model_copy())
-        return {"val_loss": [0.5]}
+        return TrainingHistory(val_loss=[0.5])
 
     monkeypatch.setattr(pr, "sim_sequences", lambda *a, **k: ["a-sequence"])
     monkeypatch.setattr(pr, "train_command", fake_train)

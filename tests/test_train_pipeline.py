@@ -32,7 +32,7 @@ def trained(tmp_path_factory):
 
 def test_train_command_writes_checkpoint_curve_and_provenance(trained):
     out, history, runs = trained
-    assert history["epoch"] == [1, 2] and all(np.isfinite(history["train_loss"]))
+    assert history.epoch == [1, 2] and all(np.isfinite(history.train_loss))
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
     info = json.loads(out.with_suffix(".json").read_text())
     assert info["command"] == "pgat-slam train --test"
@@ -109,11 +109,12 @@ def test_cli_train_reads_the_config_file_and_its_options_override_it(tmp_path, m
     from typer.testing import CliRunner
 
     import pipelines.train
+    from pgat_slam.learning.training import TrainingHistory
     from pipelines.cli import app
 
     seen = {}
     monkeypatch.setattr(pipelines.train, "train_command",
-                        lambda out, settings, data=None, **kw: seen.update(settings=settings) or {"train_loss": [0.0]})
+                        lambda out, settings, data=None, **kw: seen.update(settings=settings) or TrainingHistory(train_loss=[0.0]))
     (tmp_path / "l.yaml").write_text("train:\n  epochs: 3\n  lr: 0.001\n")
     res = CliRunner().invoke(app, ["train", "-o", str(tmp_path / "m.pt"), "-c", str(tmp_path / "l.yaml"), "--lr", "0.002",
                                    "--encoder", "bev-polar", "--no-balanced-loss"])

@@ -141,16 +141,16 @@ def test_auto_split_holds_out_whole_runs_once_there_are_enough(runs):
 
 def test_tiny_training_lowers_the_loss_and_writes_checkpoint(tmp_path, runs):
     hist = train(runs, tiny_model(score_head="cosine"), tiny_train(tmp_path, epochs=5), progress=False, encoder="toy")
-    assert hist["epoch"] == [1, 2, 3, 4, 5]
-    assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
-    assert all(v is not None and np.isfinite(v) for v in hist["val_loss"])
+    assert hist.epoch == [1, 2, 3, 4, 5]
+    assert hist.train_loss[-1] < 0.8 * hist.train_loss[0]
+    assert all(v is not None and np.isfinite(v) for v in hist.val_loss)
     start_as_base = train(runs, tiny_model(identity_init=True, score_head="cosine"), tiny_train(tmp_path / "id", epochs=3),
                           progress=False)
-    assert start_as_base["train_loss"][-1] < start_as_base["train_loss"][0]
+    assert start_as_base.train_loss[-1] < start_as_base.train_loss[0]
     assert (tmp_path / "pgat.pt").is_file() and (tmp_path / "pgat.png").stat().st_size > 1000
     model, meta = load_checkpoint(tmp_path / "pgat.pt", descriptor_dim=DIM, encoder="toy")
     assert isinstance(model, PGAT) and not model.training
-    assert meta["epoch"] == 5 and meta["encoder"] == "toy" and meta["history"] == hist
+    assert meta["epoch"] == 5 and meta["encoder"] == "toy" and meta["history"] == hist.as_dict()
     assert meta["train_config"]["epochs"] == 5 and meta["model_config"] == tiny_model(score_head="cosine").model_dump(mode="json")
     same = PGAT.from_checkpoint(tmp_path / "pgat.pt")  # the model alone, as the live detector loads it
     assert all(torch.equal(x, y) for x, y in zip(model.state_dict().values(), same.state_dict().values()))
@@ -182,7 +182,7 @@ def test_resume_continues_exactly(tmp_path, runs):
     train(runs, tiny_model(), first, progress=False)
     resumed = tiny_train(tmp_path / "b", epochs=3, resume=first.checkpoint)
     hist = train(runs, tiny_model(), resumed, progress=False)
-    assert hist["epoch"] == [1, 2, 3]
+    assert hist.epoch == [1, 2, 3]
     a, _ = load_checkpoint(straight.checkpoint)
     b, _ = load_checkpoint(resumed.checkpoint)
     for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
@@ -222,7 +222,7 @@ def test_ar1_selection_never_ships_below_the_untrained_base_ranking(tmp_path, ru
     """The untrained residual model retrieves exactly as the base; the checkpoint keeps the best on validation."""
     cfg = tiny_train(tmp_path, epochs=4, selection="ar1", select_every=2, val_fraction=0.3)
     hist = train(runs, tiny_model(), cfg, progress=False, encoder="toy")
-    sel = hist["selection"]
+    sel = hist.selection.as_dict()
     first = sel["epochs"][0]
     assert first["epoch"] == 0 and first["model"] == first["base"] == sel["base"]  # untrained = base ranking
     # a validation without single-session queries (the SLAM case) says so in the record
@@ -245,7 +245,7 @@ def test_correction_grid_selects_the_correction_weight_on_validation(tmp_path, r
     grid = [0.0, 3.0, 10.0]
     cfg = tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1, val_fraction=0.3, correction_grid=grid)
     hist = train(runs, tiny_model(), cfg, progress=False, encoder="toy")
-    sel = hist["selection"]
+    sel = hist.selection.as_dict()
     measured = sel["epochs"]  # the starting model too
     assert [(e["epoch"], e.get("correction")) for e in measured] == [(ep, g) for ep in (0, 1, 2) for g in (None, *grid)]
     at_zero = [e["model"] for e in measured if e.get("correction") == 0.0]
@@ -265,7 +265,7 @@ def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_h
     cfg = tiny_train(tmp_path, epochs=2, selection="ar1", select_every=1, val_fraction=0.3, view_grid=grid,
                      correction_grid=[1.0])
     hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
-    sel = hist["selection"]
+    sel = hist.selection.as_dict()
     settings = [(e["epoch"], e.get("correction"), e.get("view_weight")) for e in sel["epochs"]]
     assert settings == [(ep, *s) for ep in (0, 1, 2) for s in ((None, None), (1.0, None), (None, 0.0), (None, 1.0))]
     model, _ = load_checkpoint(cfg.checkpoint)
@@ -277,7 +277,7 @@ def test_view_grid_selects_the_views_weight_and_the_base_fallback_zeroes_every_h
     # a model that never leaves the base (a vanishing learning rate) ties with it and ships as the base
     cfg = tiny_train(tmp_path / "b", epochs=1, selection="ar1", select_every=1, val_fraction=0.3, lr=1e-12)
     hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
-    assert hist["selection"]["chosen_epoch"] == "base"
+    assert hist.selection.chosen_epoch == "base"
 
 
 def test_context_grid_is_tried_alone_and_with_every_views_weight(tmp_path, runs):
@@ -286,7 +286,7 @@ def test_context_grid_is_tried_alone_and_with_every_views_weight(tmp_path, runs)
     cfg = tiny_train(tmp_path, epochs=1, selection="ar1", select_every=1, val_fraction=0.3, view_grid=[1.0],
                      context_grid=[0.5, 1.0])
     hist = train(runs, tiny_model(views=2, context=1), cfg, progress=False, encoder="toy")
-    sel = hist["selection"]
+    sel = hist.selection.as_dict()
     third = pytest.approx(1 / 3)
     got = [(e["epoch"], e.get("view_weight"), e.get("context_weights")) for e in sel["epochs"]]
     want = [(None, None), (1.0, None), (None, 0.5 / 3), (None, third), (1.0, 0.5 / 3), (1.0, third)]
@@ -390,7 +390,7 @@ def test_logistic_fit_recovers_a_slope_and_stays_finite_when_the_labels_separate
 def test_a_selection_blind_to_the_single_session_case_says_so(tmp_path, runs, capsys):
     """Run tails too short for a revisit 100 m behind: validation holds multi-session queries only."""
     cfg = tiny_train(tmp_path, epochs=1, selection="ar1", select_every=1, val_fraction=0.05, val_split="time")
-    sel = train(runs, tiny_model(), cfg, progress=False, encoder="toy")["selection"]
+    sel = train(runs, tiny_model(), cfg, progress=False, encoder="toy").selection.as_dict()
     assert "single-session" not in sel["epochs"][0] and "multi-session" in sel["epochs"][0]
     assert "no single-session query" in sel["note"] and "no single-session query" in capsys.readouterr().err
 

@@ -34,6 +34,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,98 @@ GRID_PARAMETERS = {"correction_grid": "correction", "view_grid": "view_weight", 
 # The base-term grids also tried together (a place met from another lane gains from both the best view and its
 # aligned neighbours; one at a time, the other weight would stay near its start at 0).
 JOINT_GRIDS = ("view_grid", "context_grid")
+SELECTION_METRIC = "validation AR@1 [%], mean of protocols"
+
+
+@dataclass
+class HeadWeights:
+    """The residual-head weights of a chosen state: the correction weight g (None without the residual head),
+    the views weight u and the aligned-context weights (None where the model has no such parameter)."""
+
+    correction: float | None
+    view_weight: float | None = None
+    context_weights: list[float] | None = None
+
+    @classmethod
+    def of(cls, state: dict) -> HeadWeights:
+        return cls(
+            correction=float(state["correction"]) if "correction" in state else None,
+            view_weight=float(state["view_weight"]) if "view_weight" in state else None,
+            context_weights=[round(float(w), 4) for w in state["context_weights"]] if "context_weights" in state else None,
+        )
+
+    def as_dict(self) -> dict:
+        """``chosen_correction``, and ``chosen_view_weight`` / ``chosen_context_weights`` where the model has them."""
+        out = {"chosen_correction": self.correction}
+        if self.view_weight is not None:
+            out["chosen_view_weight"] = self.view_weight
+        if self.context_weights is not None:
+            out["chosen_context_weights"] = list(self.context_weights)
+        return out
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One measurement's winner: its epoch, validation AR@1 and the model's state (grid values set)."""
+
+    epoch: int
+    score: float
+    state: dict
+
+
+@dataclass
+class Selection:
+    """The AR@1 model selection's record: the base's score, every measured (epoch, grid setting)'s scores
+    (``epochs``: {"epoch", the setting's parameters, the validation_ar1 scores}), and what was chosen
+    (``chosen_epoch``: an epoch or "base"; ``chosen``: its AR@1; ``head``: its residual-head weights)."""
+
+    base: float
+    chosen_epoch: int | str
+    chosen: float = -1.0
+    epochs: list[dict] = field(default_factory=list)
+    note: str | None = None  # why the selection may be blind to a protocol
+    head: HeadWeights | None = None
+    metric: str = SELECTION_METRIC
+
+    def record(self, epoch: int, scores: list[tuple[dict | None, dict]]) -> None:
+        """Add one measurement's scores (every grid setting) to ``epochs``."""
+        self.epochs += [{"epoch": epoch, **(setting or {}), **score} for setting, score in scores]
+
+    def choose(self, epoch: int | str, score: float, state: dict) -> None:
+        self.chosen_epoch, self.chosen, self.head = epoch, score, HeadWeights.of(state)
+
+    def as_dict(self) -> dict:
+        """The record as the checkpoint and the training JSON hold it."""
+        out = {"metric": self.metric, "base": self.base, "epochs": list(self.epochs), "chosen_epoch": self.chosen_epoch,
+               "chosen": self.chosen}
+        if self.note is not None:
+            out["note"] = self.note
+        return out | (self.head.as_dict() if self.head is not None else {})
+
+
+@dataclass
+class TrainingHistory:
+    """Per epoch: its number, mean train loss, validation loss (None without validation) and seconds; the
+    AR@1 selection's record once training is done (None with ``selection="last"``)."""
+
+    epoch: list[int] = field(default_factory=list)
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float | None] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    selection: Selection | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainingHistory:
+        """The history a checkpoint holds (its ``history``: the per-epoch lists)."""
+        return cls(list(d["epoch"]), list(d["train_loss"]), list(d["val_loss"]), list(d["seconds"]))
+
+    def as_dict(self) -> dict:
+        """epoch, train_loss, val_loss, seconds, and ``selection`` where there is one."""
+        out = {"epoch": list(self.epoch), "train_loss": list(self.train_loss), "val_loss": list(self.val_loss),
+               "seconds": list(self.seconds)}
+        if self.selection is not None:
+            out["selection"] = self.selection.as_dict()
+        return out
 
 
 def weighted_bce(prob: torch.Tensor, y: torch.Tensor, w: torch.Tensor, balanced: bool = False) -> torch.Tensor:
@@ -230,7 +323,7 @@ def save_checkpoint(
     tmp.replace(path)
 
 
-def plot_history(history: dict, path: Path) -> None:
+def plot_history(history: TrainingHistory, path: Path) -> None:
     """Loss curves (train and validation) per epoch as a PNG."""
     import matplotlib
 
@@ -238,9 +331,9 @@ def plot_history(history: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(history["epoch"], history["train_loss"], label="train")
-    if any(v is not None for v in history["val_loss"]):
-        ax.plot(history["epoch"], [np.nan if v is None else v for v in history["val_loss"]], label="validation")
+    ax.plot(history.epoch, history.train_loss, label="train")
+    if any(v is not None for v in history.val_loss):
+        ax.plot(history.epoch, [np.nan if v is None else v for v in history.val_loss], label="validation")
     ax.set_xlabel("epoch")
     ax.set_ylabel("weighted BCE")
     ax.legend()
@@ -258,10 +351,11 @@ def train(
     train_cfg: TrainConfig,
     progress: bool = True,
     encoder: str = "unknown",
-) -> dict:
+) -> TrainingHistory:
     """Train P-GAT; writes ``train_cfg.checkpoint`` (and ``<checkpoint>.png``, the loss curve) every epoch.
 
-    Returns the history: epoch, train_loss, val_loss (None without validation), seconds (per epoch).
+    Returns the history: epoch, train_loss, val_loss (None without validation), seconds (per epoch) and, with
+    ``selection="ar1"``, the selection's record.
     """
     dim = check_descriptor_dims(sequences)
     if dim != model_cfg.descriptor_dim:
@@ -280,7 +374,7 @@ def train(
             torch.distributed.destroy_process_group()
 
 
-def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, world, rank) -> dict:
+def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, world, rank) -> TrainingHistory:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     index = SubgraphIndex.build(sequences, cfg.max_travel, cfg.max_nodes)
@@ -309,7 +403,7 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
     if model_cfg.score_head == "residual":
         groups.append({"params": [p for n, p in model.named_parameters() if n in head], "lr": cfg.lr * cfg.head_lr_scale})
     optimizer = torch.optim.Adam(groups, lr=cfg.lr)
-    history = {"epoch": [], "train_loss": [], "val_loss": [], "seconds": []}
+    history = TrainingHistory()
     start = 0
     if cfg.resume is not None:
         old, meta = load_checkpoint(cfg.resume, device, descriptor_dim=model_cfg.descriptor_dim, encoder=encoder)
@@ -317,21 +411,20 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             raise ValueError(f"{cfg.resume}: model config differs from the one given, cannot resume")
         model.load_state_dict(old.state_dict())
         optimizer.load_state_dict(meta["optimizer"])
-        start, history = meta["epoch"], meta["history"]
+        start, history = meta["epoch"], TrainingHistory.from_dict(meta["history"])
     selection = None
     if selecting:
         # the starting weights (untrained, warm-started or resumed from) compete first
         scores = _scores_over_grids(model, val_seqs, cfg, device)
         first = scores[0][1]
         earlier = meta["selection"]["epochs"] if cfg.resume is not None and "selection" in meta else []
-        selection = {"metric": "validation AR@1 [%], mean of protocols", "base": first["base"],
-                     "epochs": [*earlier], "chosen_epoch": start, "chosen": -1.0}
+        selection = Selection(base=first["base"], epochs=[*earlier], chosen_epoch=start)
         if "single-session" not in first:  # e.g. run tails (val_split time) too short to hold a revisit
-            selection["note"] = ("the validation keynodes hold no single-session query: the selection sees "
-                                 "multi-session only (val_split 'run' holds out whole runs)")
+            selection.note = ("the validation keynodes hold no single-session query: the selection sees "
+                              "multi-session only (val_split 'run' holds out whole runs)")
             if rank == 0:
-                print(f"warning: {selection['note']}", file=sys.stderr, flush=True)
-        best_state = _select(selection, scores, start, model)
+                print(f"warning: {selection.note}", file=sys.stderr, flush=True)
+        best_state = _measure(selection, scores, start, model, None)
     net = model
     if world > 1:
         ids = [device.index] if device.type == "cuda" else None
@@ -382,58 +475,59 @@ def _train(sequences, model_cfg, cfg: TrainConfig, progress, encoder, device, wo
             if val is not None:
                 val_loss = _validate(model, index, val, cfg, device)
                 bar.update(task, val=f"{val_loss:.4f}")
-            history["epoch"].append(epoch + 1)
-            history["train_loss"].append(total / steps)
-            history["val_loss"].append(val_loss)
+            history.epoch.append(epoch + 1)
+            history.train_loss.append(total / steps)
+            history.val_loss.append(val_loss)
             if selecting and ((epoch + 1) % cfg.select_every == 0 or epoch + 1 == cfg.epochs):
                 scores = _scores_over_grids(model, val_seqs, cfg, device)
-                best_state = _select(selection, scores, epoch + 1, model) or best_state
+                best_state = _measure(selection, scores, epoch + 1, model, best_state)
                 bar.update(task, val=f"{val_loss:.4f} AR@1 {scores[0][1]['model']:.1f} (base {scores[0][1]['base']:.1f})"
                            if val_loss is not None else "-")
                 if plain is not None:
                     print(f"P-GAT epoch {epoch + 1}: validation AR@1 {scores[0][1]['model']:.1f} (base "
                           f"{scores[0][1]['base']:.1f}{_best_setting(scores)})", file=sys.stderr, flush=True)
-            history["seconds"].append(time.perf_counter() - t0)
+            history.seconds.append(time.perf_counter() - t0)
             if rank == 0:
-                save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history, encoder,
-                                {"selection": selection} if selecting else None)
+                save_checkpoint(cfg.checkpoint, model, cfg, optimizer, epoch + 1, history.as_dict(), encoder,
+                                {"selection": selection.as_dict()} if selecting else None)
                 plot_history(history, cfg.checkpoint.with_suffix(".png"))
-    if selecting and model_cfg.score_head == "residual" and selection["chosen"] <= selection["base"]:
+    if selecting and model_cfg.score_head == "residual" and selection.chosen <= selection.base:
         best_state = {k: torch.zeros_like(v) if k in BASE_RANKING_ZEROS else v for k, v in best_state.items()}
-        selection["chosen_epoch"], selection["chosen"] = "base", selection["base"]
-        selection.update(_head_weights(best_state))
+        selection.choose("base", selection.base, best_state)
     if selecting and rank == 0:  # the shipped weights: the best on validation (the earlier one on ties)
-        save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history, encoder,
-                        {"selection": selection}, state_dict=best_state)
+        save_checkpoint(cfg.checkpoint, model, cfg, optimizer, cfg.epochs, history.as_dict(), encoder,
+                        {"selection": selection.as_dict()}, state_dict=best_state)
     if selecting:
-        history["selection"] = selection
+        history.selection = selection
     return history
 
 
-def _select(selection: dict, scores: list[tuple[float | None, dict]], epoch: int, model: PGAT) -> dict | None:
-    """Record the scores of one measurement in ``selection``; the model's state (with g set where a grid
-    value won) if one of them beats the chosen model so far (ties keep the earlier one), else None."""
+def _measure(selection: Selection, scores: list[tuple[dict | None, dict]], epoch: int, model: PGAT,
+             best_state: dict | None) -> dict | None:
+    """Record one measurement in ``selection`` and choose its winner where it beats the chosen model so far;
+    the state the checkpoint is to ship (the winner's, else ``best_state``)."""
+    selection.record(epoch, scores)
+    choice = _select(scores, epoch, model, selection.chosen)
+    if choice is None:
+        return best_state
+    selection.choose(choice.epoch, choice.score, choice.state)
+    return choice.state
+
+
+def _select(scores: list[tuple[dict | None, dict]], epoch: int, model: PGAT, chosen: float) -> Choice | None:
+    """The best setting of one measurement (the earlier one on ties) if it beats AR@1 ``chosen``: its score and
+    the model's state with the setting's head weights set; else None."""
     best = None
     for setting, score in scores:
-        selection["epochs"].append({"epoch": epoch, **(setting or {}), **score})
-        if score["model"] > selection["chosen"]:
-            selection["chosen_epoch"], selection["chosen"] = epoch, score["model"]
-            best = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            for name, value in (setting or {}).items():
-                best[name] = torch.full_like(best[name], value)
-            selection.update(_head_weights(best))
-    return best
-
-
-def _head_weights(state: dict) -> dict:
-    """The selection's record of a state's residual-head weights: ``chosen_correction`` (None without the
-    residual head), and ``chosen_view_weight`` / ``chosen_context_weights`` where the model has them."""
-    out = {"chosen_correction": float(state["correction"]) if "correction" in state else None}
-    if "view_weight" in state:
-        out["chosen_view_weight"] = float(state["view_weight"])
-    if "context_weights" in state:
-        out["chosen_context_weights"] = [round(float(w), 4) for w in state["context_weights"]]
-    return out
+        if score["model"] > (chosen if best is None else best[1]["model"]):
+            best = setting, score
+    if best is None:
+        return None
+    setting, score = best
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    for name, value in (setting or {}).items():
+        state[name] = torch.full_like(state[name], value)
+    return Choice(epoch, score["model"], state)
 
 
 def _best_setting(scores: list[tuple[dict | None, dict]]) -> str:
