@@ -84,8 +84,8 @@ def trace(sequence, config, max_scans: int | None = None) -> list[dict]:
         rec = odo.health.records[-1] if odo.health.failures > failures and odo.health.records else None
         rows.append({"scan": i, "points": len(points), "dt": float(times[i] - times[i - 1]) if times is not None and i else 0.0,
                      "failed": odo.health.failures > failures, "first_guess": odo.last_prior,
-                     "prior": rec["prior"] if rec else "",
-                     "why": rec["why"] if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan"),
+                     "prior": rec.prior if rec else "",
+                     "why": rec.why if rec else "", "inliers": odo._inliers[-1] if odo._inliers else float("nan"),
                      "structure_inliers": odo._structure_inliers[-1] if odo._structure_inliers else float("nan"),
                      "guesses": [dict(g) for g in odo.last_guesses]})
     est = np.asarray(poses)

@@ -122,7 +122,7 @@ def test_a_low_overlap_is_excused_only_without_a_free_space_conflict(monkeypatch
             monkeypatch.setattr(odo, "_register_from_priors", marked)
         est.append(odo.register(priors.scan(world, T, max_range=30.0), time=t))
     records = odo.health.records
-    assert [r["scan"] for r in records] == [7] and "free-space conflict" in records[0]["why"], records
-    assert records[0]["recovered"], records
+    assert [r.scan for r in records] == [7] and "free-space conflict" in records[0].why, records
+    assert records[0].recovered, records
     step = np.linalg.inv(est[-2]) @ est[-1]
     assert abs(step[0, 3] - 27.0) < 0.5

@@ -159,7 +159,31 @@ def test_a_wrong_motion_prior_is_detected_and_recovered(short_seq):
     assert pose_difference(clean[-1], checked[-1])[0] < 0.2
     h = odo.health
     assert h.failures == 1 and h.recovered == 1 and h.unrecovered == 0 and h.trusted
-    assert h.records[0]["scan"] == k and "beyond" in h.records[0]["why"]
+    assert h.records[0].scan == k and "beyond" in h.records[0].why
+
+
+def test_the_health_records_are_plain_dicts_in_the_report_and_survive_pickling():
+    """OdometryHealth keeps its records as dataclasses; metrics.json gets them as dicts with the keys in the order
+    it always had, and the health crosses to and from the odometry's child process (pickle) unchanged."""
+    import pickle
+
+    from pgat_slam.odometry.odometry import DegenerateStretch, FailureRecord, OdometryHealth, StepRecord
+
+    h = OdometryHealth(degenerate_limit_m=5.0)
+    assert h.as_dict()["worst_step"] == {} and h.as_dict()["long_degenerate_stretch"] is None
+    h.records.append(FailureRecord(scan=3, why="step", prior="identity", recovered=True, step_m=0.5, step_deg=1.0))
+    h.worst_step = StepRecord(scan=4, step_m=1.0, step_deg=2.0, dt_s=None, bound_m=4.0, bound_deg=10.0,
+                              bound_ratio=0.25)
+    h.degenerate_stretches.append(DegenerateStretch(first_scan=5, last_scan=9, travel_m=6.0, min_ratio=0.01))
+    d = pickle.loads(pickle.dumps(h)).as_dict()
+    assert d == h.as_dict()
+    assert list(d) == ["trusted", "scans", "failures", "recovered", "unrecovered", "path_m", "turn_deg", "still",
+                       "worst_step", "failure_records", "degenerate_scans", "degenerate_stretches",
+                       "long_degenerate_stretch", "degenerate_limit_m"]
+    assert list(d["worst_step"]) == ["scan", "step_m", "step_deg", "dt_s", "bound_m", "bound_deg", "bound_ratio"]
+    assert list(d["failure_records"][0]) == ["scan", "why", "prior", "recovered", "step_m", "step_deg"]
+    assert d["degenerate_stretches"] == [{"first_scan": 5, "last_scan": 9, "travel_m": 6.0, "min_ratio": 0.01}]
+    assert d["long_degenerate_stretch"] == d["degenerate_stretches"][0] and d["trusted"] is False
 
 
 def test_scale_motion_stretches_rotation_and_translation():
@@ -320,7 +344,7 @@ def test_a_pose_that_fits_the_local_map_worse_than_usual_fails_the_map_fit_check
         assert pose is kiss_pose and odo.health.failures == 0
     else:
         assert np.allclose(pose, right) and odo.health.failures == 1 and odo.health.recovered == 1
-        assert "map fit 0.80 < recent 0.99 - 0.1" in odo.health.records[0]["why"]
+        assert "map fit 0.80 < recent 0.99 - 0.1" in odo.health.records[0].why
 
 
 def test_rebasing_the_local_map_keeps_the_poses_in_one_frame(short_seq):

@@ -168,7 +168,7 @@ def test_a_right_registration_after_a_gap_is_not_reported_as_a_failure(monkeypat
     assert odo.health.failures == 0, odo.health.records
     _, est, odo = _gap_health(False, monkeypatch, free_space=False)
     assert _last_step_error(truth, est) < 0.5
-    assert odo.health.failures == 1 and "inlier share" in odo.health.records[0]["why"]
+    assert odo.health.failures == 1 and "inlier share" in odo.health.records[0].why
 
 
 def test_coarse_alignment_spends_its_candidates_on_admissible_steps():
@@ -214,6 +214,6 @@ def test_a_turn_the_constant_velocity_missed_is_flagged_by_the_structure_share_a
     err, odo = _first_corner(tmp_path, True, monkeypatch)
     assert err < 5.0, err
     assert odo.health.recovered >= 1
-    assert any("structure inlier share" in r["why"] for r in odo.health.records)
+    assert any("structure inlier share" in r.why for r in odo.health.records)
     blind, odo = _first_corner(tmp_path / "without", False, monkeypatch)
     assert blind > 30.0 and odo.health.failures == 0, "the share of all points (mostly ground) should not see it"

@@ -36,7 +36,7 @@ trajectory never moved while the scans changed).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Callable, Literal, Optional
 
 import numpy as np
@@ -448,6 +448,59 @@ def free_space_share(image: tuple[np.ndarray, int], points: np.ndarray, cell_deg
     return float(np.sum(judged & (r < 0.95 * seen - FREE_SPACE_MARGIN_M)) / judged.sum())
 
 
+def _fields_dict(record) -> dict:
+    """A record dataclass as a dict: its fields in their declared order (the metrics.json key order), values as
+    they are (no copies, no conversion)."""
+    return {f.name: getattr(record, f.name) for f in fields(record)}
+
+
+@dataclass
+class FailureRecord:
+    """One registration that failed a check (``OdometryHealth.records``; metrics.json ``failure_records``)."""
+
+    scan: int  # index of the scan (``OdometryHealth.scans`` before it was counted)
+    why: str  # the checks the first registration failed, "; "-joined
+    prior: str  # the motion prior whose registration was kept ("velocity": KISS-ICP's own result)
+    recovered: bool  # whether the kept registration passed the checks
+    step_m: float  # the kept step from the previous pose: translation, m
+    step_deg: float  # and rotation, deg
+
+    def as_dict(self) -> dict:
+        """metrics.json's form: {"scan", "why", "prior", "recovered", "step_m", "step_deg"}."""
+        return _fields_dict(self)
+
+
+@dataclass
+class StepRecord:
+    """A registered step against the motion bounds it was judged by (``OdometryHealth.worst_step``)."""
+
+    scan: int  # index of the scan
+    step_m: float  # the step from the previous pose: translation, m
+    step_deg: float  # and rotation, deg
+    dt_s: float | None  # time step from the previous scan, s (None: no scan times)
+    bound_m: float  # the translation bound for that time step, m
+    bound_deg: float  # the rotation bound, deg
+    bound_ratio: float  # the step's largest ratio to its bounds (above 1: beyond them)
+
+    def as_dict(self) -> dict:
+        """metrics.json's form: {"scan", "step_m", "step_deg", "dt_s", "bound_m", "bound_deg", "bound_ratio"}."""
+        return _fields_dict(self)
+
+
+@dataclass
+class DegenerateStretch:
+    """A run of consecutive degenerate scans (``OdometryHealth.degenerate_stretches``), grown scan by scan."""
+
+    first_scan: int  # index of its first scan
+    last_scan: int  # index of its last scan so far
+    travel_m: float  # the odometry's travel over it, m (the part the weak direction may have got wrong)
+    min_ratio: float  # its weakest horizontal constraint (:func:`horizontal_constraint`'s ratio)
+
+    def as_dict(self) -> dict:
+        """metrics.json's form: {"first_scan", "last_scan", "travel_m", "min_ratio"}."""
+        return _fields_dict(self)
+
+
 @dataclass
 class OdometryHealth:
     """How far a run's odometry can be trusted; ``as_dict`` is what metrics.json holds."""
@@ -456,33 +509,39 @@ class OdometryHealth:
     failures: int = 0  # registrations that failed a check
     recovered: int = 0  # of them, retried to a candidate that passed
     unrecovered: int = 0  # of them, no candidate passed (the best one was kept)
-    records: list[dict] = field(default_factory=list)  # the first failures, one by one
-    worst_step: dict = field(default_factory=dict)  # the step closest to (or furthest beyond) its bound
+    records: list[FailureRecord] = field(default_factory=list)  # the first failures, one by one
+    worst_step: StepRecord | None = None  # the step closest to (or furthest beyond) its bound (None: none judged)
     path_m: float = 0.0  # travelled, m
     turn_deg: float = 0.0  # turned, deg
     still: bool = False  # set by the pipeline: the trajectory never moved while the scans changed
     degenerate_scans: int = 0  # scans whose surfaces constrain the horizontal translation weakly in one direction
-    degenerate_stretches: list[dict] = field(default_factory=list)  # runs of consecutive ones, longest travel first
+    degenerate_stretches: list[DegenerateStretch] = field(default_factory=list)  # their runs, longest travel first
     degenerate_limit_m: float | None = None  # a stretch longer than this makes the run untrusted (None: never)
 
     @property
-    def long_degenerate(self) -> dict | None:
+    def long_degenerate(self) -> DegenerateStretch | None:
         """The longest degenerate stretch when it is beyond ``degenerate_limit_m``, else None."""
         if self.degenerate_limit_m is None or not self.degenerate_stretches:
             return None
         longest = self.degenerate_stretches[0]
-        return longest if longest["travel_m"] > self.degenerate_limit_m else None
+        return longest if longest.travel_m > self.degenerate_limit_m else None
 
     @property
     def trusted(self) -> bool:
         return self.unrecovered == 0 and not self.still and self.long_degenerate is None
 
     def as_dict(self) -> dict:
+        """metrics.json's ``odometry_health``: the counts, with the records as plain dicts (``worst_step`` {} when
+        no step was judged, ``long_degenerate_stretch`` None when there is none)."""
+        long = self.long_degenerate
         return {"trusted": self.trusted, "scans": self.scans, "failures": self.failures, "recovered": self.recovered,
                 "unrecovered": self.unrecovered, "path_m": self.path_m, "turn_deg": self.turn_deg, "still": self.still,
-                "worst_step": self.worst_step, "failure_records": self.records,
-                "degenerate_scans": self.degenerate_scans, "degenerate_stretches": self.degenerate_stretches,
-                "long_degenerate_stretch": self.long_degenerate, "degenerate_limit_m": self.degenerate_limit_m}
+                "worst_step": {} if self.worst_step is None else self.worst_step.as_dict(),
+                "failure_records": [r.as_dict() for r in self.records],
+                "degenerate_scans": self.degenerate_scans,
+                "degenerate_stretches": [r.as_dict() for r in self.degenerate_stretches],
+                "long_degenerate_stretch": None if long is None else long.as_dict(),
+                "degenerate_limit_m": self.degenerate_limit_m}
 
 
 class Odometry:
@@ -510,7 +569,7 @@ class Odometry:
         self.last_guesses: list[dict] = []  # every first guess of the last scan: name, step, map fit, free-space conflict
         self._map_tree = None  # (scan count, KD-tree of the local map near the sensor) of one scan
         self._structure: tuple[int, np.ndarray] | None = None  # (scan count, that scan's structure points (M, 3))
-        self._degenerate_run: dict | None = None  # the stretch of degenerate scans the previous scan belonged to
+        self._degenerate_run: DegenerateStretch | None = None  # the degenerate stretch the previous scan belonged to
         self._base = np.eye(4)  # T_world_kiss: the local map's frame in the odometry frame (rebase_every_m)
 
     def set_scan_period(self, period: float | None) -> None:
@@ -782,12 +841,12 @@ class Odometry:
         health.degenerate_scans += 1
         run = self._degenerate_run
         if run is None:  # a new stretch of consecutive degenerate scans
-            run = {"first_scan": health.scans, "last_scan": health.scans, "travel_m": m, "min_ratio": ratio}
+            run = DegenerateStretch(first_scan=health.scans, last_scan=health.scans, travel_m=m, min_ratio=ratio)
             self._degenerate_run = run
             health.degenerate_stretches.append(run)
         else:
-            run.update(last_scan=health.scans, travel_m=run["travel_m"] + m, min_ratio=min(run["min_ratio"], ratio))
-        health.degenerate_stretches.sort(key=lambda r: -r["travel_m"])
+            run.last_scan, run.travel_m, run.min_ratio = health.scans, run.travel_m + m, min(run.min_ratio, ratio)
+        health.degenerate_stretches.sort(key=lambda r: -r.travel_m)
         del health.degenerate_stretches[MAX_FAILURE_RECORDS:]
         if not any(r is run for r in health.degenerate_stretches):  # dropped from the list: start a new one
             self._degenerate_run = None
@@ -887,12 +946,13 @@ class Odometry:
             else:
                 health.unrecovered += 1
             if len(health.records) < MAX_FAILURE_RECORDS:
-                health.records.append({"scan": health.scans, "why": "; ".join(why), "prior": chosen,
-                                       "recovered": ok, "step_m": step_size(step)[0], "step_deg": step_size(step)[1]})
-        if bounds is not None and ratio >= health.worst_step.get("bound_ratio", -1.0):
+                health.records.append(FailureRecord(scan=health.scans, why="; ".join(why), prior=chosen, recovered=ok,
+                                                    step_m=step_size(step)[0], step_deg=step_size(step)[1]))
+        worst = health.worst_step
+        if bounds is not None and ratio >= (-1.0 if worst is None else worst.bound_ratio):
             m, deg = step_size(step)
-            health.worst_step = {"scan": health.scans, "step_m": m, "step_deg": deg, "dt_s": dt,
-                                 "bound_m": bounds[0], "bound_deg": bounds[1], "bound_ratio": ratio}
+            health.worst_step = StepRecord(scan=health.scans, step_m=m, step_deg=deg, dt_s=dt, bound_m=bounds[0],
+                                           bound_deg=bounds[1], bound_ratio=ratio)
         if trusted:  # this scan passed or was recovered
             self._trusted_step = np.linalg.inv(last_pose) @ pose
             self._trusted_sizes = (self._trusted_sizes + [step_size(self._trusted_step)])[-INLIER_WINDOW:]
