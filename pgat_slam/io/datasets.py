@@ -139,21 +139,77 @@ def times_from_names(files: list[str]) -> tuple[np.ndarray, str] | None:
 
 
 PCD_TIME_FIELDS = ("timestamp", "time", "t", "stamps", "timestamps")  # per-point time fields, by name
+KISS_TIME_FIELDS = ("t", "timestamp", "timestamps", "time", "stamps")  # kiss-icp's per-point time fields, its order
+
+
+def _pcd_header(f) -> dict[str, list[str]] | None:
+    """The header of an open PCD file (keyword -> values, up to and with DATA), the file positioned at the first
+    point; None when there is no DATA line."""
+    header: dict[str, list[str]] = {}
+    while True:
+        line = f.readline()
+        if not line:
+            return None
+        words = line.decode("ascii", "replace").split()
+        if words and not words[0].startswith("#"):
+            header[words[0].upper()] = words[1:]
+        if words and words[0].upper() == "DATA":
+            return header
+
+
+def _pcd_binary_dtype(header: dict[str, list[str]]) -> np.dtype | None:
+    """The record type of an uncompressed binary PCD (one field per FIELDS entry), None for any other layout."""
+    fields, sizes, types = header.get("FIELDS", []), header.get("SIZE", []), header.get("TYPE", [])
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if header["DATA"][:1] != ["binary"] or not (len(fields) == len(sizes) == len(types) == len(counts)):
+        return None
+    try:
+        parts = [(f"_{i}_{name}", "<" + {"F": "f", "U": "u", "I": "i"}[kind] + size, (int(count),) if int(count) > 1 else ())
+                 for i, (name, size, kind, count) in enumerate(zip(fields, sizes, types, counts))]
+        return np.dtype(parts)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def read_pcd(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(points (N, 3) float64, per-point times (N,) float64 or empty) of an uncompressed binary PCD file, read
+    straight from its bytes: what kiss-icp's Open3D reader returns for it, the time field found by the same names
+    in the same order; None for another layout (ascii, binary_compressed), which that reader handles."""
+    with open(path, "rb") as f:
+        header = _pcd_header(f)
+        dtype = None if header is None else _pcd_binary_dtype(header)
+        fields = [] if header is None else header.get("FIELDS", [])
+        if dtype is None or not {"x", "y", "z"} <= set(fields):
+            return None
+        n = int(header.get("POINTS", [0])[0]) if "POINTS" in header else \
+            int(header.get("WIDTH", [0])[0]) * int(header.get("HEIGHT", [1])[0])
+        data = np.frombuffer(f.read(n * dtype.itemsize), dtype=dtype, count=n)
+    name = {field: dtype.names[i] for i, field in enumerate(fields)}
+    if any(dtype[name[c]].shape for c in "xyz"):
+        return None
+    points = np.stack([data[name[c]] for c in "xyz"], axis=1).astype(np.float64)
+    stamp = next((k for k in KISS_TIME_FIELDS if k in name), None)
+    stamps = np.array([]) if stamp is None else data[name[stamp]].ravel().astype(np.float64)
+    return points, stamps
+
+
+class PCDReader:
+    """Binary PCD scans read by :func:`read_pcd`, any other PCD layout by kiss-icp's own reader (``fallback``)."""
+
+    def __init__(self, fallback) -> None:
+        self.fallback = fallback
+
+    def __call__(self, file: str) -> tuple[np.ndarray, np.ndarray]:
+        read = read_pcd(file)
+        return read if read is not None else self.fallback(file)
 
 
 def _pcd_first_point_time(path: str) -> tuple[float, str, bool] | None:
     """(value, field, integer) of the first point's time field of a PCD file (ascii or binary), None without one."""
     with open(path, "rb") as f:
-        header: dict[str, list[str]] = {}
-        while True:
-            line = f.readline()
-            if not line:
-                return None
-            words = line.decode("ascii", "replace").split()
-            if words and not words[0].startswith("#"):
-                header[words[0].upper()] = words[1:]
-            if words and words[0].upper() == "DATA":
-                break
+        header = _pcd_header(f)
+        if header is None:
+            return None
         fields = header.get("FIELDS", [])
         name = next((n for n in PCD_TIME_FIELDS if n in fields), None)
         if name is None:
@@ -339,6 +395,8 @@ def _generic_reader(path: Path, ext: str, files: list[str]) -> GenericDataset:
         raise SequenceError(f"kiss-icp's generic loader cannot read any of the first {min(len(files), READER_GUESSES)} "
                             f".{ext} files in {path} (e.g. {Path(files[0]).name})")
     dataset.scan_files = np.array(files, dtype=str)
+    if ext == "pcd":  # binary PCD from its bytes (Open3D's reader costs tens of ms a scan)
+        dataset._read_point_cloud = PCDReader(dataset._read_point_cloud)
     return dataset
 
 
