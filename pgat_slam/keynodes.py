@@ -16,6 +16,7 @@ Keynode clouds (``cloud``):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -89,6 +90,24 @@ def keynode_cloud(config: KeynodeConfig, pose: np.ndarray, scan: np.ndarray, loc
     return points[np.linalg.norm(points, axis=1) <= config.cloud_range]
 
 
+@dataclass(eq=False)  # eq=False: compared by identity (arrays have no single truth value)
+class _OpenSubmap:
+    """A keynode submap still collecting the scans after its keynode (updated in place by SubmapBuilder.add_scan).
+
+    - ``keynode``: the keynode's index.
+    - ``pose``: (4, 4) the keynode scan's odometry pose, whose frame the submap is expressed in.
+    - ``travel``: m, the path length at the keynode scan.
+    - ``parts``: (N_i, 3) clouds in the keynode frame, the keynode's past half first, then one per later scan.
+    - ``scans``: scans after the keynode added so far.
+    """
+
+    keynode: int
+    pose: np.ndarray
+    travel: float
+    parts: list[np.ndarray]
+    scans: int
+
+
 class SubmapBuilder:
     """Assembles keynode submaps from the scans around each keynode (see the module docstring).
 
@@ -100,7 +119,7 @@ class SubmapBuilder:
     def __init__(self, config: KeynodeConfig):
         self.config = config
         self._recent: list[tuple[np.ndarray, np.ndarray, float]] = []  # (pose, points (N, 3), travel m)
-        self._open: list[tuple[int, np.ndarray, float, list[np.ndarray], int]] = []  # keynode, pose, travel, parts, scans
+        self._open: list[_OpenSubmap] = []
         self.travel = 0.0
 
     def add_scan(self, pose: np.ndarray, points: np.ndarray) -> list[tuple[int, np.ndarray]]:
@@ -109,14 +128,14 @@ class SubmapBuilder:
         self._recent.append((pose, points, self.travel))
         del self._recent[: max(0, len(self._recent) - self.config.submap_scans - 1)]
         done, still_open = [], []
-        for k, key_pose, key_travel, parts, n in self._open:
-            if self.travel - key_travel <= self.config.submap_m:
-                parts.append(_in_frame(key_pose, pose, points))
-                n += 1
-            if n >= self.config.submap_scans or self.travel - key_travel > self.config.submap_m:
-                done.append((k, self._crop(np.vstack(parts))))
+        for submap in self._open:
+            if self.travel - submap.travel <= self.config.submap_m:
+                submap.parts.append(_in_frame(submap.pose, pose, points))
+                submap.scans += 1
+            if submap.scans >= self.config.submap_scans or self.travel - submap.travel > self.config.submap_m:
+                done.append((submap.keynode, self._crop(np.vstack(submap.parts))))
             else:
-                still_open.append((k, key_pose, key_travel, parts, n))
+                still_open.append(submap)
         self._open = still_open
         return done
 
@@ -125,7 +144,7 @@ class SubmapBuilder:
         key_pose, _, key_travel = self._recent[-1]
         parts = [_in_frame(key_pose, p, pts) for p, pts, t in self._recent if key_travel - t <= self.config.submap_m]
         if self.config.submap_scans > 0:
-            self._open.append((k, key_pose, key_travel, parts, 0))
+            self._open.append(_OpenSubmap(keynode=k, pose=key_pose, travel=key_travel, parts=parts, scans=0))
         return self._crop(np.vstack(parts))
 
     def _crop(self, points: np.ndarray) -> np.ndarray:

@@ -47,6 +47,7 @@ GTSAM's tangent order.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -357,15 +358,36 @@ def threshold_reason(name: str, value: float, op: str, limit: float, unit: str =
     return f"{name} {a} {op} {b}{unit}"
 
 
-def _best_and_rival(hypotheses: list, config: VerificationConfig) -> tuple[tuple | None, tuple | None]:
+@dataclass(frozen=True, eq=False)  # eq=False: compared by identity (arrays have no single truth value)
+class Hypothesis:
+    """One initial alignment of the query to the match, and where the first coarse ICP stage took it.
+
+    - ``yaw``: rad, the query's heading in the match frame the alignment was built from (for an FPFH + RANSAC
+      or a carried-over estimate, the yaw of its rotation).
+    - ``init``: (4, 4) T_match_query the ICP started from: yaw + BEV translation, FPFH + RANSAC, or the
+      carried-over estimate.
+    - ``T``: (4, 4) T_match_query after ``hypothesis_iterations`` of the widest ICP stage on the coarse clouds
+      (``init`` itself for a carried-over estimate).
+    - ``fitness``: open3d fitness of ``T`` on the coarse clouds at ``coarse_voxel_size`` (1.0 for a carried-over
+      estimate); the hypotheses compete on it.
+    """
+
+    yaw: float
+    init: np.ndarray
+    T: np.ndarray
+    fitness: float
+
+
+def _best_and_rival(hypotheses: list[Hypothesis], config: VerificationConfig
+                    ) -> tuple[Hypothesis | None, Hypothesis | None]:
     """The hypothesis with the best coarse fitness, and the best one that ended distinctly elsewhere
     (more than ``distinct_m`` or ``distinct_deg`` from it); None where there is none."""
     if not hypotheses:
         return None, None
-    ranked = sorted(hypotheses, key=lambda h: -h[3])
+    ranked = sorted(hypotheses, key=lambda h: -h.fitness)
     best = ranked[0]
     for h in ranked[1:]:
-        d_m, d_deg = pose_difference(best[2], h[2])
+        d_m, d_deg = pose_difference(best.T, h.T)
         if d_m > config.distinct_m or d_deg > config.distinct_deg:
             return best, h
     return best, None
@@ -377,20 +399,20 @@ def rejected(reason: str, T: np.ndarray | None = None, yaw_init: float = 0.0, **
 
 
 def _search_hypotheses(prepared_query: PreparedCloud, prepared_match: PreparedCloud, config: VerificationConfig,
-                       yaw_guess: float | None) -> list[tuple[float, np.ndarray, np.ndarray, float]]:
-    """The global search's initial alignments as (yaw, initial T, T after ICP, coarse fitness): yaws (the guess,
+                       yaw_guess: float | None) -> list[Hypothesis]:
+    """The global search's initial alignments (:class:`Hypothesis`, in the order tried): yaws (the guess,
     Scan Context shifts) with the BEV correlation's translation; FPFH + RANSAC when configured, or ("auto") when
     the yaw hypotheses are ambiguous or fit badly. Each gets a few iterations of the widest ICP stage on the
     coarse clouds."""
     query_coarse, match_coarse = prepared_query.coarse, prepared_match.coarse
     widest = (config.icp_distances[:-1] or config.icp_distances)[0]
-    hypotheses: list[tuple[float, np.ndarray, np.ndarray, float]] = []
+    hypotheses: list[Hypothesis] = []
 
     def try_hypothesis(yaw: float, init: np.ndarray) -> None:
         result = _icp(query_coarse, match_coarse, init, widest, config.hypothesis_iterations)
         T_i = np.asarray(result.transformation)
         fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T_i).fitness
-        hypotheses.append((float(yaw), init, T_i, fitness))
+        hypotheses.append(Hypothesis(yaw=float(yaw), init=init, T=T_i, fitness=fitness))
 
     if config.initial_alignment in ("scancontext_yaw", "both", "auto"):
         yaws = [] if yaw_guess is None else [float(yaw_guess)]
@@ -411,8 +433,8 @@ def _search_hypotheses(prepared_query: PreparedCloud, prepared_match: PreparedCl
     used_global = config.initial_alignment in ("fpfh_ransac", "both")
     if not used_global and config.initial_alignment == "auto":
         best, second = _best_and_rival(hypotheses, config)
-        used_global = best is None or best[3] < config.min_fitness or (
-            second is not None and second[3] > (1 - config.min_margin) * best[3])
+        used_global = best is None or best.fitness < config.min_fitness or (
+            second is not None and second.fitness > (1 - config.min_margin) * best.fitness)
     if used_global:
         T_g = _fpfh_ransac(prepared_query, prepared_match, config)
         try_hypothesis(float(np.arctan2(T_g[1, 0], T_g[0, 0])), T_g)
@@ -460,13 +482,14 @@ def verify(
         initial = np.asarray(initial, dtype=np.float64)
         if initial.shape != (4, 4) or not np.isfinite(initial).all():
             raise ValueError(f"initial must be a finite 4x4 pose, got shape {initial.shape}")
-        hypotheses = [(float(np.arctan2(initial[1, 0], initial[0, 0])), initial, initial, 1.0)]
+        hypotheses = [Hypothesis(yaw=float(np.arctan2(initial[1, 0], initial[0, 0])), init=initial, T=initial,
+                                 fitness=1.0)]
     else:
         hypotheses = _search_hypotheses(prepared_query, prepared_match, config, yaw_guess)
 
     best, second = _best_and_rival(hypotheses, config)
-    yaw_init, T_init, T, coarse_fitness = best
-    margin = 1.0 - (second[3] / coarse_fitness if second is not None and coarse_fitness > 0 else 0.0)
+    yaw_init, T_init, T, coarse_fitness = best.yaw, best.init, best.T, best.fitness
+    margin = 1.0 - (second.fitness / coarse_fitness if second is not None and coarse_fitness > 0 else 0.0)
     for distance in coarse_stages:
         T = np.asarray(_icp(query_coarse, match_coarse, T, distance, config.icp_max_iterations).transformation)
     coarse_fitness = reg.evaluate_registration(query_coarse, match_coarse, config.coarse_voxel_size, T).fitness
