@@ -195,7 +195,7 @@ def test_each_keynode_cloud_is_prepared_once(tiny_sequence, monkeypatch):
     """Verification prepares (downsamples, normals, features) a keynode's cloud once, however many candidates it
     is part of, as long as it stays in the cache."""
     from pgat_slam import feature_cache
-    from pgat_slam.verification.verify import verify as verification
+    from pgat_slam.verification import verify as verification
 
     made = []
     original = verification.PreparedCloud.__init__
