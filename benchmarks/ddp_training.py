@@ -42,7 +42,8 @@ def tiny_setup(epochs: int, pairs_per_epoch: int, batch_size: int, checkpoint: P
     runs = make_synthetic_runs(num_runs=3, length_m=800.0, descriptor_dim=DIM, seed=0)
     model = PGATConfig(descriptor_dim=DIM, hidden_dim=32, num_layers=2, num_heads=2, pos_mlp_hidden=[16, 32])
     train = TrainConfig(epochs=epochs, pairs_per_epoch=pairs_per_epoch, batch_size=batch_size, lr=3e-3,
-                        yaw_augmentation=False, val_fraction=0.0, checkpoint=checkpoint, device="cpu")
+                        yaw_augmentation=False, val_fraction=0.0, selection="last", checkpoint=checkpoint,
+                        device="cpu")  # no validation data: the last epoch is the model
     return runs, model, train
 
 
