@@ -1,6 +1,6 @@
 """``python -m benchmarks.long_run``: a long simulated drive, memory and time per scan over the whole run.
 
-The demo's world and lidar with a longer route (``--km``, default 5; the route keeps circling the town, so
+The default world and lidar with a longer route (``--km``, default 5; the route keeps circling the town, so
 places are revisited again and again), simulated once and cached like the demo's sequence. The pipeline
 (``SlamPipeline`` with the demo's configuration and one back end, ``--detector``, default the descriptor
 detector) runs in a fresh interpreter, so its peak RSS is its own; each scan's wall time and the RSS after it
@@ -34,16 +34,16 @@ TARGET_PEAK_MB, TARGET_FLAT = 2048.0, 1.2
 
 
 def long_simulation(km: float, rate_hz: float | None = None):
-    """The demo's world and lidar on a ``km`` route; ``rate_hz`` (default: the demo's 10 Hz) sets how often it scans.
+    """The default world and lidar on a ``km`` route; ``rate_hz`` (default: the demo's 10 Hz) sets how often it scans.
 
     The route's corners are driven as the car profiles drive them (clothoids, yaw acceleration under
     CAR_MAX_YAW_ACCEL_DPS2, KITTI's): the demo's circular corners start turning at full rate from one scan to
     the next, 7.8 deg per scan at 4 Hz, which no car does and which constant-velocity odometry misses whole
     (docs/results/long_run.md), and timings of a diverged run describe nothing a user would run."""
+    from pgat_slam.config import SimulationConfig
     from pgat_slam.simulation.profiles import CAR_MAX_YAW_ACCEL_DPS2
-    from pipelines.demo import demo_simulation
 
-    sim = demo_simulation()
+    sim = SimulationConfig()  # the default world
     sim.route.length = km * 1000.0
     sim.route.max_yaw_accel_dps2 = CAR_MAX_YAW_ACCEL_DPS2
     if rate_hz is not None:

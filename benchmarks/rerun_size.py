@@ -64,9 +64,10 @@ def replay(seq, n: int, config, rrd: Path) -> dict:
 def run_size(out: Path, length: float, cache: Path | None) -> dict:
     from pgat_slam.io.datasets import open_sequence
     from pgat_slam.io.poses import write_json_atomic, write_text_atomic
-    from pipelines.demo import demo_config, demo_simulation, simulated_sequence
+    from pgat_slam.config import SimulationConfig
+    from pipelines.demo import demo_config, simulated_sequence
 
-    sim = demo_simulation()
+    sim = SimulationConfig()  # the default world, where the study was made
     sim.route.length = length
     t0 = time.perf_counter()
     seq = open_sequence(simulated_sequence(sim, cache, progress=False))

@@ -186,16 +186,16 @@ def test_coarse_alignment_spends_its_candidates_on_admissible_steps():
 
 
 def _first_corner(tmp_path, structure: bool, monkeypatch) -> tuple[float, Odometry]:
-    """The demo world's first corner scanned at 4 Hz: its circular arc starts turning 7.8 deg a scan from one scan to
+    """The default world's first corner scanned at 4 Hz: its circular arc starts turning 7.8 deg a scan from one scan to
     the next, which the constant velocity misses. Returns (largest rotation error, deg, the odometry)."""
     import pgat_slam.odometry.odometry as odometry
     from pgat_slam.io.datasets import open_sequence
+    from pgat_slam.config import SimulationConfig
     from pgat_slam.simulation import simulate
-    from pipelines.demo import demo_simulation
 
     if not structure:  # the structure share made the share of all points, i.e. the check without it
         monkeypatch.setattr(odometry, "_structure_points", lambda points: points)
-    sim = demo_simulation()
+    sim = SimulationConfig()
     sim.route.rate_hz, sim.route.length = 4.0, 260.0
     seq = open_sequence(simulate(tmp_path / "corner", sim, progress=False))
     odo = Odometry(OdometryConfig())

@@ -143,6 +143,7 @@ SUPERSEDED = {
     692: "the prepared-cloud LRU, now the feature cache every back end shares (issue 33)",
     **{n: "the flat module table, replaced by the drawing of the rooms in docs/pipeline.md (issue 35)"
        for n in range(386, 406)},
+    **{n: "the demo's world, now the HDL-64 car profile's furnished town" for n in (20, 436, 437, 446)},
 }
 
 
