@@ -113,7 +113,12 @@ class MultisessionConfig(BaseModel):
         "graph (relative poses of consecutive keynodes, its closures) joins the session's, anchored at its first keynode")
     loose_trans_sigma: float = Field(0.5, gt=0, description="m, sigma of the loose prior on each map keynode position")
     loose_rot_sigma: float = Field(0.01, gt=0, description="rad, sigma of the loose prior on each map keynode rotation")
-    top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode")
+    top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode, "
+                       "around which P-GAT compares the map's subgraphs")
+    rerank_k: int = Field(50, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode "
+                          "for Scan Context's re-ranking (with the query's offset views); the best max_candidates "
+                          "are verified. The whole map is searched, and a keynode passed a few metres to the side "
+                          "ranks low in the base descriptor until its views are compared")
     max_candidates: int = Field(2, ge=1, description="inter-session candidates verified per keynode")
     # Read by nothing since inter-session closures pass the session's one consistency check (consistency.min_support);
     # kept so that configurations and maps written before still load.

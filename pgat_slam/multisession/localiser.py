@@ -46,8 +46,9 @@ MAP_CHAIN = "map"  # the prior map's chain in the session's consistency check
 class MapDetector:
     """Inter-session candidates for a session keynode; only map keynodes are proposed.
 
-    Descriptor path: the base-descriptor shortlist of the query over the whole map (FAISS), re-ranked by
-    Scan Context's yaw search (neighbours beyond ``detector.max_descriptor_distance`` dropped).
+    Descriptor path: the base-descriptor shortlist (``multisession.rerank_k``) of the query over the whole map
+    (FAISS), re-ranked by Scan Context's yaw search over the query's views (neighbours beyond
+    ``detector.max_descriptor_distance`` dropped).
 
     P-GAT path (with a model): the live detector's scheme, with the prior map as the database (with
     ``detector.pgat.candidates: union``, the default, the descriptor path's candidates first, as live). The query
@@ -104,7 +105,7 @@ class MapDetector:
 
     def _detect_descriptor(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         ranked = []
-        k = min(self.ms.top_k, len(self.prior.db))
+        k = min(self.ms.rerank_k, len(self.prior.db))
         sims, idx = self._index.search(session.descriptors[query][None, :].astype(np.float32), k)
         for sim, j in zip(sims[0], idx[0]):
             if j < 0:
