@@ -511,3 +511,35 @@ def test_merged_map_round_trips_with_both_sessions(tmp_path):
     assert back.db.ids == db.ids and back.sessions.tolist() == [0, 0, 0, 0, 1, 1, 1]
     np.testing.assert_allclose(np.asarray(back.db.travel), np.asarray(db.travel))
     assert back.closures.tolist() == [[4, 2]] and back.reference is None
+
+
+def test_the_descriptor_path_re_ranks_a_shortlist_longer_than_top_k():
+    """A map keynode the base descriptor ranks below ``multisession.top_k`` but whose Scan Context fits the query
+    best (a street passed a few metres to the side) is proposed when it is within ``multisession.rerank_k``."""
+    from pgat_slam.multisession.localiser import MapDetector
+    from pgat_slam.multisession.map_file import PriorMap
+
+    rng = np.random.default_rng(0)
+    n, target = 30, 17
+    query_d = rng.normal(size=4).astype(np.float32)
+    query_d /= np.linalg.norm(query_d)
+    query_context = rng.random((4, 8)).astype(np.float32)
+    mdb = _line_db(n)
+    for k in range(n):
+        d = query_d + (0.05 * rng.normal(size=4)).astype(np.float32)  # look-alikes by the base descriptor
+        if k == target:
+            d = query_d + 0.8 * rng.normal(size=4).astype(np.float32)  # the right place, ranked low
+        mdb.descriptors[k] = d / np.linalg.norm(d)
+        mdb.contexts[k] = query_context if k == target else rng.random((4, 8)).astype(np.float32)
+    session = _line_db(1)
+    session.descriptors[0], session.contexts[0] = query_d, query_context
+    ranks = np.argsort(-(np.stack(mdb.descriptors) @ query_d))
+    assert list(ranks).index(target) >= 10  # outside top_k
+    cfg = _config()
+    cfg.multisession.top_k, cfg.multisession.max_candidates = 10, 2
+    prior = PriorMap(mdb, cfg, "x", "", np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros(n, np.int64), None, None)
+    cfg.multisession.rerank_k = 10
+    assert target not in [c.match_id for c in MapDetector(prior, cfg).detect(session, 0)]
+    cfg.multisession.rerank_k = n
+    first = MapDetector(prior, cfg).detect(session, 0)[0]
+    assert first.match_id == target and first.extras["scan_context_distance"] == pytest.approx(0.0, abs=1e-6)
