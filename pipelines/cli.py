@@ -93,73 +93,72 @@ def _table_console() -> Console:
     return Console() if sys.stdout.isatty() else Console(width=1000)
 
 
-def _event_lines(events: list[dict]) -> list[str]:
-    """The events for the console: time gaps summarised in one line, the others one line each."""
-    gaps = [e for e in events if e.get("kind") == "time_gap"]
-    lines = [f"scan {e['scan']}: {e['event']}" for e in events if e.get("kind") != "time_gap"]
+def _event_lines(events) -> list[str]:
+    """The events (ScanEvent) for the console: time gaps summarised in one line, the others one line each."""
+    gaps = [e for e in events if e.kind == "time_gap"]
+    lines = [f"scan {e.scan}: {e.event}" for e in events if e.kind != "time_gap"]
     if gaps:
-        worst = max(gaps, key=lambda e: e.get("gap_s", 0.0))
+        worst = max(gaps, key=lambda e: e.gap_s or 0.0)
+        gap = float("nan") if worst.gap_s is None else worst.gap_s
         lines.insert(0, f"{len(gaps)} time gap{'s' if len(gaps) > 1 else ''} in the scan times (worst "
-                        f"{worst.get('gap_s', float('nan')):.3f} s at scan {worst['scan']}): scans missing? "
-                        f"(each listed in metrics.json)")
+                        f"{gap:.3f} s at scan {worst.scan}): scans missing? (each listed in metrics.json)")
     return lines
 
 
 CHANGED_NOTHING_M = 0.01  # kept closures that moved no scan by this much changed nothing
 
 
-def print_summary(metrics: dict) -> None:
-    """The drift table: every trajectory side by side, with its loop statistics."""
-    complete = metrics.get("complete", True)
-    table = Table(title=f"{metrics['sequence']}: {metrics['scans']} scans, {metrics['keynodes']} keynodes"
-                  + ("" if complete else " (INTERRUPTED: partial results)"))
+def print_summary(summary) -> None:
+    """The drift table: every trajectory side by side, with its loop statistics. ``summary``: a
+    ``pipelines.run.RunSummary`` (or the metrics dict it is read from)."""
+    from pipelines.run import RunSummary, TrajectoryErrors
+
+    s = summary if isinstance(summary, RunSummary) else RunSummary.from_metrics(summary)
+    table = Table(title=f"{s.sequence}: {s.scans} scans, {s.keynodes} keynodes"
+                  + ("" if s.complete else " (INTERRUPTED: partial results)"))
     for col in ("trajectory", "ATE [m]", "RPE [%]", "RPE@10m [m]", "loops kept", "false (pose off)", "near (<5 m)",
                 "far (>5 m)", "recall"):
         table.add_column(escape(col), justify="right" if col != "trajectory" else "left", no_wrap=True)
-    names = list(metrics["trajectories"]) or ["odometry", *metrics["loops"]]
+    names = list(s.trajectories) or ["odometry", *s.loops]
     for name in names:
-        t = metrics["trajectories"].get(name, {})
-        loops = metrics["loops"].get(name, {})
-        table.add_row(name, _fmt(t.get("ate_m")), _fmt(t.get("rpe_trans_pct")), _fmt(t.get("rpe_trans_m")),
-                      _fmt(loops.get("kept"), "d"), _fmt(loops.get("false"), "d"), _fmt(loops.get("near"), "d"),
-                      _fmt(loops.get("far"), "d"), _fmt(loops.get("recall"), ".0%"))
+        t, loops = s.trajectories.get(name, TrajectoryErrors()), s.loops.get(name)
+        table.add_row(name, _fmt(t.ate_m), _fmt(t.rpe_trans_pct), _fmt(t.rpe_trans_m),
+                      _fmt(loops.kept if loops else None, "d"), _fmt(loops.false if loops else None, "d"),
+                      _fmt(loops.near if loops else None, "d"), _fmt(loops.far if loops else None, "d"),
+                      _fmt(loops.recall if loops else None, ".0%"))
     _table_console().print(table)
 
     def say(text: str, style: str = "yellow") -> None:
         console.print(text, style=style, highlight=False, soft_wrap=True, markup=False)
 
-    from pipelines.run import odometry_warning
-
-    warning = odometry_warning(metrics)
-    if warning:
-        say(warning, "bold red")
-
-    times = metrics.get("times") or {}
-    if times.get("source") not in (None, "file", "given"):
-        say("scan times: " + {"file names": f"from the file names ({times.get('unit', 's')})",
-                              "point field": f"from the scans' per-point field '{times.get('field')}'",
+    if s.odometry_warning:
+        say(s.odometry_warning, "bold red")
+    source = s.times.get("source")
+    if source not in (None, "file", "given"):
+        say("scan times: " + {"file names": f"from the file names ({s.times.get('unit', 's')})",
+                              "point field": f"from the scans' per-point field '{s.times.get('field')}'",
                               "none": "none found (no times.txt, no stamps in the file names or points): the "
-                                      "odometry works per frame"}.get(times["source"], times["source"]), "none")
-    for note in metrics.get("notes", []):
+                                      "odometry works per frame"}.get(source, source), "none")
+    for note in s.notes:
         say(note)
-    for name, loops in metrics["loops"].items():
-        kept = loops.get("kept") or 0
-        if loops.get("unjudged"):
-            say(f"{name}: {loops['unjudged']} of {kept} kept closures not judged (no reference pose at a keynode); "
-                f"true/false count the other {kept - loops['unjudged']}")
-        if kept and loops.get("max_correction_m") is not None and loops["max_correction_m"] < CHANGED_NOTHING_M:
+    for name, loops in s.loops.items():
+        kept = loops.kept or 0
+        if loops.unjudged:
+            say(f"{name}: {loops.unjudged} of {kept} kept closures not judged (no reference pose at a keynode); "
+                f"true/false count the other {kept - loops.unjudged}")
+        if kept and loops.max_correction_m is not None and loops.max_correction_m < CHANGED_NOTHING_M:
             say(f"{name}: {kept} loops kept, but no pose moved by more than 1 cm "
-                f"({loops['max_correction_m'] * 100:.2f} cm): the closures confirm the odometry, they changed nothing")
-    lines = _event_lines(metrics.get("events", []))
+                f"({loops.max_correction_m * 100:.2f} cm): the closures confirm the odometry, they changed nothing")
+    lines = _event_lines(s.events)
     for line in lines[:10]:
         say(line)
     if len(lines) > 10:
         say(f"... {len(lines) - 10} more events in metrics.json")
-    if not complete:
-        say(f"INTERRUPTED by {metrics.get('interrupted_by') or 'SIGINT'}: partial results in {metrics['out_dir']} "
+    if not s.complete:
+        say(f"INTERRUPTED by {s.interrupted_by or 'SIGINT'}: partial results in {s.out_dir} "
             f"(not a complete run; see its INCOMPLETE file)", style="bold yellow")
     else:
-        say(f"outputs: {metrics['out_dir']}", style="none")
+        say(f"outputs: {s.out_dir}", style="none")
 
 
 def print_multisession(ms: dict) -> None:
@@ -210,7 +209,7 @@ def run(
     from pgat_slam.io.datasets import open_sequence
     from pgat_slam.place.detectors import available_detectors
     from pgat_slam.io.output_files import Input
-    from pipelines.run import compared_detectors, run_sequence
+    from pipelines.run import RunSummary, compared_detectors, run_sequence
 
     cfg = _guard(load_config, config)
     if detector is not None:
@@ -240,16 +239,17 @@ def run(
     metrics = _guard(run_sequence, data, out, cfg, detectors, overwrite=overwrite, rrd=rrd, spawn_viewer=viewer,
                      progress=progress, max_scans=max_scans, prior_map=prior, map_path=prior_map, save_map=save_map,
                      inputs=[Input(config, "--config"), Input(gt, "--gt")])
-    print_summary(metrics)
-    if "multisession" in metrics:
-        print_multisession(metrics["multisession"])
-    if "saved_map" in metrics:
-        m = metrics["saved_map"]
+    summary = RunSummary.from_metrics(metrics)
+    print_summary(summary)
+    if summary.multisession is not None:
+        print_multisession(summary.multisession)
+    if summary.saved_map is not None:
+        m = summary.saved_map
         console.print(f"map: {m['path']} ({m['keynodes']} keynodes{', merged' if m['merged'] else ''})"
                       + (f"; {m['note']}" if m.get("note") else ""), highlight=False)
-    if not metrics.get("complete", True):
-        raise typer.Exit(code=143 if metrics.get("interrupted_by") == "SIGTERM" else 130)
-    if not metrics.get("odometry_health", {}).get("trusted", True):
+    if not summary.complete:
+        raise typer.Exit(code=143 if summary.interrupted_by == "SIGTERM" else 130)
+    if not summary.trusted:
         raise typer.Exit(code=ODOMETRY_UNTRUSTED_EXIT)
 
 
@@ -300,15 +300,18 @@ def demo(
     deterministic: bool = typer.Option(False, "--deterministic", help="bit-identical reruns (odometry.deterministic: "
                                        "one thread for KISS-ICP, Open3D, FAISS and torch)"),
 ) -> None:
-    """Simulate the default world (cached), run it with and without loop closure, print the comparison."""
+    """Simulate the demo's town (cached), run it with and without loop closure, print the comparison."""
     from pipelines.demo import run_demo
 
-    metrics = _guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer, deterministic=deterministic)
-    print_summary(metrics)
-    rrd = Path(metrics["out_dir"]) / "recording.rrd"
+    from pipelines.run import RunSummary
+
+    summary = RunSummary.from_metrics(_guard(run_demo, out, cache=cache, tiny=tiny, viewer=viewer,
+                                             deterministic=deterministic))
+    print_summary(summary)
+    rrd = Path(summary.out_dir) / "recording.rrd"
     console.print(f"recording: {rrd}  (open it with: rerun {rrd})", highlight=False, soft_wrap=True)
-    if not metrics.get("complete", True):
-        raise typer.Exit(code=143 if metrics.get("interrupted_by") == "SIGTERM" else 130)
+    if not summary.complete:
+        raise typer.Exit(code=143 if summary.interrupted_by == "SIGTERM" else 130)
 
 
 def _ints(text: str, what: str) -> list[int]:

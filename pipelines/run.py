@@ -19,6 +19,7 @@ import importlib.metadata
 import resource
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ from pgat_slam.config import Config, dump_config
 from pgat_slam.io.output_files import Input, Output, claim_outputs, partial_file
 from pgat_slam.io.output_folder import clean_stale, is_ours, make_staging, partial_path, publish, remove_staging
 from pgat_slam.io.poses import write_json_atomic, write_kitti, write_text_atomic, write_tum
+from pgat_slam.types import ScanEvent
 from pipelines.slam import SlamPipeline
 
 
@@ -77,6 +79,67 @@ def odometry_warning(metrics: dict) -> str | None:
     where = f" (first at scan {first['scan']}: {first['why']})" if first else ""
     return (f"odometry UNTRUSTED: {h['unrecovered']} of {h['scans']} registrations failed and could not be recovered"
             f"{where}; {h['recovered']} more were recovered")
+
+
+@dataclass(frozen=True)
+class TrajectoryErrors:
+    """One trajectory's drift against the reference (metrics.json ``trajectories``); None without a reference."""
+
+    ate_m: float | None = None  # aligned position error, RMSE
+    rpe_trans_pct: float | None = None  # KITTI relative error, %
+    rpe_trans_m: float | None = None  # relative position error over 10 m, m
+
+
+@dataclass(frozen=True)
+class LoopCounts:
+    """One back end's closures (metrics.json ``loops``); the reference's verdicts are None without a reference."""
+
+    kept: int = 0
+    max_correction_m: float | None = None  # how far the closures moved any scan from its odometry pose
+    true: int | None = None
+    false: int | None = None
+    unjudged: int | None = None  # kept closures with a keynode the reference has no pose for
+    near: int | None = None
+    far: int | None = None
+    recall: float | None = None
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What the console says about a finished run, read once from its metrics (``metrics.json``'s content plus
+    ``out_dir``): the drift table, the notes and events, the odometry verdict, what was saved."""
+
+    sequence: str
+    scans: int
+    keynodes: int
+    out_dir: str
+    complete: bool = True
+    interrupted_by: str | None = None  # "SIGINT" or "SIGTERM" on an interrupted run
+    trajectories: dict[str, TrajectoryErrors] = field(default_factory=dict)
+    loops: dict[str, LoopCounts] = field(default_factory=dict)
+    times: dict = field(default_factory=dict)  # where the scan times came from (metrics.json ``times``)
+    notes: list[str] = field(default_factory=list)
+    events: list[ScanEvent] = field(default_factory=list)
+    odometry_warning: str | None = None  # why the odometry cannot be trusted; None when it can
+    multisession: dict | None = None  # the session against a map (metrics.json ``multisession``)
+    saved_map: dict | None = None  # the map written by --save-map
+
+    @property
+    def trusted(self) -> bool:
+        return self.odometry_warning is None
+
+    @classmethod
+    def from_metrics(cls, m: dict) -> "RunSummary":
+        def pick(kind, row: dict):
+            return kind(**{k: row[k] for k in kind.__dataclass_fields__ if k in row})
+
+        return cls(sequence=m["sequence"], scans=m["scans"], keynodes=m["keynodes"], out_dir=m.get("out_dir", ""),
+                   complete=m.get("complete", True), interrupted_by=m.get("interrupted_by"),
+                   trajectories={k: pick(TrajectoryErrors, v) for k, v in m.get("trajectories", {}).items()},
+                   loops={k: pick(LoopCounts, v) for k, v in m.get("loops", {}).items()},
+                   times=dict(m.get("times") or {}), notes=list(m.get("notes", [])),
+                   events=[pick(ScanEvent, e) for e in m.get("events", [])], odometry_warning=odometry_warning(m),
+                   multisession=m.get("multisession"), saved_map=m.get("saved_map"))
 
 
 def decision_records(decisions: list, keynode_scans: list[int], rejected_by_gnc: list,

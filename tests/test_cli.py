@@ -146,3 +146,26 @@ def test_interrupted_run_exits_130(tmp_path, small_seq, monkeypatch):
     metrics = json.loads((partial / "metrics.json").read_text())
     assert metrics["complete"] is False and metrics["scans"] == 10
     assert len(np.loadtxt(partial / "seq_odometry_poses_kitti.txt")) == 10 and not (tmp_path / "out").exists()
+
+
+def test_the_console_reads_a_run_once_into_a_typed_summary():
+    """metrics.json's content is read into RunSummary once; the console and the exit code read its fields."""
+    from pipelines.cli import _event_lines
+    from pipelines.run import LoopCounts, RunSummary, TrajectoryErrors
+
+    metrics = {"sequence": "s", "scans": 10, "keynodes": 3, "out_dir": "o", "complete": False, "interrupted_by": "SIGTERM",
+               "trajectories": {"odometry": {"ate_m": 0.5, "rpe_trans_pct": 1.0, "rpe_trans_m": 0.1, "extra": 1}},
+               "loops": {"pgat": {"kept": 2, "true": 2, "false": 0, "near": 1, "far": 1, "recall": 0.5,
+                                  "max_correction_m": 0.2, "candidates_verified": 7}},
+               "events": [{"scan": 4, "kind": "time_gap", "event": "time gap of 1.000 s", "gap_s": 1.0},
+                          {"scan": 6, "kind": "unreadable", "event": "unreadable scan x"}],
+               "odometry_health": {"trusted": False, "scans": 10, "unrecovered": 1, "recovered": 0,
+                                   "failure_records": [{"scan": 5, "why": "step too long", "recovered": False}]}}
+    s = RunSummary.from_metrics(metrics)
+    assert s.trajectories["odometry"] == TrajectoryErrors(0.5, 1.0, 0.1)
+    assert s.loops["pgat"] == LoopCounts(kept=2, max_correction_m=0.2, true=2, false=0, near=1, far=1, recall=0.5)
+    assert not s.complete and s.interrupted_by == "SIGTERM" and not s.trusted
+    assert "first at scan 5: step too long" in s.odometry_warning
+    lines = _event_lines(s.events)
+    assert lines[0].startswith("1 time gap in the scan times (worst 1.000 s at scan 4)")
+    assert lines[1] == "scan 6: unreadable scan x"
