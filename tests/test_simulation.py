@@ -332,3 +332,34 @@ def test_margin_frontage_lines_the_outer_streets_and_keeps_them_clear():
     inner = np.array([[x, grid.ys[0], origin[0, 2], 0, 1, 0]], np.float32)  # across into the block: same in both
     hits = [w.scene.cast_rays(o3d.core.Tensor(inner))["t_hit"].numpy()[0] for w in worlds.values()]
     assert hits[0] == pytest.approx(hits[1])
+
+
+def test_azimuth_phase_moves_each_scans_columns_within_one_column():
+    """With ``lidar.azimuth_phase`` the same pose scanned twice fires other directions (a free-running spinning
+    lidar), all within one column of the fixed pattern; without it the directions repeat; the default world's
+    config dump does not name the setting."""
+    cfg = SimulationConfig.tiny(seed=3)
+    cfg.lidar = LidarConfig(beams=16, columns=256, max_range=60.0, range_noise_sigma=0.0, dropout=0.0)
+    pose = route_poses(cfg)[40]
+
+    def azimuths(lidar: LidarConfig, seed: int) -> np.ndarray:
+        world = World(cfg.world, cfg.seed, lidar=lidar)
+        points = world.scan(pose, np.random.default_rng(seed))
+        return np.sort(np.degrees(np.arctan2(points[:, 1], points[:, 0])))
+
+    column = 360.0 / cfg.lidar.columns
+
+    def phase(az: np.ndarray) -> float:
+        """The scan's azimuth offset from the fixed column pattern, deg in [0, column): one value per scan."""
+        offsets = np.mod(az, column)
+        offsets = np.where(offsets > column - 1e-3, offsets - column, offsets)  # wrap values just below a column
+        assert np.ptp(offsets) < 1e-3  # every ray of one scan is shifted alike
+        return float(np.median(offsets))
+
+    fixed = [azimuths(cfg.lidar, s) for s in (0, 1)]
+    assert abs(phase(fixed[0])) < 1e-3 and abs(phase(fixed[1])) < 1e-3
+    phased = cfg.lidar.model_copy(update={"azimuth_phase": True})
+    a, b = phase(azimuths(phased, 0)), phase(azimuths(phased, 1))
+    assert 0.0 <= a < column and 0.0 <= b < column and abs(a - b) > 1e-3
+    assert "azimuth_phase" not in SimulationConfig().model_dump()["lidar"]
+    assert LidarConfig.model_validate(phased.model_dump()).azimuth_phase

@@ -24,6 +24,18 @@ class LidarConfig(BaseModel):
     range_noise_sigma: float = Field(0.04, ge=0.0, description="Std of the Gaussian range noise along each ray, m.")
     dropout: float = Field(0.05, ge=0.0, lt=1.0, description="Fraction of returns randomly dropped.")
     mount_height: float = Field(1.73, gt=0.0, le=10.0, description="Sensor height above the ground, m.")
+    azimuth_phase: bool = Field(
+        False, description="Start every scan's columns at a random azimuth within one column, as a free-running "
+        "spinning lidar does; False: every scan fires the same directions, so points on the ground and on walls "
+        "along the motion repeat in the sensor frame from scan to scan.")
+
+    @model_serializer(mode="wrap")
+    def _default_unwritten(self, handler):
+        """``azimuth_phase`` is left out of the dump when off, so the cache keys of existing configs stay."""
+        data = handler(self)
+        if isinstance(data, dict) and data.get("azimuth_phase") is False:
+            data.pop("azimuth_phase")
+        return data
 
     @model_validator(mode="after")
     def _check_ranges(self) -> LidarConfig:

@@ -66,7 +66,12 @@ class Lidar:
         rng: np.random.Generator,
     ) -> np.ndarray:
         """Scan ``scene`` from ``pose`` (4x4 T_world_sensor) -> (N, 4) float32 x y z intensity, sensor frame."""
-        return cast(scene, reflectivity, self.directions, pose, rng, self.config)
+        directions = self.directions
+        if self.config.azimuth_phase:  # this revolution's columns start somewhere within the first column
+            a = rng.uniform(0.0, 2 * np.pi / self.config.columns)
+            c, s = np.cos(a), np.sin(a)
+            directions = directions @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        return cast(scene, reflectivity, directions, pose, rng, self.config)
 
 
 class RosetteLidar:

@@ -60,7 +60,7 @@ SENSOR_CLASS = {  # profile -> the sensor class (and so the pipeline config) it 
     "hdl64_car": "hdl64_car",
 }
 _WALK_NOISE_STREAM = 2100
-VERSION = 3  # bump when a profile's output changes for the same config (caches key on it)
+VERSION = 4  # bump when a profile's output changes for the same config (caches key on it)
 # How a car steers: its yaw rate changes at most this fast (deg/s^2), so corners are entered and left along
 # clothoids. KITTI odometry 05/06 (../shared/data/real/kitti_bev, 10 Hz): the yaw rate reaches 3.4-4.2 deg per
 # scan, and changes from one scan to the next by at most 0.76 deg (99.9th percentile 0.36-0.38): 36-38 deg/s^2.
@@ -96,14 +96,14 @@ def profile_config(name: str, seed: int = 0, length: float | None = None, tiny: 
     tiny_route = SimulationConfig.tiny().route.model_copy(update={"figure": "town"})  # profiles drive the town figure
     if name == "ouster_keyframes":
         lidar = LidarConfig(beams=64, fov_min_deg=-16.6, fov_max_deg=16.6, columns=1024, min_range=0.8,
-                            max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9)
+                            max_range=120.0, range_noise_sigma=0.03, dropout=0.7, mount_height=1.9, azimuth_phase=True)
         route = tiny_route.model_copy(update={"length": length or 300.0}) if tiny else RouteConfig(length=length or 1000.0, cruise_speed=17.0, turn_radius=15.0)
         route = route.model_copy(update={"max_yaw_accel_dps2": CAR_MAX_YAW_ACCEL_DPS2})
         sim = SimulationConfig(seed=seed, world=_compact_town(tiny, 60.0, 85.0), lidar=lidar, route=route)
         return CarProfileConfig(profile=name, sim=sim, keyframes=KeyframeConfig())
     route = tiny_route.model_copy(update={"length": length or 120.0}) if tiny else RouteConfig(length=length or 500.0)
     route = route.model_copy(update={"max_yaw_accel_dps2": CAR_MAX_YAW_ACCEL_DPS2})
-    lidar = SimulationConfig.tiny().lidar if tiny else LidarConfig()
+    lidar = (SimulationConfig.tiny().lidar if tiny else LidarConfig()).model_copy(update={"azimuth_phase": True})
     return CarProfileConfig(profile=name, sim=SimulationConfig(seed=seed, world=_compact_town(tiny, 45.0, 60.0, True), lidar=lidar,
                                                                      route=route))
 
