@@ -202,7 +202,9 @@ def timeless_view(sequence: Path, cache: Path, name: str) -> Path:
     seq = open_sequence(sequence)
     files = [Path(f) for f in seq.dataset.scan_files]
     view = cache / "notimes" / name / "scans"
-    if view.is_dir() and sorted(p.name for p in view.iterdir()) == sorted(f.name for f in files):
+    # reused only when every link points at this sequence's own file (a re-simulated row keeps its file names)
+    if view.is_dir() and sorted(p.name for p in view.iterdir()) == sorted(f.name for f in files) \
+            and all((view / f.name).resolve() == f.resolve() for f in files):
         return view
     view.mkdir(parents=True, exist_ok=True)
     for old in view.iterdir():

@@ -118,3 +118,19 @@ def test_a_long_only_list_still_names_a_short_file():
     names = [f"sim_ouster_keyframes_s{k}_notimes" for k in range(8)]
     stem = suite._only_name(names)
     assert len(stem) < 100 and stem.startswith(names[0]) and suite._only_name(names[:2]) == "+".join(names[:2])
+
+
+def test_a_timeless_view_follows_its_sequence_when_it_is_simulated_again(tmp_path):
+    """The *_notimes rows read a folder of links to the row's scans; a sequence simulated again (a new cache
+    folder, the same file names) gets its links renewed, not the old sequence's scans."""
+    from benchmarks.suite import timeless_view
+    from pgat_slam.simulation import SimulationConfig, simulate
+
+    cfg = SimulationConfig.tiny(seed=3)
+    cfg.route.length = 20.0
+    old = simulate(tmp_path / "old", cfg, progress=False)
+    new = simulate(tmp_path / "new", cfg, progress=False)
+    view = timeless_view(old, tmp_path / "cache", "row")
+    assert all(p.resolve().is_relative_to(old.resolve()) for p in view.iterdir())
+    view = timeless_view(new, tmp_path / "cache", "row")
+    assert all(p.resolve().is_relative_to(new.resolve()) for p in view.iterdir())
