@@ -533,6 +533,7 @@ def test_the_descriptor_path_re_ranks_a_shortlist_longer_than_top_k():
         mdb.contexts[k] = query_context if k == target else rng.random((4, 8)).astype(np.float32)
     session = _line_db(1)
     session.descriptors[0], session.contexts[0] = query_d, query_context
+    session.views[0] = np.stack([query_context, rng.random((4, 8)).astype(np.float32)])  # with an offset view
     ranks = np.argsort(-(np.stack(mdb.descriptors) @ query_d))
     assert list(ranks).index(target) >= 10  # outside top_k
     cfg = _config()
@@ -543,3 +544,6 @@ def test_the_descriptor_path_re_ranks_a_shortlist_longer_than_top_k():
     cfg.multisession.rerank_k = n
     first = MapDetector(prior, cfg).detect(session, 0)[0]
     assert first.match_id == target and first.extras["scan_context_distance"] == pytest.approx(0.0, abs=1e-6)
+    # without offset views (the Livox class) the re-ranking list is top_k: a longer one adds only look-alikes
+    del session.views[0]
+    assert target not in [c.match_id for c in MapDetector(prior, cfg).detect(session, 0)]

@@ -105,12 +105,14 @@ class MapDetector:
 
     def _detect_descriptor(self, session: KeynodeDatabase, query: int) -> list[LoopCandidate]:
         ranked = []
-        k = min(self.ms.rerank_k, len(self.prior.db))
+        views = session.query_views(query)
+        # the longer list is for the offset views: without them re-ranking adds only the base's look-alikes
+        k = min(self.ms.rerank_k if len(views) > 1 else self.ms.top_k, len(self.prior.db))
         sims, idx = self._index.search(session.descriptors[query][None, :].astype(np.float32), k)
         for sim, j in zip(sims[0], idx[0]):
             if j < 0:
                 continue
-            dist, yaw = yaw_search_views(session.query_views(query), self.prior.db.contexts[j])
+            dist, yaw = yaw_search_views(views, self.prior.db.contexts[j])
             if dist <= self.config.detector.max_descriptor_distance:
                 ranked.append((float(dist), int(j), float(sim), float(yaw)))
         ranked.sort()
