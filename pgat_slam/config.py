@@ -116,7 +116,7 @@ class MultisessionConfig(BaseModel):
     top_k: int = Field(10, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode, "
                        "around which P-GAT compares the map's subgraphs")
     rerank_k: int = Field(50, ge=1, description="map keynodes shortlisted by the base descriptor per query keynode "
-                          "for Scan Context's re-ranking (with the query's offset views); the best max_candidates "
+                          "for Scan Context's re-ranking when the query has offset views (else top_k); the best max_candidates "
                           "are verified. The whole map is searched, and a keynode passed a few metres to the side "
                           "ranks low in the base descriptor until its views are compared")
     max_candidates: int = Field(2, ge=1, description="inter-session candidates verified per keynode")
